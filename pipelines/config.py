@@ -1,0 +1,108 @@
+"""The pipeline's root config: one section per component, each a dataclass defined next to its code.
+
+Presets live in ``configs/<name>.yaml``; a preset may start with ``base: <other preset>`` to inherit.
+:func:`load_config` resolves a preset name or path, applies ``--set`` overrides and validates
+everything (unknown keys and wrong types are errors naming the dotted path).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+from marepo.config import ConfigError, apply_overrides, from_dict, merge
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+PRESET_DIR = REPO_ROOT / "configs"
+
+
+@dataclass
+class RunConfig:
+    """Identity and location of one pipeline run."""
+
+    name: str = "demo"
+    # Root URI of all runs: a local folder, file://..., or s3://bucket/prefix. The run lives at <storage>/<name>.
+    storage: str = "./runs"
+    seed: int = 0
+    # Dataset root (local folder) in the layout below; `marepo synth` writes one.
+    dataset: str = "./data/demo"
+    layout: str = "mapfree"
+    # Scenes whose heads feed regressor training, and held-out scenes for evaluation only.
+    # An empty list means "all scenes of the dataset not listed in the other list".
+    train_scenes: list[str] = field(default_factory=list)
+    eval_scenes: list[str] = field(default_factory=list)
+
+    def validate(self) -> None:
+        if self.layout not in ("mapfree", "dsac"):
+            raise ValueError(f"layout: expected 'mapfree' or 'dsac', got {self.layout!r}")
+        overlap = set(self.train_scenes) & set(self.eval_scenes)
+        if overlap:
+            raise ValueError(f"scenes in both train_scenes and eval_scenes: {sorted(overlap)}")
+
+
+@dataclass
+class RayConfig:
+    """Where stages execute. Empty address = start a local Ray sized to this machine."""
+
+    address: str = ""
+    num_cpus: int = 0  # 0 = all cores of this machine (local Ray only)
+    include_dashboard: bool = False
+    object_store_memory_mb: int = 0  # 0 = Ray's default
+
+
+@dataclass
+class TrackingConfig:
+    """MLflow. Empty tracking_uri = a local SQLite store under the run's storage (local) or ./mlflow."""
+
+    tracking_uri: str = ""
+    experiment: str = "marepo-scale"
+    registered_model_name: str = "marepo-regressor"
+
+
+@dataclass
+class PipelineConfig:
+    run: RunConfig = field(default_factory=RunConfig)
+    ray: RayConfig = field(default_factory=RayConfig)
+    mlflow: TrackingConfig = field(default_factory=TrackingConfig)
+
+
+def preset_path(name_or_path: str) -> Path:
+    path = Path(name_or_path)
+    if path.suffix in (".yaml", ".yml") and path.exists():
+        return path
+    candidate = PRESET_DIR / f"{name_or_path}.yaml"
+    if candidate.exists():
+        return candidate
+    known = ", ".join(sorted(p.stem for p in PRESET_DIR.glob("*.yaml")))
+    raise ConfigError(f"config {name_or_path!r}: no such file and no preset of that name (presets: {known})")
+
+
+def _load_raw(path: Path, seen: tuple[Path, ...] = ()) -> dict:
+    if path in seen:
+        raise ConfigError(f"{path}: circular 'base:' chain {' -> '.join(map(str, seen + (path,)))}")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML: {exc}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping at the top level")
+    base = data.pop("base", None)
+    if base is not None:
+        data = merge(_load_raw(preset_path(str(base)), seen + (path,)), data)
+    return data
+
+
+def load_config(name_or_path: str, overrides: list[str] | tuple[str, ...] = ()) -> PipelineConfig:
+    path = preset_path(name_or_path)
+    data = apply_overrides(_load_raw(path), list(overrides))
+    try:
+        return from_dict(PipelineConfig, data)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
+
+
+def config_from_dict(data: dict) -> PipelineConfig:
+    """Rebuild a resolved config (e.g. the config.yaml saved with a run)."""
+    return from_dict(PipelineConfig, data)
