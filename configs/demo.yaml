@@ -3,3 +3,42 @@ run:
   name: demo
   dataset: ./data/demo
   layout: mapfree
+synth:  # 6 scenes x 2 scans x 40 frames at 180x240: under a minute on 2 cores (docs/benchmarks/render.md)
+  scenes: 6
+  frames_per_scan: 40
+  width: 180
+  height: 240
+  objects: 7
+preprocess:
+  short_side: 180  # the frames' own short side: no resize
+regressor:  # a small model that trains in minutes on 2 CPU cores (see docs/benchmarks/regressor.md)
+  d_model: 64
+  nhead: 4
+  nlayers: 6
+  groups: 3
+  optim:
+    batch_size: 8
+    epochs: 20
+    max_lr: 2.0e-3
+map:  # one head per scene direction on each CPU core
+  num_cpus: 1
+generate:  # 4 variants of every query frame, cropped to the frames' own 180x240 size (23x30 maps)
+  variants: 4
+  crop_height: 180
+  crop_width: 240
+  rows_per_shard: 500
+  num_cpus: 1
+pretrain:  # the committed weights/ace_encoder_synth.pt (docs/benchmarks/ace.md has the exact command)
+  synth:  # 8 scenes of their own world (seed 1000), disjoint from every benchmark scene (seed 0)
+    scenes: 8
+    frames_per_scan: 40
+    width: 180
+    height: 240
+    seed: 1000
+  dataset: ./data/pretrain-demo
+  short_side: 120
+  head:
+    width: 128
+  steps: 300
+  images_per_step: 2
+  lr: 1.0e-3

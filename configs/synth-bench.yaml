@@ -3,3 +3,18 @@ run:
   name: synth-bench
   dataset: ./data/synth-bench
   layout: mapfree
+
+synth:  # 32 scenes x 2 scans x 50 frames at 180x240: a few minutes on 2 cores
+  scenes: 32
+  frames_per_scan: 50
+  width: 180
+  height: 240
+preprocess:
+  short_side: 180
+map:
+  num_cpus: 1
+generate:  # 8 variants (the paper stores 16) keep the benchmark near an hour on 2 cores
+  variants: 8
+  crop_height: 180
+  crop_width: 240
+  num_cpus: 1

@@ -16,6 +16,15 @@ from marepo.logs import setup_logging
 # Order is the order shown by `marepo --help`.
 COMMAND_MODULES: list[str] = [
     "orchestration.commands.config_cmd",
+    "orchestration.commands.synth_cmd",
+    "orchestration.commands.datasets_cmd",
+    "orchestration.commands.pretrain_cmd",
+    "orchestration.commands.run_cmd",
+    "orchestration.commands.submit_cmd",
+    "orchestration.commands.jobs_cmd",
+    "orchestration.commands.status_cmd",
+    "orchestration.commands.serve_cmd",
+    "orchestration.commands.localize_cmd",
 ]
 
 

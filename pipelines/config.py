@@ -12,7 +12,20 @@ from pathlib import Path
 
 import yaml
 
-from marepo.config import ConfigError, apply_overrides, from_dict, merge
+from marepo.config import ConfigError, apply_overrides, from_dict, load_yaml, merge
+from marepo.ace.encoder import EncoderConfig
+from marepo.ace.head import HeadConfig
+from marepo.ace.mapping import MappingConfig
+from marepo.ace.pretrain import PretrainConfig
+from marepo.ace.ransac import RansacConfig
+from marepo.datasets.synth import SynthConfig
+from marepo.image import PreprocessConfig
+from marepo.regressor.model import RegressorConfig
+from pipelines.generate import GenerateConfig
+from pipelines.map_stage import MapStageConfig
+from pipelines.evaluate import EvaluateConfig
+from pipelines.finetune import FinetuneConfig
+from pipelines.train import TrainConfig
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 PRESET_DIR = REPO_ROOT / "configs"
@@ -66,6 +79,19 @@ class PipelineConfig:
     run: RunConfig = field(default_factory=RunConfig)
     ray: RayConfig = field(default_factory=RayConfig)
     mlflow: TrackingConfig = field(default_factory=TrackingConfig)
+    synth: SynthConfig = field(default_factory=SynthConfig)
+    preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    head: HeadConfig = field(default_factory=HeadConfig)
+    mapping: MappingConfig = field(default_factory=MappingConfig)
+    ransac: RansacConfig = field(default_factory=RansacConfig)
+    pretrain: PretrainConfig = field(default_factory=PretrainConfig)
+    regressor: RegressorConfig = field(default_factory=RegressorConfig)
+    map: MapStageConfig = field(default_factory=MapStageConfig)
+    generate: GenerateConfig = field(default_factory=GenerateConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    finetune: FinetuneConfig = field(default_factory=FinetuneConfig)
+    evaluate: EvaluateConfig = field(default_factory=EvaluateConfig)
 
 
 def preset_path(name_or_path: str) -> Path:
@@ -83,7 +109,7 @@ def _load_raw(path: Path, seen: tuple[Path, ...] = ()) -> dict:
     if path in seen:
         raise ConfigError(f"{path}: circular 'base:' chain {' -> '.join(map(str, seen + (path,)))}")
     try:
-        data = yaml.safe_load(path.read_text()) or {}
+        data = load_yaml(path.read_text()) or {}
     except yaml.YAMLError as exc:
         raise ConfigError(f"{path}: not valid YAML: {exc}") from None
     if not isinstance(data, dict):

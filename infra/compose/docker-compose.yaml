@@ -1,0 +1,72 @@
+# Single-host services: an S3-compatible store (SeaweedFS), PostgreSQL and an MLflow tracking server
+# whose artifacts live on that store. Every port is published on 127.0.0.1 only.
+# Secrets come from the shell environment, never from a file in the repository:
+#   export MAREPO_S3_ACCESS_KEY=... MAREPO_S3_SECRET_KEY=... MAREPO_PG_PASSWORD=...
+#   docker compose -f infra/compose/docker-compose.yaml up -d
+# Then, for the pipeline on this host:
+#   export AWS_ENDPOINT_URL=http://127.0.0.1:8333 AWS_ACCESS_KEY_ID=$MAREPO_S3_ACCESS_KEY \
+#          AWS_SECRET_ACCESS_KEY=$MAREPO_S3_SECRET_KEY AWS_DEFAULT_REGION=us-east-1
+#   marepo run configs/demo.yaml --storage s3://marepo/runs --mlflow-uri http://127.0.0.1:5000
+name: marepo
+
+services:
+  seaweedfs:
+    image: chrislusf/seaweedfs:4.48
+    command: >-
+      mini -dir=/data -ip=seaweedfs -ip.bind=0.0.0.0 -s3.port=8333
+      -s3.port.iceberg=0 -s3.port.lance=0 -webdav=false -admin.ui=false -master.telemetry=false
+      -bucket=marepo,mlflow
+    environment:
+      AWS_ACCESS_KEY_ID: ${MAREPO_S3_ACCESS_KEY:?set MAREPO_S3_ACCESS_KEY}
+      AWS_SECRET_ACCESS_KEY: ${MAREPO_S3_SECRET_KEY:?set MAREPO_S3_SECRET_KEY}
+    ports:
+      - "127.0.0.1:8333:8333"
+    volumes:
+      - s3-data:/data
+    restart: unless-stopped
+
+  postgres:
+    image: postgres:17
+    environment:
+      POSTGRES_USER: mlflow
+      POSTGRES_DB: mlflow
+      POSTGRES_PASSWORD: ${MAREPO_PG_PASSWORD:?set MAREPO_PG_PASSWORD}
+    volumes:
+      - pg-data:/var/lib/postgresql/data
+    healthcheck:
+      test: ["CMD-SHELL", "pg_isready -U mlflow -d mlflow"]
+      interval: 5s
+      timeout: 3s
+      retries: 20
+    restart: unless-stopped
+
+  mlflow:
+    image: ghcr.io/marepo-scale/marepo:0.1.0-cpu
+    command:
+      - mlflow
+      - server
+      - --host=0.0.0.0
+      - --port=5000
+      - --workers=2
+      - --artifacts-destination=s3://mlflow/artifacts
+      - --serve-artifacts
+    environment:
+      MLFLOW_BACKEND_STORE_URI: postgresql://mlflow:${MAREPO_PG_PASSWORD:?set MAREPO_PG_PASSWORD}@postgres:5432/mlflow
+      MLFLOW_S3_ENDPOINT_URL: http://seaweedfs:8333
+      AWS_ACCESS_KEY_ID: ${MAREPO_S3_ACCESS_KEY:?set MAREPO_S3_ACCESS_KEY}
+      AWS_SECRET_ACCESS_KEY: ${MAREPO_S3_SECRET_KEY:?set MAREPO_S3_SECRET_KEY}
+      AWS_DEFAULT_REGION: us-east-1
+      MLFLOW_SERVER_ENABLE_JOB_EXECUTION: "false"
+      MLFLOW_DISABLE_TELEMETRY: "true"
+    ports:
+      - "127.0.0.1:5000:5000"
+    depends_on:
+      postgres:
+        condition: service_healthy
+      seaweedfs:
+        condition: service_started
+    restart: unless-stopped
+
+volumes:
+  s3-data:
+  pg-data:

@@ -1,0 +1,29 @@
+# KubeRay RayJob: runs the paper-scale pipeline on the RayCluster of raycluster.yaml (selected by
+# name), storage on the object store, tracking on the in-cluster MLflow server (mlflow.yaml).
+# Rerunning (delete + apply) resumes the run: every stage skips what is already on storage.
+#   kubectl apply -f infra/k8s/rayjob.yaml && kubectl -n marepo logs -f job/marepo-mapfree-paper
+apiVersion: ray.io/v1
+kind: RayJob
+metadata:
+  name: marepo-mapfree-paper
+  namespace: marepo
+spec:
+  clusterSelector:
+    ray.io/cluster: marepo-ray
+  entrypoint: >-
+    cd /app && marepo run configs/mapfree-paper.yaml
+    --storage s3://marepo/runs
+    --mlflow-uri http://marepo-mlflow.marepo.svc.cluster.local:5000
+  submissionMode: K8sJobMode
+  shutdownAfterJobFinishes: false   # the cluster is shared; it scales its GPU workers to zero when idle
+  backoffLimit: 2                   # a new submission resumes from storage
+  submitterPodTemplate:
+    spec:
+      serviceAccountName: marepo-ray
+      restartPolicy: Never
+      containers:
+        - name: ray-job-submitter
+          image: ghcr.io/marepo-scale/marepo:0.1.0-cuda
+          resources:
+            requests: {cpu: "500m", memory: 1Gi}
+            limits: {cpu: "1", memory: 2Gi}

@@ -1,0 +1,101 @@
+"""ACE's scene-specific head (spec §1.2): an MLP of 1x1 convs with homogeneous output and map mean.
+
+Key names, buffer names and their order are the reference's (spec §1.3), so released head files load
+unchanged. The weights are stored as 1x1 convs but applied as matrix products on flat features
+(``forward_flat``): mathematically the same map, and faster on CPU than the reference's fake
+``(b/512, C, 16, 32)`` image; it also frees the batch size from being a multiple of 512.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from marepo.ace.encoder import FEATURE_DIM
+
+
+@dataclass
+class HeadConfig:
+    """Head size. Reference: width 512, one residual block, homogeneous output."""
+
+    width: int = 512
+    num_blocks: int = 1
+    homogeneous: bool = True
+
+    def validate(self) -> None:
+        if self.width < 4:
+            raise ValueError(f"width: expected >= 4, got {self.width}")
+        if self.num_blocks < 0:
+            raise ValueError(f"num_blocks: expected >= 0, got {self.num_blocks}")
+
+
+class Head(nn.Module):
+    """features ``[B, in_channels, h, w]`` -> scene coordinates ``[B, 3, h, w]`` in the world frame."""
+
+    def __init__(self, cfg: HeadConfig | None = None, in_channels: int = FEATURE_DIM,
+                 mean_3: torch.Tensor | None = None) -> None:
+        super().__init__()
+        cfg = cfg or HeadConfig()
+        self.cfg = cfg
+        self.in_channels = in_channels
+        max_scale, min_scale = 4.0, 0.01
+        # Buffers first, in the reference order: state_dict lists a module's own buffers before children.
+        self.register_buffer("max_scale", torch.tensor([max_scale]))
+        self.register_buffer("min_scale", torch.tensor([min_scale]))
+        self.register_buffer("max_inv_scale", 1.0 / self.max_scale)
+        self.register_buffer("h_beta", math.log(2.0) / (1.0 - self.max_inv_scale))
+        self.register_buffer("min_inv_scale", 1.0 / self.min_scale)
+        mean = torch.zeros(3) if mean_3 is None else torch.as_tensor(mean_3, dtype=torch.float32)
+        self.register_buffer("mean", mean.reshape(1, 3, 1, 1).clone())
+        w = cfg.width
+        self.res3_conv1 = nn.Conv2d(in_channels, w, 1, 1, 0)
+        self.res3_conv2 = nn.Conv2d(w, w, 1, 1, 0)
+        self.res3_conv3 = nn.Conv2d(w, w, 1, 1, 0)
+        if in_channels != w:
+            self.head_skip = nn.Conv2d(in_channels, w, 1, 1, 0)
+        for k in range(cfg.num_blocks):
+            for c in range(3):
+                self.add_module(f"{k}c{c}", nn.Conv2d(w, w, 1, 1, 0))
+        self.fc1 = nn.Conv2d(w, w, 1, 1, 0)
+        self.fc2 = nn.Conv2d(w, w, 1, 1, 0)
+        self.fc3 = nn.Conv2d(w, 4 if cfg.homogeneous else 3, 1, 1, 0)
+
+    @staticmethod
+    def _linear(conv: nn.Conv2d, x_nC: torch.Tensor) -> torch.Tensor:
+        return F.linear(x_nC, conv.weight.flatten(1), conv.bias)
+
+    def forward_flat(self, features_nC: torch.Tensor) -> torch.Tensor:
+        """Scene coordinates ``[N, 3]`` (world frame, mean added) of flat features ``[N, in_channels]``."""
+        lin = self._linear
+        x = F.relu(lin(self.res3_conv1, features_nC))
+        x = F.relu(lin(self.res3_conv2, x))
+        x = F.relu(lin(self.res3_conv3, x))
+        res = (lin(self.head_skip, features_nC) if hasattr(self, "head_skip") else features_nC) + x
+        for k in range(self.cfg.num_blocks):
+            x = F.relu(lin(getattr(self, f"{k}c0"), res))
+            x = F.relu(lin(getattr(self, f"{k}c1"), x))
+            x = F.relu(lin(getattr(self, f"{k}c2"), x))
+            res = res + x
+        sc = F.relu(lin(self.fc1, res))
+        sc = F.relu(lin(self.fc2, sc))
+        sc = lin(self.fc3, sc)
+        if self.cfg.homogeneous:
+            h = F.softplus(sc[:, 3:4], beta=float(self.h_beta)) + self.max_inv_scale
+            h = torch.clamp(h, max=self.min_inv_scale)
+            sc = sc[:, :3] / h
+        return sc + self.mean.reshape(1, 3)
+
+    def forward(self, features_bchw: torch.Tensor) -> torch.Tensor:
+        if features_bchw.dim() != 4 or features_bchw.shape[1] != self.in_channels:
+            raise ValueError(f"Head: expected features [B, {self.in_channels}, h, w], got {tuple(features_bchw.shape)}")
+        B, C, h, w = features_bchw.shape
+        flat_nC = features_bchw.permute(0, 2, 3, 1).reshape(-1, C)
+        sc_n3 = self.forward_flat(flat_nC)
+        return sc_n3.reshape(B, h, w, 3).permute(0, 3, 1, 2)
+
+    def set_mean(self, mean_3) -> None:
+        self.mean.copy_(torch.as_tensor(mean_3, dtype=self.mean.dtype).reshape(1, 3, 1, 1))

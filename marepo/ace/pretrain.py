@@ -1,0 +1,145 @@
+"""Encoder pretraining the way ACE describes it: one shared encoder, one head per scene, trained jointly.
+
+The released ACE encoder is non-commercial and not downloadable here, so the project trains its own
+on synthetic scenes (scenes disjoint from every benchmark world: a different ``synth.seed``). Each
+step draws ``images_per_step`` frames from random scenes, augments them as ACE's mapping does, and
+supervises every head with scene coordinates back-projected from the rendered depth (L2 distance in
+metres per cell); gradients flow into the shared encoder. The result is saved in the official key
+format, so it is a drop-in for ``ace_encoder_pretrained.pt``.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from marepo.ace.buffer import AugmentConfig, AugmentedView, augment_view, cell_mask
+from marepo.ace.encoder import Encoder, EncoderConfig
+from marepo.ace.head import Head, HeadConfig
+from marepo.ace.mapping import camera_centre_mean
+from marepo.checkpoints import save_ace_encoder
+from marepo.datasets import list_scenes, load_depth, read_scene
+from marepo.datasets.synth.config import SynthConfig
+from marepo.device import autocast, mixed_precision
+from marepo.geometry import cell_centres_uv
+from marepo.image import PreprocessConfig, load_gray
+from marepo.logs import Progress
+
+log = logging.getLogger(__name__)
+
+
+def _pretrain_world() -> SynthConfig:
+    # ACE pretrained on 100 scenes; seed 1000 keeps these scenes apart from the benchmark worlds (seed 0).
+    return SynthConfig(scenes=100, frames_per_scan=100, seed=1000)
+
+
+@dataclass
+class PretrainConfig:
+    """Encoder pretraining. Sizes are the project's choice (the reference's own run is not public)."""
+
+    synth: SynthConfig = field(default_factory=_pretrain_world)
+    dataset: str = "./data/pretrain"   # where the pretraining scenes are rendered (skipped if complete)
+    synth_workers: int = 1
+    short_side: int = 480
+    head: HeadConfig = field(default_factory=HeadConfig)
+    steps: int = 100_000
+    images_per_step: int = 8
+    lr: float = 5e-4
+    weight_decay: float = 0.01
+    use_half: bool = True  # CUDA only
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+    seed: int = 0
+    out: str = "weights/ace_encoder_synth.pt"
+
+    def validate(self) -> None:
+        if self.steps < 1 or self.images_per_step < 1:
+            raise ValueError("steps, images_per_step: expected >= 1")
+        if self.short_side < 8:
+            raise ValueError(f"short_side: expected >= 8, got {self.short_side}")
+
+
+def cell_targets(view: AugmentedView, h: int, w: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """World points ``[h*w, 3]`` of the cell centres from the view's depth, and the valid mask ``[h*w]``."""
+    uv_n2 = cell_centres_uv(h, w).reshape(-1, 2)
+    H, W = view.depth_hw.shape
+    col = np.clip(uv_n2[:, 0].astype(int), 0, W - 1)
+    row = np.clip(uv_n2[:, 1].astype(int), 0, H - 1)
+    z_n = view.depth_hw[row, col].astype(np.float64)
+    rays_n3 = np.concatenate([uv_n2, np.ones((len(uv_n2), 1))], axis=1) @ np.linalg.inv(view.K_33).T
+    X_w = (rays_n3 * z_n[:, None]) @ view.pose_c2w_44[:3, :3].T + view.pose_c2w_44[:3, 3]
+    inside = (uv_n2[:, 0] < W) & (uv_n2[:, 1] < H)
+    valid = (z_n > 0) & inside & cell_mask(view.mask_hw, h, w).flatten().numpy()
+    return torch.from_numpy(X_w.astype(np.float32)), torch.from_numpy(valid)
+
+
+def pretrain_encoder(scenes, cfg: PretrainConfig, device: torch.device) -> tuple[Encoder, dict]:
+    """Train a fresh encoder jointly with one head per scene (scenes: dataset Scenes with depth)."""
+    frames = [[f for scan in s.scans for f in scan.frames if f.depth_path is not None] for s in scenes]
+    if not scenes or not all(frames):
+        raise ValueError("pretrain_encoder: every scene needs frames with depth (synthetic world)")
+    rng = np.random.default_rng(cfg.seed)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(cfg.seed)
+        encoder = Encoder()
+        heads = torch.nn.ModuleList(
+            Head(cfg.head, mean_3=torch.as_tensor(camera_centre_mean(s.scans[0].frames), dtype=torch.float32))
+            for s in scenes)
+    encoder.to(device).train()
+    heads.to(device).train()
+    params = list(encoder.parameters()) + list(heads.parameters())
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=cfg.steps, cycle_momentum=False)
+    half = mixed_precision(device, cfg.use_half)
+    scaler = torch.amp.GradScaler("cuda", enabled=half)
+    preprocess_cfg = PreprocessConfig(short_side=cfg.short_side)
+    losses: list[float] = []
+    t0 = time.perf_counter()
+    with Progress("pretrain", cfg.steps, log) as bar:
+        for step in range(cfg.steps):
+            total = torch.zeros((), device=device)
+            for _ in range(cfg.images_per_step):
+                s = int(rng.integers(len(scenes)))
+                frame = frames[s][int(rng.integers(len(frames[s])))]
+                view = augment_view(load_gray(frame.image_path), frame.K_33, frame.pose_c2w_44, preprocess_cfg,
+                                    cfg.augment, rng, depth_hw=load_depth(frame.depth_path))
+                with autocast(device, cfg.use_half):
+                    f_1chw = encoder(view.image_1hw[None].to(device))
+                    _, C, h, w = f_1chw.shape
+                    sc_n3 = heads[s].forward_flat(f_1chw[0].reshape(C, -1).T)
+                target_n3, valid_n = cell_targets(view, h, w)
+                if bool(valid_n.any()):
+                    diff = sc_n3.float()[valid_n.to(device)] - target_n3.to(device)[valid_n.to(device)]
+                    total = total + diff.norm(dim=1).mean()
+            loss = total / cfg.images_per_step
+            opt.zero_grad(set_to_none=True)
+            scaler.scale(loss).backward()
+            scaler.step(opt)
+            scaler.update()
+            if sched.last_epoch < cfg.steps - 1:
+                sched.step()
+            losses.append(float(loss.detach()))
+            bar.update()
+    seconds = time.perf_counter() - t0
+    tail = losses[-max(1, len(losses) // 10):]
+    stats = {"steps": cfg.steps, "scenes": len(scenes), "seconds": seconds, "first_loss_m": losses[0],
+             "final_loss_m": float(np.mean(tail))}
+    return encoder.eval(), stats
+
+
+def run(cfg: PretrainConfig, out: str | Path | None = None, device: torch.device | str = "cpu") -> Path:
+    """Render the pretraining scenes (idempotent), pretrain, save the encoder; returns the weights path."""
+    from marepo.datasets.synth.writer import generate_dataset
+
+    root = Path(cfg.dataset)
+    generate_dataset(cfg.synth, "mapfree", root, workers=cfg.synth_workers)
+    scenes = [read_scene(root / sid, "mapfree") for sid in list_scenes(root, "mapfree")[:cfg.synth.scenes]]
+    encoder, stats = pretrain_encoder(scenes, cfg, torch.device(device))
+    path = Path(out) if out is not None else EncoderConfig(path=cfg.out).resolved_path()
+    save_ace_encoder(encoder, path)
+    log.info("pretrain: saved %s (%s)", path, stats)
+    return path

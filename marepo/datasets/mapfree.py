@@ -1,0 +1,168 @@
+"""Map-free layout (official): reader and writer.
+
+```
+sXXXXX/seq0/frame_00000.jpg ...      scan 0 (mapping)      seqN/frame_XXXXX.depth.png: optional z-depth
+sXXXXX/seq1/frame_00000.jpg ...      scan 1 (query)        (16-bit mm; the synthetic world writes it)
+sXXXXX/poses.txt                     frame_path qw qx qy qz tx ty tz   (world-to-camera, w-first)
+sXXXXX/intrinsics.txt                frame_path fx fy cx cy width height
+```
+``frame_path`` is relative to the scene folder (``seq0/frame_00000.jpg``). Lines starting with ``#`` and
+blank lines are ignored.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+
+from marepo.datasets.scene import (Frame, Problem, Scan, Scene, check_intrinsics, check_quaternion,
+                                   image_size, parse_floats)
+from marepo.geometry import invert_pose, make_K, pose_w2c_from_quat_t, quat_t_from_pose_w2c
+
+LAYOUT = "mapfree"
+SCAN_NAMES = ("seq0", "seq1")
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
+DEPTH_SUFFIX = ".depth.png"
+_FRAME_PATH = re.compile(r"^(seq\d+)/([^/]+)$")
+
+
+def is_scene(path: Path) -> bool:
+    return path.is_dir() and any((path / name).exists() for name in ("poses.txt", "intrinsics.txt", "seq0"))
+
+
+def frame_files(scene_root: Path, scan_index: int, frame_index: int) -> tuple[Path, Path]:
+    """Image and depth paths the writer uses for frame ``frame_index`` of scan ``scan_index``."""
+    stem = f"frame_{frame_index:05d}"
+    folder = Path(scene_root) / SCAN_NAMES[scan_index]
+    return folder / f"{stem}.jpg", folder / f"{stem}{DEPTH_SUFFIX}"
+
+
+def _fmt(x: float) -> str:
+    return repr(float(x))
+
+
+def write_metadata(scene: Scene) -> None:
+    """Write ``poses.txt`` (w2c quaternions) and ``intrinsics.txt`` for every frame of ``scene``."""
+    pose_lines, intr_lines = [], []
+    for scan in scene.scans:
+        for frame in scan.frames:
+            rel = frame.image_path.relative_to(scene.root).as_posix()
+            q, t = quat_t_from_pose_w2c(invert_pose(frame.pose_c2w_44))
+            pose_lines.append(" ".join([rel, *map(_fmt, q), *map(_fmt, t)]))
+            K = frame.K_33
+            intr_lines.append(" ".join([rel, *map(_fmt, (K[0, 0], K[1, 1], K[0, 2], K[1, 2])),
+                                        str(frame.width), str(frame.height)]))
+    (scene.root / "poses.txt").write_text("\n".join(pose_lines) + "\n")
+    (scene.root / "intrinsics.txt").write_text("\n".join(intr_lines) + "\n")
+
+
+def _records(path: Path, n_values: int, what: str, problems: list[Problem]) -> dict[str, tuple[int, np.ndarray]]:
+    """``frame_path -> (line number, values)`` of a per-frame text file; problems for every bad line."""
+    out: dict[str, tuple[int, np.ndarray]] = {}
+    if not path.is_file():
+        problems.append(Problem(str(path), None, f"missing {path.name}"))
+        return out
+    for lineno, raw in enumerate(path.read_text().splitlines(), start=1):
+        text = raw.strip()
+        if not text or text.startswith("#"):
+            continue
+        tokens = text.split()
+        if len(tokens) != n_values + 1:
+            problems.append(Problem(str(path), lineno, f"expected 'frame_path {what}' ({n_values + 1} fields), "
+                                                       f"got {len(tokens)} fields"))
+            continue
+        frame_path = tokens[0]
+        if not _FRAME_PATH.match(frame_path):
+            problems.append(Problem(str(path), lineno, f"frame path {frame_path!r} is not of the form seqN/<file>"))
+            continue
+        if frame_path in out:
+            problems.append(Problem(str(path), lineno, f"duplicate frame id {frame_path!r} "
+                                                       f"(first at line {out[frame_path][0]})"))
+            continue
+        values = parse_floats(" ".join(tokens[1:]), str(path), lineno, what, problems)
+        if values is not None:
+            out[frame_path] = (lineno, values)
+    return out
+
+
+def parse_scene(root: Path) -> tuple[Scene, list[Problem]]:
+    """Read a Map-free scene folder; returns the frames that are fully valid and every problem found."""
+    root = Path(root)
+    problems: list[Problem] = []
+    scene = Scene(scene_id=root.name, layout=LAYOUT, root=root)
+    poses_file, intr_file = root / "poses.txt", root / "intrinsics.txt"
+    poses = _records(poses_file, 7, "qw qx qy qz tx ty tz", problems)
+    intrinsics = _records(intr_file, 6, "fx fy cx cy width height", problems)
+
+    on_disk: set[str] = set()
+    for name in SCAN_NAMES:
+        folder = root / name
+        if not folder.is_dir():
+            problems.append(Problem(str(folder), None, f"missing scan folder {name}/"))
+            continue
+        on_disk |= {f"{name}/{p.name}" for p in folder.iterdir()
+                    if p.suffix.lower() in IMAGE_SUFFIXES and not p.name.endswith(DEPTH_SUFFIX)}
+    for rel in sorted(on_disk - set(poses)):
+        if poses_file.is_file():
+            problems.append(Problem(str(poses_file), None, f"no pose line for image {rel}"))
+    for rel in sorted(on_disk - set(intrinsics)):
+        if intr_file.is_file():
+            problems.append(Problem(str(intr_file), None, f"no intrinsics line for image {rel}"))
+    for rel in sorted(set(intrinsics) - set(poses)):
+        if poses_file.is_file():
+            problems.append(Problem(str(poses_file), None,
+                                    f"no pose line for {rel} (listed at {intr_file.name}:{intrinsics[rel][0]})"))
+    for rel in sorted(set(poses) - set(intrinsics)):
+        if intr_file.is_file():
+            problems.append(Problem(str(intr_file), None,
+                                    f"no intrinsics line for {rel} (listed at {poses_file.name}:{poses[rel][0]})"))
+
+    frames_by_scan: dict[str, list[Frame]] = {name: [] for name in SCAN_NAMES}
+    for rel in sorted(set(poses) & set(intrinsics)):
+        frame = _frame(root, rel, poses_file, poses[rel], intr_file, intrinsics[rel], problems)
+        scan_name = rel.split("/")[0]
+        if frame is not None and scan_name in frames_by_scan:
+            frames_by_scan[scan_name].append(frame)
+        elif scan_name not in frames_by_scan:
+            problems.append(Problem(str(poses_file), poses[rel][0],
+                                    f"frame {rel} belongs to no scan of the layout ({', '.join(SCAN_NAMES)})"))
+    for name in SCAN_NAMES:
+        if (root / name).is_dir() and not frames_by_scan[name]:
+            problems.append(Problem(str(root / name), None, f"scan {name} is empty (no valid frames)"))
+        scene.scans.append(Scan(name=name, frames=frames_by_scan[name]))
+    return scene, problems
+
+
+def _frame(root: Path, rel: str, poses_file: Path, pose_rec, intr_file: Path, intr_rec,
+           problems: list[Problem]) -> Frame | None:
+    pose_line, pose_vals = pose_rec
+    intr_line, intr_vals = intr_rec
+    ok = check_quaternion(pose_vals[:4], str(poses_file), pose_line, problems)
+    fx, fy, cx, cy, width, height = intr_vals
+    ok &= check_intrinsics(fx, fy, str(intr_file), intr_line, problems)
+    if width != int(width) or height != int(height) or width <= 0 or height <= 0:
+        problems.append(Problem(str(intr_file), intr_line,
+                                f"width/height must be positive integers, got {width:g} {height:g}"))
+        return None
+    image_path = root / rel
+    if not image_path.is_file():
+        problems.append(Problem(str(image_path), None, f"missing image (listed at {poses_file.name}:{pose_line})"))
+        return None
+    try:
+        size = image_size(image_path)
+    except (OSError, ValueError) as exc:
+        problems.append(Problem(str(image_path), None, f"unreadable image: {exc}"))
+        return None
+    if size != (int(width), int(height)):
+        problems.append(Problem(str(intr_file), intr_line, f"image {rel} is {size[0]}x{size[1]} (WxH) but the "
+                                                           f"intrinsics say {int(width)}x{int(height)}"))
+        ok = False
+    if not ok:
+        return None
+    pose_w2c = pose_w2c_from_quat_t(pose_vals[:4], pose_vals[4:])
+    depth_path = image_path.with_name(image_path.stem + DEPTH_SUFFIX)
+    return Frame(frame_id=image_path.stem, image_path=image_path, width=int(width), height=int(height),
+                 K_33=make_K(fx, fy, cx, cy), pose_c2w_44=invert_pose(pose_w2c),
+                 depth_path=depth_path if depth_path.is_file() else None)

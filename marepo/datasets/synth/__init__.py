@@ -1,0 +1,12 @@
+"""The synthetic world: procedural courtyard scenes, ray-cast to RGB + exact depth, two scans each.
+
+``generate_dataset(cfg, layout, out_root)`` writes ``cfg.scenes`` scenes in the official Map-free or
+DSAC* layout (read back with :func:`marepo.datasets.read_scene`). Modules: ``config`` (SynthConfig),
+``textures`` (procedural materials), ``world`` (scene builder), ``raycast`` (renderer), ``trajectory``
+(hand-held scans), ``writer`` (layouts, completion markers).
+"""
+
+from marepo.datasets.synth.config import SynthConfig
+from marepo.datasets.synth.writer import generate_dataset, generate_scene, scene_id
+
+__all__ = ["SynthConfig", "generate_dataset", "generate_scene", "scene_id"]

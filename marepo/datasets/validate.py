@@ -1,0 +1,74 @@
+"""Dataset validation: every problem of every scene, with file and line.
+
+:func:`validate_dataset` runs the readers' own checks (so a scene that validates also reads) and then
+decodes every image and depth map, which the readers skip for speed: corrupt pixel data and image sizes
+that differ from the calibration are only found here.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from marepo.datasets import LAYOUTS, detect_layout, list_scenes, parse_scene
+from marepo.datasets.scene import DatasetError, Problem, Scene
+
+
+def _decode_problems(scene: Scene) -> list[Problem]:
+    import cv2
+
+    problems = []
+    for scan in scene.scans:
+        for frame in scan.frames:
+            data = frame.image_path.read_bytes()
+            # libjpeg decodes a truncated file into a grey-padded image without failing, so check the end marker.
+            if data[:2] == b"\xff\xd8" and not data.rstrip(b"\x00").endswith(b"\xff\xd9"):
+                problems.append(Problem(str(frame.image_path), None, "corrupt JPEG: truncated (no end-of-image marker)"))
+                continue
+            image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+            if image is None:
+                problems.append(Problem(str(frame.image_path), None, "unreadable or corrupt image data"))
+                continue
+            height, width = image.shape[:2]
+            if (width, height) != (frame.width, frame.height):
+                problems.append(Problem(str(frame.image_path), None, f"decoded size {width}x{height} differs from "
+                                                                     f"the header/calibration {frame.width}x{frame.height}"))
+            if frame.depth_path is not None:
+                if frame.depth_path.suffix == ".npy":
+                    continue
+                depth = cv2.imread(str(frame.depth_path), cv2.IMREAD_UNCHANGED)
+                if depth is None or depth.ndim != 2:
+                    problems.append(Problem(str(frame.depth_path), None, "unreadable depth map"))
+                elif depth.shape != (frame.height, frame.width):
+                    problems.append(Problem(str(frame.depth_path), None, f"depth map is {depth.shape[1]}x"
+                                                                         f"{depth.shape[0]}, image is "
+                                                                         f"{frame.width}x{frame.height}"))
+    return problems
+
+
+def validate_scene(path: Path | str, layout: str | None = None) -> list[Problem]:
+    scene, problems = parse_scene(path, layout)
+    return problems + _decode_problems(scene)
+
+
+def validate_dataset(path: Path | str, layout: str | None = None) -> list[Problem]:
+    """Problems of a scene folder or of every scene under a dataset root (empty list = valid)."""
+    path = Path(path)
+    if layout is not None and layout not in LAYOUTS:
+        raise ValueError(f"layout: expected one of {', '.join(LAYOUTS)}, got {layout!r}")
+    if not path.is_dir():
+        return [Problem(str(path), None, "does not exist or is not a folder")]
+    try:
+        layout = layout or detect_layout(path)
+    except DatasetError as exc:
+        return exc.problems
+    if LAYOUTS[layout].is_scene(path):
+        return validate_scene(path, layout)
+    scenes = list_scenes(path, layout)
+    if not scenes:
+        return [Problem(str(path), None, f"no {layout} scenes found")]
+    problems: list[Problem] = []
+    for scene_id in scenes:
+        problems.extend(validate_scene(path / scene_id, layout))
+    return problems

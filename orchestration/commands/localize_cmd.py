@@ -1,0 +1,48 @@
+"""``marepo localize``: poses for a folder of new images, given a map (ACE head) and a regressor."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+
+def register(subparsers) -> None:
+    from orchestration.cli import HelpFormatter
+    parser = subparsers.add_parser(
+        "localize", help="poses for a folder of images from an ACE head and a marepo regressor",
+        formatter_class=HelpFormatter,
+        description="Writes OUT/poses.txt (name qw qx qy qz tx ty tz, world-to-camera) and OUT/submission.txt "
+                    "(Map-free: frame_path qw qx qy qz tx ty tz confidence, world-to-camera).")
+    parser.add_argument("--images", required=True, type=Path, help="folder of .jpg/.png images")
+    parser.add_argument("--head", required=True, type=Path, help="ACE head file of the scene (official format)")
+    parser.add_argument("--regressor", required=True, type=Path,
+                        help="marepo regressor: a released marepo*.pt or this project's regressor.pt")
+    calib = parser.add_mutually_exclusive_group(required=True)
+    calib.add_argument("--intrinsics", type=Path,
+                       help="Map-free intrinsics.txt, or a file with one 3x3 K (9 numbers) or one focal length")
+    calib.add_argument("--focal", type=float, help="focal length in pixels; principal point at the image centre")
+    parser.add_argument("--encoder", type=Path, default=None,
+                        help="ACE encoder file (default: <run>/encoder/encoder.pt of the run the head belongs to)")
+    parser.add_argument("--out", required=True, type=Path, help="output folder")
+    parser.add_argument("--short-side", type=int, default=480, help="shorter image side fed to the encoder")
+    parser.add_argument("--batch-size", type=int, default=8, help="images per forward pass")
+    parser.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
+    parser.set_defaults(func=_localize)
+
+
+def _localize(args) -> int:
+    from marepo.checkpoints import CheckpointError
+    from marepo.config import ConfigError, from_dict
+    from marepo.datasets import DatasetError
+    from marepo.image import PreprocessConfig
+    from pipelines.localize import localize_folder
+    try:
+        written = localize_folder(args.images, args.head, args.regressor, args.out, args.intrinsics, args.focal,
+                                  args.encoder, from_dict(PreprocessConfig, {"short_side": args.short_side}),
+                                  args.batch_size, args.device)
+    except (ValueError, FileNotFoundError, CheckpointError, ConfigError, DatasetError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    for what, path in written.items():
+        print(f"{what}: {path}")
+    return 0

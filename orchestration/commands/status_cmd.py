@@ -1,0 +1,48 @@
+"""``marepo status CONFIG``: per stage done / running / failed / pending, bytes, throughput, ETA."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+from marepo.config import ConfigError
+from orchestration.commands.config_cmd import add_config_args
+
+
+def register(subparsers) -> None:
+    from orchestration.cli import HelpFormatter
+    parser = subparsers.add_parser(
+        "status", help="progress of a run's stages (works during a run and after a crash)",
+        formatter_class=HelpFormatter,
+        description="Reads the run's markers, failure records and heartbeats from storage: nothing is "
+                    "started, so it is safe to call while the run is in progress.")
+    add_config_args(parser)
+    parser.add_argument("--storage", metavar="URI", default=None, help="root of all runs (overrides run.storage)")
+    parser.add_argument("--json", action="store_true", help="machine-readable output")
+    parser.set_defaults(func=_status)
+
+
+def _status(args) -> int:
+    from pipelines.config import load_config
+    from orchestration.pipeline import pipeline_status
+    from pipelines.status import format_status
+    from pipelines.storage import Storage
+    try:
+        cfg = load_config(args.config, args.overrides)
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if args.storage:
+        cfg.run.storage = args.storage
+    storage = Storage.from_uri(cfg.run.storage).child(cfg.run.name)
+    try:
+        report = pipeline_status(cfg, storage)
+    except ValueError as exc:  # e.g. unknown scenes, a missing dataset folder
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        json.dump(report, sys.stdout, indent=2, sort_keys=True)
+        sys.stdout.write("\n")
+    else:
+        sys.stdout.write(format_status(report))
+    return 0

@@ -1,0 +1,64 @@
+"""``marepo submit CONFIG --address http://HOST:8265``: run the pipeline as a Ray Job on a cluster."""
+
+from __future__ import annotations
+
+import os
+import sys
+
+from marepo.config import ConfigError
+from orchestration.commands.config_cmd import add_config_args
+from orchestration.commands.run_cmd import add_service_args, apply_service_args
+
+
+def add_address_arg(parser) -> None:
+    parser.add_argument("--address", default=os.environ.get("RAY_API_SERVER_ADDRESS", "http://127.0.0.1:8265"),
+                        help="the cluster's Jobs API (dashboard) address; default from $RAY_API_SERVER_ADDRESS")
+
+
+def register(subparsers) -> None:
+    from orchestration.cli import HelpFormatter
+    parser = subparsers.add_parser(
+        "submit", help="submit the pipeline to a Ray cluster as a Ray Job (resubmitting resumes it)",
+        formatter_class=HelpFormatter,
+        description="Uploads the package (without data/runs/.venv) and runs `marepo run CONFIG` on the "
+                    "cluster. The submission id is derived from the run name and config fingerprint: while "
+                    "an attempt is running a resubmission reports it; after it ended a new attempt resumes "
+                    "from storage. Storage and dataset must be paths or URIs the cluster can reach.")
+    add_config_args(parser)
+    add_address_arg(parser)
+    add_service_args(parser)
+    parser.add_argument("--env", dest="env_names", action="append", default=[], metavar="NAME",
+                        help="forward this environment variable's value to the job (repeatable); "
+                             "credentials are better taken from the nodes' IAM role")
+    parser.add_argument("--python", default="python",
+                        help="Python interpreter on the cluster nodes that has the package's dependencies")
+    parser.add_argument("--follow", action="store_true",
+                        help="stream the job's log until it ends; exit code 0 only if it succeeded")
+    parser.set_defaults(func=_submit)
+
+
+def _submit(args) -> int:
+    from orchestration import jobs
+    from pipelines.config import load_config
+    try:
+        cfg = load_config(args.config, args.overrides)
+        apply_service_args(cfg, args)
+        overrides = list(args.overrides)
+        result = jobs.submit(args.address, cfg, args.config, overrides, storage=args.storage,
+                             mlflow_uri=args.mlflow_uri, env_names=args.env_names, python=args.python)
+    except (ConfigError, jobs.JobsError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if result.action == "running":
+        print(f"{result.submission_id}: attempt {result.attempt} of run '{cfg.run.name}' is already "
+              f"{result.status}; not submitting a duplicate")
+    else:
+        earlier = f" (earlier attempts: {', '.join(result.previous)})" if result.previous else ""
+        print(f"submitted {result.submission_id}: attempt {result.attempt} of run '{cfg.run.name}'{earlier}")
+        print(f"  entrypoint: {result.entrypoint}")
+    print(f"  follow: marepo jobs logs {result.submission_id} --follow --address {args.address}")
+    if not args.follow:
+        return 0
+    status = jobs.follow_logs(args.address, result.submission_id, sys.stdout.write)
+    print(f"{result.submission_id}: {status}")
+    return 0 if status == "SUCCEEDED" else 1

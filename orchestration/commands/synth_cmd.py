@@ -1,0 +1,80 @@
+"""``marepo synth``: render the synthetic world into a Map-free or DSAC*-layout dataset.
+
+Two forms: ``marepo synth CONFIG [--set synth.k=v]`` renders the preset's ``synth`` section into
+``run.dataset`` in ``run.layout``; ``marepo synth --layout L --scenes N --frames N --out DIR [--seed S]
+[--size WxH]`` renders without a preset. Both are idempotent: complete scenes are skipped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+from marepo.config import ConfigError
+
+
+def register(subparsers) -> None:
+    from orchestration.cli import HelpFormatter
+    parser = subparsers.add_parser("synth", help="render a synthetic dataset (Map-free or DSAC* layout)",
+                                   formatter_class=HelpFormatter, description=__doc__)
+    parser.add_argument("config", nargs="?", help="preset name or YAML file (renders its synth section)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a config value, e.g. --set synth.scenes=3 (with CONFIG)")
+    parser.add_argument("--layout", choices=["mapfree", "dsac"], help="dataset layout (without CONFIG)")
+    parser.add_argument("--scenes", type=int, help="number of scenes (without CONFIG)")
+    parser.add_argument("--frames", type=int, help="frames per scan (without CONFIG)")
+    parser.add_argument("--out", help="dataset root folder (without CONFIG)")
+    parser.add_argument("--seed", type=int, help="world seed (without CONFIG; default 0)")
+    parser.add_argument("--size", help="frame size WxH, e.g. 540x720 (without CONFIG; dsac writes it landscape)")
+    parser.add_argument("--workers", type=int, default=0, help="parallel processes (0 = all cores)")
+    parser.set_defaults(func=_run)
+
+
+def _parse_size(text: str) -> tuple[int, int]:
+    try:
+        width, height = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise ConfigError(f"--size: expected WxH, e.g. 540x720, got {text!r}") from None
+    return width, height
+
+
+def resolve(args: argparse.Namespace):
+    """``(SynthConfig, layout, out_dir)`` from either form of the command line."""
+    from marepo.config import from_dict
+    from marepo.datasets.synth import SynthConfig
+    flags = {"--layout": args.layout, "--scenes": args.scenes, "--frames": args.frames, "--out": args.out,
+             "--seed": args.seed, "--size": args.size}
+    if args.config:
+        from pipelines.config import load_config
+        given = [name for name, value in flags.items() if value is not None]
+        if given:
+            raise ConfigError(f"{', '.join(given)}: not used with a CONFIG; use --set synth.<key>=<value> "
+                              f"or --set run.dataset=... / run.layout=...")
+        cfg = load_config(args.config, args.overrides)
+        return cfg.synth, cfg.run.layout, cfg.run.dataset
+    if args.overrides:
+        raise ConfigError("--set needs a CONFIG; without one use --scenes/--frames/--size/--seed")
+    missing = [name for name in ("--layout", "--scenes", "--frames", "--out") if flags[name] is None]
+    if missing:
+        raise ConfigError(f"missing {', '.join(missing)} (or give a CONFIG preset)")
+    values = {"scenes": args.scenes, "frames_per_scan": args.frames}
+    if args.seed is not None:
+        values["seed"] = args.seed
+    if args.size:
+        values["width"], values["height"] = _parse_size(args.size)
+    synth = from_dict(SynthConfig, values, "synth")
+    return synth, args.layout, args.out
+
+
+def _run(args) -> int:
+    from marepo.datasets.synth import generate_dataset
+    try:
+        synth, layout, out = resolve(args)
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    workers = args.workers or os.cpu_count() or 1
+    generate_dataset(synth, layout, out, workers=min(workers, synth.scenes))
+    print(f"{out}: {synth.scenes} {layout} scenes, {synth.frames_per_scan} frames per scan")
+    return 0

@@ -1,0 +1,214 @@
+"""Runs the units of a stage on Ray: skip what is done, submit the rest, retry, quarantine, report.
+
+The executor knows nothing of the data (it sees :class:`pipelines.units.StageDef` and units); the
+stage functions know nothing of Ray (datatrove style). One Ray task per unit runs
+:func:`pipelines.markers.run_unit` with the stage's resources. Ray retries a task whose worker died
+(SIGKILL, OOM, node loss) and, with ``retry_exceptions=True``, one that raised, up to
+``max_retries`` times; exceptions meaning "bad input" are quarantined by ``run_unit`` without retry.
+
+Task workers are reused between tasks (``max_calls=0``, also for GPU tasks, where Ray's default is 1),
+so per-process caches in the stage functions (e.g. the encoder of ``generate``) are loaded once per
+worker.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+from marepo.logs import Progress
+from pipelines import markers
+from pipelines.units import StageDef, Unit
+
+log = logging.getLogger(__name__)
+
+
+class StageFailed(RuntimeError):
+    """Some units of a stage failed after their retries (their records are under ``_failures/``)."""
+
+
+@dataclass
+class StageReport:
+    stage: str
+    done_now: list[str] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)
+    failed: dict[str, str] = field(default_factory=dict)       # unit key -> reason
+    quarantined: dict[str, str] = field(default_factory=dict)  # unit key -> reason
+    redone: dict[str, str] = field(default_factory=dict)       # unit key -> why it was pending
+    rows: int = 0
+    bytes: int = 0
+    seconds: float = 0.0
+    attempts: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def units_per_s(self) -> float:
+        return len(self.done_now) / self.seconds if self.seconds > 0 else 0.0
+
+    @property
+    def rows_per_s(self) -> float:
+        return self.rows / self.seconds if self.seconds > 0 else 0.0
+
+    def summary(self) -> str:
+        return (f"[{self.stage}] done now {len(self.done_now)}, skipped {len(self.skipped)}, "
+                f"failed {len(self.failed)}, quarantined {len(self.quarantined)}; {self.rows} rows, "
+                f"{self.bytes / 2**20:.1f} MiB in {self.seconds:.1f}s ({self.units_per_s:.2f} units/s, "
+                f"{self.rows_per_s:.1f} rows/s)")
+
+
+def _run_unit_task(stage: StageDef, unit: Unit, storage) -> dict:
+    return markers.run_unit(stage, unit, storage)
+
+
+def _reason(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[-1] if text else type(exc).__name__
+
+
+def run_stage(stage: StageDef, units: list[Unit], storage, force: bool = False, verify: str = "size",
+              runtime_env: dict | None = None) -> StageReport:
+    """Run ``units`` of ``stage`` on the connected Ray cluster; returns what happened.
+
+    Raises :class:`pipelines.markers.FingerprintMismatch` (before running anything) when finished
+    units were made from different inputs, unless ``force``.
+    """
+    import ray
+
+    report = StageReport(stage.name)
+    pending: list[Unit] = []
+    mismatches: list[tuple[str, list[str]]] = []
+    for unit in units:
+        try:
+            state, why = markers.inspect_unit(storage, unit, stage.outputs(unit), verify=verify, force=force)
+        except markers.FingerprintMismatch as exc:
+            mismatches.extend(exc.mismatches)
+            continue
+        if state == "done":
+            report.skipped.append(unit.key)
+        else:
+            pending.append(unit)
+            if why != "not started":
+                report.redone[unit.key] = why
+    if mismatches:
+        raise markers.FingerprintMismatch(mismatches)
+    log.info("[%s] %d units: %d done, %d to run", stage.name, len(units), len(report.skipped), len(pending))
+    if pending:  # the stage's completion summary no longer holds (pipelines.manifest writes it again)
+        storage.delete(f"{stage.name}/_SUCCESS")
+
+    options = dict(num_cpus=stage.num_cpus, num_gpus=stage.num_gpus, max_retries=stage.max_retries,
+                   retry_exceptions=True, max_calls=0)
+    if runtime_env:
+        options["runtime_env"] = runtime_env
+    task = ray.remote(_run_unit_task).options(**options)
+    t0 = time.monotonic()
+    inflight = {task.remote(stage, unit, storage): unit for unit in pending}
+    with Progress(f"{stage.name} units", total=len(units), logger=log, initial=len(report.skipped)) as bar:
+        while inflight:
+            ready, _ = ray.wait(list(inflight), num_returns=1)
+            unit = inflight.pop(ready[0])
+            try:
+                result = ray.get(ready[0])
+            except Exception as exc:  # the task failed after all its retries
+                reason = _reason(exc)
+                report.failed[unit.key] = reason
+                # A killed worker could not write its own record; the driver writes the final one.
+                markers.record_failure(storage, unit, markers.previous_attempts(storage, unit),
+                                       f"{type(exc).__name__}: {exc}", quarantined=False)
+                log.error("[%s] %s failed: %s", stage.name, unit.key, reason)
+            else:
+                report.attempts[unit.key] = result["attempt"]
+                if result["status"] == "quarantined":
+                    report.quarantined[unit.key] = result["reason"]
+                    log.error("[%s] %s quarantined: %s", stage.name, unit.key, result["reason"])
+                else:
+                    report.done_now.append(unit.key)
+                    report.rows += result["rows"]
+                    report.bytes += result["bytes"]
+            bar.update()
+    report.seconds = time.monotonic() - t0
+    log.info("%s", report.summary())
+    return report
+
+
+# --- the dataset stages ------------------------------------------------------------------------------
+
+def _task_runtime_env() -> dict | None:
+    """Per-task env: the fault-injection switch of the tests, when the driver has it set."""
+    import os
+
+    from orchestration.runtime import forward_s3_env
+    value = os.environ.get(markers.FAULT_ENV)
+    return forward_s3_env({"env_vars": {markers.FAULT_ENV: value}}) if value else None
+
+
+def _finish(storage, stage: str, units: list[Unit], report: StageReport) -> None:
+    from pipelines.manifest import write_manifest
+    if report.failed:
+        lines = "\n".join(f"  {key}: {why}" for key, why in sorted(report.failed.items()))
+        raise StageFailed(f"stage {stage}: {len(report.failed)} unit(s) failed after retries "
+                          f"(records under {storage.uri_of('_failures/' + stage)}):\n{lines}\n"
+                          "Rerun the same command to retry them; finished units are kept.")
+    write_manifest(storage, stage, units, report.quarantined)
+
+
+def _with_ray(cfg, fn):
+    from orchestration.runtime import init_ray
+    handle = init_ray(cfg.ray)
+    try:
+        return fn()
+    finally:
+        handle.shutdown()
+
+
+def run_map(cfg, force: bool = False) -> str:
+    """Stage ``map`` of ``cfg``'s run: every head on Ray, resumable. Returns the heads' location."""
+    from pipelines import map_stage
+    from pipelines.storage import Storage
+    from pipelines.units import resolve_scenes
+
+    storage = Storage.from_uri(cfg.run.storage).child(cfg.run.name)
+
+    def go() -> str:
+        train, evals = resolve_scenes(cfg.run)
+        encoder_sha = map_stage.ensure_run_encoder(cfg, storage, force)
+        units = map_stage.plan(cfg, train, evals, encoder_sha)
+        report = run_stage(map_stage.stage_def(cfg), units, storage, force=force,
+                           verify=cfg.map.verify, runtime_env=_task_runtime_env())
+        _finish(storage, map_stage.STAGE, units, report)
+        return storage.uri_of("heads")
+
+    return _with_ray(cfg, go)
+
+
+def finished_map_markers(cfg, storage) -> dict[str, dict]:
+    """Map markers of the training scenes' heads that are done for the current config."""
+    from pipelines import map_stage
+    from pipelines.units import resolve_scenes
+    train, _ = resolve_scenes(cfg.run)
+    encoder_sha = map_stage.ensure_run_encoder(cfg, storage, force=False)
+    done = {}
+    for unit in map_stage.plan(cfg, train, [], encoder_sha):
+        if markers.is_done(storage, unit.stage, unit.name, unit.fingerprint):
+            done[unit.name] = markers.read_marker(storage, unit.stage, unit.name)
+    if not done:
+        raise StageFailed(f"stage generate: no finished heads under {storage.uri_of('heads')}; run `map` first")
+    return done
+
+
+def run_generate(cfg, force: bool = False) -> str:
+    """Stage ``generate`` of ``cfg``'s run: shards of every finished head. Returns the shards' location."""
+    from pipelines import generate
+    from pipelines.storage import Storage
+    from pipelines.units import resolve_scenes
+
+    storage = Storage.from_uri(cfg.run.storage).child(cfg.run.name)
+
+    def go() -> str:
+        train, _ = resolve_scenes(cfg.run)
+        units = generate.plan(cfg, storage, train, finished_map_markers(cfg, storage))
+        report = run_stage(generate.stage_def(cfg), units, storage, force=force, verify=cfg.generate.verify,
+                           runtime_env=_task_runtime_env())
+        _finish(storage, generate.STAGE, units, report)
+        return storage.uri_of("shards")
+
+    return _with_ray(cfg, go)

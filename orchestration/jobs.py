@@ -1,0 +1,264 @@
+"""Ray Jobs: submit the pipeline to a running cluster so that resubmitting a run resumes it.
+
+The submission id is derived from the run name and the fingerprint of the output-determining config
+(``marepo-<run>-<fingerprint>``), so the cluster itself deduplicates: while a job with that id (or a
+later attempt ``...-a2``, ``...-a3``) is pending or running, a resubmission reports it instead of
+starting a second driver on the same run folder; once it has ended, the next attempt id is used and
+its pipeline resumes from what is already on storage (every stage is idempotent).
+
+Authentication: Ray 2.61 clusters use token auth by default. The Jobs SDK sends the token it finds in
+``RAY_AUTH_TOKEN``, the file named by ``RAY_AUTH_TOKEN_PATH`` or ``~/.ray/auth_token``;
+:func:`check_auth_token` fails early with instructions when none is there. The token is never put
+into the job's runtime env (the cluster already has it, and runtime envs are visible in the dashboard).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import os
+import re
+import shlex
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from pipelines.config import REPO_ROOT, PipelineConfig, preset_path
+
+log = logging.getLogger(__name__)
+
+# Never uploaded with the working dir: data, run outputs, environments and caches (.gitignore is
+# honoured by Ray as well; these also cover checkouts without one).
+WORKING_DIR_EXCLUDES: list[str] = [
+    ".git", ".venv", "data", "runs", "mlruns", "mlflow", "*.db", "bench_out", "__pycache__",
+    ".pytest_cache", "*.egg-info",
+]
+# Non-secret settings forwarded when set on the submitting machine (credentials come from the
+# cluster's own environment / IAM role, or are forwarded explicitly with --env NAME).
+DEFAULT_FORWARDED_ENV: tuple[str, ...] = (
+    "AWS_ENDPOINT_URL", "AWS_DEFAULT_REGION", "AWS_REGION", "MLFLOW_DISABLE_TELEMETRY",
+    "RAY_TRAIN_HEALTH_CHECK_INTERVAL_S",
+)
+# Forwarding these would leak the cluster token into the runtime env, which the dashboard shows.
+NEVER_FORWARDED_ENV: frozenset[str] = frozenset({"RAY_AUTH_TOKEN", "RAY_AUTH_TOKEN_PATH"})
+ACTIVE_STATUSES = frozenset({"PENDING", "RUNNING"})
+_SECRET_HINT = re.compile(r"SECRET|TOKEN|PASSWORD|SESSION|PRIVATE", re.IGNORECASE)
+
+
+class JobsError(RuntimeError):
+    """A submission or job query failed; the message says what to do."""
+
+
+@dataclass
+class SubmitResult:
+    submission_id: str
+    # "submitted": a new attempt started; "running": an attempt of this run is already active.
+    action: str
+    status: str
+    attempt: int
+    previous: list[str] = field(default_factory=list)
+    entrypoint: str = ""
+
+
+def check_auth_token() -> None:
+    """Fail with instructions unless the Jobs client has a Ray auth token (or auth is disabled)."""
+    if os.environ.get("RAY_AUTH_MODE", "").strip().lower() == "disabled":
+        return
+    if os.environ.get("RAY_AUTH_TOKEN", "").strip():
+        return
+    path_env = os.environ.get("RAY_AUTH_TOKEN_PATH")
+    path = Path(path_env) if path_env else Path.home() / ".ray" / "auth_token"
+    try:
+        if path.read_text().strip():
+            return
+        problem = f"{path} is empty"
+    except OSError as exc:
+        problem = f"cannot read {path} ({exc.strerror})"
+    raise JobsError(
+        f"no Ray auth token for the Jobs API: {problem}. Run `ray get-auth-token` on the head node and "
+        "put the token in ~/.ray/auth_token here, or in a file named by RAY_AUTH_TOKEN_PATH (or set "
+        "RAY_AUTH_MODE=disabled if the cluster was started with auth disabled).")
+
+
+def client(address: str):
+    """A JobSubmissionClient for ``http://HOST:8265`` with the auth token checked first."""
+    from ray.job_submission import JobSubmissionClient
+    check_auth_token()
+    try:
+        return JobSubmissionClient(address)
+    except (ConnectionError, RuntimeError, ValueError) as exc:
+        raise JobsError(f"cannot reach the Ray Jobs API at {address}: {exc}") from None
+
+
+def submission_base_id(cfg: PipelineConfig) -> str:
+    from orchestration.pipeline import config_fingerprint
+    name = re.sub(r"[^a-z0-9]+", "-", cfg.run.name.lower()).strip("-") or "run"
+    return f"marepo-{name}-{config_fingerprint(cfg)}"
+
+
+def _attempt_of(submission_id: str, base: str) -> int | None:
+    if submission_id == base:
+        return 1
+    match = re.fullmatch(re.escape(base) + r"-a(\d+)", submission_id)
+    return int(match.group(1)) if match else None
+
+
+def config_arg_for_cluster(config: str) -> str:
+    """The CONFIG argument as the cluster sees it: a path inside the uploaded working dir."""
+    path = preset_path(config).resolve()
+    try:
+        return path.relative_to(REPO_ROOT).as_posix()
+    except ValueError:
+        raise JobsError(
+            f"config {path} is outside the package directory {REPO_ROOT}, so it would not be uploaded "
+            "with the job; put it under configs/ (or pass a preset name)") from None
+
+
+def _require_shared_path(kind: str, value: str) -> None:
+    # A relative local path would resolve inside the job's temporary working dir on the cluster.
+    if "://" in value:
+        return
+    if not Path(value).is_absolute():
+        raise JobsError(
+            f"{kind} {value!r} is a relative local path; on the cluster it would resolve inside the job's "
+            f"temporary working directory. Pass an s3:// URI or an absolute path the cluster shares "
+            f"(e.g. --set {kind}=/abs/path)")
+
+
+def build_entrypoint(config_arg: str, overrides: list[str], storage: str | None, mlflow_uri: str | None,
+                     python: str = "python") -> str:
+    # The job's driver joins the cluster it runs on (RAY_ADDRESS is set for it by Ray), never a local Ray.
+    argv = [python, "-m", "orchestration.cli", "run", config_arg, "--ray-address", "auto"]
+    for item in overrides:
+        argv += ["--set", item]
+    if storage:
+        argv += ["--storage", storage]
+    if mlflow_uri:
+        argv += ["--mlflow-uri", mlflow_uri]
+    return shlex.join(argv)
+
+
+def forwarded_env(names: list[str]) -> dict[str, str]:
+    """Values of the named variables (plus the non-secret defaults) present on this machine."""
+    env = {}
+    for name in list(DEFAULT_FORWARDED_ENV) + list(names):
+        if name in NEVER_FORWARDED_ENV:
+            raise JobsError(f"--env {name}: the Ray auth token is not forwarded; the cluster has its own")
+        if name in os.environ:
+            env[name] = os.environ[name]
+        elif name in names:
+            raise JobsError(f"--env {name}: not set in this environment")
+    secret_like = sorted(n for n in env if _SECRET_HINT.search(n))
+    if secret_like:
+        log.warning("forwarding %s: values in a job's runtime env are visible to anyone with access to "
+                    "the Ray dashboard; prefer credentials from the nodes' IAM role", ", ".join(secret_like))
+    env.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
+    return env
+
+
+def submit(address: str, cfg: PipelineConfig, config: str, overrides: list[str], *,
+           storage: str | None = None, mlflow_uri: str | None = None, env_names: list[str] = (),
+           python: str = "python") -> SubmitResult:
+    """Submit the pipeline for ``cfg`` (already resolved from ``config`` + ``overrides``) as a Ray Job."""
+    _require_shared_path("run.storage", cfg.run.storage)
+    _require_shared_path("run.dataset", cfg.run.dataset)
+    if "://" in cfg.run.storage and not cfg.mlflow.tracking_uri:
+        raise JobsError("run.storage is an object store, so the default SQLite MLflow store would be created "
+                        "inside the job's temporary directory and lost: pass --mlflow-uri with a tracking "
+                        "server the cluster can reach")
+    config_arg = config_arg_for_cluster(config)
+    jobs = client(address)
+    base = submission_base_id(cfg)
+    attempts = sorted(
+        ((n, job) for job in jobs.list_jobs()
+         if job.submission_id and (n := _attempt_of(job.submission_id, base)) is not None),
+        key=lambda item: item[0])
+    previous = [job.submission_id for _, job in attempts]
+    for n, job in attempts:
+        if str(job.status) in ACTIVE_STATUSES:
+            return SubmitResult(job.submission_id, "running", str(job.status), n, previous, job.entrypoint)
+    attempt = attempts[-1][0] + 1 if attempts else 1
+    submission_id = base if attempt == 1 else f"{base}-a{attempt}"
+    entrypoint = build_entrypoint(config_arg, list(overrides), storage, mlflow_uri, python)
+    runtime_env = {"working_dir": str(REPO_ROOT), "excludes": WORKING_DIR_EXCLUDES,
+                   "env_vars": forwarded_env(list(env_names))}
+    metadata = {"marepo_run": cfg.run.name, "marepo_fingerprint": base.rsplit("-", 1)[-1],
+                "marepo_attempt": str(attempt), "marepo_config": config_arg}
+    try:
+        jobs.submit_job(entrypoint=entrypoint, runtime_env=runtime_env, metadata=metadata,
+                        submission_id=submission_id)
+    except RuntimeError as exc:
+        # Ray answers a duplicate id with a bare HTTP 500: another submitter won the race.
+        if submission_id in {j.submission_id for j in jobs.list_jobs()}:
+            status = str(jobs.get_job_status(submission_id))
+            return SubmitResult(submission_id, "running", status, attempt, previous, entrypoint)
+        raise JobsError(f"submitting {submission_id} to {address} failed: {exc}") from None
+    log.info("submitted %s (attempt %d) to %s", submission_id, attempt, address)
+    return SubmitResult(submission_id, "submitted", "PENDING", attempt, previous, entrypoint)
+
+
+@dataclass
+class JobRow:
+    submission_id: str
+    status: str
+    run: str
+    attempt: str
+    start_time: int | None
+    end_time: int | None
+    message: str
+
+
+def list_jobs(address: str, run: str | None = None) -> list[JobRow]:
+    """The cluster's submitted jobs, newest first; only marepo runs named ``run`` if given.
+
+    Runtime envs are deliberately not returned: they hold forwarded environment values.
+    """
+    rows = []
+    for job in client(address).list_jobs():
+        if not job.submission_id:  # drivers attached with ray.init(), not submitted jobs
+            continue
+        meta = job.metadata or {}
+        if run is not None and meta.get("marepo_run") != run:
+            continue
+        message_lines = (job.message or "").strip().splitlines()
+        rows.append(JobRow(job.submission_id, str(job.status), meta.get("marepo_run", ""),
+                           meta.get("marepo_attempt", ""), job.start_time, job.end_time,
+                           message_lines[-1] if message_lines else ""))
+    rows.sort(key=lambda r: r.start_time or 0, reverse=True)
+    return rows
+
+
+def job_status(address: str, submission_id: str) -> str:
+    try:
+        return str(client(address).get_job_status(submission_id))
+    except RuntimeError as exc:
+        raise JobsError(f"job {submission_id} on {address}: {exc}") from None
+
+
+def job_logs(address: str, submission_id: str) -> str:
+    try:
+        return client(address).get_job_logs(submission_id)
+    except RuntimeError as exc:
+        raise JobsError(f"logs of job {submission_id} on {address}: {exc}") from None
+
+
+def follow_logs(address: str, submission_id: str, write) -> str:
+    """Stream the job's log to ``write`` until the job ends; returns its final status."""
+    jobs = client(address)
+
+    async def _tail() -> None:
+        async for chunk in jobs.tail_job_logs(submission_id):
+            write(chunk)
+
+    try:
+        asyncio.run(_tail())
+        return str(jobs.get_job_status(submission_id))
+    except RuntimeError as exc:
+        raise JobsError(f"following job {submission_id} on {address}: {exc}") from None
+
+
+def stop_job(address: str, submission_id: str) -> bool:
+    """Ask the cluster to stop the job; False if it had already ended."""
+    try:
+        return bool(client(address).stop_job(submission_id))
+    except RuntimeError as exc:
+        raise JobsError(f"stopping job {submission_id} on {address}: {exc}") from None

@@ -1,0 +1,126 @@
+"""Embedded defaults: local Ray sized to this machine, MLflow on local SQLite, S3 env for Ray workers.
+
+Each default is overridable from the config (``ray.address``, ``mlflow.tracking_uri``, ``run.storage``)
+and therefore from the command line (``--set``/``--ray-address``/``--mlflow-uri``/``--storage``).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+from orchestration.services import write_ray_token
+from pipelines.config import RayConfig, TrackingConfig
+
+log = logging.getLogger(__name__)
+
+DEFAULT_TOKEN_PATH = Path("~/.cache/marepo/ray_auth_token").expanduser()
+
+# Variables that configure S3 access (pipelines.storage reads them in each process). Forwarded to Ray
+# workers by name; their values are never written into files, configs or MLflow.
+S3_ENV_VARS = ("AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY", "AWS_SESSION_TOKEN", "AWS_DEFAULT_REGION",
+               "AWS_REGION", "AWS_ENDPOINT_URL", "AWS_ENDPOINT_URL_S3", "AWS_PROFILE",
+               "AWS_SHARED_CREDENTIALS_FILE", "AWS_CONFIG_FILE")
+
+
+def ray_env(local: bool = True) -> dict[str, str]:
+    """The environment Ray needs here: usage stats off, an auth token file (Ray 2.61 enables token auth
+    and needs the token in every client), and for a local cluster loopback-only binding."""
+    env = {"RAY_USAGE_STATS_ENABLED": "0"}
+    if local:
+        # Without it a local cluster advertises the routable address and binds some listeners to 0.0.0.0.
+        env["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"
+    if not os.environ.get("RAY_AUTH_TOKEN") and not os.environ.get("RAY_AUTH_TOKEN_PATH"):
+        if not (DEFAULT_TOKEN_PATH.exists() and DEFAULT_TOKEN_PATH.read_text().strip()):
+            write_ray_token(DEFAULT_TOKEN_PATH)
+        env["RAY_AUTH_TOKEN_PATH"] = str(DEFAULT_TOKEN_PATH)
+    return env
+
+
+def default_ray_temp_dir() -> Path:
+    """Where a local Ray keeps sessions, logs and sockets (short: unix socket paths are limited)."""
+    return Path(tempfile.gettempdir()) / f"marepo-ray-{os.getuid()}"
+
+
+def forward_s3_env(runtime_env: dict | None = None) -> dict:
+    """``runtime_env`` with the driver's S3 variables added to ``env_vars`` so that Ray workers on any
+    node reach the same storage. Values set explicitly in ``runtime_env`` win."""
+    runtime_env = dict(runtime_env or {})
+    forwarded = {name: os.environ[name] for name in S3_ENV_VARS if os.environ.get(name)}
+    runtime_env["env_vars"] = {**forwarded, **runtime_env.get("env_vars", {})}
+    return runtime_env
+
+
+@dataclass
+class RayHandle:
+    """The result of :func:`init_ray`: the dashboard URL (empty if none) and whether this call started
+    (or connected) Ray, in which case :meth:`shutdown` disconnects it; otherwise it leaves Ray alone."""
+
+    dashboard_url: str
+    started: bool
+
+    def shutdown(self) -> None:
+        if self.started:
+            import ray
+            ray.shutdown()
+            self.started = False
+
+
+def init_ray(ray_cfg: RayConfig, runtime_env: dict | None = None,
+             temp_dir: str | os.PathLike | None = None) -> RayHandle:
+    """Connect to ``ray_cfg.address``, or start a local Ray sized to this machine (``ray_cfg.num_cpus``
+    or all cores; dashboard on 127.0.0.1 only if ``ray_cfg.include_dashboard``). The driver's S3
+    variables are forwarded to the workers. Idempotent: if Ray is already initialised in this process
+    it is reused and the returned handle's ``shutdown`` does nothing."""
+    local = not ray_cfg.address
+    for name, value in ray_env(local=local).items():
+        os.environ.setdefault(name, value)
+    import ray
+    from ray._private import ray_constants
+
+    if ray.is_initialized():
+        log.debug("Ray already initialised; reusing it")
+        return RayHandle(dashboard_url="", started=False)
+    if local and os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] == "0":
+        # Ray reads this variable once, at import; if ray was imported before it was set, the driver would
+        # still advertise the routable address while its child processes (which read the variable) use
+        # loopback. Apply the same setting to the already-imported constant.
+        ray_constants.ENABLE_RAY_CLUSTER = False
+    runtime_env = forward_s3_env(runtime_env)
+    if not local:
+        log.info("connecting to Ray at %s", ray_cfg.address)
+        context = ray.init(address=ray_cfg.address, runtime_env=runtime_env, logging_level=logging.WARNING)
+        return RayHandle(dashboard_url=context.dashboard_url or "", started=True)
+    num_cpus = ray_cfg.num_cpus or os.cpu_count() or 1
+    temp_dir = Path(temp_dir) if temp_dir else default_ray_temp_dir()
+    temp_dir.mkdir(parents=True, exist_ok=True)
+    object_store = ray_cfg.object_store_memory_mb * 2**20 if ray_cfg.object_store_memory_mb else None
+    log.info("starting local Ray: %d CPUs, dashboard %s, temp dir %s", num_cpus,
+             "on 127.0.0.1" if ray_cfg.include_dashboard else "off", temp_dir)
+    # address="local" so that a RAY_ADDRESS left in the environment cannot redirect the embedded default.
+    context = ray.init(address="local", num_cpus=num_cpus, include_dashboard=ray_cfg.include_dashboard,
+                       dashboard_host="127.0.0.1", object_store_memory=object_store, _temp_dir=str(temp_dir),
+                       runtime_env=runtime_env, logging_level=logging.WARNING)
+    return RayHandle(dashboard_url=context.dashboard_url or "", started=True)
+
+
+def resolve_mlflow_uri(tracking_cfg: TrackingConfig, run_root_local_dir: str | os.PathLike | None) -> str:
+    """``tracking_cfg.tracking_uri`` if set; else a SQLite store ``<dir>/mlflow.db``, where ``<dir>`` is
+    the run's local folder (``./mlflow`` when the run's storage is not local). Create experiments with
+    :func:`default_artifact_location` so that their artifacts land beside the database."""
+    if tracking_cfg.tracking_uri:
+        return tracking_cfg.tracking_uri
+    folder = Path(run_root_local_dir).resolve() if run_root_local_dir else Path("mlflow").resolve()
+    folder.mkdir(parents=True, exist_ok=True)
+    return f"sqlite:///{folder / 'mlflow.db'}"
+
+
+def default_artifact_location(tracking_uri: str) -> str | None:
+    """For a local SQLite store ``sqlite:///<dir>/mlflow.db``: ``file://<dir>/mlartifacts`` (MLflow would
+    otherwise use ``./mlruns`` in the current directory). None for servers, which decide themselves."""
+    if not tracking_uri.startswith("sqlite:///"):
+        return None
+    return (Path(tracking_uri.removeprefix("sqlite:///")).parent / "mlartifacts").as_uri()

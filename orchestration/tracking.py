@@ -1,0 +1,266 @@
+"""MLflow tracking for the pipeline's stages: one run per stage under the pipeline's parent run.
+
+* Params are the resolved config flattened to dotted keys, with anything that looks like a credential
+  removed (:func:`flatten_params`): secret-named keys are dropped and user-info / secret query
+  parameters are stripped from URIs. S3 credentials never live in configs anyway (they come from the
+  AWS environment variables); this is the second line of defence.
+* Metrics always carry explicit steps. :class:`MetricLogger` only logs a step greater than the last step
+  already stored for that key, so a stage resumed from a checkpoint (which replays the steps after
+  the checkpoint) continues its curves without forks or duplicated points.
+* :func:`resume_or_start` keeps a stage's run id in a small record on storage, so rerunning the same
+  command after the driver died reopens the same MLflow run instead of starting another one.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import re
+import tempfile
+import time
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+from urllib.parse import parse_qsl, urlencode, urlsplit, urlunsplit
+
+import mlflow
+from mlflow.entities import Metric, Param, RunStatus
+from mlflow.tracking import MlflowClient
+from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME
+
+from marepo.config import to_dict
+
+log = logging.getLogger(__name__)
+
+STAGE_TAG = "marepo.stage"
+RUN_TAG = "marepo.run"
+_BATCH = 100  # MLflow's per-request cap on params (and a sensible one for metrics)
+_SECRET_KEY = re.compile(r"(secret|password|passwd|token|credential|api_?key|access_?key|session_?key|private)",
+                         re.IGNORECASE)
+_URI = re.compile(r"^[a-zA-Z][a-zA-Z0-9+.-]*://")
+
+
+def redact_value(value: str) -> str:
+    """A string with credentials removed: ``scheme://user:pass@host`` loses its user-info, and query
+    parameters with secret-looking names (``?access_key=..&secret_key=..``) are dropped."""
+    if not _URI.match(value):
+        return value
+    parts = urlsplit(value)
+    netloc = parts.netloc.rsplit("@", 1)[-1]
+    query = urlencode([(k, v) for k, v in parse_qsl(parts.query, keep_blank_values=True)
+                       if not _SECRET_KEY.search(k)])
+    return urlunsplit((parts.scheme, netloc, parts.path, query, parts.fragment))
+
+
+def flatten_params(cfg: Any, prefix: str = "") -> dict[str, str]:
+    """Dotted ``section.key -> str(value)`` of a (nested) dataclass config or dict, credentials removed."""
+    data = to_dict(cfg)
+    out: dict[str, str] = {}
+    if not isinstance(data, Mapping):
+        raise TypeError(f"flatten_params: expected a dataclass config or a mapping, got {type(cfg).__name__}")
+    for key, value in data.items():
+        name = f"{prefix}{key}"
+        if _SECRET_KEY.search(str(key)):
+            continue
+        if isinstance(value, Mapping):
+            out.update(flatten_params(value, prefix=f"{name}."))
+        elif isinstance(value, (list, tuple)):
+            out[name] = ",".join(redact_value(str(v)) for v in value)
+        else:
+            out[name] = redact_value(str(value))
+    return out
+
+
+def client(tracking_uri: str) -> MlflowClient:
+    return MlflowClient(tracking_uri=tracking_uri)
+
+
+def experiment_id(tracking_uri: str, name: str) -> str:
+    """The experiment's id, created (artifacts beside a local SQLite store) if it does not exist."""
+    from orchestration.runtime import default_artifact_location
+    mlc = client(tracking_uri)
+    exp = mlc.get_experiment_by_name(name)
+    if exp is not None:
+        return exp.experiment_id
+    try:
+        return mlc.create_experiment(name, artifact_location=default_artifact_location(tracking_uri))
+    except mlflow.exceptions.MlflowException:
+        # Another process created it between our lookup and our create.
+        exp = mlc.get_experiment_by_name(name)
+        if exp is None:
+            raise
+        return exp.experiment_id
+
+
+def log_params(mlc: MlflowClient, run_id: str, params: dict[str, str]) -> None:
+    """Log params once; on a resumed run only the missing ones. A value that differs from what the run
+    already holds means the config changed under a resumed run: refuse rather than fork its meaning."""
+    existing = mlc.get_run(run_id).data.params
+    changed = {k: (existing[k], v) for k, v in params.items() if k in existing and existing[k] != v}
+    if changed:
+        lines = ", ".join(f"{k}: {old!r} -> {new!r}" for k, (old, new) in sorted(changed.items()))
+        raise ValueError(f"MLflow run {run_id} was started with a different config ({lines}); "
+                         f"use a new run name to train with the new settings")
+    todo = [Param(k, v) for k, v in sorted(params.items()) if k not in existing]
+    for i in range(0, len(todo), _BATCH):
+        mlc.log_batch(run_id, params=todo[i:i + _BATCH])
+
+
+def start_stage_run(tracking_uri: str, experiment: str, parent_run_id: str | None, stage: str, cfg: Any,
+                    run_name: str | None = None) -> str:
+    """Create the MLflow run of one stage (a child of ``parent_run_id`` when given), log the resolved
+    config as params and as ``config.yaml``, and return the run id."""
+    mlc = client(tracking_uri)
+    if parent_run_id:
+        exp_id = mlc.get_run(parent_run_id).info.experiment_id
+    else:
+        exp_id = experiment_id(tracking_uri, experiment)
+    tags = {STAGE_TAG: stage, MLFLOW_RUN_NAME: run_name or stage}
+    if parent_run_id:
+        tags[MLFLOW_PARENT_RUN_ID] = parent_run_id
+    run = mlc.create_run(exp_id, tags=tags, run_name=run_name or stage)
+    run_id = run.info.run_id
+    log_params(mlc, run_id, flatten_params(cfg))
+    log_config(mlc, run_id, cfg)
+    log.info("MLflow run %s for stage %s (parent %s)", run_id, stage, parent_run_id or "-")
+    return run_id
+
+
+def log_config(mlc: MlflowClient, run_id: str, cfg: Any) -> None:
+    """The resolved config as ``config.yaml`` (its flattened, redacted form: the params, as YAML)."""
+    import yaml
+    text = yaml.safe_dump(_unflatten(flatten_params(cfg)), sort_keys=False)
+    mlc.log_text(run_id, text, "config.yaml")
+
+
+def _unflatten(flat: dict[str, str]) -> dict:
+    out: dict = {}
+    for key, value in flat.items():
+        node = out
+        *parents, leaf = key.split(".")
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[leaf] = value
+    return out
+
+
+def resume_or_start(storage, key: str, tracking_uri: str, experiment: str, parent_run_id: str | None,
+                    stage: str, cfg: Any, run_name: str | None = None) -> tuple[str, bool]:
+    """The stage's MLflow run: the one recorded at ``key`` on ``storage`` if it still exists (then it is
+    set back to RUNNING), else a new one recorded there create-only. Returns ``(run_id, resumed)``.
+
+    The record is written before any work starts, so a driver killed at any point leaves a run id that
+    the rerun picks up (checkpoints carry the same id).
+    """
+    mlc = client(tracking_uri)
+    if storage.exists(key):
+        run_id = storage.read_json(key)["mlflow_run_id"]
+        try:
+            run = mlc.get_run(run_id)
+        except mlflow.exceptions.MlflowException:
+            run = None
+        if run is not None:
+            log_params(mlc, run_id, flatten_params(cfg))
+            if run.info.status != RunStatus.to_string(RunStatus.RUNNING):
+                mlc.update_run(run_id, status="RUNNING")
+            log.info("resuming MLflow run %s of stage %s", run_id, stage)
+            return run_id, True
+        raise ValueError(f"{storage.uri_of(key)}: records MLflow run {run_id}, which the tracking server "
+                         f"{redact_value(tracking_uri)} does not know; point --mlflow-uri at the server that "
+                         f"tracked this run, or delete the record to start a new run")
+    run_id = start_stage_run(tracking_uri, experiment, parent_run_id, stage, cfg, run_name)
+    if not storage.create_only(key, _record(run_id, stage, parent_run_id)):
+        # A concurrent driver recorded its run first: use that one, and close ours as a dud.
+        mlc.set_terminated(run_id, status="KILLED")
+        return resume_or_start(storage, key, tracking_uri, experiment, parent_run_id, stage, cfg, run_name)
+    return run_id, False
+
+
+def _record(run_id: str, stage: str, parent_run_id: str | None) -> bytes:
+    import json
+    return json.dumps({"mlflow_run_id": run_id, "stage": stage, "parent_run_id": parent_run_id,
+                       "created": time.time()}).encode()
+
+
+def finish_run(tracking_uri: str, run_id: str, status: str = "FINISHED") -> None:
+    client(tracking_uri).set_terminated(run_id, status=status)
+
+
+class MetricLogger:
+    """Logs metrics with explicit steps, skipping any ``(key, step)`` at or below the last step already
+    stored for that key; safe to recreate after a restart, which is what resumed training does."""
+
+    def __init__(self, tracking_uri: str, run_id: str):
+        self.run_id = run_id
+        self._client = client(tracking_uri)
+        self._last_step: dict[str, int] = {}
+
+    def last_step(self, key: str) -> int:
+        if key not in self._last_step:
+            history = self._client.get_metric_history(self.run_id, key)
+            self._last_step[key] = max((m.step for m in history), default=-1)
+        return self._last_step[key]
+
+    def log(self, metrics: Mapping[str, float], step: int) -> int:
+        """Log the finite values of ``metrics`` at ``step``; returns how many were new."""
+        now = int(time.time() * 1000)
+        todo = [Metric(k, float(v), now, int(step)) for k, v in metrics.items()
+                if v is not None and math.isfinite(float(v)) and step > self.last_step(k)]
+        for i in range(0, len(todo), _BATCH):
+            self._client.log_batch(self.run_id, metrics=todo[i:i + _BATCH])
+        for m in todo:
+            self._last_step[m.key] = m.step
+        return len(todo)
+
+
+def log_artifact_bytes(tracking_uri: str, run_id: str, data: bytes, artifact_path: str) -> None:
+    """Log ``data`` as the artifact ``artifact_path`` (``dir/name.ext``)."""
+    path = Path(artifact_path)
+    with tempfile.TemporaryDirectory() as tmp:
+        local = Path(tmp) / path.name
+        local.write_bytes(data)
+        client(tracking_uri).log_artifact(run_id, str(local), str(path.parent) if str(path.parent) != "." else None)
+
+
+def log_manifest_input(tracking_uri: str, run_id: str, manifest_table, source_uri: str, name: str,
+                       context: str = "training") -> str:
+    """Log a dataset manifest (a pyarrow table) as the run's input; returns the dataset digest MLflow
+    computed from its content."""
+    from mlflow.entities import DatasetInput, InputTag
+    from mlflow.utils.mlflow_tags import MLFLOW_DATASET_CONTEXT
+    dataset = mlflow.data.from_pandas(manifest_table.to_pandas(), source=redact_value(source_uri), name=name)
+    entry = DatasetInput(dataset._to_mlflow_entity(), tags=[InputTag(MLFLOW_DATASET_CONTEXT, context)])
+    client(tracking_uri).log_inputs(run_id, datasets=[entry])
+    return dataset.digest
+
+
+def register_model(tracking_uri: str, run_id: str, model, registered_model_name: str) -> str:
+    """Log ``model`` (an ``nn.Module``) under the run as ``model`` and register it; returns the version.
+
+    Pickle serialisation keeps the project's own class on load (the default ``pt2`` format would need an
+    input example and load back a ``GraphModule``).
+    """
+    import mlflow.pytorch
+    with _active(tracking_uri, run_id):
+        info = mlflow.pytorch.log_model(model, name="model", serialization_format="pickle",
+                                        registered_model_name=registered_model_name)
+    return str(info.registered_model_version)
+
+
+class _active:
+    """``mlflow.pytorch.log_model`` links the model to the active run: attach to an existing run for the
+    duration and leave it RUNNING (the stage ends its run explicitly)."""
+
+    def __init__(self, tracking_uri: str, run_id: str):
+        self.tracking_uri, self.run_id = tracking_uri, run_id
+
+    def __enter__(self):
+        self._previous_uri = mlflow.get_tracking_uri()
+        mlflow.set_tracking_uri(self.tracking_uri)
+        mlflow.start_run(run_id=self.run_id)
+        return self
+
+    def __exit__(self, *exc):
+        mlflow.end_run()
+        client(self.tracking_uri).update_run(self.run_id, status="RUNNING")
+        mlflow.set_tracking_uri(self._previous_uri)

@@ -1,0 +1,254 @@
+"""Stage ``train`` on Ray Train: a ``TorchTrainer`` running :func:`pipelines.train.train_worker` on
+every DDP rank (gloo on CPU, NCCL on GPU), tracked in MLflow, resumable at two levels.
+
+* A failed worker: Ray Train replaces the worker group (``FailureConfig(max_failures)``) and every rank
+  restarts from the last reported checkpoint (``ray.train.get_checkpoint``). A crash may repeat the
+  steps since that checkpoint; the MLflow logger skips steps it already holds, so curves continue
+  without forks or duplicated points.
+* A dead driver: rerunning the same command finds the same Ray Train run (same name and storage path:
+  Train V2 reloads its checkpoint list from storage) and the same MLflow run (its id is recorded under
+  ``train/<name>/mlflow_run.json`` before training starts and carried in every checkpoint).
+
+Layout under ``<run>/train/``: ``<name>/checkpoint_<global step>/{state.pt, meta.json}`` (Ray Train,
+``num_to_keep`` newest kept), ``<name>/regressor.pt`` (the final model, project checkpoint format),
+``<name>/validation.json``, ``_SUCCESS``.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import logging
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from marepo.config import to_dict
+from orchestration import tracking
+from pipelines import manifest as manifest_lib
+from pipelines import plots
+from pipelines.config import PipelineConfig, config_from_dict
+from pipelines.storage import Storage
+from pipelines.train import TrainConfig, load_state, per_worker_batch, train_worker
+from pipelines.train_data import index_from_manifest, steps_per_epoch, subset
+
+log = logging.getLogger(__name__)
+
+STAGE = "train"
+HEALTH_CHECK_ENV = "RAY_TRAIN_HEALTH_CHECK_INTERVAL_S"
+
+
+def train_prefix(train_cfg: TrainConfig) -> str:
+    return f"{STAGE}/{train_cfg.name}"
+
+
+def mlflow_record_key(train_cfg: TrainConfig) -> str:
+    return f"{train_prefix(train_cfg)}/mlflow_run.json"
+
+
+def model_key(train_cfg: TrainConfig) -> str:
+    return f"{train_prefix(train_cfg)}/regressor.pt"
+
+
+def checkpoint_dir_name(global_step: int) -> str:
+    return f"checkpoint_{global_step:09d}"
+
+
+def latest_checkpoint(run_storage: Storage, train_cfg: TrainConfig) -> dict | None:
+    """``meta.json`` of the newest complete checkpoint on storage (its ``key`` added), or None."""
+    metas = [k for k in run_storage.list(f"{train_prefix(train_cfg)}/checkpoint_") if k.endswith("/meta.json")]
+    for key in sorted(metas, reverse=True):
+        folder = key.rsplit("/", 1)[0]
+        if run_storage.exists(f"{folder}/state.pt"):  # meta.json is written last: the pair is complete
+            return {**run_storage.read_json(key), "key": folder}
+    return None
+
+
+# --- what runs on every Ray Train worker -------------------------------------------------------------
+
+def _train_loop(config: dict) -> None:
+    import ray.train
+    import ray.train.torch
+    import torch
+    import torch.distributed as dist
+
+    from pipelines.train import WorkerEnv
+
+    cfg = config_from_dict(config["cfg"])
+    storage: Storage = config["storage"]
+    ctx = ray.train.get_context()
+    rank, world = ctx.get_world_rank(), ctx.get_world_size()
+    torch.set_num_threads(max(1, cfg.train.cpus_per_worker))
+    resume = None
+    checkpoint = ray.train.get_checkpoint()
+    if checkpoint is not None:
+        with checkpoint.as_directory() as folder:
+            resume = load_state(Path(folder) / "state.pt")
+    logger = tracking.MetricLogger(config["tracking_uri"], config["mlflow_run_id"]) if rank == 0 else None
+    if logger is not None and resume is not None:
+        # One point per restart, at the step training continues from: restarts are visible in MLflow.
+        logger.log({"resumed_from_step": resume["global_step"]}, step=resume["global_step"])
+
+    def report(metrics: dict, state: dict | None) -> None:
+        name = checkpoint_dir_name(int(metrics["global_step"]))
+        if state is None:  # every rank reports; only rank 0 holds the state
+            ray.train.report(metrics, checkpoint=None, checkpoint_dir_name=name)
+            return
+        with tempfile.TemporaryDirectory() as tmp:
+            torch.save(state, Path(tmp) / "state.pt")
+            meta = {"global_step": state["global_step"], "epoch": state["epoch"],
+                    "step_in_epoch": state["step_in_epoch"], "mlflow_run_id": config["mlflow_run_id"],
+                    "world_size": state["world_size"], "time": time.time()}
+            (Path(tmp) / "meta.json").write_text(json.dumps(meta))
+            ray.train.report(metrics, checkpoint=ray.train.Checkpoint.from_directory(tmp),
+                             checkpoint_dir_name=name)
+
+    def all_gather(obj):
+        if world == 1 or not dist.is_initialized():
+            return [obj]
+        out = [None] * world
+        dist.all_gather_object(out, obj)
+        return out
+
+    crash = config.get("fault_injection") or {}
+
+    def after_step(global_step: int) -> None:
+        # Test hook: die like a lost machine once, on the first attempt that reaches the step.
+        if crash and rank == crash["rank"] and global_step == crash["step"] and not Path(crash["flag"]).exists():
+            Path(crash["flag"]).write_text(f"rank {rank} exited at step {global_step}\n")
+            os._exit(1)
+
+    env = WorkerEnv(rank=rank, world_size=world, device=ray.train.torch.get_device(), resume=resume,
+                    wrap_model=lambda m: ray.train.torch.prepare_model(m, move_to_device=False),
+                    report=report, log_metrics=logger.log if logger is not None else None,
+                    all_gather=all_gather, after_step=after_step)
+    index = index_from_manifest(manifest_lib.read_manifest(storage, "generate"), where=config["manifest_uri"])
+    train_worker(cfg.regressor, cfg.train, storage, index, env,
+                 extra_state={"mlflow_run_id": config["mlflow_run_id"]})
+
+
+# --- the driver ----------------------------------------------------------------------------------------
+
+def _trainer(cfg: PipelineConfig, run_storage: Storage, loop_config: dict):
+    from ray.train import CheckpointConfig, FailureConfig, RunConfig, ScalingConfig
+    from ray.train.torch import TorchConfig, TorchTrainer
+
+    tcfg = cfg.train
+    resources = {"CPU": tcfg.cpus_per_worker, **({"GPU": 1} if tcfg.use_gpu else {})}
+    return TorchTrainer(
+        _train_loop, train_loop_config=loop_config,
+        torch_config=TorchConfig(backend="nccl" if tcfg.use_gpu else "gloo"),
+        scaling_config=ScalingConfig(num_workers=tcfg.num_workers, use_gpu=tcfg.use_gpu,
+                                     resources_per_worker=resources),
+        run_config=RunConfig(name=tcfg.name, storage_path=run_storage.arrow_path(STAGE),
+                             storage_filesystem=run_storage.arrow_fs,
+                             checkpoint_config=CheckpointConfig(num_to_keep=tcfg.num_to_keep),
+                             failure_config=FailureConfig(max_failures=tcfg.max_failures)))
+
+
+def run_train(cfg: PipelineConfig, parent_run_id: str | None = None, run_storage: Storage | None = None,
+              tracking_uri: str | None = None, fault_injection: dict | None = None) -> str:
+    """Train the regressor on ``<run>/generate``'s shards; returns the location of ``train/``.
+
+    Idempotent: a finished stage (``train/_SUCCESS``) returns at once, an interrupted one resumes.
+    ``fault_injection`` (tests only): ``{"rank", "step", "flag"}`` makes that rank exit at that step
+    once (while the ``flag`` file does not exist).
+    """
+    from orchestration.runtime import init_ray, resolve_mlflow_uri
+
+    run_storage = run_storage or Storage.from_uri(cfg.run.storage).child(cfg.run.name)
+    tcfg = cfg.train
+    if run_storage.exists(f"{STAGE}/_SUCCESS"):
+        log.info("train: already done (%s)", run_storage.uri_of(f"{STAGE}/_SUCCESS"))
+        return run_storage.uri_of(STAGE)
+    if not run_storage.exists(manifest_lib.manifest_key("generate")):
+        raise FileNotFoundError(f"{run_storage.uri_of(manifest_lib.manifest_key('generate'))}: no dataset "
+                                "manifest; run the generate stage first")
+    manifest = manifest_lib.read_manifest(run_storage, "generate")
+    manifest_uri = run_storage.uri_of(manifest_lib.manifest_key("generate"))
+    index = index_from_manifest(manifest, where=manifest_uri)
+    batch = per_worker_batch(cfg.regressor.optim.batch_size, tcfg.num_workers)
+    steps = steps_per_epoch(subset(index, set(tcfg.val_scenes), keep=False), tcfg.num_workers, batch)
+    tracking_uri = tracking_uri or resolve_mlflow_uri(cfg.mlflow, getattr(run_storage, "root", None))
+    run_id, resumed = tracking.resume_or_start(run_storage, mlflow_record_key(tcfg), tracking_uri,
+                                               cfg.mlflow.experiment, parent_run_id, STAGE, cfg,
+                                               run_name=f"train:{tcfg.name}")
+    latest = latest_checkpoint(run_storage, tcfg)
+    if latest is not None and latest["mlflow_run_id"] != run_id:
+        raise RuntimeError(f"{run_storage.uri_of(latest['key'])} belongs to MLflow run {latest['mlflow_run_id']}, "
+                           f"but {run_storage.uri_of(mlflow_record_key(tcfg))} records {run_id}")
+    if not resumed:
+        digest = tracking.log_manifest_input(tracking_uri, run_id, manifest, manifest_uri, name="generate-manifest")
+        tracking.client(tracking_uri).set_tag(run_id, "marepo.dataset_digest", digest)
+    log.info("train: %s MLflow run %s; %d frames, ~%d steps/epoch on %d workers%s", "resuming" if resumed else "new",
+             run_id, index.n_frames, steps, tcfg.num_workers,
+             f", from checkpoint at step {latest['global_step']}" if latest else "")
+
+    # Propagated by Ray Train to its controller and workers; reports wait for the controller's poll.
+    os.environ.setdefault(HEALTH_CHECK_ENV, str(tcfg.health_check_interval_s))
+    init_ray(cfg.ray)
+    loop_config = {"cfg": to_dict(cfg), "storage": run_storage, "tracking_uri": tracking_uri,
+                   "mlflow_run_id": run_id, "manifest_uri": manifest_uri, "fault_injection": fault_injection}
+    try:
+        result = _trainer(cfg, run_storage, loop_config).fit()
+    except Exception:
+        tracking.finish_run(tracking_uri, run_id, "FAILED")
+        raise
+    if result.checkpoint is None:
+        raise RuntimeError("train: Ray Train finished without a checkpoint")
+    with result.checkpoint.as_directory() as folder:
+        state = load_state(Path(folder) / "state.pt")
+    _finish(cfg, run_storage, tracking_uri, run_id, state)
+    return run_storage.uri_of(STAGE)
+
+
+def _finish(cfg: PipelineConfig, run_storage: Storage, tracking_uri: str, run_id: str, state: dict) -> None:
+    """Final model, report artifacts, registry entry, then ``train/_SUCCESS``."""
+    from marepo.regressor import MarepoRegressor
+    from marepo.regressor.checkpoint import save_marepo_regressor
+
+    tcfg = cfg.train
+    model = MarepoRegressor(cfg.regressor)
+    model.load_state_dict(state["model"])
+    model.eval()
+    buf = io.BytesIO()
+    save_marepo_regressor(model, buf, meta={"mlflow_run_id": run_id, "global_step": state["global_step"],
+                                            "epochs": state["epoch"]})
+    run_storage.write_bytes(model_key(tcfg), buf.getvalue())
+    tracking.log_artifact_bytes(tracking_uri, run_id, buf.getvalue(), "checkpoint/regressor.pt")
+    mlc = tracking.client(tracking_uri)
+    series = {key: [(m.step, m.value) for m in mlc.get_metric_history(run_id, key)]
+              for key in mlc.get_run(run_id).data.metrics if key != "resumed_from_step"}
+    if series:
+        tracking.log_artifact_bytes(tracking_uri, run_id, plots.loss_curves_png(series, f"train {tcfg.name}"),
+                                    "plots/curves.png")
+    validation = state.get("validation") or {}
+    if validation:
+        run_storage.write_json(f"{train_prefix(tcfg)}/validation.json", validation)
+        tracking.log_artifact_bytes(tracking_uri, run_id, json.dumps(validation, indent=1).encode(),
+                                    "validation/validation.json")
+        frames = validation["frames"]
+        t = [f["t_err_m"] for f in frames]
+        r = [f["r_err_deg"] for f in frames]
+        tracking.log_artifact_bytes(tracking_uri, run_id, plots.error_cdf_png(
+            {"marepo (validation)": (np.array(t), np.array(r))}, "validation errors"), "plots/error_cdf.png")
+        tracks = {}
+        for f in frames:
+            est, gt = tracks.setdefault(f["scan"], ([], []))
+            est.append(f["est_centre"])
+            gt.append(f["true_centre"])
+        tracking.log_artifact_bytes(tracking_uri, run_id, plots.trajectory_png(
+            {k: (np.array(e), np.array(g)) for k, (e, g) in tracks.items()}, "validation scans: estimated vs true"),
+            "plots/trajectories.png")
+    version = tracking.register_model(tracking_uri, run_id, model, cfg.mlflow.registered_model_name)
+    summary = {"stage": STAGE, "name": tcfg.name, "model": model_key(tcfg), "mlflow_run_id": run_id,
+               "registered_model": cfg.mlflow.registered_model_name, "model_version": version,
+               "global_step": state["global_step"], "epochs": state["epoch"],
+               "validation": validation.get("average", {}), "created": time.time()}
+    run_storage.write_json(f"{STAGE}/_SUCCESS", summary)
+    tracking.finish_run(tracking_uri, run_id, "FINISHED")
+    log.info("train: done, model %s (registered %s v%s)", run_storage.uri_of(model_key(tcfg)),
+             cfg.mlflow.registered_model_name, version)

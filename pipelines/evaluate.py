@@ -1,0 +1,206 @@
+"""Stage ``evaluate``: ACE + RANSAC, marepo and marepo_S on each evaluation scene's query scan.
+
+Every evaluation scene has an ``orig`` head (mapped on scan 0); its query scan (scan 1) is localised
+by each method from the same scene coordinates (encoder + head computed once per frame):
+
+* ``ace``: RANSAC + refinement on the scene coordinates (:func:`marepo.ace.ransac.relocalize`);
+* ``marepo``: the trained regressor (``train/<name>/regressor.pt``), given the head's mean;
+* ``marepo_s``: the scene's fine-tuned regressor (``finetune/<scene>/regressor.pt``) where one exists.
+
+Outputs under ``eval/``: ``report.json`` (per method: per-scene metrics and their mean over scenes,
+:mod:`marepo.metrics`), ``table.md`` (the paper's layout: median cm / deg per scene and on average,
+then the threshold percentages and frames per second), pose files per method and scene in the
+reference format (``poses/<method>/<scene>.txt``), error CDFs and trajectory plots, and ``_SUCCESS``.
+Frames per second count the whole method on this device: encoder + head + the method's pose solver.
+"""
+
+from __future__ import annotations
+
+import io
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from marepo.ace.ransac import relocalize
+from marepo.checkpoints import load_ace_encoder, load_ace_head
+from marepo.datasets import read_scene
+from marepo.device import autocast, pick_device
+from marepo.image import load_gray, preprocess
+from marepo.logs import progress
+from marepo.metrics import THRESHOLDS, SceneMetrics, average_over_scenes, pose_errors, scene_metrics
+from marepo.regressor.checkpoint import load_marepo_regressor
+from pipelines import plots
+from pipelines.generate import ENCODER_KEY, head_key
+from pipelines.pose_files import reference_pose_lines
+from pipelines.units import query_scan_index, resolve_scenes
+
+log = logging.getLogger(__name__)
+
+STAGE_FOLDER = "eval"
+METHOD_NAMES = {"ace": "ACE + RANSAC", "marepo": "marepo", "marepo_s": "marepo_S"}
+
+
+@dataclass
+class EvaluateConfig:
+    """What the evaluation runs and on what device (the paper evaluates every query frame)."""
+
+    methods: list[str] = field(default_factory=lambda: ["ace", "marepo", "marepo_s"])
+    batch_size: int = 8
+    device: str = "auto"
+    mixed_precision: bool = False  # encoder + head under fp16 autocast on CUDA only, as the reference
+    max_frames: int = 0  # 0 = every query frame; else the first N (quick checks)
+
+    def validate(self) -> None:
+        unknown = [m for m in self.methods if m not in METHOD_NAMES]
+        if unknown or not self.methods:
+            raise ValueError(f"methods: expected a non-empty subset of {list(METHOD_NAMES)}, got {self.methods}")
+        if self.batch_size < 1 or self.max_frames < 0:
+            raise ValueError("batch_size: expected >= 1; max_frames: expected >= 0")
+
+
+def regressor_key(train_name: str) -> str:
+    return f"train/{train_name}/regressor.pt"
+
+
+def finetuned_key(scene: str) -> str:
+    return f"finetune/{scene}/regressor.pt"
+
+
+@dataclass
+class SceneResult:
+    scene: str
+    frame_names: list[str]
+    poses_gt_c2w_n44: np.ndarray
+    poses_c2w: dict[str, np.ndarray]  # method -> (N, 4, 4)
+    seconds: dict[str, float]         # method -> wall time of its frames (shared encoder + head included)
+
+    def metrics(self, method: str) -> tuple[SceneMetrics, np.ndarray, np.ndarray]:
+        t_err, r_err = pose_errors(self.poses_c2w[method], self.poses_gt_c2w_n44)
+        n = len(self.frame_names)
+        return scene_metrics(self.scene, t_err, r_err, fps=n / max(self.seconds[method], 1e-9)), t_err, r_err
+
+
+def evaluate_scene(scene_dir: Path, layout: str, head, encoder, regressors: dict[str, torch.nn.Module],
+                   cfg, device: torch.device) -> SceneResult:
+    """Localise the query scan of one scene with ACE + RANSAC (if ``"ace"`` in ``cfg.evaluate.methods``)
+    and each regressor of ``regressors`` (method name -> model); all methods share the coordinates."""
+    ecfg = cfg.evaluate
+    scene = read_scene(scene_dir, layout)
+    frames = scene.scans[query_scan_index("orig")].frames
+    if ecfg.max_frames:
+        frames = frames[:ecfg.max_frames]
+    methods = (["ace"] if "ace" in ecfg.methods else []) + list(regressors)
+    poses = {m: np.zeros((len(frames), 4, 4)) for m in methods}
+    seconds = {m: 0.0 for m in methods}
+    mean_13 = head.mean.reshape(1, 3).float()
+    for start in progress(range(0, len(frames), ecfg.batch_size), f"evaluate {scene.scene_id}"):
+        chunk = frames[start:start + ecfg.batch_size]
+        t0 = time.perf_counter()
+        prepared = [preprocess(load_gray(f.image_path), f.K_33, cfg.preprocess) for f in chunk]
+        images = torch.stack([p[0] for p in prepared]).to(device)
+        K_b33 = torch.as_tensor(np.stack([p[1] for p in prepared]), dtype=torch.float32, device=device)
+        with torch.no_grad(), autocast(device, ecfg.mixed_precision):
+            sc_b3hw = head(encoder(images)).float()
+        shared = time.perf_counter() - t0
+        if "ace" in methods:
+            t0 = time.perf_counter()
+            sc_cpu = sc_b3hw.cpu()
+            for i, (_, K_33) in enumerate(prepared):
+                poses["ace"][start + i] = relocalize(sc_cpu[i], K_33, cfg.ransac)[0]
+            seconds["ace"] += shared + time.perf_counter() - t0
+        for name, model in regressors.items():
+            t0 = time.perf_counter()
+            with torch.no_grad():
+                pose = model(sc_b3hw, K_b33, None, mean_13.to(device).expand(len(chunk), 3))
+            poses[name][start:start + len(chunk)] = pose.double().cpu().numpy()
+            seconds[name] += shared + time.perf_counter() - t0
+    return SceneResult(scene.scene_id, [f.frame_id for f in frames], np.stack([f.pose_c2w_44 for f in frames]),
+                       poses, seconds)
+
+
+def _load(storage, key: str):
+    return io.BytesIO(storage.read_bytes(key))
+
+
+def table_markdown(report: dict) -> str:
+    """The paper's table layout: median translation (cm) / rotation (deg) per scene and averaged, then
+    the threshold percentages and frames per second (mean over scenes)."""
+    methods = list(report["methods"])
+    scenes = report["scenes"]
+    head = "| method | " + " | ".join(scenes) + " | Avg. |"
+    lines = ["Median error, translation (cm) / rotation (deg), per scene and averaged over scenes:", "",
+             head, "|" + "---|" * (len(scenes) + 2)]
+    for m in methods:
+        per = {s["scene"]: s for s in report["methods"][m]["scenes"]}
+        avg = report["methods"][m]["average"]
+        cells = [f"{per[s]['median_t_m'] * 100:.1f} / {per[s]['median_r_deg']:.2f}" if s in per else "-" for s in scenes]
+        lines.append(f"| {METHOD_NAMES[m]} | " + " | ".join(cells) +
+                     f" | {avg['median_t_m'] * 100:.1f} / {avg['median_r_deg']:.2f} |")
+    names = [n for n, _, _ in THRESHOLDS[:3]]
+    lines += ["", "Frames within thresholds (%, mean over scenes) and throughput:", "",
+              "| method | " + " | ".join(f"{n[:-4]} / 5°" for n in names) + " | fps |",
+              "|" + "---|" * (len(names) + 2)]
+    for m in methods:
+        avg = report["methods"][m]["average"]
+        lines.append(f"| {METHOD_NAMES[m]} | " + " | ".join(f"{avg['pct'][n]:.1f}" for n in names) +
+                     f" | {avg['fps']:.1f} |")
+    return "\n".join(lines) + "\n"
+
+
+def run(cfg, run_storage) -> dict:
+    """Evaluate every evaluation scene; writes ``eval/`` (see the module docstring) and returns the
+    report. Idempotent: a finished evaluation (``eval/_SUCCESS``) is read back, not recomputed."""
+    success = f"{STAGE_FOLDER}/_SUCCESS"
+    if run_storage.exists(success):
+        return run_storage.read_json(f"{STAGE_FOLDER}/report.json")
+    _, eval_scenes = resolve_scenes(cfg.run)
+    if not eval_scenes:
+        raise ValueError("run.eval_scenes: no evaluation scenes configured")
+    device = pick_device(cfg.evaluate.device)
+    encoder = load_ace_encoder(_load(run_storage, ENCODER_KEY)).to(device).eval()
+    marepo = None
+    if "marepo" in cfg.evaluate.methods:
+        marepo = load_marepo_regressor(_load(run_storage, regressor_key(cfg.train.name))).to(device).eval()
+    results: list[SceneResult] = []
+    for scene_id in eval_scenes:
+        head = load_ace_head(_load(run_storage, head_key(scene_id, "orig"))).to(device).eval()
+        regressors = {"marepo": marepo} if marepo is not None else {}
+        if "marepo_s" in cfg.evaluate.methods and run_storage.exists(finetuned_key(scene_id)):
+            regressors["marepo_s"] = load_marepo_regressor(_load(run_storage, finetuned_key(scene_id))).to(device).eval()
+        results.append(evaluate_scene(Path(cfg.run.dataset) / scene_id, cfg.run.layout, head, encoder,
+                                      regressors, cfg, device))
+    report = write_outputs(run_storage, results)
+    run_storage.write_json(success, {"stage": "evaluate", "scenes": eval_scenes, "methods": list(report["methods"]),
+                                     "created": time.time()})
+    return report
+
+
+def write_outputs(run_storage, results: list[SceneResult]) -> dict:
+    methods = [m for m in METHOD_NAMES if any(m in r.poses_c2w for r in results)]
+    report: dict = {"scenes": [r.scene for r in results], "methods": {}}
+    cdfs: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    for m in methods:
+        per_scene, t_all, r_all = [], [], []
+        for r in results:
+            if m not in r.poses_c2w:
+                continue
+            metrics, t_err, r_err = r.metrics(m)
+            per_scene.append(metrics)
+            t_all.append(t_err)
+            r_all.append(r_err)
+            run_storage.write_bytes(f"{STAGE_FOLDER}/poses/{m}/{r.scene}.txt",
+                                    reference_pose_lines(r.frame_names, r.poses_c2w[m], (t_err, r_err)).encode())
+        report["methods"][m] = {"scenes": [s.to_dict() for s in per_scene], "average": average_over_scenes(per_scene)}
+        cdfs[METHOD_NAMES[m]] = (np.concatenate(t_all), np.concatenate(r_all))
+    run_storage.write_json(f"{STAGE_FOLDER}/report.json", report)
+    run_storage.write_bytes(f"{STAGE_FOLDER}/table.md", table_markdown(report).encode())
+    run_storage.write_bytes(f"{STAGE_FOLDER}/plots/error_cdf.png", plots.error_cdf_png(cdfs, "query-scan errors"))
+    for m in methods:
+        tracks = {r.scene: (r.poses_c2w[m][:, :3, 3], r.poses_gt_c2w_n44[:, :3, 3]) for r in results if m in r.poses_c2w}
+        run_storage.write_bytes(f"{STAGE_FOLDER}/plots/trajectories_{m}.png",
+                                plots.trajectory_png(tracks, f"{METHOD_NAMES[m]}: estimated vs true"))
+    return report

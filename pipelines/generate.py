@@ -1,0 +1,372 @@
+"""Stage ``generate``: a head's unseen frames (original + augmented variants) -> Parquet shards.
+
+For unit ``generate/<scene>.<direction>`` the frames of the scan the head did *not* map (spec §3,
+"What training reads": only query frames are ever read) go through encoder + head, as the original
+(variant -1) and ``variants`` Scheme3 variants (:mod:`pipelines.variants`), and are written to
+``shards/<scene>/<direction>/part-<k>.parquet`` (:mod:`pipelines.shards`). Each shard holds whole
+frames, their rows consecutive in variant order -1, 0, ..., N-1. No images are written unless
+``store_images``.
+
+Throughput: the encoder is loaded once per worker process (a per-process cache keyed by its
+sha256; the executor reuses task workers), frames are batched, and decoding/augmentation (a
+prefetch thread) and row encoding/writes (a writer thread) overlap with the network compute. The
+unit's marker records where the time went.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import logging
+import queue
+import threading
+import time
+from dataclasses import dataclass
+from functools import partial
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+
+from marepo.config import to_dict
+from marepo.datasets import DatasetError, read_scene
+from marepo.image import load_gray
+from pipelines import markers, shards
+from pipelines.units import (DIRECTIONS, Fingerprint, StageDef, Unit, UnitResult, code_version,
+                             config_digest, frames_digest, query_scan_index, unit_name)
+from pipelines.variants import Variant, VariantSpec, augmented, original, to_uint8, variant_rng
+
+log = logging.getLogger(__name__)
+
+STAGE = "generate"
+ENCODER_KEY = "encoder/encoder.pt"
+ROW_GROUP_TARGET_ROWS = 128
+# Source files whose edits change generated rows (part of every unit's fingerprint).
+CODE_MODULES = ["pipelines.generate", "pipelines.variants", "pipelines.shards", "marepo.image", "marepo.ace.buffer",
+                "marepo.ace.encoder", "marepo.ace.head", "marepo.checkpoints"]
+
+
+@dataclass
+class GenerateConfig:
+    """Correspondence generation. Defaults are the paper's: 16 variants, 480x640 crops (60x80 maps)."""
+
+    variants: int = 16
+    scale_min: float = 2.0 / 3.0
+    scale_max: float = 1.5
+    rotation_deg: float = 15.0
+    crop_height: int = 480  # landscape crop; portrait frames get it transposed
+    crop_width: int = 640
+    batch_size: int = 16  # images per encoder/head forward
+    rows_per_shard: int = 1024  # rounded down to whole frames (1 + variants rows each)
+    store_images: bool = False  # 8-bit PNG of every sample (visualisation only; the trainer never reads them)
+    prefetch_batches: int = 2  # decoded + augmented batches kept ready ahead of the compute
+    num_cpus: float = 1.0
+    num_gpus: float = 0.0
+    max_retries: int = 3
+    device: str = "auto"
+    mixed_precision: bool = False  # fp16 autocast, CUDA only
+    verify: Literal["size", "checksum"] = "size"  # how finished units are checked on resume
+
+    def validate(self) -> None:
+        if self.variants < 0:
+            raise ValueError(f"variants: expected >= 0, got {self.variants}")
+        if not 0 < self.scale_min <= self.scale_max:
+            raise ValueError(f"scale_min/scale_max: expected 0 < min <= max, got {self.scale_min}, {self.scale_max}")
+        if not 0 <= self.rotation_deg <= 180:
+            raise ValueError(f"rotation_deg: expected 0..180, got {self.rotation_deg}")
+        if self.crop_height < 8 or self.crop_width < 8:
+            raise ValueError(f"crop_height/crop_width: expected >= 8, got {self.crop_height}x{self.crop_width}")
+        if self.batch_size < 1 or self.rows_per_shard < 1 or self.prefetch_batches < 1:
+            raise ValueError("batch_size, rows_per_shard and prefetch_batches must be >= 1")
+        if self.num_cpus <= 0 or self.num_gpus < 0 or self.max_retries < 0:
+            raise ValueError("num_cpus must be > 0, num_gpus and max_retries >= 0")
+
+    def output_settings(self) -> dict:
+        """The fields that determine the rows (fingerprinted); placement and checking are left out."""
+        placement = {"prefetch_batches", "num_cpus", "num_gpus", "max_retries", "device", "verify"}
+        return {k: v for k, v in to_dict(self).items() if k not in placement}
+
+    @property
+    def variant_spec(self) -> VariantSpec:
+        return VariantSpec(self.scale_min, self.scale_max, self.rotation_deg, (self.crop_height, self.crop_width))
+
+
+def shard_prefix(scene: str, direction: str) -> str:
+    return f"shards/{scene}/{direction}/"
+
+
+def shard_key(scene: str, direction: str, index: int) -> str:
+    return f"{shard_prefix(scene, direction)}part-{index:05d}.parquet"
+
+
+def head_key(scene: str, direction: str) -> str:
+    return f"heads/{scene}/{direction}.pt"
+
+
+# --- per-process caches ----------------------------------------------------------------------------
+
+_ENCODERS: dict[tuple[str, str], torch.nn.Module] = {}
+
+
+def cached_encoder(storage, sha256: str, device: torch.device) -> torch.nn.Module:
+    """The run's encoder, loaded once per process and device; checked against its fingerprint hash."""
+    from marepo.checkpoints import load_ace_encoder
+    key = (sha256, str(device))
+    if key not in _ENCODERS:
+        data = storage.read_bytes(ENCODER_KEY)
+        actual = hashlib.sha256(data).hexdigest()
+        if actual != sha256:
+            raise RuntimeError(f"{storage.uri_of(ENCODER_KEY)}: sha256 {actual[:12]} differs from the planned "
+                               f"{sha256[:12]}; the run's encoder changed during the stage")
+        _ENCODERS.clear()  # one encoder per worker is enough; a new run's replaces it
+        _ENCODERS[key] = load_ace_encoder(io.BytesIO(data)).to(device).eval()
+    return _ENCODERS[key]
+
+
+def set_threads(num_cpus: float) -> None:
+    """Match torch's intra-op threads to the task's CPU share (oversubscription slows every task)."""
+    threads = max(1, int(num_cpus))
+    if torch.get_num_threads() != threads:
+        torch.set_num_threads(threads)
+
+
+# --- the unit ----------------------------------------------------------------------------------------
+
+@dataclass
+class _Item:
+    frame_index: int
+    frame_id: str
+    variant: int
+    sample: Variant
+
+
+def _items(frames, gen_cfg: GenerateConfig, preprocess_cfg, seed: int, scene: str, direction: str):
+    spec = gen_cfg.variant_spec
+    for index, frame in enumerate(frames):
+        gray = load_gray(frame.image_path)
+        yield _Item(index, frame.frame_id, -1, original(gray, frame.K_33, frame.pose_c2w_44, preprocess_cfg))
+        for v in range(gen_cfg.variants):
+            rng = variant_rng(seed, scene, direction, frame.frame_id, v)
+            yield _Item(index, frame.frame_id, v, augmented(gray, frame.K_33, frame.pose_c2w_44, spec,
+                                                            preprocess_cfg, rng))
+
+
+def _batches(items, batch_size: int):
+    """Consecutive items of one image size, at most ``batch_size`` per batch (order preserved)."""
+    batch: list[_Item] = []
+    for item in items:
+        if batch and (len(batch) == batch_size or item.sample.image_hw.shape != batch[0].sample.image_hw.shape):
+            yield batch
+            batch = []
+        batch.append(item)
+    if batch:
+        yield batch
+
+
+class _Worker(threading.Thread):
+    """A thread that runs ``fn`` and keeps its exception for the main thread."""
+
+    def __init__(self, fn, name: str, stop: threading.Event):
+        super().__init__(daemon=True, name=name)
+        self.fn, self.stop, self.error, self.busy_s = fn, stop, None, 0.0
+
+    def run(self) -> None:
+        try:
+            self.fn(self)
+        except _Stopped:
+            pass
+        except BaseException as exc:  # re-raised by the unit in the main thread
+            self.error = exc
+            self.stop.set()
+
+
+_END = object()
+
+
+class _Stopped(Exception):
+    """The other side of a queue gave up; this thread ends quietly (the real error is raised elsewhere)."""
+
+
+def _put(q: queue.Queue, item, stop: threading.Event) -> None:
+    while not stop.is_set():
+        try:
+            q.put(item, timeout=0.2)
+            return
+        except queue.Full:
+            continue
+    raise _Stopped()
+
+
+def _get(q: queue.Queue, stop: threading.Event):
+    while not stop.is_set():
+        try:
+            return q.get(timeout=0.2)
+        except queue.Empty:
+            continue
+    raise _Stopped()
+
+
+def run_generate_unit(gen_cfg: GenerateConfig, preprocess_cfg, unit: Unit, storage, attempt: int) -> UnitResult:
+    """Generate and write one head's shards; returns the object records for the marker."""
+    from marepo.checkpoints import load_ace_head
+    from marepo.device import autocast, pick_device
+
+    payload = unit.payload
+    scene = read_scene(Path(payload["dataset"]) / unit.scene, payload["layout"])
+    frames = scene.scans[query_scan_index(unit.direction)].frames
+    set_threads(gen_cfg.num_cpus)
+    device = pick_device(gen_cfg.device)
+    encoder = cached_encoder(storage, payload["encoder_sha256"], device)
+    head_bytes = storage.read_bytes(head_key(unit.scene, unit.direction))
+    if hashlib.sha256(head_bytes).hexdigest() != payload["head_sha256"]:
+        raise RuntimeError(f"{storage.uri_of(head_key(unit.scene, unit.direction))}: changed since planning "
+                           "(sha256 differs from the map marker); rerun map, then generate")
+    head = load_ace_head(io.BytesIO(head_bytes)).to(device).eval()
+    mean_3 = head.mean.detach().double().cpu().numpy().reshape(3)  # the fp16-rounded mean of the file
+    head_fp = payload["head_sha256"]
+    frames_per_shard = max(1, gen_cfg.rows_per_shard // (1 + gen_cfg.variants))
+    # Row groups of whole frames, ~128 rows (~1.5 MB at 60x80): a reader's unit of random access.
+    rows_per_group = (1 + gen_cfg.variants) * max(1, ROW_GROUP_TARGET_ROWS // (1 + gen_cfg.variants))
+
+    batches_q: queue.Queue = queue.Queue(maxsize=gen_cfg.prefetch_batches)
+    results_q: queue.Queue = queue.Queue(maxsize=gen_cfg.prefetch_batches + 1)
+    objects: list[dict] = []
+    timings = {"decode_augment_s": 0.0, "compute_s": 0.0, "encode_write_s": 0.0, "compute_wait_s": 0.0}
+
+    def produce(me: _Worker) -> None:
+        items = _items(frames, gen_cfg, preprocess_cfg, payload["seed"], unit.scene, unit.direction)
+        t = time.perf_counter()
+        for batch in _batches(items, gen_cfg.batch_size):
+            me.busy_s += time.perf_counter() - t
+            _put(batches_q, batch, stop)
+            t = time.perf_counter()
+        _put(batches_q, _END, stop)
+
+    def write(me: _Worker) -> None:
+        pending: list[tuple[_Item, np.ndarray]] = []
+        shard_index = 0
+
+        def flush(rows: list[tuple[_Item, np.ndarray]]) -> None:
+            nonlocal shard_index
+            key = shard_key(unit.scene, unit.direction, shard_index)
+            table = shards.encode_rows(
+                unit.scene, unit.direction, [it.frame_id for it, _ in rows], [it.variant for it, _ in rows],
+                np.stack([sc for _, sc in rows]), np.stack([it.sample.mask_hw[None] for it, _ in rows]),
+                np.stack([it.sample.K_33 for it, _ in rows]), np.stack([it.sample.pose_c2w_44 for it, _ in rows]),
+                mean_3, head_fp, _pngs([it for it, _ in rows]) if gen_cfg.store_images else None)
+            record = markers.put(storage, key, shards.table_to_parquet_bytes(table, rows_per_group))
+            starts = [i for i, (it, _) in enumerate(rows) if i == 0 or rows[i - 1][0].frame_index != it.frame_index]
+            record.update(rows=len(rows), variants_per_frame=1 + gen_cfg.variants,
+                          frames=[[rows[i][0].frame_id, i] for i in starts])
+            objects.append(record)
+            markers.fault_point(unit, attempt, f"after_shard_{shard_index}")
+            shard_index += 1
+
+        while (got := _get(results_q, stop)) is not _END:
+            t = time.perf_counter()
+            pending.extend(got)
+            done_frames = sorted({it.frame_index for it, _ in pending})
+            # Whole frames only: a frame is complete when a later frame has started.
+            while len(done_frames) > frames_per_shard:
+                cut = done_frames[frames_per_shard]
+                rows = [r for r in pending if r[0].frame_index < cut]
+                pending = [r for r in pending if r[0].frame_index >= cut]
+                flush(rows)
+                done_frames = done_frames[frames_per_shard:]
+            me.busy_s += time.perf_counter() - t
+        t = time.perf_counter()
+        if pending:
+            flush(pending)
+        me.busy_s += time.perf_counter() - t
+
+    stop = threading.Event()
+    producer = _Worker(produce, f"generate-decode-{unit.name}", stop)
+    writer = _Worker(write, f"generate-write-{unit.name}", stop)
+    t_unit = time.perf_counter()
+    producer.start()
+    writer.start()
+    n_samples = 0
+    try:
+        while True:
+            t = time.perf_counter()
+            batch = _get(batches_q, stop)
+            timings["compute_wait_s"] += time.perf_counter() - t
+            if batch is _END:
+                break
+            t = time.perf_counter()
+            images = torch.from_numpy(np.stack([it.sample.image_hw for it in batch])[:, None]).to(device)
+            with torch.no_grad(), autocast(device, gen_cfg.mixed_precision):
+                sc_b3hw = head(encoder(images)).float().cpu().numpy()
+            timings["compute_s"] += time.perf_counter() - t
+            n_samples += len(batch)
+            _put(results_q, list(zip(batch, sc_b3hw)), stop)
+        _put(results_q, _END, stop)
+        writer.join()
+    except _Stopped:
+        pass  # a thread failed; its error is raised below
+    finally:
+        stop.set()
+        producer.join()
+        writer.join()
+    for worker in (producer, writer):
+        if worker.error is not None:
+            raise worker.error
+    timings["decode_augment_s"] = producer.busy_s
+    timings["encode_write_s"] = writer.busy_s
+    timings["wall_s"] = time.perf_counter() - t_unit
+    info = {"frames": len(frames), "samples": n_samples, "shards": len(objects), "device": str(device),
+            "timings": timings}
+    return UnitResult(objects=objects, rows=n_samples, info=info)
+
+
+def _pngs(items: list[_Item]) -> list[bytes]:
+    import cv2
+    out = []
+    for item in items:
+        ok, data = cv2.imencode(".png", to_uint8(item.sample.image_hw))
+        if not ok:
+            raise RuntimeError(f"PNG encoding failed for {item.frame_id} variant {item.variant}")
+        out.append(data.tobytes())
+    return out
+
+
+# --- planning ---------------------------------------------------------------------------------------
+
+def plan(cfg, storage, scenes: list[str], map_markers: dict[str, dict]) -> list[Unit]:
+    """Units for the heads that exist (``map_markers``: unit name -> map marker); fingerprints cover
+    the generate/preprocess config, code, encoder and head hashes, seed and the query frames."""
+    encoder_sha = map_markers_encoder(map_markers)
+    code = code_version(CODE_MODULES)
+    conf = config_digest(cfg.generate.output_settings(), cfg.preprocess)
+    units = []
+    for scene_id in scenes:
+        for direction in DIRECTIONS:
+            name = unit_name(scene_id, direction)
+            if name not in map_markers:
+                continue
+            head = next(o for o in map_markers[name]["objects"] if o["key"] == head_key(scene_id, direction))
+            scene = read_scene(Path(cfg.run.dataset) / scene_id, cfg.run.layout)
+            query = scene.scans[query_scan_index(direction)].frames
+            parts = {"config": conf, "code": code, "encoder": encoder_sha, "head": head["sha256"],
+                     "seed": str(cfg.run.seed),
+                     "inputs": frames_digest(query)}
+            units.append(Unit(STAGE, scene_id, direction, Fingerprint(parts),
+                              {"dataset": cfg.run.dataset, "layout": cfg.run.layout, "seed": cfg.run.seed,
+                               "encoder_sha256": encoder_sha, "head_sha256": head["sha256"]}))
+    return units
+
+
+def map_markers_encoder(map_markers: dict[str, dict]) -> str:
+    hashes = {m["parts"]["encoder"] for m in map_markers.values()}
+    if len(hashes) > 1:
+        raise RuntimeError(f"heads were mapped with {len(hashes)} different encoders; rerun map with --force")
+    return hashes.pop() if hashes else ""
+
+
+def stage_def(cfg) -> StageDef:
+    g = cfg.generate
+    return StageDef(name=STAGE, run=partial(run_generate_unit, g, cfg.preprocess),
+                    outputs=lambda unit: [shard_prefix(unit.scene, unit.direction)],
+                    num_cpus=g.num_cpus, num_gpus=g.num_gpus, max_retries=g.max_retries,
+                    quarantine_on=(DatasetError,))

@@ -1,0 +1,105 @@
+"""Stage manifests: the list of a finished stage's objects that consumers read instead of a listing.
+
+``<stage>/manifest.parquet`` has one row per data object of every done unit — unit, scene,
+direction, key, rows, bytes, sha256, the unit's fingerprint — and, for shard objects, the frames
+they hold (``frames``: frame ids in row order, ``frame_row_start``: first row of each frame,
+``variants_per_frame``: rows per frame = the original + the stored variants). It is built from the
+markers only, so it lists exactly what the markers vouch for. ``<stage>/_SUCCESS`` (JSON) is written
+after it, Hadoop style, with the totals and the quarantined units.
+"""
+
+from __future__ import annotations
+
+import time
+
+import pyarrow as pa
+
+from pipelines import markers
+from pipelines.units import Unit, digest
+
+MANIFEST_SCHEMA = pa.schema([
+    ("unit", pa.string()),
+    ("scene", pa.string()),
+    ("direction", pa.string()),
+    ("key", pa.string()),
+    ("rows", pa.int64()),
+    ("bytes", pa.int64()),
+    ("sha256", pa.string()),
+    ("fingerprint", pa.string()),
+    ("frames", pa.list_(pa.string())),
+    ("frame_row_start", pa.list_(pa.int32())),
+    ("variants_per_frame", pa.int16()),
+])
+
+
+def manifest_key(stage: str) -> str:
+    return f"{stage}/manifest.parquet"
+
+
+def success_key(stage: str) -> str:
+    return f"{stage}/_SUCCESS"
+
+
+def build_manifest(storage, stage: str, units: list[Unit]) -> pa.Table:
+    """Manifest rows of the units of ``stage`` that have a valid marker (others are left out)."""
+    rows: dict[str, list] = {name: [] for name in MANIFEST_SCHEMA.names}
+    for unit in sorted(units, key=lambda u: u.key):
+        marker = markers.read_marker(storage, stage, unit.name)
+        if marker is None or "corrupt" in marker or marker["fingerprint"] != unit.fingerprint.value:
+            continue
+        for obj in marker["objects"]:
+            frames = obj.get("frames", [])
+            rows["unit"].append(unit.key)
+            rows["scene"].append(unit.scene)
+            rows["direction"].append(unit.direction)
+            rows["key"].append(obj["key"])
+            rows["rows"].append(int(obj.get("rows", 0)))
+            rows["bytes"].append(int(obj["bytes"]))
+            rows["sha256"].append(obj["sha256"])
+            rows["fingerprint"].append(marker["fingerprint"])
+            rows["frames"].append([f[0] for f in frames])
+            rows["frame_row_start"].append([int(f[1]) for f in frames])
+            rows["variants_per_frame"].append(int(obj.get("variants_per_frame", 0)))
+    return pa.Table.from_pydict(rows, schema=MANIFEST_SCHEMA)
+
+
+def write_manifest(storage, stage: str, units: list[Unit], quarantined: dict[str, str]) -> dict:
+    """Write ``<stage>/manifest.parquet`` then ``<stage>/_SUCCESS``; returns the summary written."""
+    table = build_manifest(storage, stage, units)
+    storage.write_parquet(manifest_key(stage), table, compression="zstd")
+    summary = {
+        "stage": stage,
+        "units": len(set(table.column("unit").to_pylist())),
+        "objects": table.num_rows,
+        "rows": int(sum(table.column("rows").to_pylist())),
+        "bytes": int(sum(table.column("bytes").to_pylist())),
+        "quarantined": dict(sorted(quarantined.items())),
+        "manifest": manifest_key(stage),
+        # Hash of the unit fingerprints: identical for identical datasets, whatever the run history.
+        "dataset_fingerprint": digest(sorted(set(zip(table.column("unit").to_pylist(),
+                                                     table.column("fingerprint").to_pylist())))),
+        "created": time.time(),
+    }
+    storage.write_json(success_key(stage), summary)
+    return summary
+
+
+def read_manifest(storage, stage: str) -> pa.Table:
+    return storage.read_parquet(manifest_key(stage))
+
+
+def train_frames(manifest: pa.Table) -> pa.Table:
+    """One row per frame of the shard objects: scene, direction, frame, key (shard), row_start,
+    variants (rows of that frame: the original + stored variants), in manifest order."""
+    out: dict[str, list] = {"scene": [], "direction": [], "frame": [], "key": [], "row_start": [], "variants": []}
+    for row in manifest.to_pylist():
+        for frame, start in zip(row["frames"], row["frame_row_start"]):
+            out["scene"].append(row["scene"])
+            out["direction"].append(row["direction"])
+            out["frame"].append(frame)
+            out["key"].append(row["key"])
+            out["row_start"].append(start)
+            out["variants"].append(row["variants_per_frame"])
+    return pa.table(out, schema=pa.schema([("scene", pa.string()), ("direction", pa.string()),
+                                           ("frame", pa.string()), ("key", pa.string()),
+                                           ("row_start", pa.int32()), ("variants", pa.int16())]))

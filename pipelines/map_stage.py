@@ -1,0 +1,185 @@
+"""Stage ``map``: one ACE head per (scene, direction), written in the official head format.
+
+Unit ``map/<scene>.<direction>`` trains a head on the direction's mapping scan (``orig``: scan 0,
+``flip``: scan 1) with the preset's ACE settings (:func:`marepo.ace.mapping.train_head`), computes
+its quality report (:mod:`marepo.ace.quality`) and writes ``heads/<scene>/<direction>.pt``
+(:func:`marepo.checkpoints.save_ace_head`: fp16, buffers included) and ``.json`` (report + training
+stats). A head that misses the configured quality thresholds is quarantined (:class:`HeadQualityError`):
+its scene direction gets no training data. Pure functions: Ray lives in ``orchestration/``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import time
+from dataclasses import dataclass
+from functools import partial
+from pathlib import Path
+from typing import Literal
+
+from marepo.datasets import DatasetError, read_scene
+from pipelines import markers
+from pipelines.generate import ENCODER_KEY, set_threads
+from pipelines.units import (DIRECTIONS, Fingerprint, StageDef, Unit, UnitResult, code_version,
+                             config_digest, frames_digest, map_scan_index, unit_name)
+
+STAGE = "map"
+CODE_MODULES = ["pipelines.map_stage", "marepo.ace.mapping", "marepo.ace.buffer", "marepo.ace.head",
+                "marepo.ace.encoder", "marepo.ace.quality", "marepo.ace.ransac", "marepo.image",
+                "marepo.checkpoints"]
+
+
+class HeadQualityError(RuntimeError):
+    """A trained head misses the quality thresholds of the ``map`` section (the scene is quarantined)."""
+
+
+@dataclass
+class MapStageConfig:
+    """Placement, retries and quality gates of the mapping stage (ACE settings: ``mapping``, ``head``)."""
+
+    num_cpus: float = 1.0
+    num_gpus: float = 0.0  # fractional values pack several heads on one GPU
+    max_retries: int = 2
+    device: str = "auto"
+    # Quality report on every k-th mapping frame, held out of training (0: no held-out slice, the
+    # reference maps with every frame; the report then covers the mapping frames only).
+    holdout_every: int = 0
+    # Gates (0 disables): heads worse than this are quarantined instead of feeding `generate`.
+    max_median_t_m: float = 0.0
+    max_median_r_deg: float = 0.0
+    min_inlier_ratio: float = 0.0
+    verify: Literal["size", "checksum"] = "size"  # how finished units are checked on resume
+
+    def validate(self) -> None:
+        if self.num_cpus <= 0 or self.num_gpus < 0 or self.max_retries < 0:
+            raise ValueError("num_cpus must be > 0, num_gpus and max_retries >= 0")
+        if self.holdout_every < 0 or self.holdout_every == 1:
+            raise ValueError(f"holdout_every: expected 0 (off) or >= 2, got {self.holdout_every}")
+        if min(self.max_median_t_m, self.max_median_r_deg, self.min_inlier_ratio) < 0:
+            raise ValueError("quality thresholds must be >= 0 (0 disables a gate)")
+
+    def output_settings(self) -> dict:
+        return {"holdout_every": self.holdout_every}
+
+
+def head_key(scene: str, direction: str) -> str:
+    return f"heads/{scene}/{direction}.pt"
+
+
+def report_key(scene: str, direction: str) -> str:
+    return f"heads/{scene}/{direction}.json"
+
+
+def unit_seed(seed: int, scene: str, direction: str) -> int:
+    """Per-head seed: heads differ from each other but each is reproducible from the run seed."""
+    return int.from_bytes(hashlib.sha256(f"{seed}/{scene}/{direction}".encode()).digest()[:4], "little")
+
+
+def split_mapping_frames(frames, holdout_every: int):
+    """``(train, held_out)``: every ``holdout_every``-th frame (from the ``holdout_every//2``-th) held out."""
+    if holdout_every == 0:
+        return list(frames), []
+    held = set(range(holdout_every // 2, len(frames), holdout_every))
+    return [f for i, f in enumerate(frames) if i not in held], [f for i, f in enumerate(frames) if i in held]
+
+
+def _gate(map_cfg: MapStageConfig, quality: dict) -> list[str]:
+    problems = []
+    if map_cfg.max_median_t_m and not quality["median_t_m"] <= map_cfg.max_median_t_m:
+        problems.append(f"median translation error {quality['median_t_m']:.3f} m > {map_cfg.max_median_t_m} m")
+    if map_cfg.max_median_r_deg and not quality["median_r_deg"] <= map_cfg.max_median_r_deg:
+        problems.append(f"median rotation error {quality['median_r_deg']:.2f} deg > {map_cfg.max_median_r_deg} deg")
+    if map_cfg.min_inlier_ratio and not quality["inlier_ratio"] >= map_cfg.min_inlier_ratio:
+        problems.append(f"inlier ratio {quality['inlier_ratio']:.3f} < {map_cfg.min_inlier_ratio}")
+    return problems
+
+
+def run_map_unit(cfg, unit: Unit, storage, attempt: int) -> UnitResult:
+    """Train, assess and write one head (``cfg``: the PipelineConfig)."""
+    import torch
+
+    from marepo.ace.mapping import train_head
+    from marepo.ace.quality import head_quality
+    from marepo.checkpoints import load_ace_encoder, save_ace_head
+    from marepo.device import pick_device
+
+    scene = read_scene(Path(unit.payload["dataset"]) / unit.scene, unit.payload["layout"])
+    frames = scene.scans[map_scan_index(unit.direction)].frames
+    train_frames, held_out = split_mapping_frames(frames, cfg.map.holdout_every)
+    set_threads(cfg.map.num_cpus)
+    device = pick_device(cfg.map.device)
+    encoder = load_ace_encoder(io.BytesIO(storage.read_bytes(ENCODER_KEY))).to(device).eval()
+    t0 = time.perf_counter()
+    head, stats = train_head(train_frames, encoder, cfg.head, cfg.mapping, cfg.preprocess,
+                             unit_seed(unit.payload["seed"], unit.scene, unit.direction), device)
+    train_s = time.perf_counter() - t0
+    markers.fault_point(unit, attempt, "after_training")
+    quality = head_quality(head, encoder, train_frames, held_out, cfg.preprocess, cfg.ransac, device)
+    problems = _gate(cfg.map, quality)
+    if problems:
+        raise HeadQualityError(f"{unit.key}: head below the quality gates: {'; '.join(problems)}")
+    buffer = io.BytesIO()
+    save_ace_head(head, buffer)
+    report = {"unit": unit.key, "scene": unit.scene, "direction": unit.direction,
+              "mapping_scan": scene.scans[map_scan_index(unit.direction)].name,
+              "mapping_frames": len(train_frames), "held_out_frames": len(held_out),
+              "quality": quality, "training": stats, "train_s": train_s, "torch": torch.__version__}
+    objects = [markers.put(storage, head_key(unit.scene, unit.direction), buffer.getvalue()),
+               markers.put(storage, report_key(unit.scene, unit.direction),
+                           (json.dumps(report, indent=2, sort_keys=True, default=float) + "\n").encode())]
+    return UnitResult(objects=objects, rows=1, info={"quality": quality, "train_s": train_s})
+
+
+def ensure_run_encoder(cfg, storage, force: bool) -> str:
+    """Copy the configured encoder into the run (``encoder/encoder.pt``) once; returns its sha256.
+
+    A run keeps the encoder it started with: a different file at ``encoder.path`` is a fingerprint
+    change of every unit and is refused unless ``force``.
+    """
+    path = cfg.encoder.resolved_path()
+    if not path.is_file():
+        raise FileNotFoundError(f"encoder.path: {path} does not exist (train one with `marepo pretrain-encoder` "
+                                "or point encoder.path at ace_encoder_pretrained.pt)")
+    data = path.read_bytes()
+    sha = hashlib.sha256(data).hexdigest()
+    if storage.exists(ENCODER_KEY):
+        current = hashlib.sha256(storage.read_bytes(ENCODER_KEY)).hexdigest()
+        if current == sha:
+            return sha
+        if not force:
+            raise markers.FingerprintMismatch([(ENCODER_KEY, [f"encoder ({path} differs from the run's copy)"])])
+    storage.write_bytes(ENCODER_KEY, data)
+    return sha
+
+
+def plan(cfg, train_scenes: list[str], eval_scenes: list[str], encoder_sha: str) -> list[Unit]:
+    """Both directions of every training scene (their heads feed ``generate``) and ``orig`` of every
+    evaluation scene (its head relocalises the query scan in ``evaluate``). A scene that cannot be
+    read still gets its units: running them raises the DatasetError, which quarantines them."""
+    code = code_version(CODE_MODULES)
+    conf = config_digest(cfg.mapping, cfg.head, cfg.preprocess, cfg.ransac, cfg.map.output_settings())
+    wanted = [(s, d) for s in train_scenes for d in DIRECTIONS] + [(s, "orig") for s in eval_scenes]
+    units = []
+    scenes: dict[str, object] = {}
+    for scene_id, direction in wanted:
+        if scene_id not in scenes:
+            try:
+                scenes[scene_id] = read_scene(Path(cfg.run.dataset) / scene_id, cfg.run.layout)
+            except DatasetError:
+                scenes[scene_id] = None
+        scene = scenes[scene_id]
+        inputs = frames_digest(scene.scans[map_scan_index(direction)].frames) if scene else "unreadable"
+        parts = {"config": conf, "code": code, "encoder": encoder_sha, "seed": str(cfg.run.seed), "inputs": inputs}
+        units.append(Unit(STAGE, scene_id, direction, Fingerprint(parts),
+                          {"dataset": cfg.run.dataset, "layout": cfg.run.layout, "seed": cfg.run.seed}))
+    return units
+
+
+def stage_def(cfg) -> StageDef:
+    return StageDef(name=STAGE, run=partial(run_map_unit, cfg),
+                    outputs=lambda unit: [head_key(unit.scene, unit.direction), report_key(unit.scene, unit.direction)],
+                    num_cpus=cfg.map.num_cpus, num_gpus=cfg.map.num_gpus, max_retries=cfg.map.max_retries,
+                    quarantine_on=(DatasetError, HeadQualityError))
+

@@ -1,0 +1,260 @@
+"""Completion markers, failure records and heartbeats: what makes every stage resumable.
+
+Protocol for one unit (datatrove / Hadoop ``_SUCCESS`` style):
+
+1. ``_running/<stage>/<unit>.json`` is written with the attempt number and refreshed by a heartbeat
+   thread, so ``marepo status`` can tell running from interrupted units, during a run and after a crash.
+2. Stale outputs of an earlier, unfinished attempt are deleted (names are deterministic, but a
+   different attempt may have written a different number of parts under ``--force``).
+3. The stage function writes its data objects (each write atomic, see the storage seam) and returns
+   their sha256 and sizes (:func:`put`).
+4. Only then the create-only marker ``_markers/<stage>/<unit>.json`` is written: rows, bytes,
+   per-object checksums, the fingerprint (with its named parts), timings and the attempt.
+
+A unit is done iff its marker parses, its fingerprint matches and its objects exist with the
+recorded sizes (and checksums, with ``verify="checksum"``). A corrupt marker or object makes the unit
+pending again, after its marker and objects are deleted (marker first, so a crash during the cleanup
+never leaves a marker pointing at missing data). A fingerprint mismatch raises
+:class:`FingerprintMismatch` naming the unit and the changed parts unless ``force`` is given: results
+are never silently reused or overwritten. A new run name starts a new dataset version.
+
+Failures go to ``_failures/<stage>/<unit>.json`` (every attempt's traceback, the quarantine flag).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import signal
+import socket
+import threading
+import time
+import traceback
+from collections.abc import Iterable
+from typing import Literal
+
+from pipelines.units import Fingerprint, StageDef, Unit, UnitResult
+
+log = logging.getLogger(__name__)
+
+MARKERS = "_markers"
+FAILURES = "_failures"
+RUNNING = "_running"
+HEARTBEAT_S = 10.0
+# Test-only fault injection: comma-separated "<unit key>@<attempt>:<point>" entries make those attempts
+# SIGKILL their own process at fault_point(<point>): a real worker death, not an exception.
+FAULT_ENV = "MAREPO_FAULT_INJECT"
+_MAX_TRACEBACKS = 5
+
+
+class FingerprintMismatch(RuntimeError):
+    """A unit's recorded fingerprint differs from the current one (inputs, config or code changed)."""
+
+    def __init__(self, mismatches: list[tuple[str, list[str]]]):
+        self.mismatches = mismatches
+        lines = [f"{key}: changed {', '.join(parts)}" for key, parts in mismatches[:20]]
+        more = f"\n... and {len(mismatches) - 20} more" if len(mismatches) > 20 else ""
+        super().__init__("results exist for different inputs; rerun with --force to redo them or use a new "
+                         "run name (dataset version):\n" + "\n".join(lines) + more)
+
+
+def marker_key(stage: str, name: str) -> str:
+    return f"{MARKERS}/{stage}/{name}.json"
+
+
+def failure_key(stage: str, name: str) -> str:
+    return f"{FAILURES}/{stage}/{name}.json"
+
+
+def running_key(stage: str, name: str) -> str:
+    return f"{RUNNING}/{stage}/{name}.json"
+
+
+def put(storage, key: str, data: bytes) -> dict:
+    """Write one data object and return its record for the marker."""
+    storage.write_bytes(key, data)
+    return {"key": key, "bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()}
+
+
+def read_marker(storage, stage: str, name: str) -> dict | None:
+    """The marker, or None if absent; ``{"corrupt": reason}`` if it does not parse."""
+    key = marker_key(stage, name)
+    try:
+        data = storage.read_bytes(key)
+    except FileNotFoundError:
+        return None
+    try:
+        marker = json.loads(data)
+        if not isinstance(marker, dict) or not {"fingerprint", "parts", "objects", "rows"} <= set(marker):
+            raise ValueError("missing fields")
+        return marker
+    except ValueError as exc:
+        return {"corrupt": f"{storage.uri_of(key)}: unreadable marker ({exc})"}
+
+
+def _object_problem(storage, record: dict, verify: str) -> str | None:
+    key = record["key"]
+    try:
+        size = storage.size(key)
+    except FileNotFoundError:
+        return f"{key}: missing"
+    if size != record["bytes"]:
+        return f"{key}: {size} bytes, marker says {record['bytes']}"
+    if verify == "checksum" and hashlib.sha256(storage.read_bytes(key)).hexdigest() != record["sha256"]:
+        return f"{key}: checksum mismatch"
+    return None
+
+
+UnitState = Literal["done", "pending"]
+
+
+def inspect_unit(storage, unit: Unit, outputs: list[str], verify: str = "size",
+                 force: bool = False) -> tuple[UnitState, str]:
+    """``("done", "")`` or ``("pending", why)``; cleans stale results of pending units.
+
+    Raises :class:`FingerprintMismatch` when a valid marker has another fingerprint and not ``force``.
+    """
+    marker = read_marker(storage, unit.stage, unit.name)
+    if marker is None:
+        return "pending", "not started" if not storage.exists(running_key(unit.stage, unit.name)) else "interrupted"
+    if "corrupt" in marker:
+        reason = marker["corrupt"]
+    elif marker["fingerprint"] != unit.fingerprint.value:
+        if not force:
+            raise FingerprintMismatch([(unit.key, unit.fingerprint.changed(marker["parts"]))])
+        reason = "forced: " + ", ".join(unit.fingerprint.changed(marker["parts"])) + " changed"
+    else:
+        problems = [p for p in (_object_problem(storage, r, verify) for r in marker["objects"]) if p]
+        if not problems:
+            return "done", ""
+        reason = "; ".join(problems)
+    log.warning("%s: redoing (%s)", unit.key, reason)
+    clean_unit(storage, unit, outputs)
+    return "pending", reason
+
+
+def is_done(storage, stage: str, name: str, fingerprint: Fingerprint, verify: str = "size") -> bool:
+    """Whether ``<stage>/<name>`` has a valid marker for ``fingerprint`` whose objects are intact.
+
+    Read-only (no cleanup); raises :class:`FingerprintMismatch` on a different fingerprint.
+    """
+    marker = read_marker(storage, stage, name)
+    if marker is None or "corrupt" in marker:
+        return False
+    if marker["fingerprint"] != fingerprint.value:
+        raise FingerprintMismatch([(f"{stage}/{name}", fingerprint.changed(marker["parts"]))])
+    return not any(_object_problem(storage, r, verify) for r in marker["objects"])
+
+
+def clean_unit(storage, unit: Unit, outputs: list[str]) -> None:
+    """Delete a unit's marker, then every object under its output prefixes (sorted, deterministic)."""
+    storage.delete(marker_key(unit.stage, unit.name))
+    for prefix in outputs:
+        for key in storage.list(prefix):
+            storage.delete(key)
+
+
+def previous_attempts(storage, unit: Unit) -> int:
+    """Attempts recorded so far (heartbeat record of an interrupted attempt, or failure record)."""
+    counts = [0]
+    for key, field_name in ((running_key(unit.stage, unit.name), "attempt"),
+                            (failure_key(unit.stage, unit.name), "attempts")):
+        try:
+            counts.append(int(storage.read_json(key).get(field_name, 0)))
+        except (FileNotFoundError, ValueError, AttributeError):
+            continue
+    return max(counts)
+
+
+def record_failure(storage, unit: Unit, attempt: int, error: str, quarantined: bool) -> None:
+    """Write ``_failures/<stage>/<unit>.json``: last reason, attempts, quarantine flag, recent tracebacks."""
+    key = failure_key(unit.stage, unit.name)
+    try:
+        history = list(storage.read_json(key).get("tracebacks", []))
+    except (FileNotFoundError, ValueError, AttributeError):
+        history = []
+    history = (history + [{"attempt": attempt, "time": time.time(), "traceback": error}])[-_MAX_TRACEBACKS:]
+    reason = error.strip().splitlines()[-1] if error.strip() else "unknown error"
+    storage.write_json(key, {"unit": unit.key, "attempts": attempt, "quarantined": quarantined,
+                             "error": reason, "tracebacks": history, "time": time.time()})
+
+
+def fault_point(unit: Unit, attempt: int, point: str) -> None:
+    """Kill this process with SIGKILL if :data:`FAULT_ENV` names this unit, attempt and point."""
+    if f"{unit.key}@{attempt}:{point}" in os.environ.get(FAULT_ENV, "").split(","):
+        log.warning("fault injection: SIGKILL at %s of %s attempt %d", point, unit.key, attempt)
+        os.kill(os.getpid(), signal.SIGKILL)
+
+
+class _Heartbeat:
+    """Keeps ``_running/<stage>/<unit>.json`` fresh while the unit runs."""
+
+    def __init__(self, storage, unit: Unit, attempt: int, interval_s: float):
+        self.storage, self.unit, self.interval_s = storage, unit, interval_s
+        self.record = {"unit": unit.key, "attempt": attempt, "host": socket.gethostname(), "pid": os.getpid(),
+                       "started": time.time(), "heartbeat": time.time(), "heartbeat_s": interval_s}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, daemon=True, name=f"heartbeat-{unit.name}")
+
+    def _beat(self) -> None:
+        self.record["heartbeat"] = time.time()
+        self.storage.write_json(running_key(self.unit.stage, self.unit.name), self.record)
+
+    def _loop(self) -> None:
+        while not self._stop.wait(self.interval_s):
+            try:
+                self._beat()
+            except Exception as exc:  # a missed heartbeat only makes status less precise
+                log.warning("heartbeat of %s failed: %s", self.unit.key, exc)
+
+    def __enter__(self) -> "_Heartbeat":
+        self._beat()
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
+def run_unit(stage: StageDef, unit: Unit, storage, heartbeat_s: float = HEARTBEAT_S) -> dict:
+    """Run one unit end to end (heartbeat, clean, stage function, marker). No Ray in here.
+
+    Returns a summary ``{"unit", "status": "done"|"quarantined", "rows", "bytes", "seconds",
+    "attempt"}``. Exceptions of ``stage.quarantine_on`` (bad input data) are recorded as quarantined
+    and returned, not raised, so they are not retried; others are recorded and re-raised.
+    """
+    attempt = previous_attempts(storage, unit) + 1
+    started = time.time()
+    try:
+        with _Heartbeat(storage, unit, attempt, heartbeat_s):
+            clean_unit(storage, unit, stage.outputs(unit))
+            result: UnitResult = stage.run(unit, storage, attempt)
+            finished = time.time()
+            marker = {"unit": unit.key, "fingerprint": unit.fingerprint.value, "parts": unit.fingerprint.parts,
+                      "rows": result.rows, "bytes": sum(o["bytes"] for o in result.objects),
+                      "objects": result.objects, "info": result.info, "attempt": attempt,
+                      "timings": {"started": started, "finished": finished, "seconds": finished - started}}
+            if not storage.create_json(marker_key(unit.stage, unit.name), marker):
+                log.warning("%s: marker already written by a concurrent attempt; keeping it", unit.key)
+    except stage.quarantine_on as exc:
+        record_failure(storage, unit, attempt, "".join(traceback.format_exception(exc)), quarantined=True)
+        storage.delete(running_key(unit.stage, unit.name))
+        return {"unit": unit.key, "status": "quarantined", "reason": str(exc).splitlines()[0] if str(exc) else
+                type(exc).__name__, "attempt": attempt}
+    except BaseException as exc:
+        record_failure(storage, unit, attempt, "".join(traceback.format_exception(exc)), quarantined=False)
+        raise
+    storage.delete(running_key(unit.stage, unit.name))
+    return {"unit": unit.key, "status": "done", "rows": marker["rows"], "bytes": marker["bytes"],
+            "seconds": marker["timings"]["seconds"], "attempt": attempt}
+
+
+def list_records(storage, root: str, stage: str) -> Iterable[tuple[str, str]]:
+    """``(unit name, key)`` of every record under ``<root>/<stage>/``."""
+    prefix = f"{root}/{stage}/"
+    for key in storage.list(prefix):
+        if key.endswith(".json"):
+            yield key[len(prefix):-len(".json")], key

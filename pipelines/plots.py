@@ -1,0 +1,92 @@
+"""Figures for training and evaluation reports, as PNG bytes (matplotlib's Agg backend, no display).
+
+* :func:`loss_curves_png`: metric curves over steps (training losses, learning rate, validation).
+* :func:`error_cdf_png`: cumulative distributions of translation and rotation errors per method.
+* :func:`trajectory_png`: top-down view (world x-z plane; OpenCV's y axis points down, so for upright
+  scans it is the height) of estimated vs true camera centres, one panel per scan.
+"""
+
+from __future__ import annotations
+
+import io
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402  (the backend must be chosen first)
+import numpy as np  # noqa: E402
+
+
+def _png(fig) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def loss_curves_png(series: dict[str, list[tuple[int, float]]], title: str) -> bytes:
+    """One panel per metric: ``series[name] = [(step, value), ...]``."""
+    names = sorted(series)
+    if not names:
+        raise ValueError("loss_curves_png: no series to plot")
+    cols = min(3, len(names))
+    rows = -(-len(names) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.0 * rows), squeeze=False)
+    for ax, name in zip(axes.flat, names):
+        points = sorted(series[name])
+        ax.plot([p[0] for p in points], [p[1] for p in points], lw=1.2)
+        ax.set_title(name, fontsize=9)
+        ax.set_xlabel("step", fontsize=8)
+        ax.grid(alpha=0.3)
+    for ax in list(axes.flat)[len(names):]:
+        ax.axis("off")
+    fig.suptitle(title)
+    return _png(fig)
+
+
+def error_cdf_png(errors: dict[str, tuple[np.ndarray, np.ndarray]], title: str) -> bytes:
+    """``errors[method] = (t_err_m, r_err_deg)``: CDFs of translation (cm, log axis) and rotation (deg)."""
+    if not errors:
+        raise ValueError("error_cdf_png: no errors to plot")
+    fig, (ax_t, ax_r) = plt.subplots(1, 2, figsize=(9, 3.4))
+    for method, (t_err_m, r_err_deg) in errors.items():
+        for ax, values in ((ax_t, np.asarray(t_err_m) * 100.0), (ax_r, np.asarray(r_err_deg))):
+            finite = np.sort(values[np.isfinite(values)])
+            if finite.size:
+                ax.step(finite, np.arange(1, finite.size + 1) / values.size * 100.0, where="post", label=method)
+    ax_t.set_xscale("log")
+    ax_t.set_xlabel("translation error (cm)")
+    ax_r.set_xlabel("rotation error (deg)")
+    for ax in (ax_t, ax_r):
+        ax.set_ylabel("% of frames")
+        ax.set_ylim(0, 100)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle(title)
+    return _png(fig)
+
+
+def trajectory_png(tracks: dict[str, tuple[np.ndarray, np.ndarray]], title: str, max_panels: int = 6) -> bytes:
+    """``tracks[scan] = (est_centres_n3, true_centres_n3)`` in one world frame: top-down (x, z) view."""
+    names = sorted(tracks)[:max_panels]
+    if not names:
+        raise ValueError("trajectory_png: no tracks to plot")
+    cols = min(3, len(names))
+    rows = -(-len(names) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.0 * cols, 4.0 * rows), squeeze=False)
+    for ax, name in zip(axes.flat, names):
+        est, gt = (np.asarray(a, np.float64).reshape(-1, 3) for a in tracks[name])
+        ax.plot(gt[:, 0], gt[:, 2], "-o", ms=2, lw=1, color="tab:green", label="true")
+        ax.plot(est[:, 0], est[:, 2], "o", ms=2, color="tab:red", label="estimated")
+        for a, b in zip(est, gt):
+            ax.plot([a[0], b[0]], [a[2], b[2]], color="0.6", lw=0.5)
+        ax.set_title(name, fontsize=9)
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("z (m)")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    for ax in list(axes.flat)[len(names):]:
+        ax.axis("off")
+    fig.suptitle(title)
+    return _png(fig)

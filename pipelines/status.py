@@ -1,0 +1,145 @@
+"""Progress of a run's stages from storage alone: works during a run and after a crash.
+
+Per stage, each unit is in exactly one state, decided from its records (see :mod:`pipelines.markers`):
+
+* ``done``: a completion marker exists (a corrupt one counts as pending: the next run redoes it);
+* ``running``: a heartbeat record younger than three heartbeat intervals;
+* ``quarantined`` / ``failed``: a failure record (bad input / retries exhausted), no marker;
+* ``interrupted``: a stale heartbeat (its worker or driver died), no marker;
+* ``pending``: expected but without any record.
+
+Expected units come from :data:`EXPECTED_UNITS` (stage -> function of config and storage); a stage without
+one shows the units that have records. Throughput is measured over the last completions (so a resumed
+run's pause does not dilute it) and the ETA divides the remaining units by it.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+
+from pipelines import markers
+from pipelines.units import DIRECTIONS, resolve_scenes, unit_name
+
+STATES = ("done", "running", "failed", "quarantined", "interrupted", "pending")
+_RATE_WINDOW = 50
+
+
+def _map_units(cfg, storage) -> list[str]:
+    train, evals = resolve_scenes(cfg.run)
+    return [unit_name(s, d) for s in train for d in DIRECTIONS] + [unit_name(s, "orig") for s in evals]
+
+
+def _generate_units(cfg, storage) -> list[str]:
+    """One unit per training head; heads quarantined in ``map`` get none."""
+    train, _ = resolve_scenes(cfg.run)
+    quarantined = {name for name, key in markers.list_records(storage, markers.FAILURES, "map")
+                   if (_read(storage, key) or {}).get("quarantined")
+                   and not storage.exists(markers.marker_key("map", name))}
+    return [unit_name(s, d) for s in train for d in DIRECTIONS if unit_name(s, d) not in quarantined]
+
+
+EXPECTED_UNITS: dict[str, Callable] = {"map": _map_units, "generate": _generate_units}
+STAGE_ORDER = ["map", "generate", "train", "finetune", "evaluate"]
+
+
+def _read(storage, key: str) -> dict | None:
+    try:
+        record = json.loads(storage.read_bytes(key))
+        return record if isinstance(record, dict) else None
+    except (FileNotFoundError, ValueError):
+        return None
+
+
+def stage_status(storage, stage: str, expected: list[str] | None = None, now: float | None = None) -> dict:
+    """States, totals, throughput and ETA of one stage (see the module docstring)."""
+    now = time.time() if now is None else now
+    done: dict[str, dict] = {}
+    for name, key in markers.list_records(storage, markers.MARKERS, stage):
+        marker = _read(storage, key)
+        if marker is not None and "fingerprint" in marker:
+            done[name] = marker
+    failures = {name: _read(storage, key) or {} for name, key in markers.list_records(storage, markers.FAILURES, stage)}
+    running = {name: _read(storage, key) or {} for name, key in markers.list_records(storage, markers.RUNNING, stage)}
+    names = sorted(set(expected or []) | set(done) | set(failures) | set(running))
+    units: dict[str, dict] = {}
+    for name in names:
+        beat = running.get(name)
+        if name in done:
+            units[name] = {"state": "done", "attempt": done[name].get("attempt")}
+        elif beat and now - float(beat.get("heartbeat", 0)) < 3 * float(beat.get("heartbeat_s", markers.HEARTBEAT_S)):
+            units[name] = {"state": "running", "attempt": beat.get("attempt"), "host": beat.get("host"),
+                           "since_s": round(now - float(beat.get("started", now)), 1)}
+        elif name in failures:
+            record = failures[name]
+            units[name] = {"state": "quarantined" if record.get("quarantined") else "failed",
+                           "attempts": record.get("attempts"), "reason": record.get("error", "")}
+        elif beat:
+            units[name] = {"state": "interrupted", "attempt": beat.get("attempt")}
+        else:
+            units[name] = {"state": "pending"}
+    counts = {s: sum(1 for u in units.values() if u["state"] == s) for s in STATES}
+    finished = sorted((m.get("timings", {}) for m in done.values()), key=lambda t: t.get("finished", 0))
+    window = [t for t in finished if "finished" in t][-_RATE_WINDOW:]
+    rate = 0.0
+    if window:
+        span = window[-1]["finished"] - min(t["started"] for t in window)
+        rate = len(window) / span if span > 0 else 0.0
+    remaining = counts["running"] + counts["failed"] + counts["interrupted"] + counts["pending"]
+    return {
+        "stage": stage,
+        "total": len(units),
+        "counts": counts,
+        "rows": int(sum(m.get("rows", 0) for m in done.values())),
+        "bytes": int(sum(m.get("bytes", 0) for m in done.values())),
+        "units_per_s": rate,
+        "eta_s": remaining / rate if rate > 0 and remaining else (0.0 if not remaining else None),
+        "success": storage.exists(f"{stage}/_SUCCESS"),
+        "units": units,
+        "problems": {n: u["reason"] for n, u in units.items() if u["state"] in ("failed", "quarantined")},
+    }
+
+
+def run_status(cfg, storage) -> dict:
+    """:func:`stage_status` of every stage with expected units or records, in pipeline order."""
+    stages = set(EXPECTED_UNITS)
+    for root in (markers.MARKERS, markers.FAILURES, markers.RUNNING):
+        stages |= {key.split("/")[1] for key in storage.list(root + "/") if key.count("/") >= 2}
+    ordered = [s for s in STAGE_ORDER if s in stages] + sorted(stages - set(STAGE_ORDER))
+    report = {"run": cfg.run.name, "uri": storage.uri_of("config.yaml").rsplit("/", 1)[0], "time": time.time(),
+              "stages": []}
+    for stage in ordered:
+        expected = EXPECTED_UNITS[stage](cfg, storage) if stage in EXPECTED_UNITS else None
+        report["stages"].append(stage_status(storage, stage, expected))
+    return report
+
+
+def _eta(seconds: float | None) -> str:
+    if seconds is None:
+        return "?"
+    seconds = int(round(seconds))
+    return f"{seconds // 3600}h{seconds % 3600 // 60:02d}m" if seconds >= 3600 else f"{seconds // 60}m{seconds % 60:02d}s"
+
+
+def format_status(report: dict) -> str:
+    """The human table of :func:`run_status`."""
+    header = f"{'stage':<10}{'done':>6}{'running':>9}{'failed':>8}{'quar.':>7}{'interr.':>9}{'pending':>9}" \
+             f"{'rows':>10}{'MiB':>9}{'units/s':>9}{'ETA':>9}  complete"
+    lines = [f"run '{report['run']}' at {report['uri']}", header, "-" * len(header)]
+    for st in report["stages"]:
+        c = st["counts"]
+        lines.append(f"{st['stage']:<10}{c['done']:>6}{c['running']:>9}{c['failed']:>8}{c['quarantined']:>7}"
+                     f"{c['interrupted']:>9}{c['pending']:>9}{st['rows']:>10}{st['bytes'] / 2**20:>9.1f}"
+                     f"{st['units_per_s']:>9.3f}{_eta(st['eta_s']):>9}  {'yes' if st['success'] else 'no'}")
+    lines += [f"  {st['stage']}: {st['detail']}" for st in report["stages"] if st.get("detail")]
+    problems = [(st["stage"], name, why) for st in report["stages"] for name, why in st["problems"].items()]
+    if problems:
+        lines.append("")
+        lines.append("failures:")
+        lines += [f"  {stage}/{name} ({report_state(report, stage, name)}): {why}" for stage, name, why in problems]
+    return "\n".join(lines) + "\n"
+
+
+def report_state(report: dict, stage: str, name: str) -> str:
+    return next(st["units"][name]["state"] for st in report["stages"] if st["stage"] == stage)

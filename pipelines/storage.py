@@ -1,0 +1,538 @@
+"""The storage seam: one small interface over a local folder and an S3-compatible bucket.
+
+``Storage.from_uri(uri)`` accepts a plain path, ``file://...`` or ``s3://bucket/prefix``. Keys are
+``/``-separated paths relative to the storage root. Both backends give the same guarantees:
+
+* whole-object writes are atomic: a reader (or a writer killed half way) sees the old object, the new
+  one or none, never a partial one;
+* ``create_only`` is atomic and exclusive: of concurrent writers exactly one gets ``True``;
+* ``list`` is recursive, sorted, relative to the root and never shows in-flight temporary files.
+
+S3 settings come from the environment only (``AWS_ACCESS_KEY_ID``, ``AWS_SECRET_ACCESS_KEY``,
+``AWS_SESSION_TOKEN``, ``AWS_DEFAULT_REGION``/``AWS_REGION``, and the endpoint override
+``AWS_ENDPOINT_URL_S3`` or ``AWS_ENDPOINT_URL``), read lazily in each process. A pickled ``Storage``
+carries only its URI, so it can be sent to Ray tasks without carrying secrets; the receiving process
+needs the same variables (see ``orchestration.runtime.forward_s3_env``).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import logging
+import os
+import threading
+import uuid
+from abc import ABC, abstractmethod
+from pathlib import Path
+from typing import Any
+from urllib.parse import urlparse
+
+import pyarrow as pa
+import pyarrow.dataset as pads
+import pyarrow.fs as pafs
+import pyarrow.parquet as pq
+
+log = logging.getLogger(__name__)
+
+# In-flight local writes are staged under this name prefix next to their destination; list() hides them.
+TMP_PREFIX = ".marepo-tmp-"
+# S3 objects above this size are uploaded in parts: a multipart upload becomes visible only when it is
+# completed, so a writer killed half way leaves nothing behind that a reader could see.
+MULTIPART_PART_BYTES = 16 * 2**20
+
+
+class StorageError(RuntimeError):
+    """The storage backend cannot give a guarantee this interface promises (e.g. conditional writes)."""
+
+
+def _check_key(key: str) -> str:
+    if not isinstance(key, str) or not key or key.startswith("/") or key.endswith("/"):
+        raise ValueError(f"storage key must be a non-empty relative path without a trailing '/', got {key!r}")
+    parts = key.split("/")
+    if any(p in ("", ".", "..") for p in parts):
+        raise ValueError(f"storage key must not contain empty, '.' or '..' components, got {key!r}")
+    if any(p.startswith(TMP_PREFIX) for p in parts):
+        raise ValueError(f"storage key must not use the reserved prefix {TMP_PREFIX!r}, got {key!r}")
+    return key
+
+
+def _check_prefix(prefix: str) -> str:
+    if prefix.startswith("/") or any(p in (".", "..") for p in prefix.split("/")):
+        raise ValueError(f"list prefix must be relative without '.' or '..' components, got {prefix!r}")
+    return prefix
+
+
+class Storage(ABC):
+    """A root URI plus the operations every stage uses. Build one with :meth:`from_uri`."""
+
+    uri: str
+
+    @staticmethod
+    def from_uri(uri: str | os.PathLike) -> Storage:
+        """``/path``, ``relative/path``, ``file:///path`` -> local folder; ``s3://bucket[/prefix]`` -> S3."""
+        text = os.fspath(uri)
+        if text.startswith("s3://"):
+            parsed = urlparse(text)
+            if not parsed.netloc:
+                raise ValueError(f"S3 URI {text!r}: expected s3://bucket[/prefix]")
+            if parsed.query or parsed.params or parsed.fragment or "@" in parsed.netloc:
+                raise ValueError(f"S3 URI {text!r}: credentials, endpoints and options come from the "
+                                 "AWS_* environment variables, not the URI")
+            return S3Storage(parsed.netloc, parsed.path.strip("/"))
+        if text.startswith("file://"):
+            return LocalStorage(Path(urlparse(text).path))
+        if "://" in text:
+            raise ValueError(f"storage URI {text!r}: unsupported scheme (expected a path, file:// or s3://)")
+        return LocalStorage(Path(text))
+
+    # --- backend primitives -------------------------------------------------------------------------
+
+    @abstractmethod
+    def read_bytes(self, key: str) -> bytes:
+        """The object's bytes; FileNotFoundError naming the URI if it does not exist."""
+
+    @abstractmethod
+    def write_bytes(self, key: str, data: bytes) -> None:
+        """Write (or replace) the whole object atomically."""
+
+    @abstractmethod
+    def create_only(self, key: str, data: bytes) -> bool:
+        """Create the object only if absent, atomically; False (and nothing written) if it exists."""
+
+    @abstractmethod
+    def exists(self, key: str) -> bool:
+        """Whether an object exists at ``key`` (folders/prefixes are not objects)."""
+
+    @abstractmethod
+    def delete(self, key: str) -> None:
+        """Remove the object; deleting a missing object is not an error."""
+
+    @abstractmethod
+    def list(self, prefix: str = "") -> list[str]:
+        """Sorted keys of all objects whose key starts with ``prefix`` (a string prefix, as in S3:
+        end it with '/' to list one folder)."""
+
+    @abstractmethod
+    def size(self, key: str) -> int:
+        """The object's size in bytes; FileNotFoundError naming the URI if it does not exist."""
+
+    @abstractmethod
+    def write_parquet(self, key: str, table: pa.Table, **pq_kwargs: Any) -> None:
+        """Write ``table`` as one Parquet object atomically (kwargs go to ``pq.write_table``)."""
+
+    @abstractmethod
+    def child(self, prefix: str) -> Storage:
+        """A Storage rooted at ``<root>/<prefix>``."""
+
+    @abstractmethod
+    def uri_of(self, key: str) -> str:
+        """Location of ``key`` for humans and tools: an absolute path (local) or ``s3://bucket/key``;
+        ``uri_of("")`` is the root itself."""
+
+    @property
+    @abstractmethod
+    def arrow_fs(self) -> pafs.FileSystem:
+        """A pyarrow filesystem for this backend (use with :meth:`arrow_path`)."""
+
+    @abstractmethod
+    def arrow_path(self, key: str = "") -> str:
+        """The path of ``key`` (or of the root, for ``""``) inside :attr:`arrow_fs`."""
+
+    # --- shared operations --------------------------------------------------------------------------
+
+    def read_json(self, key: str) -> Any:
+        data = self.read_bytes(key)
+        try:
+            return json.loads(data)
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{self.uri_of(key)}: not valid JSON: {exc}") from None
+
+    def write_json(self, key: str, obj: Any) -> None:
+        self.write_bytes(key, _json_bytes(obj))
+
+    def create_json(self, key: str, obj: Any) -> bool:
+        """:meth:`create_only` for a JSON document (markers)."""
+        return self.create_only(key, _json_bytes(obj))
+
+    def read_parquet(self, key_or_keys: str | list[str], columns: list[str] | None = None) -> pa.Table:
+        """Read Parquet objects into one table. A key that is not an object but a folder reads every
+        ``*.parquet`` object under it, in key order."""
+        keys = [key_or_keys] if isinstance(key_or_keys, str) else list(key_or_keys)
+        if not keys:
+            raise ValueError("read_parquet: no keys given")
+        files: list[str] = []
+        for key in keys:
+            _check_key(key)
+            if self.exists(key):
+                files.append(key)
+                continue
+            inside = [k for k in self.list(key + "/") if k.endswith(".parquet")]
+            if not inside:
+                raise FileNotFoundError(f"{self.uri_of(key)}: no such Parquet object or folder of *.parquet")
+            files.extend(inside)
+        dataset = pads.dataset([self.arrow_path(k) for k in files], format="parquet", filesystem=self.arrow_fs)
+        return dataset.to_table(columns=columns)
+
+    def open_input_file(self, key: str) -> pa.NativeFile:
+        """A random-access file (e.g. for ``pq.ParquetFile`` to stream row groups). Close it after use."""
+        _check_key(key)
+        if not self.exists(key):
+            raise FileNotFoundError(f"{self.uri_of(key)}: no such object")
+        return self.arrow_fs.open_input_file(self.arrow_path(key))
+
+    def __repr__(self) -> str:
+        return f"Storage({self.uri!r})"
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, Storage) and type(other) is type(self) and other.uri == self.uri
+
+    def __hash__(self) -> int:
+        return hash((type(self).__name__, self.uri))
+
+
+def _json_bytes(obj: Any) -> bytes:
+    return (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode()
+
+
+# ------------------------------------------------------------------------------------------------------
+# Local folder
+# ------------------------------------------------------------------------------------------------------
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+class LocalStorage(Storage):
+    """A folder. Writes go to a temp file in the destination folder, fsync, then ``os.replace``
+    (atomic on POSIX); ``create_only`` hard-links the finished temp file, which fails if the name exists."""
+
+    def __init__(self, root: Path):
+        self.root = Path(os.path.abspath(Path(root).expanduser()))
+        self.uri = str(self.root)
+
+    def _path(self, key: str) -> Path:
+        return self.root / _check_key(key)
+
+    def uri_of(self, key: str) -> str:
+        return str(self._path(key)) if key else self.uri
+
+    def _stage(self, path: Path) -> Path:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        return path.parent / f"{TMP_PREFIX}{path.name}.{uuid.uuid4().hex}"
+
+    @staticmethod
+    def _write_synced(tmp: Path, data: bytes) -> None:
+        with open(tmp, "xb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+
+    def read_bytes(self, key: str) -> bytes:
+        path = self._path(key)
+        try:
+            return path.read_bytes()
+        except (FileNotFoundError, IsADirectoryError):
+            raise FileNotFoundError(f"{path}: no such object") from None
+
+    def write_bytes(self, key: str, data: bytes) -> None:
+        path = self._path(key)
+        tmp = self._stage(path)
+        try:
+            self._write_synced(tmp, data)
+            os.replace(tmp, path)
+        finally:
+            tmp.unlink(missing_ok=True)
+        _fsync_dir(path.parent)
+
+    def create_only(self, key: str, data: bytes) -> bool:
+        path = self._path(key)
+        tmp = self._stage(path)
+        try:
+            self._write_synced(tmp, data)
+            try:
+                os.link(tmp, path)
+            except FileExistsError:
+                return False
+        finally:
+            tmp.unlink(missing_ok=True)
+        _fsync_dir(path.parent)
+        return True
+
+    def exists(self, key: str) -> bool:
+        return self._path(key).is_file()
+
+    def delete(self, key: str) -> None:
+        self._path(key).unlink(missing_ok=True)
+
+    def list(self, prefix: str = "") -> list[str]:
+        _check_prefix(prefix)
+        # Walk only the deepest folder that can contain matches, then filter by the string prefix.
+        folder = self.root / prefix.rsplit("/", 1)[0] if "/" in prefix else self.root
+        if not folder.is_dir():
+            return []
+        keys = []
+        for dirpath, dirnames, filenames in os.walk(folder):
+            dirnames[:] = [d for d in dirnames if not d.startswith(TMP_PREFIX)]
+            rel_dir = Path(dirpath).relative_to(self.root).as_posix()
+            for name in filenames:
+                if name.startswith(TMP_PREFIX):
+                    continue
+                key = name if rel_dir == "." else f"{rel_dir}/{name}"
+                if key.startswith(prefix):
+                    keys.append(key)
+        return sorted(keys)
+
+    def size(self, key: str) -> int:
+        path = self._path(key)
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: no such object")
+        return path.stat().st_size
+
+    def write_parquet(self, key: str, table: pa.Table, **pq_kwargs: Any) -> None:
+        path = self._path(key)
+        tmp = self._stage(path)
+        try:
+            pq.write_table(table, tmp, **pq_kwargs)
+            with open(tmp, "rb+") as f:
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        finally:
+            tmp.unlink(missing_ok=True)
+        _fsync_dir(path.parent)
+
+    def child(self, prefix: str) -> LocalStorage:
+        return LocalStorage(self._path(prefix.strip("/")))
+
+    @property
+    def arrow_fs(self) -> pafs.FileSystem:
+        return pafs.LocalFileSystem()
+
+    def arrow_path(self, key: str = "") -> str:
+        return str(self._path(key)) if key else str(self.root)
+
+
+# ------------------------------------------------------------------------------------------------------
+# S3
+# ------------------------------------------------------------------------------------------------------
+
+
+def s3_endpoint_url() -> str | None:
+    """The endpoint override from the environment (service-specific variable first, as the AWS SDKs do)."""
+    return os.environ.get("AWS_ENDPOINT_URL_S3") or os.environ.get("AWS_ENDPOINT_URL") or None
+
+
+def s3_region() -> str:
+    return os.environ.get("AWS_DEFAULT_REGION") or os.environ.get("AWS_REGION") or "us-east-1"
+
+
+def _error_code(exc: Exception) -> tuple[str, int]:
+    response = getattr(exc, "response", {}) or {}
+    code = str(response.get("Error", {}).get("Code", ""))
+    status = int(response.get("ResponseMetadata", {}).get("HTTPStatusCode", 0) or 0)
+    return code, status
+
+
+class _S3Clients:
+    """Per-process clients, built from the environment on first use (never pickled)."""
+
+    def __init__(self):
+        self.pid = os.getpid()
+        self.lock = threading.Lock()
+        self.boto = None
+        self.arrow = None
+        self.conditional_ok: set[str] = set()
+
+
+class S3Storage(Storage):
+    """``s3://bucket/prefix`` on any S3-compatible endpoint (path-style addressing).
+
+    Bytes, listing and conditional writes go through boto3; Parquet through ``pyarrow.fs.S3FileSystem``
+    built with the endpoint and region from the environment and *without* explicit keys, so that it
+    reads credentials through the AWS default chain in whichever process uses it and its pickle (e.g.
+    Ray Train's ``storage_filesystem``) carries no secret.
+    """
+
+    def __init__(self, bucket: str, prefix: str = ""):
+        self.bucket = bucket
+        self.prefix = prefix.strip("/")
+        self.uri = f"s3://{bucket}/{self.prefix}" if self.prefix else f"s3://{bucket}"
+        self._clients = _S3Clients()
+
+    def __getstate__(self) -> dict:
+        return {"bucket": self.bucket, "prefix": self.prefix}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(state["bucket"], state["prefix"])
+
+    def _local(self) -> _S3Clients:
+        if self._clients.pid != os.getpid():  # forked: sockets and SDK state are not shareable
+            self._clients = _S3Clients()
+        return self._clients
+
+    @property
+    def client(self):
+        """The boto3 S3 client of this process."""
+        clients = self._local()
+        with clients.lock:
+            if clients.boto is None:
+                import boto3
+                from botocore.config import Config
+                clients.boto = boto3.session.Session().client(
+                    "s3", endpoint_url=s3_endpoint_url(), region_name=s3_region(),
+                    config=Config(s3={"addressing_style": "path"}, retries={"max_attempts": 5, "mode": "standard"}))
+            return clients.boto
+
+    @property
+    def arrow_fs(self) -> pafs.FileSystem:
+        clients = self._local()
+        with clients.lock:
+            if clients.arrow is None:
+                kwargs: dict[str, Any] = {"region": s3_region()}
+                endpoint = s3_endpoint_url()
+                if endpoint:
+                    parsed = urlparse(endpoint)
+                    if parsed.scheme not in ("http", "https") or not parsed.netloc:
+                        raise ValueError(f"AWS_ENDPOINT_URL={endpoint!r}: expected http(s)://host[:port]")
+                    kwargs.update(endpoint_override=parsed.netloc, scheme=parsed.scheme,
+                                  force_virtual_addressing=False)
+                clients.arrow = pafs.S3FileSystem(**kwargs)
+            return clients.arrow
+
+    def _key(self, key: str) -> str:
+        _check_key(key)
+        return f"{self.prefix}/{key}" if self.prefix else key
+
+    def uri_of(self, key: str) -> str:
+        return f"s3://{self.bucket}/{self._key(key)}" if key else self.uri
+
+    def arrow_path(self, key: str = "") -> str:
+        if not key:
+            return f"{self.bucket}/{self.prefix}" if self.prefix else self.bucket
+        return f"{self.bucket}/{self._key(key)}"
+
+    def read_bytes(self, key: str) -> bytes:
+        from botocore.exceptions import ClientError
+        try:
+            return self.client.get_object(Bucket=self.bucket, Key=self._key(key))["Body"].read()
+        except ClientError as exc:
+            if _error_code(exc)[0] in ("NoSuchKey", "404", "NotFound"):
+                raise FileNotFoundError(f"{self.uri_of(key)}: no such object") from None
+            raise
+
+    def write_bytes(self, key: str, data: bytes) -> None:
+        data = bytes(data)
+        if len(data) <= MULTIPART_PART_BYTES:
+            self.client.put_object(Bucket=self.bucket, Key=self._key(key), Body=data)
+        else:
+            self._multipart_put(self._key(key), data)
+
+    def _multipart_put(self, object_key: str, data: bytes) -> None:
+        client = self.client
+        upload_id = client.create_multipart_upload(Bucket=self.bucket, Key=object_key)["UploadId"]
+        try:
+            parts = []
+            view = memoryview(data)
+            for number, start in enumerate(range(0, len(data), MULTIPART_PART_BYTES), start=1):
+                chunk = view[start:start + MULTIPART_PART_BYTES]
+                etag = client.upload_part(Bucket=self.bucket, Key=object_key, UploadId=upload_id,
+                                          PartNumber=number, Body=bytes(chunk))["ETag"]
+                parts.append({"PartNumber": number, "ETag": etag})
+            client.complete_multipart_upload(Bucket=self.bucket, Key=object_key, UploadId=upload_id,
+                                             MultipartUpload={"Parts": parts})
+        except BaseException:
+            try:
+                client.abort_multipart_upload(Bucket=self.bucket, Key=object_key, UploadId=upload_id)
+            except Exception:  # the original error matters more; S3 lifecycle rules reap stray uploads
+                log.warning("could not abort multipart upload of s3://%s/%s", self.bucket, object_key)
+            raise
+
+    def _put_if_absent(self, object_key: str, data: bytes) -> bool:
+        from botocore.exceptions import ClientError
+        for _ in range(20):
+            try:
+                self.client.put_object(Bucket=self.bucket, Key=object_key, Body=data, IfNoneMatch="*")
+                return True
+            except ClientError as exc:
+                code, status = _error_code(exc)
+                if code == "PreconditionFailed" or status == 412:
+                    return False
+                if code == "ConditionalRequestConflict" or status == 409:
+                    continue  # a concurrent conditional write is in flight; retrying resolves it
+                if code in ("NotImplemented", "InvalidArgument") or status == 501:
+                    raise StorageError(f"{self.uri}: the S3 endpoint rejected a conditional write "
+                                       f"(If-None-Match: *): {code}; create-only markers need a server "
+                                       "that supports conditional writes") from None
+                raise
+        raise StorageError(f"{self.uri_of(object_key)}: conditional write kept conflicting")
+
+    def _require_conditional_writes(self) -> None:
+        """Fail loudly on servers that silently ignore If-None-Match (they would let two writers win).
+        Probed once per process and bucket with a scratch object under the root."""
+        clients = self._local()
+        if self.bucket in clients.conditional_ok:
+            return
+        probe = f"{self.prefix}/" if self.prefix else ""
+        probe += f"{TMP_PREFIX}probe-{uuid.uuid4().hex}"
+        try:
+            first = self._put_if_absent(probe, b"1")
+            second = self._put_if_absent(probe, b"2")
+        finally:
+            self.client.delete_object(Bucket=self.bucket, Key=probe)
+        if not (first and not second):
+            raise StorageError(f"{self.uri}: the S3 endpoint ignores conditional writes (If-None-Match: *); "
+                               "create-only markers would race. Use a server that supports them.")
+        clients.conditional_ok.add(self.bucket)
+
+    def create_only(self, key: str, data: bytes) -> bool:
+        object_key = self._key(key)
+        self._require_conditional_writes()
+        return self._put_if_absent(object_key, bytes(data))
+
+    def _head(self, key: str) -> dict | None:
+        from botocore.exceptions import ClientError
+        try:
+            return self.client.head_object(Bucket=self.bucket, Key=self._key(key))
+        except ClientError as exc:
+            if _error_code(exc)[0] in ("NoSuchKey", "404", "NotFound"):
+                return None
+            raise
+
+    def exists(self, key: str) -> bool:
+        return self._head(key) is not None
+
+    def delete(self, key: str) -> None:
+        self.client.delete_object(Bucket=self.bucket, Key=self._key(key))
+
+    def list(self, prefix: str = "") -> list[str]:
+        _check_prefix(prefix)
+        root = f"{self.prefix}/" if self.prefix else ""
+        keys = []
+        for page in self.client.get_paginator("list_objects_v2").paginate(Bucket=self.bucket,
+                                                                         Prefix=root + prefix):
+            for item in page.get("Contents", []):
+                key = item["Key"][len(root):]
+                # Folder markers (some tools create "dir/" objects) and probe objects are not data.
+                if key and not key.endswith("/") and not any(p.startswith(TMP_PREFIX) for p in key.split("/")):
+                    keys.append(key)
+        return sorted(keys)
+
+    def size(self, key: str) -> int:
+        head = self._head(key)
+        if head is None:
+            raise FileNotFoundError(f"{self.uri_of(key)}: no such object")
+        return int(head["ContentLength"])
+
+    def write_parquet(self, key: str, table: pa.Table, **pq_kwargs: Any) -> None:
+        # Serialise in memory, then one atomic upload (single PUT or multipart completed at the end).
+        buffer = io.BytesIO()
+        pq.write_table(table, buffer, **pq_kwargs)
+        self.write_bytes(key, buffer.getbuffer())
+
+    def child(self, prefix: str) -> S3Storage:
+        return S3Storage(self.bucket, self._key(prefix.strip("/")))

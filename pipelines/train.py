@@ -1,0 +1,286 @@
+"""Regressor training: the per-worker loop, independent of Ray.
+
+:func:`train_worker` is what every DDP rank runs. Everything distributed reaches it through a
+:class:`WorkerEnv` of plain callables (model wrapping, reporting checkpoints, metric logging,
+gathering validation results), so the same loop runs inside Ray Train
+(``orchestration/train_runner.py``) and in a single process without Ray.
+
+Hyper-parameters of the method (epochs, global batch, one-cycle max lr, weight decay, jitter) are the
+regressor's ``regressor.optim`` section; this section holds how the training job runs.
+
+Resume is exact: the epoch's data order is a pure function of (seed, epoch, world size) (see
+:mod:`pipelines.train_data`) and the jitter generator is re-seeded from (seed, rank, global step) at
+every step, so a checkpoint only needs the model, optimizer and scheduler states and the position
+``(epoch, step_in_epoch)`` to continue bit for bit as if never stopped.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from marepo.metrics import average_over_scenes, pose_errors, scene_metrics
+from marepo.regressor import MarepoRegressor, RegressorConfig, build_optimizer, build_scheduler, train_step
+from marepo.regressor.optim import batch_to_tensors
+from pipelines import train_data
+
+log = logging.getLogger(__name__)
+
+CHECKPOINT_FORMAT = 1
+
+
+@dataclass
+class TrainConfig:
+    """How the regressor training job runs (the paper's: 8 GPU workers, validation every 5 epochs,
+    a checkpoint every epoch). The method's hyper-parameters live in ``regressor.optim``; the global
+    batch ``regressor.optim.batch_size`` is split evenly over the workers."""
+
+    # Ray Train run name: checkpoints under <run>/train/<name>/.
+    name: str = "regressor"
+    num_workers: int = 8
+    use_gpu: bool = True
+    cpus_per_worker: int = 4
+    seed: int = 0
+    # Samples shuffled together within a rank's part of an epoch (memory ~ window x decoded sample).
+    shuffle_window: int = 2048
+    prefetch_batches: int = 4
+    checkpoint_every_epochs: int = 1
+    # Also checkpoint every N steps inside an epoch (0 = only at epoch ends).
+    checkpoint_every_steps: int = 0
+    num_to_keep: int = 3
+    max_failures: int = 3
+    # Held-out scenes: removed from training, their originals (variant -1) validated every N epochs.
+    val_scenes: list[str] = field(default_factory=list)
+    val_every_epochs: int = 5
+    val_batch_size: int = 8
+    log_every_steps: int = 10
+    # Ray Train polls its workers this often; each report waits for a poll (Ray's default is 2 s).
+    health_check_interval_s: float = 2.0
+
+    def validate(self) -> None:
+        for name in ("num_workers", "cpus_per_worker", "shuffle_window", "prefetch_batches",
+                     "checkpoint_every_epochs", "num_to_keep", "val_every_epochs", "val_batch_size",
+                     "log_every_steps"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}: expected >= 1, got {getattr(self, name)}")
+        if self.checkpoint_every_steps < 0 or self.max_failures < 0:
+            raise ValueError("checkpoint_every_steps, max_failures: expected >= 0")
+        if self.health_check_interval_s <= 0:
+            raise ValueError(f"health_check_interval_s: expected > 0, got {self.health_check_interval_s}")
+
+
+def per_worker_batch(global_batch: int, num_workers: int) -> int:
+    if global_batch % num_workers:
+        raise ValueError(f"regressor.optim.batch_size={global_batch} must be divisible by "
+                         f"train.num_workers={num_workers} (each worker takes an equal share)")
+    return global_batch // num_workers
+
+
+@dataclass
+class WorkerEnv:
+    """What a rank needs from its distributed runtime (Ray Train, or nothing for one process)."""
+
+    rank: int = 0
+    world_size: int = 1
+    device: torch.device = field(default_factory=lambda: torch.device("cpu"))
+    # The checkpoint to continue from (a dict from :func:`load_state`), or None for a fresh start.
+    resume: dict | None = None
+    # DDP wrapping (gradient all-reduce); identity for one process.
+    wrap_model: Callable[[nn.Module], nn.Module] = lambda m: m
+    # Called by every rank at epoch ends and checkpoint steps: (metrics, state); state is only built on
+    # rank 0 and None elsewhere.
+    report: Callable[[dict, dict | None], None] = lambda metrics, state: None
+    # Rank 0's MLflow logging: (metrics, step). None on other ranks.
+    log_metrics: Callable[[dict, int], None] | None = None
+    # all_gather of a picklable object over ranks (validation errors); [obj] for one process.
+    all_gather: Callable[[Any], list] = lambda obj: [obj]
+    # Called after every step with the global step (fault injection in tests).
+    after_step: Callable[[int], None] = lambda step: None
+
+
+def step_seed(seed: int, rank: int, global_step: int) -> int:
+    """The jitter generator's seed at one step: resumable without saving generator states."""
+    return int(np.random.default_rng([seed, rank, global_step]).integers(2**62))
+
+
+def build_state(model: nn.Module, optimizer, scheduler, epoch: int, step_in_epoch: int, global_step: int,
+                world_size: int, extra: dict) -> dict:
+    """A checkpoint: loadable with ``torch.load(weights_only=True)`` (tensors, numbers, strings)."""
+    return {
+        "format": CHECKPOINT_FORMAT,
+        "model": model.state_dict(),
+        "optimizer": optimizer.state_dict(),
+        "scheduler": scheduler.state_dict(),
+        # Position of the next step to run: the data plan is replayed from here.
+        "epoch": epoch, "step_in_epoch": step_in_epoch, "global_step": global_step,
+        "world_size": world_size,
+        "torch_rng_state": torch.get_rng_state(),
+        **extra,
+    }
+
+
+def load_state(path_or_file) -> dict:
+    state = torch.load(path_or_file, map_location="cpu", weights_only=True)
+    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path_or_file}: not a marepo training checkpoint (format {CHECKPOINT_FORMAT})")
+    return state
+
+
+def _unwrap(model: nn.Module) -> nn.Module:
+    return getattr(model, "module", model)
+
+
+def validate(model: nn.Module, storage, index: train_data.DatasetIndex, env: WorkerEnv,
+             batch_size: int) -> dict:
+    """Pose errors of the originals of the held-out scenes (each rank a share, gathered): per-scene
+    metrics, their mean over scenes (:mod:`marepo.metrics`), and per frame the errors and the
+    estimated and true camera centres (mean-relative). Every rank gets the same result."""
+    net = _unwrap(model)
+    net.eval()
+    plan = train_data.originals_plan(index, env.world_size, env.rank)
+    rows: list[dict] = []
+    with torch.no_grad():
+        for batch in train_data.iterate_batches(storage, index, plan, batch_size):
+            data = batch_to_tensors(batch, env.device)
+            zero_mean = torch.zeros(len(batch["frame"]), 3, device=env.device)
+            pose = net(data["sc_b3hw"], data["K_b33"], None, zero_mean).double().cpu().numpy()
+            t_err, r_err = pose_errors(pose, batch["pose_c2w_b44"])
+            for i in range(len(t_err)):
+                rows.append({"scan": f"{batch['scene'][i]}.{batch['direction'][i]}", "scene": str(batch["scene"][i]),
+                             "frame": str(batch["frame"][i]), "t_err_m": float(t_err[i]), "r_err_deg": float(r_err[i]),
+                             "est_centre": pose[i, :3, 3].tolist(),
+                             "true_centre": batch["pose_c2w_b44"][i, :3, 3].astype(float).tolist()})
+    frames = sorted((r for part in env.all_gather(rows) for r in part), key=lambda r: (r["scan"], r["frame"]))
+    per_scene = []
+    for scene in sorted({r["scene"] for r in frames}):
+        mine = [r for r in frames if r["scene"] == scene]
+        per_scene.append(scene_metrics(scene, np.array([r["t_err_m"] for r in mine]),
+                                       np.array([r["r_err_deg"] for r in mine])))
+    return {"scenes": [s.to_dict() for s in per_scene], "average": average_over_scenes(per_scene), "frames": frames}
+
+
+def parameter_digest(model: nn.Module) -> str:
+    """sha256 of the exact bytes of every parameter and buffer, in state-dict order."""
+    h = hashlib.sha256()
+    for name, tensor in model.state_dict().items():
+        h.update(name.encode())
+        h.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def check_replicas(model: nn.Module, env: WorkerEnv) -> list[str]:
+    """Every rank's :func:`parameter_digest`; raises if DDP replicas are not bit-identical (they get the
+    same all-reduced gradients from the same initial weights, so any difference is a bug)."""
+    digests = env.all_gather(parameter_digest(model))
+    if len(set(digests)) != 1:
+        raise RuntimeError(f"DDP replicas diverged: parameter digests per rank {digests}")
+    return digests
+
+
+def validation_metrics(result: dict) -> dict[str, float]:
+    avg = result["average"]
+    out = {"val_median_t_m": avg["median_t_m"], "val_median_r_deg": avg["median_r_deg"]}
+    out.update({f"val_pct_{name}": value for name, value in avg["pct"].items()})
+    return out
+
+
+def train_worker(regressor_cfg: RegressorConfig, train_cfg: TrainConfig, storage,
+                 index: train_data.DatasetIndex, env: WorkerEnv, extra_state: dict | None = None,
+                 init_weights: dict | None = None) -> tuple[nn.Module, dict]:
+    """Train on the shards of ``index`` (all ranks call this with the same arguments but their own
+    ``env``); ``extra_state`` is stored in every checkpoint; ``init_weights`` (a state dict) starts from
+    trained weights instead of a fresh initialisation (fine-tuning). Returns the trained model
+    (unwrapped) and the last validation result (``{}`` without validation scenes)."""
+    optim_cfg = regressor_cfg.optim
+    batch_size = per_worker_batch(optim_cfg.batch_size, env.world_size)
+    held_out = set(train_cfg.val_scenes)
+    unknown = held_out - set(index.scenes())
+    if unknown:
+        raise ValueError(f"train.val_scenes: {sorted(unknown)} have no shards in the dataset "
+                         f"(scenes: {index.scenes()})")
+    train_index = train_data.subset(index, held_out, keep=False)
+    val_index = train_data.subset(index, held_out, keep=True)
+    steps = train_data.steps_per_epoch(train_index, env.world_size, batch_size)
+    if steps == 0:
+        raise ValueError(f"{train_index.n_frames} training frames are fewer than the {env.world_size} workers")
+
+    torch.manual_seed(train_cfg.seed)  # identical initial weights on every rank
+    model = MarepoRegressor(regressor_cfg).to(env.device)
+    if init_weights is not None:
+        model.load_state_dict(init_weights)
+    optimizer = build_optimizer(model, optim_cfg)
+    scheduler = build_scheduler(optimizer, optim_cfg, steps * optim_cfg.epochs)
+    start_epoch, start_step = 0, 0
+    if env.resume is not None:
+        model.load_state_dict(env.resume["model"])
+        optimizer.load_state_dict(env.resume["optimizer"])
+        scheduler.load_state_dict(env.resume["scheduler"])
+        torch.set_rng_state(env.resume["torch_rng_state"])
+        start_epoch, start_step = env.resume["epoch"], env.resume["step_in_epoch"]
+        if env.resume["world_size"] != env.world_size and start_step:
+            log.warning("resuming with %d workers a checkpoint taken with %d: epoch %d restarts from its "
+                        "first step", env.world_size, env.resume["world_size"], start_epoch)
+            start_step = 0
+        log.info("rank %d resumes at epoch %d step %d", env.rank, start_epoch, start_step)
+    net = env.wrap_model(model)
+    scaler = torch.amp.GradScaler("cuda") if regressor_cfg.mixed_precision and env.device.type == "cuda" else None
+    generator = torch.Generator()
+    extra = dict(extra_state or {})
+    last_val: dict = dict(env.resume.get("validation", {})) if env.resume is not None else {}
+    if last_val:
+        extra["validation"] = last_val
+
+    def state(epoch: int, step_in_epoch: int) -> dict | None:
+        if env.rank != 0:
+            return None
+        return build_state(_unwrap(net), optimizer, scheduler, epoch, step_in_epoch,
+                           epoch * steps + step_in_epoch, env.world_size, extra)
+
+    for epoch in range(start_epoch, optim_cfg.epochs):
+        plan = train_data.epoch_plan(train_index, train_cfg.seed, epoch, env.world_size, env.rank,
+                                     train_cfg.shuffle_window)
+        t_log, n_log, k_log = time.perf_counter(), 0, 0
+        sums: dict[str, float] = {}
+        batches = train_data.iterate_batches(storage, train_index, plan, batch_size, start_step,
+                                             train_cfg.prefetch_batches)
+        for step_in_epoch, batch in enumerate(batches, start=start_step):
+            global_step = epoch * steps + step_in_epoch
+            generator.manual_seed(step_seed(train_cfg.seed, env.rank, global_step))
+            terms = train_step(net, batch, optimizer, scheduler, generator, optim_cfg, scaler)
+            env.after_step(global_step)
+            n_log, k_log = n_log + len(batch["frame"]), k_log + 1
+            for k, v in terms.items():
+                sums[k] = sums.get(k, 0.0) + v
+            done = step_in_epoch + 1
+            if env.log_metrics is not None and ((global_step + 1) % train_cfg.log_every_steps == 0 or done == steps):
+                # Rank 0's losses averaged over the steps since the last point; lr of the last step.
+                metrics = {f"train_{k}": v / k_log for k, v in sums.items() if k != "lr"}
+                metrics["lr"] = terms["lr"]
+                metrics["samples_per_s"] = n_log * env.world_size / max(time.perf_counter() - t_log, 1e-9)
+                env.log_metrics(metrics, global_step + 1)
+                t_log, n_log, k_log, sums = time.perf_counter(), 0, 0, {}
+            if (train_cfg.checkpoint_every_steps and (global_step + 1) % train_cfg.checkpoint_every_steps == 0
+                    and done < steps):
+                env.report({"epoch": epoch, "global_step": global_step + 1}, state(epoch, done))
+        start_step = 0
+        epoch_metrics: dict[str, float] = {"epoch": epoch + 1, "global_step": (epoch + 1) * steps}
+        last_epoch = epoch + 1 == optim_cfg.epochs
+        if val_index.n_frames and ((epoch + 1) % train_cfg.val_every_epochs == 0 or last_epoch):
+            last_val = validate(net, storage, val_index, env, train_cfg.val_batch_size)
+            extra["validation"] = last_val  # the latest checkpoint carries it to the driver's report
+            epoch_metrics.update(validation_metrics(last_val))
+            if env.log_metrics is not None:
+                env.log_metrics(validation_metrics(last_val), (epoch + 1) * steps)
+        checkpoint = (epoch + 1) % train_cfg.checkpoint_every_epochs == 0 or last_epoch
+        if checkpoint:
+            extra["replica_digests"] = check_replicas(_unwrap(net), env)
+        env.report(epoch_metrics, state(epoch + 1, 0) if checkpoint else None)
+    return _unwrap(net), last_val

@@ -1,0 +1,176 @@
+"""Units of work: deterministic keys, directions, fingerprints, and the stage definition record.
+
+A unit is one (stage, scene, direction). Its key ``<stage>/<scene>.<direction>`` names its marker,
+failure and heartbeat records; its outputs have deterministic names too (no random ids), so a rerun
+writes exactly the same objects.
+
+Directions (spec §3): ``orig`` maps with scan 0 and serves scan 1; ``flip`` maps with scan 1 and
+serves scan 0 — every frame is used once as an unseen query of a head trained on the other scan.
+
+A fingerprint is the hash of everything that determines a unit's output. It is kept as named parts
+(config sections, code, encoder, head, seed, inputs) so that a mismatch can say *which* changed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from marepo.config import to_dict
+
+DIRECTIONS = ("orig", "flip")
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+def map_scan_index(direction: str) -> int:
+    """Index of the scan the head of ``direction`` is trained on."""
+    if direction not in DIRECTIONS:
+        raise ValueError(f"direction: expected one of {DIRECTIONS}, got {direction!r}")
+    return 0 if direction == "orig" else 1
+
+
+def query_scan_index(direction: str) -> int:
+    """Index of the scan the head of ``direction`` serves (its unseen frames)."""
+    return 1 - map_scan_index(direction)
+
+
+def unit_name(scene: str, direction: str) -> str:
+    if "/" in scene or not scene:
+        raise ValueError(f"scene id must be a non-empty name without '/', got {scene!r}")
+    map_scan_index(direction)
+    return f"{scene}.{direction}"
+
+
+def parse_unit_name(name: str) -> tuple[str, str]:
+    scene, _, direction = name.rpartition(".")
+    map_scan_index(direction)
+    return scene, direction
+
+
+def digest(obj: Any) -> str:
+    """sha256 of a JSON-serialisable object (sorted keys), hex."""
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def config_digest(*sections: Any) -> str:
+    """Hash of dataclass config sections (their full resolved values)."""
+    return digest([to_dict(s) for s in sections])
+
+
+def file_sha256(path: Path | str, chunk: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def frames_digest(frames) -> str:
+    """Hash of a scan's inputs: per frame its id, intrinsics, pose and the image file's size and mtime
+    (a stat, not a read: planning 900 units must stay cheap). Copying a dataset with new mtimes
+    therefore counts as a change; use ``--force`` after a deliberate copy."""
+    records = []
+    for f in frames:
+        st = Path(f.image_path).stat()
+        records.append([f.frame_id, np.asarray(f.K_33).round(9).tolist(), np.asarray(f.pose_c2w_44).round(9).tolist(),
+                        st.st_size, st.st_mtime_ns])
+    return digest(records)
+
+
+def code_version(modules: list[str]) -> str:
+    """Package version + sha256 of the source files of ``modules`` (dotted names, e.g.
+    ``marepo.ace.mapping``); any edit to code that shapes a unit's output changes it."""
+    try:
+        version = metadata.version("marepo-scale")
+    except metadata.PackageNotFoundError:
+        version = "unknown"
+    hashes = {}
+    for module in modules:
+        path = REPO_ROOT / (module.replace(".", "/") + ".py")
+        if not path.is_file():
+            path = REPO_ROOT / module.replace(".", "/") / "__init__.py"
+        if not path.is_file():
+            raise FileNotFoundError(f"code_version: no source file for module {module!r} under {REPO_ROOT}")
+        hashes[module] = file_sha256(path)
+    return f"{version}+{digest(hashes)[:16]}"
+
+
+@dataclass(frozen=True)
+class Fingerprint:
+    """Named parts and their combined hash. ``changed(other)`` lists the parts that differ."""
+
+    parts: dict[str, str]
+
+    @property
+    def value(self) -> str:
+        return digest(self.parts)
+
+    def changed(self, recorded_parts: dict[str, str]) -> list[str]:
+        keys = sorted(set(self.parts) | set(recorded_parts))
+        return [k for k in keys if self.parts.get(k) != recorded_parts.get(k)]
+
+
+@dataclass(frozen=True)
+class Unit:
+    """One unit of work of a stage; ``payload`` carries what the stage function needs (picklable)."""
+
+    stage: str
+    scene: str
+    direction: str
+    fingerprint: Fingerprint
+    payload: dict = field(default_factory=dict, compare=False, hash=False)
+
+    @property
+    def name(self) -> str:
+        return unit_name(self.scene, self.direction)
+
+    @property
+    def key(self) -> str:
+        return f"{self.stage}/{self.name}"
+
+
+@dataclass
+class UnitResult:
+    """What a stage function wrote: object records from :func:`pipelines.markers.put` (key, bytes,
+    sha256), the number of rows, and extra facts for the marker."""
+
+    objects: list[dict]
+    rows: int
+    info: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class StageDef:
+    """A stage as the executor sees it. ``run(unit, storage, attempt) -> UnitResult`` runs anywhere (no Ray);
+    ``outputs(unit)`` lists the key prefixes a unit owns (deleted before a redo); ``resources`` the
+    per-task resources and retry budget; ``finalize(storage, units)`` writes the manifest."""
+
+    name: str
+    run: Callable[..., UnitResult]
+    outputs: Callable[[Unit], list[str]]
+    num_cpus: float
+    num_gpus: float
+    max_retries: int
+    finalize: Callable[..., Any] | None = None
+    # Exceptions that mean "this scene's input is bad": quarantined at once, not retried.
+    quarantine_on: tuple[type[BaseException], ...] = ()
+
+
+def resolve_scenes(run_cfg) -> tuple[list[str], list[str]]:
+    """``(train scenes, eval scenes)`` of a RunConfig: an empty train list means every scene of the
+    dataset that is not an eval scene. Unknown scene ids are an error naming them."""
+    from marepo.datasets import list_scenes
+    available = list_scenes(run_cfg.dataset, run_cfg.layout)
+    missing = sorted(set(run_cfg.train_scenes + run_cfg.eval_scenes) - set(available))
+    if missing:
+        raise ValueError(f"run.train_scenes/run.eval_scenes: {missing} not found in {run_cfg.dataset}")
+    evals = list(run_cfg.eval_scenes)
+    train = list(run_cfg.train_scenes) or [s for s in available if s not in set(evals)]
+    return train, evals

@@ -1,0 +1,44 @@
+"""The tiny world and the checks shared by the end-to-end pipeline tests (local run, Ray Job)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from conftest import SESSION_DIR
+from orchestration.cli import main
+
+# The demo preset shrunk to what two CPU cores finish in seconds per stage; sizes only, never the method.
+TINY: list[str] = []
+
+
+def set_args(overrides: list[str]) -> list[str]:
+    """``["a=1", "b=2"]`` -> ``["--set", "a=1", "--set", "b=2"]``."""
+    return [arg for item in overrides for arg in ("--set", item)]
+
+
+def tiny_world() -> Path:
+    """The tiny synthetic dataset, rendered once per test session (``marepo synth`` skips done scenes)."""
+    out = SESSION_DIR / "tiny-world"
+    assert main(["synth", "demo", *set_args([*TINY, f"run.dataset={out}"])]) == 0
+    return out
+
+
+def marker_snapshot(run_storage) -> dict[str, bytes]:
+    """Every completion record of the run (unit markers and stage ``_SUCCESS`` files) by key: a rerun
+    that redoes nothing leaves this identical."""
+    keys = [k for k in run_storage.list("") if k.startswith("_markers/") or k.endswith("/_SUCCESS")]
+    return {key: run_storage.read_bytes(key) for key in keys}
+
+
+def assert_pipeline_outputs(run_storage, summary: str) -> None:
+    """The run folder holds every stage's outputs and the summary shows the evaluation table."""
+    for stage_folder in ("map", "generate", "train", "finetune", "eval"):
+        assert run_storage.exists(f"{stage_folder}/_SUCCESS"), stage_folder
+    assert run_storage.list("heads/") and run_storage.list("shards/")
+    assert run_storage.exists("generate/manifest.parquet")
+    assert not run_storage.list("_failures/")
+    report = json.loads(run_storage.read_bytes("eval/report.json"))
+    table = run_storage.read_bytes("eval/table.md").decode()
+    assert table.strip() and table.strip() in summary
+    assert report  # per-scene and averaged metrics are checked by the evaluate stage's own tests

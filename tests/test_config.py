@@ -1,0 +1,104 @@
+"""Config machinery: strict validation, overrides, presets, round trips."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from dataclasses import dataclass, field
+from typing import Literal
+
+import pytest
+import yaml
+
+from marepo.config import ConfigError, apply_overrides, dump_yaml, from_dict, to_dict
+from pipelines.config import PRESET_DIR, config_from_dict, load_config
+
+
+@dataclass
+class Inner:
+    lr: float = 1e-3
+    steps: int = 10
+    mode: Literal["a", "b"] = "a"
+    sizes: tuple[int, int] = (480, 640)
+
+
+@dataclass
+class Outer:
+    name: str = "x"
+    inner: Inner = field(default_factory=Inner)
+    tags: list[str] = field(default_factory=list)
+    path: str | None = None
+
+
+def test_unknown_key_names_path_and_suggests():
+    with pytest.raises(ConfigError, match=r"inner\.stpes: unknown key \(did you mean 'steps'\?\)"):
+        from_dict(Outer, {"inner": {"stpes": 3}})
+
+
+@pytest.mark.parametrize("data, message", [
+    ({"inner": {"steps": 1.5}}, r"inner\.steps: expected an integer, got 1\.5"),
+    ({"inner": {"steps": True}}, r"inner\.steps: expected an integer"),
+    ({"inner": {"lr": "fast"}}, r"inner\.lr: expected a number"),
+    ({"inner": {"mode": "c"}}, r"inner\.mode: expected one of 'a', 'b'"),
+    ({"inner": {"sizes": [1, 2, 3]}}, r"inner\.sizes: expected 2 items"),
+    ({"inner": 5}, r"inner: expected a mapping"),
+    ({"tags": "solo"}, r"tags: expected a list"),
+])
+def test_type_errors_name_the_field(data, message):
+    with pytest.raises(ConfigError, match=message):
+        from_dict(Outer, data)
+
+
+def test_int_accepted_for_float_and_none_for_optional():
+    cfg = from_dict(Outer, {"inner": {"lr": 1}, "path": None})
+    assert cfg.inner.lr == 1.0 and isinstance(cfg.inner.lr, float)
+    assert cfg.path is None
+
+
+def test_overrides_parse_yaml_values_and_round_trip():
+    data = apply_overrides({}, ["inner.lr=1e-4", "inner.mode=b", "tags=[p, q]", "inner.sizes=[120, 160]"])
+    cfg = from_dict(Outer, data)
+    assert cfg.inner.lr == pytest.approx(1e-4)
+    assert cfg.inner.mode == "b" and cfg.tags == ["p", "q"] and cfg.inner.sizes == (120, 160)
+    assert from_dict(Outer, yaml.safe_load(dump_yaml(cfg))) == cfg
+
+
+def test_override_without_equals_is_rejected():
+    with pytest.raises(ConfigError, match="expected KEY=VALUE"):
+        apply_overrides({}, ["inner.lr"])
+
+
+@pytest.mark.parametrize("preset", sorted(p.stem for p in PRESET_DIR.glob("*.yaml")))
+def test_every_preset_loads_and_round_trips(preset):
+    cfg = load_config(preset)
+    assert cfg.run.name == preset
+    assert config_from_dict(to_dict(cfg)) == cfg
+
+
+def test_preset_error_names_the_file(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("run:\n  nmae: x\n")
+    with pytest.raises(ConfigError, match=r"bad\.yaml: run\.nmae: unknown key \(did you mean 'name'\?\)"):
+        load_config(str(bad))
+
+
+def test_base_inheritance_and_override(tmp_path):
+    child = tmp_path / "child.yaml"
+    child.write_text("base: demo\nrun:\n  seed: 7\n")
+    cfg = load_config(str(child), ["run.name=child-run"])
+    assert cfg.run.seed == 7 and cfg.run.name == "child-run"
+    assert cfg.run.dataset == load_config("demo").run.dataset
+
+
+def test_unknown_preset_lists_known_ones():
+    with pytest.raises(ConfigError, match="presets: .*demo"):
+        load_config("no-such-preset")
+
+
+def test_cli_config_show_and_error_exit_code():
+    ok = subprocess.run([sys.executable, "-m", "orchestration.cli", "config", "show", "demo", "--set", "run.seed=3"],
+                        capture_output=True, text=True, check=True)
+    assert yaml.safe_load(ok.stdout)["run"]["seed"] == 3
+    bad = subprocess.run([sys.executable, "-m", "orchestration.cli", "config", "show", "demo", "--set", "run.sed=3"],
+                         capture_output=True, text=True)
+    assert bad.returncode == 2 and "run.sed: unknown key" in bad.stderr

@@ -1,0 +1,158 @@
+"""Stages ``finetune`` and ``evaluate`` and ``marepo localize`` on one tiny synthetic scene (no Ray):
+a random-weight encoder, a briefly trained ``orig`` head and a small regressor stand in for a run."""
+
+import io
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+from marepo.ace.buffer import AugmentConfig
+from marepo.ace.encoder import Encoder
+from marepo.ace.head import HeadConfig
+from marepo.ace.mapping import MappingConfig, train_head
+from marepo.checkpoints import save_ace_encoder, save_ace_head
+from marepo.config import from_dict
+from marepo.datasets import read_scene
+from marepo.datasets.synth import SynthConfig, generate_dataset
+from marepo.geometry import invert_pose, pose_w2c_from_quat_t
+from marepo.metrics import pose_errors
+from marepo.regressor import MarepoRegressor
+from marepo.regressor.checkpoint import load_marepo_regressor, save_marepo_regressor
+from orchestration import tracking
+from orchestration.cli import main as cli_main
+from orchestration.eval_runner import run_evaluate, run_finetune
+from pipelines import evaluate, finetune, shards
+from pipelines.config import PipelineConfig
+from pipelines.generate import ENCODER_KEY, head_key
+from pipelines.storage import Storage
+
+SCENE = "s00000"
+
+
+def _read_pose_file(text: str) -> dict[str, np.ndarray]:
+    """name -> c2w pose of a reference-format pose file (w2c quaternion + translation per line)."""
+    out = {}
+    for line in text.strip().splitlines():
+        fields = line.split()
+        out[fields[0]] = invert_pose(pose_w2c_from_quat_t(np.array(fields[1:5], float), np.array(fields[5:8], float)))
+    return out
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    root = tmp_path_factory.mktemp("evalworld")
+    generate_dataset(SynthConfig(scenes=1, frames_per_scan=6, width=48, height=64, objects=4), "mapfree", root / "data")
+    cfg = from_dict(PipelineConfig, {
+        "run": {"name": "e", "storage": str(root / "runs"), "dataset": str(root / "data"), "layout": "mapfree",
+                "eval_scenes": [SCENE], "train_scenes": []},
+        "preprocess": {"short_side": 48},
+        "generate": {"variants": 2, "crop_height": 48, "crop_width": 64, "batch_size": 4, "device": "cpu"},
+        "regressor": {"d_model": 32, "nhead": 4, "nlayers": 3, "groups": 3,
+                      "optim": {"finetune_batch_size": 4, "finetune_epochs": 2, "finetune_lr": 1e-3}},
+        "evaluate": {"device": "cpu", "batch_size": 4},
+        "finetune": {"device": "cpu", "shuffle_window": 8},
+    })
+    scene = read_scene(root / "data" / SCENE, "mapfree")
+    torch.manual_seed(0)
+    encoder = Encoder().eval()
+    head, _ = train_head(scene.scans[0].frames, encoder, HeadConfig(width=32, num_blocks=0),
+                         MappingConfig(buffer_size=4096, samples_per_image=256, batch_size=512, epochs=2,
+                                       augment=AugmentConfig()), cfg.preprocess, 0, torch.device("cpu"))
+    run_storage = Storage.from_uri(cfg.run.storage).child(cfg.run.name)
+    for key, save, module in ((ENCODER_KEY, save_ace_encoder, encoder), (head_key(SCENE, "orig"), save_ace_head, head)):
+        buf = io.BytesIO()
+        save(module, buf)
+        run_storage.write_bytes(key, buf.getvalue())
+    buf = io.BytesIO()
+    save_marepo_regressor(MarepoRegressor(cfg.regressor), buf)
+    run_storage.write_bytes(evaluate.regressor_key(cfg.train.name), buf.getvalue())
+    tracking_uri = f"sqlite:///{root / 'mlflow.db'}"
+    parent = tracking.start_stage_run(tracking_uri, "eval-tests", None, "pipeline", {})
+    run_finetune(cfg, parent, run_storage, tracking_uri)
+    run_evaluate(cfg, parent, run_storage, tracking_uri)
+    return SimpleNamespace(root=root, cfg=cfg, scene=scene, storage=run_storage, tracking_uri=tracking_uri,
+                           parent=parent)
+
+
+def test_finetune_trains_on_the_mapping_scan_only(world):
+    storage = world.storage
+    data = storage.child(f"finetune/{SCENE}/data")
+    table = data.read_parquet(data.read_parquet("manifest.parquet").column("key").to_pylist())
+    mapping_ids = [f.frame_id for f in world.scene.scans[0].frames]
+    rows = shards.decode_batch(table)
+    assert sorted(set(rows["frame"])) == sorted(mapping_ids)
+    assert len(rows["frame"]) == len(mapping_ids) * 3  # original + 2 variants each
+    # The originals carry the mapping scan's poses (frame ids alone may repeat across scans).
+    mapping_poses = {f.frame_id: f.pose_c2w_44 for f in world.scene.scans[0].frames}
+    for i in np.flatnonzero(rows["variant"] == -1):
+        pose = rows["pose_c2w_b44"][i].astype(np.float64)
+        pose[:3, 3] += rows["mean_b3"][i]
+        np.testing.assert_allclose(pose, mapping_poses[rows["frame"][i]], atol=1e-4)
+    base = load_marepo_regressor(io.BytesIO(storage.read_bytes(evaluate.regressor_key("regressor"))))
+    tuned = load_marepo_regressor(io.BytesIO(storage.read_bytes(finetune.model_key(SCENE))))
+    changed = [k for k, v in base.state_dict().items() if not torch.equal(v, tuned.state_dict()[k])]
+    assert "fc_t.weight" in changed and len(changed) > len(base.state_dict()) // 2
+    assert storage.read_json("finetune/_SUCCESS")["scenes"][0]["frames"] == len(mapping_ids)
+
+
+def test_evaluate_report_table_and_pose_files_agree(world):
+    storage = world.storage
+    report = storage.read_json("eval/report.json")
+    assert list(report["methods"]) == ["ace", "marepo", "marepo_s"]
+    gt = {f.frame_id: f.pose_c2w_44 for f in world.scene.scans[1].frames}
+    table = storage.read_bytes("eval/table.md").decode()
+    for method, result in report["methods"].items():
+        poses = _read_pose_file(storage.read_bytes(f"eval/poses/{method}/{SCENE}.txt").decode())
+        assert sorted(poses) == sorted(gt)
+        names = sorted(gt)
+        t_err, r_err = pose_errors(np.stack([poses[n] for n in names]), np.stack([gt[n] for n in names]))
+        scene = result["scenes"][0]
+        assert scene["median_t_m"] == pytest.approx(float(np.median(t_err)), abs=1e-6)
+        assert scene["median_r_deg"] == pytest.approx(float(np.median(r_err)), abs=1e-4)
+        assert scene["fps"] > 0 and result["average"]["median_t_m"] == scene["median_t_m"]
+        assert f"{scene['median_t_m'] * 100:.1f} / {scene['median_r_deg']:.2f}" in table
+    for name in ("error_cdf.png", "trajectories_ace.png", "trajectories_marepo.png", "trajectories_marepo_s.png"):
+        assert storage.read_bytes(f"eval/plots/{name}")[:4] == b"\x89PNG"
+
+
+def test_evaluate_is_tracked_in_mlflow(world):
+    mlc = tracking.client(world.tracking_uri)
+    runs = mlc.search_runs([mlc.get_run(world.parent).info.experiment_id],
+                           f"tags.mlflow.parentRunId = '{world.parent}'")
+    by_stage = {r.data.tags[tracking.STAGE_TAG]: r for r in runs}
+    assert set(by_stage) == {"finetune", "evaluate"}
+    run = by_stage["evaluate"]
+    report = world.storage.read_json("eval/report.json")
+    assert run.data.metrics["marepo/median_t_m"] == pytest.approx(report["methods"]["marepo"]["average"]["median_t_m"])
+    assert f"marepo_s/{SCENE}/pct_10cm5deg" in run.data.metrics
+    assert {a.path for a in mlc.list_artifacts(run.info.run_id)} >= {"report.json", "table.md", "plots"}
+
+
+def test_localize_cli_matches_the_evaluated_poses(world, tmp_path):
+    scene_dir = world.root / "data" / SCENE
+    run_dir = world.root / "runs" / "e"
+    out = tmp_path / "out"
+    rc = cli_main(["localize", "--images", str(scene_dir / "seq1"), "--head", str(run_dir / "heads" / SCENE / "orig.pt"),
+                   "--regressor", str(run_dir / "train" / "regressor" / "regressor.pt"),
+                   "--intrinsics", str(scene_dir / "intrinsics.txt"), "--out", str(out), "--short-side", "48"])
+    assert rc == 0
+    localized = _read_pose_file((out / "poses.txt").read_text())
+    evaluated = _read_pose_file(world.storage.read_bytes(f"eval/poses/marepo/{SCENE}.txt").decode())
+    frame_ids = {f.image_path.name: f.frame_id for f in world.scene.scans[1].frames}
+    assert len(localized) == len(evaluated) == 6
+    for name, pose in localized.items():
+        np.testing.assert_allclose(pose, evaluated[frame_ids[name]], atol=1e-4)
+    lines = (out / "submission.txt").read_text().splitlines()
+    assert len(lines) == 6 and all(line.startswith("seq1/") and line.endswith(" 1.000000") for line in lines)
+
+
+def test_localize_names_a_bad_intrinsics_line(world, tmp_path):
+    bad = tmp_path / "intrinsics.txt"
+    bad.write_text("seq1/frame_00000.jpg 100 100 24\n")
+    rc = cli_main(["localize", "--images", str(world.root / "data" / SCENE / "seq1"),
+                   "--head", str(world.root / "runs/e/heads" / SCENE / "orig.pt"),
+                   "--regressor", str(world.root / "runs/e/train/regressor/regressor.pt"),
+                   "--intrinsics", str(bad), "--out", str(tmp_path / "o")])
+    assert rc == 2

@@ -1,0 +1,202 @@
+"""Stages ``map`` + ``generate`` on a real local Ray cluster and the real S3 server (SeaweedFS).
+
+A tiny synthetic world (3 scenes x 2 directions, 48x64 frames, tiny heads). One uninterrupted run is
+the reference; the fault runs (a worker SIGKILLed mid-unit, a driver SIGKILLed mid-stage, corrupted
+objects, a changed config) must end with a dataset identical to it, row for row.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pytest
+import torch
+
+from marepo.ace.encoder import Encoder
+from marepo.checkpoints import save_ace_encoder
+from marepo.datasets.synth import SynthConfig, generate_dataset
+from orchestration import executor
+from pipelines import markers, shards
+from pipelines.config import config_from_dict
+from pipelines.manifest import read_manifest, train_frames
+from pipelines.status import run_status
+from pipelines.storage import Storage
+
+pytestmark = pytest.mark.slow
+
+SCENES = ["s00000", "s00001", "s00002"]
+VARIANTS = 2
+FRAMES = 6
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    root = tmp_path_factory.mktemp("genworld")
+    generate_dataset(SynthConfig(scenes=len(SCENES), frames_per_scan=FRAMES, width=48, height=64, objects=4),
+                     "mapfree", root / "data")
+    torch.manual_seed(0)
+    with open(root / "encoder.pt", "wb") as f:
+        save_ace_encoder(Encoder(), f)
+    return root
+
+
+def config_dict(world: Path, storage: str, name: str) -> dict:
+    return {
+        "run": {"name": name, "storage": storage, "dataset": str(world / "data"), "layout": "mapfree", "seed": 3},
+        "preprocess": {"short_side": 48},
+        "encoder": {"path": str(world / "encoder.pt")},
+        "head": {"width": 32, "num_blocks": 0},
+        "mapping": {"buffer_size": 4096, "samples_per_image": 256, "batch_size": 512, "epochs": 2},
+        "ransac": {"hypotheses": 16, "max_tries": 200},
+        "map": {"num_cpus": 1, "holdout_every": 3},
+        "generate": {"variants": VARIANTS, "crop_height": 48, "crop_width": 64, "batch_size": 6,
+                     "rows_per_shard": 6, "num_cpus": 1, "device": "cpu"},
+    }
+
+
+def dataset_rows(storage) -> dict:
+    """All rows of the run in manifest order, decoded."""
+    manifest = read_manifest(storage, "generate")
+    table = storage.read_parquet(manifest.column("key").to_pylist())
+    return shards.decode_batch(table)
+
+
+def assert_same_rows(a: dict, b: dict) -> None:
+    for key in ("scene", "direction", "frame", "variant"):
+        assert list(a[key]) == list(b[key]), key
+    for key in ("sc_b3hw", "mask_b1hw", "K_b33", "pose_c2w_b44", "mean_b3"):
+        assert np.array_equal(a[key], b[key]), key
+
+
+def run_both(cfg):
+    return executor.run_map(cfg), executor.run_generate(cfg)
+
+
+@pytest.fixture(scope="module")
+def reference(world, ray_cluster, s3_server):
+    storage_root = f"s3://{s3_server.bucket}/genpipe-{os.getpid()}"
+    cfg = config_from_dict(config_dict(world, storage_root, "reference"))
+    run_both(cfg)
+    storage = Storage.from_uri(storage_root).child("reference")
+    return {"cfg": cfg, "storage": storage, "root": storage_root, "rows": dataset_rows(storage)}
+
+
+def test_both_stages_complete_with_manifest_matching_the_markers(reference):
+    storage = reference["storage"]
+    rows = reference["rows"]
+    n = len(SCENES) * 2 * FRAMES * (1 + VARIANTS)
+    assert len(rows["frame"]) == n
+    keys = set(zip(rows["scene"], rows["direction"], rows["frame"], rows["variant"].tolist()))
+    assert len(keys) == n  # no duplicates, none lost
+    for stage, units in (("map", 6), ("generate", 6)):
+        assert len(storage.list(f"_markers/{stage}/")) == units
+        success = storage.read_json(f"{stage}/_SUCCESS")
+        assert success["units"] == units and success["quarantined"] == {}
+    manifest = read_manifest(storage, "generate")
+    from_markers = {}
+    for key in storage.list("_markers/generate/"):
+        for obj in storage.read_json(key)["objects"]:
+            from_markers[obj["key"]] = (obj["rows"], obj["bytes"], obj["sha256"])
+    assert {r["key"]: (r["rows"], r["bytes"], r["sha256"]) for r in manifest.to_pylist()} == from_markers
+    assert sum(manifest.column("rows").to_pylist()) == n
+    frames = train_frames(manifest)
+    assert frames.num_rows == len(SCENES) * 2 * FRAMES and set(frames.column("variants").to_pylist()) == {3}
+    # The frame index points at the right rows.
+    first = frames.to_pylist()[4]
+    table = storage.read_parquet(first["key"]).slice(first["row_start"], first["variants"])
+    assert set(table.column("frame").to_pylist()) == {first["frame"]}
+    # orig serves scan 1 (seq1) and flip serves scan 0 (seq0): both scans' frame ids appear per scene.
+    assert json.loads(storage.read_bytes("heads/s00000/flip.json"))["mapping_scan"] == "seq1"
+    status = run_status(reference["cfg"], storage)
+    for st in status["stages"]:
+        if st["stage"] in ("map", "generate"):
+            assert st["counts"]["done"] == 6 and st["total"] == 6 and st["success"]
+
+
+def test_worker_killed_mid_unit_is_retried_and_rows_are_identical(world, reference, monkeypatch):
+    monkeypatch.setenv(markers.FAULT_ENV, "generate/s00001.flip@1:after_shard_0,map/s00002.orig@1:after_training")
+    cfg = config_from_dict(config_dict(world, reference["root"], "sigkill"))
+    run_both(cfg)
+    storage = Storage.from_uri(reference["root"]).child("sigkill")
+    attempts = {k.rsplit("/", 1)[1]: storage.read_json(k)["attempt"]
+                for k in storage.list("_markers/generate/") + storage.list("_markers/map/")}
+    assert attempts.pop("s00001.flip.json") == 2  # generate: killed after its first shard
+    assert storage.read_json("_markers/map/s00002.orig.json")["attempt"] == 2
+    assert_same_rows(dataset_rows(storage), reference["rows"])
+
+
+def _wait_for(predicate, timeout_s: float, what: str):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.2)
+    raise AssertionError(f"timed out after {timeout_s}s waiting for {what}")
+
+
+def test_driver_killed_mid_run_resumes_only_unfinished_units(world, reference, ray_cluster):
+    cfg_data = config_dict(world, reference["root"], "driverkill")
+    cfg_data["ray"] = {"address": ray_cluster.get_runtime_context().gcs_address}
+    script = ("import json, sys; from pipelines.config import config_from_dict; from orchestration import executor; "
+              "cfg = config_from_dict(json.loads(sys.argv[1])); executor.run_map(cfg); executor.run_generate(cfg)")
+    driver = subprocess.Popen([sys.executable, "-c", script, json.dumps(cfg_data)], cwd=REPO,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    storage = Storage.from_uri(reference["root"]).child("driverkill")
+    try:
+        _wait_for(lambda: len(storage.list("_markers/generate/")) >= 1 or driver.poll() is not None, 240,
+                  "a generate marker")
+    finally:
+        driver.send_signal(signal.SIGKILL)
+        driver.wait()
+    done_before = set(storage.list("_markers/generate/"))
+    assert len(storage.list("_markers/map/")) == 6 and 1 <= len(done_before) < 6, driver.stderr.read()[-2000:]
+    # After the heartbeats went stale, status shows what was cut off.
+    cfg = config_from_dict({k: v for k, v in cfg_data.items() if k != "ray"})
+    later = run_status(cfg, storage)
+    gen = next(st for st in later["stages"] if st["stage"] == "generate")
+    assert gen["counts"]["done"] == len(done_before) and not gen["success"]
+
+    map_finished = {k: storage.read_json(k)["timings"]["finished"] for k in storage.list("_markers/map/")}
+    executor.run_map(cfg)  # the same command again (in this process)
+    executor.run_generate(cfg)
+    assert {k: storage.read_json(k)["timings"]["finished"] for k in storage.list("_markers/map/")} == map_finished
+    markers_after = {k: storage.read_json(k) for k in storage.list("_markers/generate/")}
+    assert len(markers_after) == 6
+    for key in done_before:  # finished units were not re-executed
+        assert markers_after[key]["attempt"] == 1
+    assert_same_rows(dataset_rows(storage), reference["rows"])
+
+
+def test_corrupted_shard_and_marker_are_redone(reference):
+    storage, cfg = reference["storage"], reference["cfg"]
+    shard = "shards/s00000/orig/part-00001.parquet"
+    storage.write_bytes(shard, storage.read_bytes(shard)[:-100])
+    storage.write_bytes("_markers/generate/s00002.flip.json", b"{ not json")
+    before = {k: storage.read_json(k)["timings"]["finished"] for k in storage.list("_markers/generate/")
+              if not k.endswith("s00002.flip.json")}
+    executor.run_generate(cfg)
+    after = {k: storage.read_json(k)["timings"]["finished"] for k in storage.list("_markers/generate/")}
+    redone = {k for k in before if after[k] != before[k]} | {"_markers/generate/s00002.flip.json"}
+    assert redone == {"_markers/generate/s00000.orig.json", "_markers/generate/s00002.flip.json"}
+    assert_same_rows(dataset_rows(storage), reference["rows"])
+
+
+def test_config_change_is_detected_and_reported(world, reference):
+    data = config_dict(world, reference["root"], "reference")
+    data["generate"]["rotation_deg"] = 5.0
+    cfg = config_from_dict(data)
+    listing = reference["storage"].list("")
+    with pytest.raises(markers.FingerprintMismatch, match=r"generate/s00000\.orig: changed config"):
+        executor.run_generate(cfg)
+    assert reference["storage"].list("") == listing  # nothing rewritten, nothing deleted

@@ -1,0 +1,175 @@
+"""One ``generate`` unit end to end without Ray: row layout, geometry of the variants, determinism."""
+
+import hashlib
+import io
+from functools import partial
+from types import SimpleNamespace
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from marepo.ace.buffer import AugmentConfig
+from marepo.ace.encoder import Encoder
+from marepo.ace.head import HeadConfig
+from marepo.ace.mapping import MappingConfig, train_head
+from marepo.checkpoints import save_ace_encoder, save_ace_head
+from marepo.datasets import load_depth, read_scene
+from marepo.datasets.synth import SynthConfig, generate_dataset
+from marepo.image import PreprocessConfig, load_gray, preprocess
+from pipelines import generate, markers, shards
+from pipelines.storage import Storage
+from pipelines.units import Fingerprint, Unit
+
+PRE = PreprocessConfig(short_side=48)
+GEN = generate.GenerateConfig(variants=3, crop_height=48, crop_width=64, batch_size=5, rows_per_shard=8,
+                              store_images=True, device="cpu")
+
+
+@pytest.fixture(scope="module")
+def unit_world(tmp_path_factory):
+    """One tiny synthetic scene, a random-weight encoder and a briefly trained head on scan 0."""
+    root = tmp_path_factory.mktemp("genunit")
+    generate_dataset(SynthConfig(scenes=1, frames_per_scan=6, width=48, height=64, objects=4), "mapfree",
+                     root / "data")
+    scene = read_scene(root / "data" / "s00000", "mapfree")
+    torch.manual_seed(0)
+    encoder = Encoder().eval()
+    head, _ = train_head(scene.scans[0].frames, encoder, HeadConfig(width=32, num_blocks=0),
+                         MappingConfig(buffer_size=4096, samples_per_image=256, batch_size=512, epochs=2,
+                                       augment=AugmentConfig()), PRE, 0, torch.device("cpu"))
+    storage = Storage.from_uri(root / "run")
+    enc_buf, head_buf = io.BytesIO(), io.BytesIO()
+    save_ace_encoder(encoder, enc_buf)
+    save_ace_head(head, head_buf)
+    storage.write_bytes(generate.ENCODER_KEY, enc_buf.getvalue())
+    storage.write_bytes(generate.head_key("s00000", "orig"), head_buf.getvalue())
+    payload = {"dataset": str(root / "data"), "layout": "mapfree", "seed": 7,
+               "encoder_sha256": hashlib.sha256(enc_buf.getvalue()).hexdigest(),
+               "head_sha256": hashlib.sha256(head_buf.getvalue()).hexdigest()}
+    unit = Unit("generate", "s00000", "orig", Fingerprint({"config": "test"}), payload)
+    stage = generate.stage_def(SimpleNamespace(generate=GEN, preprocess=PRE))
+    summary = markers.run_unit(stage, unit, storage)
+    marker = storage.read_json(markers.marker_key("generate", unit.name))
+    table = storage.read_parquet([o["key"] for o in marker["objects"]])
+    return SimpleNamespace(scene=scene, encoder=encoder, head=head, storage=storage, unit=unit, stage=stage,
+                           summary=summary, marker=marker, table=table)
+
+
+def test_rows_cover_the_query_scan_in_frame_and_variant_order(unit_world):
+    w = unit_world
+    query_ids = [f.frame_id for f in w.scene.scans[1].frames]  # orig serves scan 1
+    assert w.summary["rows"] == len(query_ids) * 4
+    assert [o["key"] for o in w.marker["objects"]] == [generate.shard_key("s00000", "orig", k) for k in range(3)]
+    rows = shards.decode_batch(w.table)
+    assert list(rows["frame"]) == [f for f in query_ids for _ in range(4)]
+    assert list(rows["variant"]) == [-1, 0, 1, 2] * len(query_ids)
+    assert rows["sc_b3hw"].shape == (24, 3, 8, 6)  # portrait 48x64 frames, crop transposed to match
+    assert [o["frames"] for o in w.marker["objects"]] == [[[query_ids[2 * k], 0], [query_ids[2 * k + 1], 4]]
+                                                         for k in range(3)]
+    timings = w.marker["info"]["timings"]
+    assert timings["compute_s"] > 0 and timings["decode_augment_s"] > 0 and timings["encode_write_s"] > 0
+
+
+def test_original_rows_equal_the_head_on_the_preprocessed_frame(unit_world):
+    w = unit_world
+    rows = shards.decode_batch(w.table)
+    mean = w.head.mean.double().numpy().reshape(3)
+    for n, frame in enumerate(w.scene.scans[1].frames):
+        r = 4 * n
+        image_1hw, K = preprocess(load_gray(frame.image_path), frame.K_33, PRE)
+        with torch.no_grad():
+            sc_3hw = w.head(w.encoder(image_1hw[None]))[0].double().numpy()
+        assert np.abs(rows["sc_b3hw"][r] + mean[:, None, None] - sc_3hw).max() <= 1.1e-3
+        assert rows["mask_b1hw"][r].all()
+        np.testing.assert_allclose(rows["K_b33"][r], K, rtol=1e-6)
+        expected_pose = frame.pose_c2w_44.copy()
+        expected_pose[:3, 3] -= mean
+        np.testing.assert_allclose(rows["pose_c2w_b44"][r], expected_pose, atol=1e-5)
+        np.testing.assert_allclose(rows["mean_b3"][r], mean, atol=1e-6)
+
+
+def _source_pixels(K_v, pose_v, K_o, pose_o, uv_n2, flip=False):
+    """Where the variant camera's pixels look in the original image (pure rotation about the centre)."""
+    R = pose_o[:3, :3].T @ pose_v[:3, :3]
+    if flip:
+        R = R.T
+    rays = np.linalg.inv(K_v) @ np.c_[uv_n2, np.ones(len(uv_n2))].T
+    p = K_o @ (R @ rays)
+    return (p[:2] / p[2]).T
+
+
+def test_augmented_rows_keep_image_pose_and_intrinsics_consistent(unit_world):
+    """Each stored variant image, looked up through its stored K and pose, shows the original frame:
+    far closer than with the rotation reversed (which a sign error in pose @ Rz would give)."""
+    w = unit_world
+    rows = shards.decode_batch(w.table)
+    images = w.table.column("image_png").to_pylist()
+    errors, controls = [], []
+    for n, frame in enumerate(w.scene.scans[1].frames):
+        original, K_o = preprocess(load_gray(frame.image_path), frame.K_33, PRE)
+        original_u8 = np.clip((original[0].numpy() * 0.25 + 0.4) * 255, 0, 255).astype(np.float32)
+        for v in range(3):
+            r = 4 * n + 1 + v
+            image = cv2.imdecode(np.frombuffer(images[r], np.uint8), cv2.IMREAD_GRAYSCALE).astype(np.float32)
+            K_v, pose_v = rows["K_b33"][r].astype(np.float64), rows["pose_c2w_b44"][r].astype(np.float64)
+            vv, uu = np.nonzero(image >= 0)
+            uv = np.c_[uu + 0.5, vv + 0.5]
+            for flip, out in ((False, errors), (True, controls)):
+                src = _source_pixels(K_v, pose_v, K_o, frame.pose_c2w_44, uv, flip) - 0.5
+                inside = ((src[:, 0] > 1) & (src[:, 0] < original_u8.shape[1] - 2) &
+                          (src[:, 1] > 1) & (src[:, 1] < original_u8.shape[0] - 2))
+                looked_up = cv2.remap(original_u8, src[:, 0].astype(np.float32).reshape(-1, 1),
+                                      src[:, 1].astype(np.float32).reshape(-1, 1), cv2.INTER_LINEAR)[:, 0]
+                out.append(np.median(np.abs(looked_up - image[vv, uu])[inside]))
+    # Measured: 0.8 grey levels (interpolation only) against 7.0 with the rotation reversed.
+    assert np.median(errors) < 3.0
+    assert np.median(controls) > 3.0 * np.median(errors)
+
+
+def test_generated_coordinates_agree_with_depth_within_the_heads_accuracy(unit_world):
+    w = unit_world
+    rows = shards.decode_batch(w.table)
+    mean = rows["mean_b3"][0].astype(np.float64)
+
+    def gt_errors(r, frame):
+        K_v = rows["K_b33"][r].astype(np.float64)
+        pose_v = rows["pose_c2w_b44"][r].astype(np.float64)
+        pose_v[:3, 3] += mean
+        depth = load_depth(frame.depth_path)
+        h, w_ = rows["sc_b3hw"].shape[2:]
+        jj, ii = np.meshgrid(np.arange(w_), np.arange(h))
+        uv = np.c_[8 * jj.ravel() + 4.0, 8 * ii.ravel() + 4.0]
+        rays_v = np.linalg.inv(K_v) @ np.c_[uv, np.ones(len(uv))].T
+        rays_o = frame.pose_c2w_44[:3, :3].T @ pose_v[:3, :3] @ rays_v
+        p = frame.K_33 @ rays_o
+        src = (p[:2] / p[2]).T
+        x = np.clip(src[:, 0].astype(int), 0, depth.shape[1] - 1)
+        y = np.clip(src[:, 1].astype(int), 0, depth.shape[0] - 1)
+        z = depth[y, x]
+        X_c = rays_o * (z / rays_o[2])
+        X_w = (frame.pose_c2w_44[:3, :3] @ X_c).T + frame.pose_c2w_44[:3, 3]
+        valid = rows["mask_b1hw"][r].ravel() & (z > 0)
+        sc = rows["sc_b3hw"][r].reshape(3, -1).T.astype(np.float64) + mean
+        return np.linalg.norm(sc - X_w, axis=1)[valid]
+
+    frames = w.scene.scans[1].frames
+    original = np.concatenate([gt_errors(4 * n, f) for n, f in enumerate(frames)])
+    variants = np.concatenate([gt_errors(4 * n + 1 + v, f) for n, f in enumerate(frames) for v in range(3)])
+    # The head's accuracy on its unseen frames (variant -1 is its plain prediction): the augmented
+    # variants' coordinates must agree with the depth of the pixels they were placed at as well.
+    head_median = float(np.median(original))
+    assert np.isfinite(head_median)
+    assert float(np.median(variants)) <= 1.5 * head_median + 0.1
+
+
+def test_rerun_produces_identical_objects(unit_world):
+    w = unit_world
+    first = {o["key"]: o["sha256"] for o in w.marker["objects"]}
+    markers.clean_unit(w.storage, w.unit, w.stage.outputs(w.unit))
+    generate._ENCODERS.clear()
+    summary = markers.run_unit(w.stage, w.unit, w.storage)
+    again = w.storage.read_json(markers.marker_key("generate", w.unit.name))
+    assert {o["key"]: o["sha256"] for o in again["objects"]} == first
+    assert summary["attempt"] == 1

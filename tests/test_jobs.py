@@ -1,0 +1,115 @@
+"""`marepo submit` on a real `ray start --head` cluster: the demo pipeline as a Ray Job on the tiny
+world, then a resubmission that resumes the run (a new attempt that redoes nothing)."""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from mlflow.tracking import MlflowClient
+
+from orchestration import jobs
+from orchestration.cli import main
+from orchestration.pipeline import MLFLOW_RECORD_KEY, STAGES
+from pipeline_helpers import TINY, assert_pipeline_outputs, marker_snapshot, set_args, tiny_world
+from pipelines.config import load_config
+from pipelines.storage import Storage
+
+JOB_DEADLINE_S = 240
+
+
+def _wait(address: str, submission_id: str) -> str:
+    deadline = time.monotonic() + JOB_DEADLINE_S
+    while (status := jobs.job_status(address, submission_id)) not in ("SUCCEEDED", "FAILED", "STOPPED"):
+        assert time.monotonic() < deadline, f"{submission_id} still {status} after {JOB_DEADLINE_S} s"
+        time.sleep(0.5)
+    return status
+
+
+def test_submit_runs_the_pipeline_and_resubmitting_resumes_it(ray_head, tmp_path, capsys):
+    address = ray_head.dashboard_url
+    storage = tmp_path / "runs"
+    overrides = [*TINY, f"run.dataset={tiny_world()}"]
+    argv = ["submit", "demo", *set_args(overrides), "--address", address, "--storage", str(storage),
+            "--python", sys.executable]
+    cfg = load_config("demo", overrides)
+    base = jobs.submission_base_id(cfg)
+
+    assert main(argv) == 0
+    assert f"submitted {base}: attempt 1" in capsys.readouterr().out
+    # While it runs, a resubmission reports the running attempt instead of starting a second driver.
+    assert main(argv) == 0
+    assert f"{base}: attempt 1 of run 'demo' is already" in capsys.readouterr().out
+    # Status reads storage only, so it works while the job runs.
+    assert main(["status", "demo", *set_args(overrides), "--storage", str(storage), "--json"]) == 0
+    assert [st["stage"] for st in json.loads(capsys.readouterr().out)["stages"]] == list(STAGES)
+    status = _wait(address, base)
+    logs = jobs.job_logs(address, base)
+    assert status == "SUCCEEDED", logs[-3000:]
+    assert f"ran: {', '.join(STAGES)}; skipped as already done: nothing" in logs
+
+    run_storage = Storage.from_uri(storage).child("demo")
+    assert_pipeline_outputs(run_storage, logs)
+    # The default MLflow store is SQLite in the (shared) run folder; the job's parent run finished.
+    parent_id = run_storage.read_json(MLFLOW_RECORD_KEY)["mlflow_run_id"]
+    mlc = MlflowClient(f"sqlite:///{storage / 'demo' / 'mlflow.db'}")
+    assert mlc.get_run(parent_id).info.status == "FINISHED"
+    children = mlc.search_runs([mlc.get_run(parent_id).info.experiment_id],
+                               f"tags.mlflow.parentRunId = '{parent_id}'")
+    assert "train" in {c.data.tags.get("marepo.stage") for c in children}
+
+    before = marker_snapshot(run_storage)
+    assert main(argv) == 0
+    assert f"submitted {base}-a2: attempt 2 of run 'demo' (earlier attempts: {base})" in capsys.readouterr().out
+    status = _wait(address, f"{base}-a2")
+    logs = jobs.job_logs(address, f"{base}-a2")
+    assert status == "SUCCEEDED", logs[-3000:]
+    assert f"ran: nothing; skipped as already done: {', '.join(STAGES)}" in logs
+    assert marker_snapshot(run_storage) == before
+    assert run_storage.read_json(MLFLOW_RECORD_KEY)["mlflow_run_id"] == parent_id
+
+    assert main(["jobs", "list", "--address", address, "--run", "demo"]) == 0
+    listing = capsys.readouterr().out
+    assert f"{base}-a2  SUCCEEDED" in listing and f"{base}     SUCCEEDED" in listing
+    assert main(["jobs", "stop", f"{base}-a2", "--address", address]) == 0
+    assert "already ended (status SUCCEEDED)" in capsys.readouterr().out
+
+
+def test_submit_refuses_paths_the_cluster_cannot_see():
+    cfg = load_config("demo")  # run.storage ./runs and run.dataset ./data/demo are relative
+    with pytest.raises(jobs.JobsError, match=r"run.storage './runs' is a relative local path"):
+        jobs.submit("http://127.0.0.1:9", cfg, "demo", [])
+    cfg = load_config("demo", ["run.storage=s3://bucket/runs", "run.dataset=/data/demo"])
+    with pytest.raises(jobs.JobsError, match="pass --mlflow-uri"):
+        jobs.submit("http://127.0.0.1:9", cfg, "demo", [])
+
+
+def test_missing_ray_token_is_explained(tmp_path, monkeypatch):
+    monkeypatch.delenv("RAY_AUTH_TOKEN", raising=False)
+    monkeypatch.delenv("RAY_AUTH_MODE", raising=False)
+    monkeypatch.setenv("RAY_AUTH_TOKEN_PATH", str(tmp_path / "absent"))
+    with pytest.raises(jobs.JobsError, match=r"cannot read .*absent.*ray get-auth-token"):
+        jobs.client("http://127.0.0.1:9")
+    (tmp_path / "absent").write_text("tok\n")
+    jobs.check_auth_token()  # a readable token passes
+
+
+def test_entrypoint_is_the_run_command_joining_the_cluster():
+    entrypoint = jobs.build_entrypoint("configs/demo.yaml", ["train.epochs=1"], "s3://b/runs", None, "python")
+    argv = entrypoint.split()
+    assert argv[:4] == ["python", "-m", "orchestration.cli", "run"]
+    from orchestration.cli import build_parser
+    args = build_parser().parse_args(argv[3:])
+    assert (args.config, args.overrides, args.storage, args.ray_address) == (
+        "configs/demo.yaml", ["train.epochs=1"], "s3://b/runs", "auto")
+    assert jobs.config_arg_for_cluster("demo") == "configs/demo.yaml"
+    with pytest.raises(jobs.JobsError, match="outside the package directory"):
+        outside = Path("/tmp") / "marepo-outside-config.yaml"
+        outside.write_text("run: {name: x}\n")
+        try:
+            jobs.config_arg_for_cluster(str(outside))
+        finally:
+            outside.unlink()

@@ -1,0 +1,78 @@
+"""`marepo run` end to end on the tiny world: storage on the real S3 server, MLflow on a real
+`mlflow server`, all five stages; then a rerun that does nothing, and a changed config that is refused."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import yaml
+from mlflow.tracking import MlflowClient
+
+from orchestration.cli import main
+from orchestration.pipeline import MLFLOW_RECORD_KEY, STAGES, PipelineError, check_and_write_config
+from pipeline_helpers import TINY, assert_pipeline_outputs, marker_snapshot, set_args, tiny_world
+from pipelines.config import load_config
+from pipelines.storage import Storage
+
+
+def test_changed_output_settings_are_refused_with_the_changed_keys(local_uri):
+    run_storage = Storage.from_uri(local_uri).child("demo")
+    cfg = load_config("demo")
+    assert check_and_write_config(run_storage, cfg, force=False) == []
+    # Placement may change between invocations of one run (local first, then on a cluster).
+    moved = load_config("demo", ["ray.num_cpus=1", "map.num_cpus=2", "mlflow.experiment=elsewhere"])
+    assert check_and_write_config(run_storage, moved, force=False) == []
+    changed = load_config("demo", ["run.seed=7", "generate.variants=3"])
+    try:
+        check_and_write_config(run_storage, changed, force=False)
+    except PipelineError as exc:
+        message = str(exc)
+    else:
+        raise AssertionError("a changed seed and variant count must be refused")
+    assert "run.seed: 0 -> 7" in message and "generate.variants:" in message and "--force" in message
+    saved = yaml.safe_load(run_storage.read_bytes("config.yaml"))
+    assert saved["run"]["seed"] == 0  # the refused config was not written
+    assert check_and_write_config(run_storage, changed, force=True) == [
+        f"generate.variants: {cfg.generate.variants!r} -> 3", "run.seed: 0 -> 7"]
+    assert yaml.safe_load(run_storage.read_bytes("config.yaml"))["run"]["seed"] == 7
+
+
+def test_pipeline_on_s3_and_mlflow_server(s3_uri, mlflow_server, ray_cluster, capsys):
+    dataset = tiny_world()
+    overrides = set_args([*TINY, f"run.dataset={dataset}"])
+    argv = ["run", "demo", *overrides, "--storage", s3_uri, "--mlflow-uri", mlflow_server.tracking_uri]
+    assert main(argv) == 0
+    first = capsys.readouterr().out
+    assert f"ran: {', '.join(STAGES)}; skipped as already done: nothing" in first
+    run_storage = Storage.from_uri(s3_uri).child("demo")
+    assert_pipeline_outputs(run_storage, first)
+    assert yaml.safe_load(run_storage.read_bytes("config.yaml"))["run"]["dataset"] == str(dataset)
+
+    mlc = MlflowClient(mlflow_server.tracking_uri)
+    parent_id = run_storage.read_json(MLFLOW_RECORD_KEY)["mlflow_run_id"]
+    parent = mlc.get_run(parent_id)
+    assert parent.info.status == "FINISHED"
+    assert all(parent.data.tags[f"marepo.stage.{s}"] == "ran" for s in STAGES)
+    children = mlc.search_runs([parent.info.experiment_id], f"tags.mlflow.parentRunId = '{parent_id}'")
+    assert {"train"} <= {c.data.tags.get("marepo.stage") for c in children}
+    secret = os.environ["AWS_SECRET_ACCESS_KEY"]
+    assert not any(secret in value for value in parent.data.params.values())
+
+    assert main(["status", "demo", *overrides, "--storage", s3_uri, "--json"]) == 0
+    status = json.loads(capsys.readouterr().out)
+    assert [st["stage"] for st in status["stages"]] == list(STAGES)
+    assert all(st["success"] and st["counts"]["done"] == st["total"] > 0 for st in status["stages"])
+
+    before = marker_snapshot(run_storage)
+    assert main(argv) == 0
+    second = capsys.readouterr().out
+    assert f"ran: nothing; skipped as already done: {', '.join(STAGES)}" in second
+    assert marker_snapshot(run_storage) == before  # nothing rewritten
+    assert run_storage.read_json(MLFLOW_RECORD_KEY)["mlflow_run_id"] == parent_id  # same parent run
+    assert mlc.get_run(parent_id).info.status == "FINISHED"
+
+    # A changed output-determining setting is refused before anything runs, with the key named.
+    assert main([*argv, "--set", "run.seed=1"]) == 2
+    assert "run.seed: 0 -> 1" in capsys.readouterr().err
+

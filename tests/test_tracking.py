@@ -1,0 +1,90 @@
+"""MLflow tracking: stage runs under a parent, credential-free params, resumable metric curves."""
+
+import pyarrow as pa
+import pytest
+
+from orchestration import tracking
+from pipelines.storage import Storage
+
+
+@pytest.fixture(scope="module")
+def sqlite_uri(tmp_path_factory):
+    """One SQLite store for the module: creating its schema is the slow part (seconds)."""
+    return f"sqlite:///{tmp_path_factory.mktemp('mlflow') / 'mlflow.db'}"
+
+
+def test_flatten_params_drops_credentials():
+    cfg = {
+        "run": {"name": "demo", "storage": "s3://AKIAXYZ:wJalrSECRET@bucket/runs", "seed": 3},
+        "mlflow": {"tracking_uri": "http://alice:hunter2@127.0.0.1:5000/", "experiment": "e"},
+        "cloud": {"aws_secret_access_key": "wJalrSECRET", "api_key": "k-123", "session_token": "tok",
+                  "endpoint": "http://127.0.0.1:9000?access_key=AKIAXYZ&secret_key=wJalrSECRET&region=x"},
+        "train": {"val_scenes": ["s1", "s2"]},
+    }
+    params = tracking.flatten_params(cfg)
+    assert params["run.name"] == "demo" and params["run.seed"] == "3"
+    assert params["run.storage"] == "s3://bucket/runs"
+    assert params["mlflow.tracking_uri"] == "http://127.0.0.1:5000/"
+    assert params["cloud.endpoint"] == "http://127.0.0.1:9000?region=x"
+    assert params["train.val_scenes"] == "s1,s2"
+    assert not any(k.startswith("cloud.") and k != "cloud.endpoint" for k in params)
+    text = repr(params)
+    for secret in ("wJalrSECRET", "AKIAXYZ", "hunter2", "k-123", "tok"):
+        assert secret not in text
+
+
+def test_stage_run_is_a_child_with_config_params_and_artifact(sqlite_uri, tmp_path):
+    parent = tracking.start_stage_run(sqlite_uri, "exp", None, "pipeline", {"run": {"name": "r"}})
+    cfg = {"train": {"num_workers": 2}, "run": {"storage": "s3://key:secret@b/p"}}
+    run_id = tracking.start_stage_run(sqlite_uri, "exp", parent, "train", cfg)
+    run = tracking.client(sqlite_uri).get_run(run_id)
+    assert run.data.tags["mlflow.parentRunId"] == parent
+    assert run.data.tags[tracking.STAGE_TAG] == "train"
+    assert run.data.params == {"train.num_workers": "2", "run.storage": "s3://b/p"}
+    text = open(tracking.client(sqlite_uri).download_artifacts(run_id, "config.yaml", str(tmp_path))).read()
+    assert "num_workers" in text and "secret" not in text
+
+
+def test_metric_logger_continues_curves_after_a_restart(mlflow_server):
+    uri = mlflow_server.tracking_uri
+    run_id = tracking.start_stage_run(uri, "exp-metrics", None, "train", {})
+    first = tracking.MetricLogger(uri, run_id)
+    for step in range(1, 6):
+        assert first.log({"loss": 10.0 - step, "lr": 0.1}, step) == 2
+    # A restart from a checkpoint at step 3 replays steps 4 and 5 with (slightly) different values.
+    second = tracking.MetricLogger(uri, run_id)
+    logged = [second.log({"loss": 20.0 - step, "lr": 0.1}, step) for step in range(4, 9)]
+    assert logged == [0, 0, 2, 2, 2]
+    history = tracking.client(uri).get_metric_history(run_id, "loss")
+    assert sorted(m.step for m in history) == list(range(1, 9))
+    assert {m.step: m.value for m in history}[5] == 5.0  # the first attempt's point is kept
+    assert second.log({"loss": float("nan")}, 9) == 0
+
+
+def test_resume_or_start_reopens_the_recorded_run(sqlite_uri, tmp_path):
+    storage = Storage.from_uri(tmp_path / "run")
+    cfg = {"train": {"epochs": 3}}
+    run_id, resumed = tracking.resume_or_start(storage, "train/x/mlflow_run.json", sqlite_uri, "exp", None, "train", cfg)
+    assert not resumed
+    tracking.finish_run(sqlite_uri, run_id, "FAILED")
+    again, resumed = tracking.resume_or_start(storage, "train/x/mlflow_run.json", sqlite_uri, "exp", None, "train", cfg)
+    assert (again, resumed) == (run_id, True)
+    assert tracking.client(sqlite_uri).get_run(run_id).info.status == "RUNNING"
+    with pytest.raises(ValueError, match=r"different config \(train.epochs: '3' -> '4'\)"):
+        tracking.resume_or_start(storage, "train/x/mlflow_run.json", sqlite_uri, "exp", None, "train",
+                                 {"train": {"epochs": 4}})
+    storage.write_json("train/y/mlflow_run.json", {"mlflow_run_id": "0" * 32})
+    with pytest.raises(ValueError, match=r"y/mlflow_run.json: records MLflow run 0+, which the tracking server"):
+        tracking.resume_or_start(storage, "train/y/mlflow_run.json", sqlite_uri, "exp", None, "train", cfg)
+
+
+def test_manifest_is_logged_as_the_run_input_with_its_digest(sqlite_uri):
+    run_id = tracking.start_stage_run(sqlite_uri, "exp", None, "train", {})
+    table = pa.table({"key": ["shards/a/orig/part-00000.parquet"], "rows": [17], "sha256": ["ab" * 32]})
+    digest = tracking.log_manifest_input(sqlite_uri, run_id, table, "s3://k:s@b/run/generate/manifest.parquet",
+                                         name="generate-manifest")
+    inputs = tracking.client(sqlite_uri).get_run(run_id).inputs.dataset_inputs
+    assert len(inputs) == 1 and inputs[0].dataset.digest == digest and inputs[0].dataset.name == "generate-manifest"
+    assert "k:s@" not in inputs[0].dataset.source
+    changed = table.set_column(1, "rows", pa.array([18]))
+    assert tracking.log_manifest_input(sqlite_uri, run_id, changed, "s3://b/m", name="m2") != digest
