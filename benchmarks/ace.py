@@ -1,6 +1,6 @@
 """ACE component speed on this machine, as ratios to the reference's CPU figures (spec §1.7, §5).
 
-    .venv/bin/python benchmarks/ace.py [--threads 2] [--repeats 5]
+    .venv/bin/python benchmarks/ace.py [--repeats 5] [--buffer-images 6]
 
 Measures, in one run: encoder forward at 480x640; one head training step at batch 5120 (ours: flat
 matrix products; reference-style: the fake (b/512, 512, 16, 32) image through 1x1 convs, with the
@@ -12,27 +12,32 @@ alternative). Prints a table and writes bench_out/ace.json. Medians over ``--rep
 
 from __future__ import annotations
 
-import argparse
-import json
-import platform
-import statistics
-import tempfile
-import time
-from pathlib import Path
+import os
 
-import cv2
-import numpy as np
-import torch
-import torch.nn.functional as F
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[_var] = "1"  # one thread: CPU time then equals the uncontended wall-clock time
 
-from marepo.ace.buffer import AugmentConfig, augment_view, cell_mask, fill_buffer
-from marepo.ace.encoder import Encoder
-from marepo.ace.head import Head, HeadConfig
-from marepo.ace.mapping import MappingConfig, make_optimizer, reprojection_loss
-from marepo.ace.ransac import RansacConfig, relocalize
-from marepo.datasets.scene import Frame
-from marepo.geometry import cell_centres_uv, make_K, make_pose, quat_wxyz_to_rotmat
-from marepo.image import PreprocessConfig, load_gray
+import argparse  # noqa: E402
+import json  # noqa: E402
+import platform  # noqa: E402
+import statistics  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+import torch.nn.functional as F  # noqa: E402
+
+from marepo.ace.buffer import AugmentConfig, augment_view, cell_mask, fill_buffer  # noqa: E402
+from marepo.ace.encoder import Encoder  # noqa: E402
+from marepo.ace.head import Head, HeadConfig  # noqa: E402
+from marepo.ace.mapping import MappingConfig, make_optimizer, reprojection_loss  # noqa: E402
+from marepo.ace.ransac import RansacConfig, relocalize  # noqa: E402
+from marepo.datasets.scene import Frame  # noqa: E402
+from marepo.geometry import cell_centres_uv, make_K, make_pose, quat_wxyz_to_rotmat  # noqa: E402
+from marepo.image import PreprocessConfig, load_gray  # noqa: E402
 
 REFERENCE = {  # spec §1.7 / §5, measured on a 2-core x86 CPU with torch 2.13 CPU, fp32
     "encoder_fwd_480x640_s": (0.255, 0.255),
@@ -43,13 +48,15 @@ REFERENCE = {  # spec §1.7 / §5, measured on a 2-core x86 CPU with torch 2.13 
 
 
 def median_time(fn, repeats: int, warmup: int = 1) -> float:
+    """Median process CPU time of ``fn``: on a shared machine, what the code costs on the cores it gets
+    (with one thread it is the uncontended wall-clock time); wall clock is at the mercy of other jobs."""
     for _ in range(warmup):
         fn()
     times = []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         fn()
-        times.append(time.perf_counter() - t0)
+        times.append(time.process_time() - t0)
     return statistics.median(times)
 
 
@@ -83,19 +90,16 @@ def bench_head_step(repeats: int) -> dict:
 
     ref_head, enc = Head(HeadConfig()), Encoder()
     ref_opt, _ = make_optimizer(list(enc.parameters()) + list(ref_head.parameters()), cfg, 1000)
-    layers = ["res3_conv1", "res3_conv2", "res3_conv3", "0c0", "0c1", "0c2", "fc1", "fc2"]
+
+    def conv_relu(name, x):
+        layer = getattr(ref_head, name)
+        return F.relu(F.conv2d(x, layer.weight, layer.bias))
 
     def reference_style():
-        x_b = f.view(B // 512, 16, 32, 512).permute(0, 3, 1, 2)  # the reference's fake image
-        res = x_b
-        for k, name in enumerate(layers):
-            layer = getattr(ref_head, name)
-            y = F.relu(F.conv2d(res if k % 3 == 0 else y, layer.weight, layer.bias))
-            if k in (2, 5):
-                res, y = res + y, None
-            if k == 5:
-                y = res
-        s = F.conv2d(y, ref_head.fc3.weight, ref_head.fc3.bias)
+        res = f.view(B // 512, 16, 32, 512).permute(0, 3, 1, 2)  # the reference's fake image
+        res = res + conv_relu("res3_conv3", conv_relu("res3_conv2", conv_relu("res3_conv1", res)))
+        res = res + conv_relu("0c2", conv_relu("0c1", conv_relu("0c0", res)))
+        s = F.conv2d(conv_relu("fc2", conv_relu("fc1", res)), ref_head.fc3.weight, ref_head.fc3.bias)
         h = torch.clamp(F.softplus(s[:, 3:], beta=float(ref_head.h_beta)) + 0.25, max=100.0)
         sc = (s[:, :3] / h + ref_head.mean).permute(0, 2, 3, 1).reshape(-1, 3)
         loss, _ = reprojection_loss(sc, uv, w2c, K, K_inv, 25.0, cfg)
@@ -171,11 +175,10 @@ def bench_ransac(repeats: int) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--buffer-images", type=int, default=6)
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
+    torch.set_num_threads(1)
     cv2.setNumThreads(1)
     results = {"encoder_fwd_480x640_s": bench_encoder(args.repeats),
                "head_train_step_b5120_s": bench_head_step(args.repeats),
@@ -191,8 +194,8 @@ def main() -> None:
         print(f"{name:28s} {res['ours'] * 1e3:8.1f}ms {other * 1e3:8.1f}ms {ref_txt:>13s} {ratio:>12s}")
     out = Path("bench_out")
     out.mkdir(exist_ok=True)
-    meta = {"threads": args.threads, "torch": torch.__version__, "machine": platform.processor() or platform.machine(),
-            "cpus": __import__("os").cpu_count()}
+    meta = {"threads": 1, "timer": "process CPU time", "torch": torch.__version__, "machine": platform.processor() or platform.machine(),
+            "cpus": os.cpu_count()}
     (out / "ace.json").write_text(json.dumps({"meta": meta, "results": results}, indent=2) + "\n")
 
 

@@ -76,8 +76,9 @@ def reference_forward_all(model: MarepoRegressor, sc_b3hw, K_b33, mask_b1hw=None
     return [model._decode(*model._pose_logits(t, h, w), mean.reshape(-1, 3)) for t in outputs]
 
 
-def timed(fn, repeats: int) -> tuple[float, object]:
-    fn()  # warm-up (allocator, oneDNN primitives)
+def timed(fn, repeats: int, warmup: bool = True) -> tuple[float, object]:
+    if warmup:  # allocator, oneDNN primitives
+        fn()
     times, result = [], None
     for _ in range(repeats):
         t0 = time.perf_counter()
@@ -138,14 +139,15 @@ def bench_train_step(cfg: RegressorConfig, b: int, h: int, w: int, repeats: int,
         ref_first = reference_step()
         if any(ours[k] != ref_first[k] for k in ref_first):
             raise AssertionError(f"training step differs from the reference path: {ours} vs {ref_first}")
-        ref_s, _ = timed(reference_step, max(1, repeats - 1))
+        ref_s, _ = timed(reference_step, repeats, warmup=False)  # the first step above warmed it up
         row.update(reference_path_s_per_step=ref_s, identical_losses=True, speedup_vs_reference_path=ref_s / ours_s)
     return row
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=3, help="timed forwards (median reported)")
+    parser.add_argument("--step-repeats", type=int, default=2, help="timed paper-size training steps")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--demo", action="store_true", help="also time small candidate models for the demo preset")
     parser.add_argument("--out", default="bench_out/regressor.json")
@@ -156,7 +158,8 @@ def main() -> None:
     model = MarepoRegressor(paper).to(device).eval()
     result = {"device": str(device), "threads": torch.get_num_threads(), "torch": torch.__version__,
               "forward": [bench_forward(model, b, args.repeats, device) for b in (1, 8)],
-              "train_step": [bench_train_step(paper, 8, 60, 80, 2, device, reference=device.type == "cpu")]}
+              "train_step": [bench_train_step(paper, 8, 60, 80, args.step_repeats, device,
+                                              reference=device.type == "cpu")]}
     for row in result["forward"]:
         key = "forward_b1_per_frame" if row["batch"] == 1 else "forward_b8_per_frame"
         row["speedup_vs_spec_reference"] = REFERENCE_S[key] / row["ours_s_per_frame"]

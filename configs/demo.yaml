@@ -39,6 +39,18 @@ pretrain:  # the committed weights/ace_encoder_synth.pt (docs/benchmarks/ace.md 
   short_side: 120
   head:
     width: 128
-  steps: 300
+  steps: 120
   images_per_step: 2
   lr: 1.0e-3
+train:  # DDP over both CPU cores (gloo); the global batch regressor.optim.batch_size is split over them
+  num_workers: 2
+  use_gpu: false
+  cpus_per_worker: 1
+  shuffle_window: 512
+  val_every_epochs: 5
+  log_every_steps: 5
+  health_check_interval_s: 0.2  # each report waits for Ray Train's poll (2 s by default)
+finetune:
+  device: cpu
+evaluate:
+  device: cpu

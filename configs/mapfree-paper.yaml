@@ -41,3 +41,15 @@ generate:  # the paper's 16 variants, 480x640 crops (60x80 maps), fp32 like the 
   num_cpus: 4
   num_gpus: 0.25
   device: cuda
+train:  # 8 GPUs, DDP over NCCL, 8 samples per GPU; validation and checkpoints as the reference
+  num_workers: 8
+  use_gpu: true
+  cpus_per_worker: 8
+  val_every_epochs: 5
+  checkpoint_every_epochs: 1
+  num_to_keep: 3
+  max_failures: 3
+finetune:  # marepo_S, one GPU per scene
+  device: cuda
+evaluate:
+  device: cuda

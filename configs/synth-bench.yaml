@@ -18,3 +18,12 @@ generate:  # 8 variants (the paper stores 16) keep the benchmark near an hour on
   crop_height: 180
   crop_width: 240
   num_cpus: 1
+train:  # DDP over both CPU cores (gloo)
+  num_workers: 2
+  use_gpu: false
+  cpus_per_worker: 1
+  health_check_interval_s: 0.5
+finetune:
+  device: cpu
+evaluate:
+  device: cpu

@@ -96,10 +96,10 @@ def run_stage(stage: StageDef, units: list[Unit], storage, force: bool = False, 
         storage.delete(f"{stage.name}/_SUCCESS")
 
     options = dict(num_cpus=stage.num_cpus, num_gpus=stage.num_gpus, max_retries=stage.max_retries,
-                   retry_exceptions=True, max_calls=0)
+                   retry_exceptions=True)
     if runtime_env:
         options["runtime_env"] = runtime_env
-    task = ray.remote(_run_unit_task).options(**options)
+    task = ray.remote(max_calls=0)(_run_unit_task).options(**options)
     t0 = time.monotonic()
     inflight = {task.remote(stage, unit, storage): unit for unit in pending}
     with Progress(f"{stage.name} units", total=len(units), logger=log, initial=len(report.skipped)) as bar:

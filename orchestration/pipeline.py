@@ -240,7 +240,7 @@ class PipelineResult:
             took = f" in {o.seconds:.1f}s" if o.status in ("ran", "incomplete", "failed") else ""
             lines.append(f"  {o.stage:<9} {o.status.upper():<10}{took}{where}")
             if o.error:
-                lines.append(f"            error: {o.error}")
+                lines.append("            error: " + o.error.strip().replace("\n", "\n            "))
             for failure in o.failures:
                 lines.append(f"            unit {failure}")
         lines.append(f"  ran: {', '.join(self.ran) or 'nothing'}; skipped as already done: "

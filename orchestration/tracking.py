@@ -34,6 +34,8 @@ log = logging.getLogger(__name__)
 
 STAGE_TAG = "marepo.stage"
 RUN_TAG = "marepo.run"
+# Settings that say where the work runs, not what it computes (cf. orchestration.pipeline).
+PLACEMENT_PREFIXES = ("ray.", "mlflow.", "run.storage")
 _BATCH = 100  # MLflow's per-request cap on params (and a sensible one for metrics)
 _SECRET_KEY = re.compile(r"(secret|password|passwd|token|credential|api_?key|access_?key|session_?key|private)",
                          re.IGNORECASE)
@@ -97,6 +99,9 @@ def log_params(mlc: MlflowClient, run_id: str, params: dict[str, str]) -> None:
     already holds means the config changed under a resumed run: refuse rather than fork its meaning."""
     existing = mlc.get_run(run_id).data.params
     changed = {k: (existing[k], v) for k, v in params.items() if k in existing and existing[k] != v}
+    moved = {k: changed.pop(k) for k in list(changed) if k.startswith(PLACEMENT_PREFIXES)}
+    if moved:  # where the work runs may change between invocations; MLflow keeps the first values
+        log.info("run %s continues with new placement settings %s", run_id, sorted(moved))
     if changed:
         lines = ", ".join(f"{k}: {old!r} -> {new!r}" for k, (old, new) in sorted(changed.items()))
         raise ValueError(f"MLflow run {run_id} was started with a different config ({lines}); "

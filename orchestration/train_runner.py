@@ -6,7 +6,9 @@ every DDP rank (gloo on CPU, NCCL on GPU), tracked in MLflow, resumable at two l
   steps since that checkpoint; the MLflow logger skips steps it already holds, so curves continue
   without forks or duplicated points.
 * A dead driver: rerunning the same command finds the same Ray Train run (same name and storage path:
-  Train V2 reloads its checkpoint list from storage) and the same MLflow run (its id is recorded under
+  Train V2 reloads its checkpoint list from storage), the newest complete checkpoint on storage
+  (``meta.json`` holds its state's sha256; it wins if Ray's list is older, as after a driver killed
+  between an upload and the list update) and the same MLflow run (its id is recorded under
   ``train/<name>/mlflow_run.json`` before training starts and carried in every checkpoint).
 
 Layout under ``<run>/train/``: ``<name>/checkpoint_<global step>/{state.pt, meta.json}`` (Ray Train,
@@ -16,6 +18,7 @@ Layout under ``<run>/train/``: ``<name>/checkpoint_<global step>/{state.pt, meta
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import logging
@@ -57,13 +60,24 @@ def checkpoint_dir_name(global_step: int) -> str:
     return f"checkpoint_{global_step:09d}"
 
 
-def latest_checkpoint(run_storage: Storage, train_cfg: TrainConfig) -> dict | None:
-    """``meta.json`` of the newest complete checkpoint on storage (its ``key`` added), or None."""
+def latest_checkpoint(run_storage: Storage, train_cfg: TrainConfig, verify: bool = False) -> dict | None:
+    """``meta.json`` of the newest checkpoint on storage (its folder as ``key``), or None. With
+    ``verify``, only one whose ``state.pt`` is complete (its sha256 is in ``meta.json``) counts: a
+    driver or worker killed during an upload leaves a partial folder behind."""
     metas = [k for k in run_storage.list(f"{train_prefix(train_cfg)}/checkpoint_") if k.endswith("/meta.json")]
     for key in sorted(metas, reverse=True):
         folder = key.rsplit("/", 1)[0]
-        if run_storage.exists(f"{folder}/state.pt"):  # meta.json is written last: the pair is complete
-            return {**run_storage.read_json(key), "key": folder}
+        try:
+            meta = run_storage.read_json(key)
+        except ValueError:
+            continue
+        state_key = f"{folder}/state.pt"
+        if not run_storage.exists(state_key):
+            continue
+        if verify and hashlib.sha256(run_storage.read_bytes(state_key)).hexdigest() != meta.get("state_sha256"):
+            log.warning("%s: incomplete checkpoint, skipped", run_storage.uri_of(folder))
+            continue
+        return {**meta, "key": folder}
     return None
 
 
@@ -87,6 +101,11 @@ def _train_loop(config: dict) -> None:
     if checkpoint is not None:
         with checkpoint.as_directory() as folder:
             resume = load_state(Path(folder) / "state.pt")
+    stored = config.get("stored_checkpoint")
+    if stored and (resume is None or stored["global_step"] > resume["global_step"]):
+        # The driver found a newer complete checkpoint on storage than Ray Train's run snapshot lists
+        # (a driver killed between a checkpoint's upload and the snapshot's update).
+        resume = load_state(io.BytesIO(storage.read_bytes(f"{stored['key']}/state.pt")))
     logger = tracking.MetricLogger(config["tracking_uri"], config["mlflow_run_id"]) if rank == 0 else None
     if logger is not None and resume is not None:
         # One point per restart, at the step training continues from: restarts are visible in MLflow.
@@ -99,7 +118,8 @@ def _train_loop(config: dict) -> None:
             return
         with tempfile.TemporaryDirectory() as tmp:
             torch.save(state, Path(tmp) / "state.pt")
-            meta = {"global_step": state["global_step"], "epoch": state["epoch"],
+            meta = {"state_sha256": hashlib.sha256((Path(tmp) / "state.pt").read_bytes()).hexdigest(),
+                    "global_step": state["global_step"], "epoch": state["epoch"],
                     "step_in_epoch": state["step_in_epoch"], "mlflow_run_id": config["mlflow_run_id"],
                     "world_size": state["world_size"], "time": time.time()}
             (Path(tmp) / "meta.json").write_text(json.dumps(meta))
@@ -176,7 +196,7 @@ def run_train(cfg: PipelineConfig, parent_run_id: str | None = None, run_storage
     run_id, resumed = tracking.resume_or_start(run_storage, mlflow_record_key(tcfg), tracking_uri,
                                                cfg.mlflow.experiment, parent_run_id, STAGE, cfg,
                                                run_name=f"train:{tcfg.name}")
-    latest = latest_checkpoint(run_storage, tcfg)
+    latest = latest_checkpoint(run_storage, tcfg, verify=True)
     if latest is not None and latest["mlflow_run_id"] != run_id:
         raise RuntimeError(f"{run_storage.uri_of(latest['key'])} belongs to MLflow run {latest['mlflow_run_id']}, "
                            f"but {run_storage.uri_of(mlflow_record_key(tcfg))} records {run_id}")
@@ -191,7 +211,8 @@ def run_train(cfg: PipelineConfig, parent_run_id: str | None = None, run_storage
     os.environ.setdefault(HEALTH_CHECK_ENV, str(tcfg.health_check_interval_s))
     init_ray(cfg.ray)
     loop_config = {"cfg": to_dict(cfg), "storage": run_storage, "tracking_uri": tracking_uri,
-                   "mlflow_run_id": run_id, "manifest_uri": manifest_uri, "fault_injection": fault_injection}
+                   "mlflow_run_id": run_id, "manifest_uri": manifest_uri, "fault_injection": fault_injection,
+                   "stored_checkpoint": latest and {"key": latest["key"], "global_step": latest["global_step"]}}
     try:
         result = _trainer(cfg, run_storage, loop_config).fit()
     except Exception:

@@ -23,7 +23,7 @@ from marepo.datasets import DatasetError, read_scene
 from pipelines import markers
 from pipelines.generate import ENCODER_KEY, set_threads
 from pipelines.units import (DIRECTIONS, Fingerprint, StageDef, Unit, UnitResult, code_version,
-                             config_digest, frames_digest, map_scan_index, unit_name)
+                             config_digest, frames_digest, map_scan_index)
 
 STAGE = "map"
 CODE_MODULES = ["pipelines.map_stage", "marepo.ace.mapping", "marepo.ace.buffer", "marepo.ace.head",
@@ -85,23 +85,12 @@ def split_mapping_frames(frames, holdout_every: int):
     return [f for i, f in enumerate(frames) if i not in held], [f for i, f in enumerate(frames) if i in held]
 
 
-def _gate(map_cfg: MapStageConfig, quality: dict) -> list[str]:
-    problems = []
-    if map_cfg.max_median_t_m and not quality["median_t_m"] <= map_cfg.max_median_t_m:
-        problems.append(f"median translation error {quality['median_t_m']:.3f} m > {map_cfg.max_median_t_m} m")
-    if map_cfg.max_median_r_deg and not quality["median_r_deg"] <= map_cfg.max_median_r_deg:
-        problems.append(f"median rotation error {quality['median_r_deg']:.2f} deg > {map_cfg.max_median_r_deg} deg")
-    if map_cfg.min_inlier_ratio and not quality["inlier_ratio"] >= map_cfg.min_inlier_ratio:
-        problems.append(f"inlier ratio {quality['inlier_ratio']:.3f} < {map_cfg.min_inlier_ratio}")
-    return problems
-
-
 def run_map_unit(cfg, unit: Unit, storage, attempt: int) -> UnitResult:
     """Train, assess and write one head (``cfg``: the PipelineConfig)."""
     import torch
 
     from marepo.ace.mapping import train_head
-    from marepo.ace.quality import head_quality
+    from marepo.ace.quality import QualityThresholds, head_quality
     from marepo.checkpoints import load_ace_encoder, save_ace_head
     from marepo.device import pick_device
 
@@ -116,10 +105,10 @@ def run_map_unit(cfg, unit: Unit, storage, attempt: int) -> UnitResult:
                              unit_seed(unit.payload["seed"], unit.scene, unit.direction), device)
     train_s = time.perf_counter() - t0
     markers.fault_point(unit, attempt, "after_training")
-    quality = head_quality(head, encoder, train_frames, held_out, cfg.preprocess, cfg.ransac, device)
-    problems = _gate(cfg.map, quality)
-    if problems:
-        raise HeadQualityError(f"{unit.key}: head below the quality gates: {'; '.join(problems)}")
+    gates = QualityThresholds(cfg.map.max_median_t_m, cfg.map.max_median_r_deg, cfg.map.min_inlier_ratio)
+    quality = head_quality(head, encoder, train_frames, held_out, cfg.preprocess, cfg.ransac, device, gates)
+    if not quality["passed"]:
+        raise HeadQualityError(f"{unit.key}: head below the quality gates: {'; '.join(quality['problems'])}")
     buffer = io.BytesIO()
     save_ace_head(head, buffer)
     report = {"unit": unit.key, "scene": unit.scene, "direction": unit.direction,

@@ -43,8 +43,9 @@ MARKERS = "_markers"
 FAILURES = "_failures"
 RUNNING = "_running"
 HEARTBEAT_S = 10.0
-# Test-only fault injection: comma-separated "<unit key>@<attempt>:<point>" entries make those attempts
-# SIGKILL their own process at fault_point(<point>): a real worker death, not an exception.
+# Test-only fault injection: comma-separated "<unit key>@<attempt>:<point>[:stop]" entries make those
+# attempts SIGKILL (or, with ":stop", SIGSTOP: a hung worker) their own process at fault_point(<point>):
+# real process faults, not exceptions.
 FAULT_ENV = "MAREPO_FAULT_INJECT"
 _MAX_TRACEBACKS = 5
 
@@ -182,10 +183,13 @@ def record_failure(storage, unit: Unit, attempt: int, error: str, quarantined: b
 
 
 def fault_point(unit: Unit, attempt: int, point: str) -> None:
-    """Kill this process with SIGKILL if :data:`FAULT_ENV` names this unit, attempt and point."""
-    if f"{unit.key}@{attempt}:{point}" in os.environ.get(FAULT_ENV, "").split(","):
-        log.warning("fault injection: SIGKILL at %s of %s attempt %d", point, unit.key, attempt)
-        os.kill(os.getpid(), signal.SIGKILL)
+    """SIGKILL (or SIGSTOP) this process if :data:`FAULT_ENV` names this unit, attempt and point."""
+    specs = os.environ.get(FAULT_ENV, "").split(",")
+    here = f"{unit.key}@{attempt}:{point}"
+    for sig, spec in ((signal.SIGKILL, here), (signal.SIGSTOP, here + ":stop")):
+        if spec in specs:
+            log.warning("fault injection: %s at %s of %s attempt %d", sig.name, point, unit.key, attempt)
+            os.kill(os.getpid(), sig)
 
 
 class _Heartbeat:

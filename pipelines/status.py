@@ -101,8 +101,9 @@ def stage_status(storage, stage: str, expected: list[str] | None = None, now: fl
     }
 
 
-def run_status(cfg, storage) -> dict:
-    """:func:`stage_status` of every stage with expected units or records, in pipeline order."""
+def run_status(cfg, storage, now: float | None = None) -> dict:
+    """:func:`stage_status` of every stage with expected units or records, in pipeline order
+    (``now``: the time to judge heartbeats against, default the current time)."""
     stages = set(EXPECTED_UNITS)
     for root in (markers.MARKERS, markers.FAILURES, markers.RUNNING):
         stages |= {key.split("/")[1] for key in storage.list(root + "/") if key.count("/") >= 2}
@@ -111,7 +112,7 @@ def run_status(cfg, storage) -> dict:
               "stages": []}
     for stage in ordered:
         expected = EXPECTED_UNITS[stage](cfg, storage) if stage in EXPECTED_UNITS else None
-        report["stages"].append(stage_status(storage, stage, expected))
+        report["stages"].append(stage_status(storage, stage, expected, now))
     return report
 
 

@@ -338,15 +338,44 @@ def _error_code(exc: Exception) -> tuple[str, int]:
     return code, status
 
 
-class _S3Clients:
-    """Per-process clients, built from the environment on first use (never pickled)."""
+# Per-process S3 clients, built from the environment on first use and shared by every S3Storage of this
+# process. Keyed by PID (a forked child must not reuse its parent's sockets) and by the settings, so a
+# changed environment gets a new client. Module state: never pickled with a Storage.
+_S3_CLIENTS: dict[tuple, Any] = {}
+_S3_CONDITIONAL_OK: set[tuple] = set()
+_S3_LOCK = threading.Lock()
 
-    def __init__(self):
-        self.pid = os.getpid()
-        self.lock = threading.Lock()
-        self.boto = None
-        self.arrow = None
-        self.conditional_ok: set[str] = set()
+
+def _s3_settings() -> tuple:
+    names = ("AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY", "AWS_SESSION_TOKEN", "AWS_PROFILE")
+    return (os.getpid(), s3_endpoint_url(), s3_region(), *(os.environ.get(n) for n in names))
+
+
+def _s3_cached(kind: str, build):
+    key = (kind, *_s3_settings())
+    with _S3_LOCK:
+        if key not in _S3_CLIENTS:
+            _S3_CLIENTS[key] = build()
+        return _S3_CLIENTS[key]
+
+
+def _build_boto_client():
+    import boto3
+    from botocore.config import Config
+    return boto3.session.Session().client(
+        "s3", endpoint_url=s3_endpoint_url(), region_name=s3_region(),
+        config=Config(s3={"addressing_style": "path"}, retries={"max_attempts": 5, "mode": "standard"}))
+
+
+def _build_arrow_fs() -> pafs.S3FileSystem:
+    kwargs: dict[str, Any] = {"region": s3_region()}
+    endpoint = s3_endpoint_url()
+    if endpoint:
+        parsed = urlparse(endpoint)
+        if parsed.scheme not in ("http", "https") or not parsed.netloc:
+            raise ValueError(f"AWS_ENDPOINT_URL={endpoint!r}: expected http(s)://host[:port]")
+        kwargs.update(endpoint_override=parsed.netloc, scheme=parsed.scheme, force_virtual_addressing=False)
+    return pafs.S3FileSystem(**kwargs)
 
 
 class S3Storage(Storage):
@@ -362,47 +391,15 @@ class S3Storage(Storage):
         self.bucket = bucket
         self.prefix = prefix.strip("/")
         self.uri = f"s3://{bucket}/{self.prefix}" if self.prefix else f"s3://{bucket}"
-        self._clients = _S3Clients()
-
-    def __getstate__(self) -> dict:
-        return {"bucket": self.bucket, "prefix": self.prefix}
-
-    def __setstate__(self, state: dict) -> None:
-        self.__init__(state["bucket"], state["prefix"])
-
-    def _local(self) -> _S3Clients:
-        if self._clients.pid != os.getpid():  # forked: sockets and SDK state are not shareable
-            self._clients = _S3Clients()
-        return self._clients
 
     @property
     def client(self):
         """The boto3 S3 client of this process."""
-        clients = self._local()
-        with clients.lock:
-            if clients.boto is None:
-                import boto3
-                from botocore.config import Config
-                clients.boto = boto3.session.Session().client(
-                    "s3", endpoint_url=s3_endpoint_url(), region_name=s3_region(),
-                    config=Config(s3={"addressing_style": "path"}, retries={"max_attempts": 5, "mode": "standard"}))
-            return clients.boto
+        return _s3_cached("boto3", _build_boto_client)
 
     @property
     def arrow_fs(self) -> pafs.FileSystem:
-        clients = self._local()
-        with clients.lock:
-            if clients.arrow is None:
-                kwargs: dict[str, Any] = {"region": s3_region()}
-                endpoint = s3_endpoint_url()
-                if endpoint:
-                    parsed = urlparse(endpoint)
-                    if parsed.scheme not in ("http", "https") or not parsed.netloc:
-                        raise ValueError(f"AWS_ENDPOINT_URL={endpoint!r}: expected http(s)://host[:port]")
-                    kwargs.update(endpoint_override=parsed.netloc, scheme=parsed.scheme,
-                                  force_virtual_addressing=False)
-                clients.arrow = pafs.S3FileSystem(**kwargs)
-            return clients.arrow
+        return _s3_cached("arrow", _build_arrow_fs)
 
     def _key(self, key: str) -> str:
         _check_key(key)
@@ -474,8 +471,8 @@ class S3Storage(Storage):
     def _require_conditional_writes(self) -> None:
         """Fail loudly on servers that silently ignore If-None-Match (they would let two writers win).
         Probed once per process and bucket with a scratch object under the root."""
-        clients = self._local()
-        if self.bucket in clients.conditional_ok:
+        checked = (s3_endpoint_url(), self.bucket)
+        if checked in _S3_CONDITIONAL_OK:
             return
         probe = f"{self.prefix}/" if self.prefix else ""
         probe += f"{TMP_PREFIX}probe-{uuid.uuid4().hex}"
@@ -487,7 +484,7 @@ class S3Storage(Storage):
         if not (first and not second):
             raise StorageError(f"{self.uri}: the S3 endpoint ignores conditional writes (If-None-Match: *); "
                                "create-only markers would race. Use a server that supports them.")
-        clients.conditional_ok.add(self.bucket)
+        _S3_CONDITIONAL_OK.add(checked)
 
     def create_only(self, key: str, data: bytes) -> bool:
         object_key = self._key(key)

@@ -126,12 +126,10 @@ class _ShardReader:
 
     def __init__(self, storage, index: DatasetIndex, plan: list[tuple[int, int]]):
         self.storage, self.index = storage, index
-        self.needed: dict[int, np.ndarray] = {}
-        self.last_use: dict[int, int] = {}
+        self.last_use: dict[int, int] = {}  # shard -> position of its last sample in the plan
+        by_shard: dict[int, list[int]] = {}
         for pos, (s, row) in enumerate(plan):
             self.last_use[s] = pos
-        by_shard: dict[int, list[int]] = {}
-        for s, row in plan:
             by_shard.setdefault(s, []).append(row)
         self.needed = {s: np.unique(rows) for s, rows in by_shard.items()}
         self.loaded: dict[int, dict[int, dict]] = {}

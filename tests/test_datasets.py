@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from marepo.datasets import DatasetError, list_scenes, read_scene
+from marepo.datasets import DatasetError, Problem, list_scenes, read_scene
 from marepo.datasets.synth import SynthConfig, generate_dataset
 from marepo.datasets.validate import validate_dataset
 from marepo.geometry import invert_pose, quat_t_from_pose_w2c
@@ -183,6 +183,13 @@ def test_empty_scan(mapfree_scene):
         path = mapfree_scene / name
         path.write_text("\n".join(l for l in path.read_text().splitlines() if not l.startswith("seq1/")) + "\n")
     assert_problem(problems_of(mapfree_scene), mapfree_scene / "seq1", None, "scan seq1 is empty")
+
+
+def test_validation_reports_folders_that_are_not_scenes(mapfree_scene):
+    (mapfree_scene.parent / "s00001").mkdir()
+    (mapfree_scene.parent / "_markers").mkdir()  # underscore and hidden folders are not scenes by convention
+    assert validate_dataset(mapfree_scene.parent) == [
+        Problem(str(mapfree_scene.parent / "s00001"), None, "folder is not a mapfree scene (skipped by the readers)")]
 
 
 def test_dataset_error_survives_pickling(mapfree_scene):

@@ -1,13 +1,12 @@
 """Stages ``map`` + ``generate`` on a real local Ray cluster and the real S3 server (SeaweedFS).
 
-A tiny synthetic world (3 scenes x 2 directions, 48x64 frames, tiny heads). One uninterrupted run is
+A tiny synthetic world (2 scenes x 2 directions, 48x64 frames, tiny heads). One uninterrupted run is
 the reference; the fault runs (a worker SIGKILLed mid-unit, a driver SIGKILLed mid-stage, corrupted
 objects, a changed config) must end with a dataset identical to it, row for row.
 """
 
 from __future__ import annotations
 
-import io
 import json
 import os
 import signal
@@ -17,7 +16,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pyarrow as pa
 import pytest
 import torch
 
@@ -33,9 +31,10 @@ from pipelines.storage import Storage
 
 pytestmark = pytest.mark.slow
 
-SCENES = ["s00000", "s00001", "s00002"]
+SCENES = ["s00000", "s00001"]
 VARIANTS = 2
-FRAMES = 6
+FRAMES = 5
+UNITS = 2 * len(SCENES)
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -98,7 +97,7 @@ def test_both_stages_complete_with_manifest_matching_the_markers(reference):
     assert len(rows["frame"]) == n
     keys = set(zip(rows["scene"], rows["direction"], rows["frame"], rows["variant"].tolist()))
     assert len(keys) == n  # no duplicates, none lost
-    for stage, units in (("map", 6), ("generate", 6)):
+    for stage, units in (("map", UNITS), ("generate", UNITS)):
         assert len(storage.list(f"_markers/{stage}/")) == units
         success = storage.read_json(f"{stage}/_SUCCESS")
         assert success["units"] == units and success["quarantined"] == {}
@@ -120,18 +119,32 @@ def test_both_stages_complete_with_manifest_matching_the_markers(reference):
     status = run_status(reference["cfg"], storage)
     for st in status["stages"]:
         if st["stage"] in ("map", "generate"):
-            assert st["counts"]["done"] == 6 and st["total"] == 6 and st["success"]
+            assert st["counts"]["done"] == UNITS and st["total"] == UNITS and st["success"]
+
+
+def copy_map_outputs(source, target, skip: tuple[str, str] | None = None) -> None:
+    """Give a run the reference's heads and map markers (same fingerprints), except unit ``skip``."""
+    skipped = {f"heads/{skip[0]}/{skip[1]}.pt", f"heads/{skip[0]}/{skip[1]}.json",
+               f"_markers/map/{skip[0]}.{skip[1]}.json"} if skip else set()
+    for key in source.list("encoder/") + source.list("heads/") + source.list("_markers/map/"):
+        if key not in skipped:
+            target.write_bytes(key, source.read_bytes(key))
 
 
 def test_worker_killed_mid_unit_is_retried_and_rows_are_identical(world, reference, monkeypatch):
-    monkeypatch.setenv(markers.FAULT_ENV, "generate/s00001.flip@1:after_shard_0,map/s00002.orig@1:after_training")
+    """SIGKILL inside a map unit (after training) and a generate unit (after its first shard): Ray
+    retries both on a new worker; the other units run once; the dataset equals the reference."""
+    storage = Storage.from_uri(reference["root"]).child("sigkill")
+    copy_map_outputs(reference["storage"], storage, skip=("s00001", "orig"))
+    monkeypatch.setenv(markers.FAULT_ENV, "generate/s00001.flip@1:after_shard_0,map/s00001.orig@1:after_training")
     cfg = config_from_dict(config_dict(world, reference["root"], "sigkill"))
     run_both(cfg)
-    storage = Storage.from_uri(reference["root"]).child("sigkill")
-    attempts = {k.rsplit("/", 1)[1]: storage.read_json(k)["attempt"]
-                for k in storage.list("_markers/generate/") + storage.list("_markers/map/")}
-    assert attempts.pop("s00001.flip.json") == 2  # generate: killed after its first shard
-    assert storage.read_json("_markers/map/s00002.orig.json")["attempt"] == 2
+    attempts = {k: storage.read_json(k)["attempt"] for k in storage.list("_markers/")}
+    killed = {"_markers/generate/s00001.flip.json", "_markers/map/s00001.orig.json"}
+    assert len(attempts) == 2 * UNITS
+    assert attempts == {k: 2 if k in killed else 1 for k in attempts}
+    # The retrained head is bit-identical to the reference's (deterministic mapping).
+    assert storage.read_bytes("heads/s00001/orig.pt") == reference["storage"].read_bytes("heads/s00001/orig.pt")
     assert_same_rows(dataset_rows(storage), reference["rows"])
 
 
@@ -146,49 +159,59 @@ def _wait_for(predicate, timeout_s: float, what: str):
 
 
 def test_driver_killed_mid_run_resumes_only_unfinished_units(world, reference, ray_cluster):
+    """The driver runs the stages in a subprocess; one generate worker hangs (SIGSTOP) after its first
+    shard, the driver is SIGKILLed once the other units are done; the same command then finishes."""
+    storage = Storage.from_uri(reference["root"]).child("driverkill")
+    copy_map_outputs(reference["storage"], storage)  # same fingerprints: map has nothing left to do
     cfg_data = config_dict(world, reference["root"], "driverkill")
     cfg_data["ray"] = {"address": ray_cluster.get_runtime_context().gcs_address}
     script = ("import json, sys; from pipelines.config import config_from_dict; from orchestration import executor; "
               "cfg = config_from_dict(json.loads(sys.argv[1])); executor.run_map(cfg); executor.run_generate(cfg)")
-    driver = subprocess.Popen([sys.executable, "-c", script, json.dumps(cfg_data)], cwd=REPO,
+    env = {**os.environ, markers.FAULT_ENV: "generate/s00001.orig@1:after_shard_0:stop"}
+    driver = subprocess.Popen([sys.executable, "-c", script, json.dumps(cfg_data)], cwd=REPO, env=env,
                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    storage = Storage.from_uri(reference["root"]).child("driverkill")
     try:
-        _wait_for(lambda: len(storage.list("_markers/generate/")) >= 1 or driver.poll() is not None, 240,
-                  "a generate marker")
+        _wait_for(lambda: (len(storage.list("_markers/generate/")) == UNITS - 1
+                           and storage.exists("_running/generate/s00001.orig.json")) or driver.poll() is not None,
+                  240, "all generate units but the hung one")
+        assert driver.poll() is None, driver.stderr.read().decode()[-3000:]
     finally:
         driver.send_signal(signal.SIGKILL)
         driver.wait()
+        driver.stderr.close()
     done_before = set(storage.list("_markers/generate/"))
-    assert len(storage.list("_markers/map/")) == 6 and 1 <= len(done_before) < 6, driver.stderr.read()[-2000:]
-    # After the heartbeats went stale, status shows what was cut off.
+    assert storage.list("shards/s00001/orig/") == [generate_shard(0)]  # partial data, no marker
     cfg = config_from_dict({k: v for k, v in cfg_data.items() if k != "ray"})
-    later = run_status(cfg, storage)
-    gen = next(st for st in later["stages"] if st["stage"] == "generate")
-    assert gen["counts"]["done"] == len(done_before) and not gen["success"]
+    # Once its heartbeat is stale (here: looked at 2 minutes later), status shows the unit interrupted.
+    gen = next(st for st in run_status(cfg, storage, now=time.time() + 120)["stages"] if st["stage"] == "generate")
+    assert gen["counts"]["done"] == UNITS - 1 and gen["counts"]["interrupted"] == 1 and not gen["success"]
 
     map_finished = {k: storage.read_json(k)["timings"]["finished"] for k in storage.list("_markers/map/")}
-    executor.run_map(cfg)  # the same command again (in this process)
+    executor.run_map(cfg)  # the same command again, in this process
     executor.run_generate(cfg)
     assert {k: storage.read_json(k)["timings"]["finished"] for k in storage.list("_markers/map/")} == map_finished
     markers_after = {k: storage.read_json(k) for k in storage.list("_markers/generate/")}
-    assert len(markers_after) == 6
-    for key in done_before:  # finished units were not re-executed
-        assert markers_after[key]["attempt"] == 1
+    assert len(markers_after) == UNITS
+    assert {k: m["attempt"] for k, m in markers_after.items()} == {
+        **{k: 1 for k in done_before}, "_markers/generate/s00001.orig.json": 2}
     assert_same_rows(dataset_rows(storage), reference["rows"])
+
+
+def generate_shard(k: int) -> str:
+    return f"shards/s00001/orig/part-{k:05d}.parquet"
 
 
 def test_corrupted_shard_and_marker_are_redone(reference):
     storage, cfg = reference["storage"], reference["cfg"]
     shard = "shards/s00000/orig/part-00001.parquet"
     storage.write_bytes(shard, storage.read_bytes(shard)[:-100])
-    storage.write_bytes("_markers/generate/s00002.flip.json", b"{ not json")
+    storage.write_bytes("_markers/generate/s00001.flip.json", b"{ not json")
     before = {k: storage.read_json(k)["timings"]["finished"] for k in storage.list("_markers/generate/")
-              if not k.endswith("s00002.flip.json")}
+              if not k.endswith("s00001.flip.json")}
     executor.run_generate(cfg)
     after = {k: storage.read_json(k)["timings"]["finished"] for k in storage.list("_markers/generate/")}
-    redone = {k for k in before if after[k] != before[k]} | {"_markers/generate/s00002.flip.json"}
-    assert redone == {"_markers/generate/s00000.orig.json", "_markers/generate/s00002.flip.json"}
+    redone = {k for k in before if after[k] != before[k]} | {"_markers/generate/s00001.flip.json"}
+    assert redone == {"_markers/generate/s00000.orig.json", "_markers/generate/s00001.flip.json"}
     assert_same_rows(dataset_rows(storage), reference["rows"])
 
 
@@ -200,3 +223,29 @@ def test_config_change_is_detected_and_reported(world, reference):
     with pytest.raises(markers.FingerprintMismatch, match=r"generate/s00000\.orig: changed config"):
         executor.run_generate(cfg)
     assert reference["storage"].list("") == listing  # nothing rewritten, nothing deleted
+
+
+def test_status_command_reports_stages_and_failures(world, reference, tmp_path, capsys):
+    import yaml
+
+    from orchestration.cli import main
+    storage = reference["storage"]
+    data = config_dict(world, reference["root"], "reference")
+    path = tmp_path / "run.yaml"
+    path.write_text(yaml.safe_dump(data))
+    storage.write_json("_failures/generate/s00009.orig.json",
+                       {"unit": "generate/s00009.orig", "attempts": 3, "quarantined": True,
+                        "error": "DatasetError: s00009/poses.txt:4: malformed number 'x'"})
+    try:
+        assert main(["status", str(path), "--json"]) == 0
+        report = json.loads(capsys.readouterr().out)
+        stages = {st["stage"]: st for st in report["stages"]}
+        assert stages["map"]["counts"]["done"] == UNITS and stages["map"]["rows"] == UNITS
+        assert stages["generate"]["counts"] == {"done": UNITS, "running": 0, "failed": 0, "quarantined": 1,
+                                                "interrupted": 0, "pending": 0}
+        assert stages["generate"]["bytes"] == sum(read_manifest(storage, "generate").column("bytes").to_pylist())
+        assert main(["status", str(path)]) == 0
+        table = capsys.readouterr().out
+        assert "generate/s00009.orig (quarantined): DatasetError: s00009/poses.txt:4" in table
+    finally:
+        storage.delete("_failures/generate/s00009.orig.json")

@@ -2,7 +2,6 @@
 
 import hashlib
 import io
-from functools import partial
 from types import SimpleNamespace
 
 import cv2

@@ -244,12 +244,12 @@ def test_serve_s3_prints_working_exports_and_stops_on_ctrl_c(tmp_path):
             if line.startswith("Ctrl-C"):
                 break
         assert set(exports) == {"AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY", "AWS_DEFAULT_REGION", "AWS_ENDPOINT_URL"}
-        user = subprocess.run([sys.executable, "-c", "from pipelines.storage import Storage; s = Storage.from_uri("
-                               "'s3://served/runs'); s.write_bytes('k', b'v'); print(s.list(), s.read_bytes('k'))"],
-                              capture_output=True, text=True, timeout=60, cwd=REPO_ROOT,
-                              env={**{k: v for k, v in os.environ.items() if not k.startswith("AWS_")}, **exports})
-        assert user.returncode == 0, user.stderr
-        assert user.stdout.strip() == "['k'] b'v'"
+        with pytest.MonkeyPatch.context() as mp:
+            for name, value in exports.items():
+                mp.setenv(name, value)
+            served = Storage.from_uri("s3://served/runs")
+            served.write_bytes("k", b"v")
+            assert served.list() == ["k"] and served.read_bytes("k") == b"v"
         serve.send_signal(signal.SIGINT)
         assert serve.wait(timeout=60) == 0
         assert "stopped." in serve.stdout.read()
@@ -295,8 +295,7 @@ again = init_ray(RayConfig(num_cpus=2))
 token = Path(os.environ["HOME"]) / ".cache/marepo/ray_auth_token"
 node = ray.nodes()[0]
 print(handle.started, again.started, ray.cluster_resources()["CPU"], node["NodeManagerAddress"],
-      oct(stat.S_IMODE(token.stat().st_mode)), os.environ["RAY_AUTH_TOKEN_PATH"] == str(token),
-      ray.get(ray.remote(lambda: os.environ.get("AWS_ENDPOINT_URL")).remote()))
+      oct(stat.S_IMODE(token.stat().st_mode)), os.environ["RAY_AUTH_TOKEN_PATH"] == str(token))
 again.shutdown()
 assert ray.is_initialized()
 handle.shutdown()
@@ -307,7 +306,7 @@ assert not ray.is_initialized()
 def test_init_ray_starts_a_sized_loopback_local_ray_once(tmp_path):
     env = {k: v for k, v in os.environ.items() if not k.startswith(("AWS_", "RAY_AUTH"))}
     ray_tmp = tempfile.mkdtemp(prefix="r", dir="/tmp")  # short: Ray's unix socket paths are limited to 107 bytes
-    env.update(HOME=str(tmp_path / "home"), TEST_RAY_TMP=ray_tmp, AWS_ENDPOINT_URL="http://127.0.0.1:9")
+    env.update(HOME=str(tmp_path / "home"), TEST_RAY_TMP=ray_tmp)
     env.pop("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", None)
     try:
         out = subprocess.run([sys.executable, "-c", _INIT_RAY], capture_output=True, text=True, timeout=180,
@@ -315,4 +314,4 @@ def test_init_ray_starts_a_sized_loopback_local_ray_once(tmp_path):
     finally:
         shutil.rmtree(ray_tmp, ignore_errors=True)
     assert out.returncode == 0, out.stderr[-3000:]
-    assert out.stdout.split() == ["True", "False", "1.0", "127.0.0.1", "0o600", "True", "http://127.0.0.1:9"]
+    assert out.stdout.split() == ["True", "False", "1.0", "127.0.0.1", "0o600", "True"]

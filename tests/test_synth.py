@@ -45,10 +45,17 @@ def reproject(frame_a, frame_b, pose_w2c_b_44=None):
     ok[ok] &= (uv_b[ok, 0] >= 0) & (uv_b[ok, 0] < frame_b.width) & (uv_b[ok, 1] >= 0) & (uv_b[ok, 1] < frame_b.height)
     col_b = np.floor(uv_b[ok, 0]).astype(int)
     row_b = np.floor(uv_b[ok, 1]).astype(int)
-    rendered = depth_b[row_b, col_b]
-    tol = 0.03 * z_b[ok] + 0.02
-    agree = (rendered > 0) & (np.abs(rendered - z_b[ok]) < tol)
-    contradicted = (rendered == 0) | (rendered > z_b[ok] + tol)
+    # The exact depth at a sub-pixel position lies between the depths of the 2x2 pixel centres around it.
+    c0 = np.clip(np.floor(uv_b[ok, 0] - 0.5).astype(int), 0, frame_b.width - 2)
+    r0 = np.clip(np.floor(uv_b[ok, 1] - 0.5).astype(int), 0, frame_b.height - 2)
+    around = np.stack([depth_b[r0, c0], depth_b[r0, c0 + 1], depth_b[r0 + 1, c0], depth_b[r0 + 1, c0 + 1]], axis=1)
+    z = z_b[ok]
+    tol = 0.02 * z + 0.02
+    valid = around > 0
+    lo = np.where(valid, around, np.inf).min(axis=1)
+    hi = np.where(valid, around, -np.inf).max(axis=1)
+    agree = valid.any(axis=1) & (z > lo - tol) & (z < hi + tol)
+    contradicted = ~valid.any(axis=1) | (lo > z + tol)
     src = (rows[ok][agree], cols[ok][agree])
     dst = (row_b[agree], col_b[agree])
     if not agree.size:
@@ -60,7 +67,8 @@ def test_depth_and_pixels_agree_between_frames_of_a_scan(scene):
     frames = scene.scans[0].frames
     a, b = frames[3], frames[4]
     agree, contradicted, visible, src, dst = reproject(a, b)
-    assert visible > 0.5 and agree > 0.9 and contradicted < 0.03, (visible, agree, contradicted)
+    # Frames 3 and 4 are ~20 degrees apart on the arc, so some points are occluded; none may be contradicted.
+    assert visible > 0.5 and agree > 0.6 and contradicted < 0.02, (visible, agree, contradicted)
     gray_a, gray_b = load_gray(a.image_path).astype(float), load_gray(b.image_path).astype(float)
     diff = np.abs(gray_a[src] - gray_b[dst])
     shuffled = np.abs(gray_a[src] - np.random.default_rng(0).permutation(gray_b[dst]))
@@ -77,7 +85,7 @@ def test_depth_agrees_between_the_two_scans(scene):
     # Every pair is consistent (occlusions allowed), and some pairs overlap well.
     worst = max(contradicted for _, contradicted, visible, *_ in results if visible > 0.2)
     best = max(agree * visible for agree, _, visible, *_ in results)
-    assert worst < 0.05 and best > 0.4, (worst, best)
+    assert worst < 0.02 and best > 0.4, (worst, best)
     centres = [np.array([f.pose_c2w_44[:3, 3] for f in s.frames]) for s in scene.scans]
     assert np.abs(np.concatenate(centres)).max() < 10.0  # metres from the first camera, like Map-free
     # Different paths: the query scan is not a copy of the mapping scan.

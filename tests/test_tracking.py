@@ -63,13 +63,17 @@ def test_metric_logger_continues_curves_after_a_restart(mlflow_server):
 
 def test_resume_or_start_reopens_the_recorded_run(sqlite_uri, tmp_path):
     storage = Storage.from_uri(tmp_path / "run")
-    cfg = {"train": {"epochs": 3}}
+    cfg = {"train": {"epochs": 3}, "ray": {"address": ""}}
     run_id, resumed = tracking.resume_or_start(storage, "train/x/mlflow_run.json", sqlite_uri, "exp", None, "train", cfg)
     assert not resumed
     tracking.finish_run(sqlite_uri, run_id, "FAILED")
     again, resumed = tracking.resume_or_start(storage, "train/x/mlflow_run.json", sqlite_uri, "exp", None, "train", cfg)
     assert (again, resumed) == (run_id, True)
     assert tracking.client(sqlite_uri).get_run(run_id).info.status == "RUNNING"
+    # Where the work runs may change between invocations (first local, then on a cluster).
+    moved = {"train": {"epochs": 3}, "ray": {"address": "10.0.0.5:6379"}}
+    assert tracking.resume_or_start(storage, "train/x/mlflow_run.json", sqlite_uri, "exp", None, "train",
+                                    moved) == (run_id, True)
     with pytest.raises(ValueError, match=r"different config \(train.epochs: '3' -> '4'\)"):
         tracking.resume_or_start(storage, "train/x/mlflow_run.json", sqlite_uri, "exp", None, "train",
                                  {"train": {"epochs": 4}})

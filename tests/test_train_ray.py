@@ -100,7 +100,8 @@ def test_training_converges_below_an_untrained_model(crashed_fit):
     assert trained["median_r_deg"] < TRAINED_MAX_R_DEG
     summary = storage.read_json("train/_SUCCESS")
     assert summary["epochs"] == EPOCHS and summary["global_step"] == EPOCHS * STEPS_PER_EPOCH
-    assert summary["validation"]["median_r_deg"] == pytest.approx(trained["median_r_deg"], abs=1e-6)
+    # The job validated in DDP batches of its own: float sums may differ in the last digits.
+    assert summary["validation"]["median_r_deg"] == pytest.approx(trained["median_r_deg"], abs=1e-3)
 
 
 def io_bytes(data: bytes):
@@ -198,10 +199,10 @@ def test_killed_driver_rerun_resumes(ray_cluster, tmp_path, tracking_uri):
     driver = subprocess.Popen([sys.executable, str(script)], cwd=root, env={**os.environ, "PYTHONPATH": str(root)},
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     try:
-        deadline = time.monotonic() + 120
+        deadline = time.monotonic() + 600  # generous: a loaded 2-core machine is slow to start Ray Train
         while latest_checkpoint(run_storage, cfg.train) is None:
             assert driver.poll() is None, "the driver ended before its first checkpoint"
-            assert time.monotonic() < deadline, "no checkpoint within 120 s"
+            assert time.monotonic() < deadline, "no checkpoint within 600 s"
             time.sleep(0.2)
         first = latest_checkpoint(run_storage, cfg.train)
     finally:

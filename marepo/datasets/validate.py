@@ -68,7 +68,9 @@ def validate_dataset(path: Path | str, layout: str | None = None) -> list[Proble
     scenes = list_scenes(path, layout)
     if not scenes:
         return [Problem(str(path), None, f"no {layout} scenes found")]
-    problems: list[Problem] = []
+    problems = [Problem(str(p), None, f"folder is not a {layout} scene (skipped by the readers)")
+                for p in sorted(path.iterdir())
+                if p.is_dir() and not p.name.startswith((".", "_")) and p.name not in scenes]
     for scene_id in scenes:
         problems.extend(validate_scene(path / scene_id, layout))
     return problems

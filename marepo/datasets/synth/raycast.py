@@ -1,8 +1,8 @@
 """Vectorised ray casting of a :class:`World`: RGB with sun, sky light and hard shadows, and exact z-depth.
 
 Rays go through pixel centres ``(col + 0.5, row + 0.5)`` with directions ``R_c2w K^-1 [u, v, 1]``, so
-a ray's parameter ``t`` at its hit *is* the camera-frame z-depth. One numpy pass per primitive over all
-rays (no per-pixel Python), float32 throughout.
+a ray's parameter ``t`` at its hit *is* the camera-frame z-depth. One numpy pass per primitive over the
+rays of the 16x16-pixel tiles its bounding sphere touches (no per-pixel Python), float32 throughout.
 """
 
 from __future__ import annotations

@@ -168,7 +168,7 @@ class Sphere:
 class World:
     """Everything needed to render one scene."""
 
-    primitives: list
+    primitives: list                       # [0] is the ground plane (it casts no shadows: the sun is above it)
     focus: np.ndarray                      # the central object's centre (trajectories look here)
     free_radius: tuple[float, float]       # annulus (min, max) kept free of objects for the cameras
     sky_horizon: np.ndarray = field(default_factory=lambda: np.array([0.75, 0.82, 0.9], dtype=F32))

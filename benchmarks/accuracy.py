@@ -1,0 +1,311 @@
+"""The paper's accuracy comparisons on a run's held-out scenes, plus the noise-robustness table.
+
+    .venv/bin/python benchmarks/accuracy.py synth-bench                        # the full benchmark
+    .venv/bin/python benchmarks/accuracy.py demo --set run.eval_scenes=[s00005] --out bench_out/accuracy.json
+
+First runs the pipeline for the config (``orchestration.pipeline.run_pipeline``: idempotent, finished
+stages are skipped; ``--no-pipeline`` uses the run folder as it is). Then, on every evaluation scene
+(``run.eval_scenes``, never mapped for training), each method localises the query scan (scan 1) from
+the same scene coordinates of the scene's ``orig`` head (:func:`pipelines.evaluate.evaluate_scene`):
+
+* ``ace``: ACE + RANSAC;  ``marepo``: the trained regressor, no fine-tuning;
+* ``marepo_s``: the regressor fine-tuned on the scene's mapping scan (the ``finetune`` stage);
+* ``per_scene``: the paper's "per-scene M" ablation: the same architecture trained **from random
+  initialisation** on the scene's mapping data only (the finetune stage's data path,
+  :func:`pipelines.finetune.mapping_correspondences`, and the training loop
+  :func:`pipelines.train.train_worker`), with the main training's schedule (``regressor.optim``:
+  one-cycle, batch, jitter) for ``--per-scene-epochs`` epochs (default ``regressor.optim.epochs``);
+* ``constant``: every query gets the mean mapping pose (mean camera centre, chordal mean rotation).
+
+Metrics (:mod:`marepo.metrics`): per-scene median cm / deg, % within 5cm/5deg, 10cm/5deg, 50cm/5deg,
+fps (encoder + head + the method's solver on this device) and mapping time (ACE head training, plus
+the fine-tuning / from-scratch training where the method needs it), averaged as the mean over scenes.
+
+Noise robustness (paper supplement): uniform noise in [-h, h] metres per axis (h = ``--noise-m``,
+0.10 by default: our world is metric at Map-free scale) added to a random fraction of each image's
+scene coordinates, for fractions 0..100 %, then marepo (no fine-tuning). Seeds derive from
+``run.seed``: a rerun reproduces every number except the timings.
+
+Prints markdown tables; writes JSON (``--out``, default ``bench_out/accuracy.json``) and the tables
+next to it (``.md``). The per-scene models are kept under ``<run>/bench/`` so a rerun skips training.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import io
+import json
+import logging
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+from marepo.checkpoints import load_ace_encoder, load_ace_head  # noqa: E402
+from marepo.datasets import read_scene  # noqa: E402
+from marepo.device import pick_device  # noqa: E402
+from marepo.geometry import make_pose  # noqa: E402
+from marepo.metrics import THRESHOLDS, SceneMetrics, average_over_scenes, pose_errors, scene_metrics  # noqa: E402
+from marepo.regressor.checkpoint import load_marepo_regressor, save_marepo_regressor  # noqa: E402
+from pipelines import evaluate, finetune  # noqa: E402
+from pipelines.generate import ENCODER_KEY, head_key  # noqa: E402
+from pipelines.map_stage import report_key  # noqa: E402
+from pipelines.train import TrainConfig, WorkerEnv, train_worker  # noqa: E402
+from pipelines.units import map_scan_index, query_scan_index, resolve_scenes  # noqa: E402
+
+log = logging.getLogger("accuracy")
+
+METHODS: dict[str, str] = {
+    "ace": "ACE + RANSAC",
+    "marepo": "marepo",
+    "marepo_s": "marepo_S",
+    "per_scene": "per-scene regressor (from scratch)",
+    "constant": "constant pose (mean mapping pose)",
+}
+NOISE_FRACTIONS: tuple[float, ...] = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
+NOISE_HALF_WIDTH_M = 0.10
+TABLE_THRESHOLDS = tuple(name for name, _, _ in THRESHOLDS[:3])
+
+
+class NoisyCoordinates(nn.Module):
+    """A head whose scene coordinates get uniform noise in ``[-half_width_m, half_width_m]`` (each axis)
+    on a random ``fraction`` of the cells of every image; the draws come from one seeded generator, so
+    the same frames in the same order get the same noise."""
+
+    def __init__(self, head: nn.Module, fraction: float, half_width_m: float, seed: int):
+        super().__init__()
+        if not 0.0 <= fraction <= 1.0 or half_width_m < 0:
+            raise ValueError(f"fraction: expected 0..1, got {fraction}; half_width_m: expected >= 0")
+        self.head, self.fraction, self.half_width_m = head, fraction, half_width_m
+        self.generator = torch.Generator().manual_seed(seed)
+
+    @property
+    def mean(self) -> torch.Tensor:  # the map mean the regressor is given (evaluate_scene reads it)
+        return self.head.mean
+
+    def forward(self, features_bChw: torch.Tensor) -> torch.Tensor:
+        sc_b3hw = self.head(features_bChw)
+        b, _, h, w = sc_b3hw.shape
+        chosen_b1hw = torch.rand((b, 1, h, w), generator=self.generator) < self.fraction
+        noise_b3hw = (torch.rand((b, 3, h, w), generator=self.generator) * 2 - 1) * self.half_width_m
+        return sc_b3hw + (noise_b3hw * chosen_b1hw).to(sc_b3hw.device, sc_b3hw.dtype)
+
+
+def mean_pose_c2w(poses_c2w_n44: np.ndarray) -> np.ndarray:
+    """The constant-pose baseline: mean camera centre and the chordal L2 mean rotation (the rotation
+    closest in Frobenius norm to the sum of the rotations), as a c2w ``(4, 4)``."""
+    poses = np.asarray(poses_c2w_n44, dtype=np.float64)
+    if poses.ndim != 3 or poses.shape[1:] != (4, 4) or len(poses) == 0:
+        raise ValueError(f"poses_c2w_n44: expected a non-empty (N, 4, 4) array, got {poses.shape}")
+    u, _, vt = np.linalg.svd(poses[:, :3, :3].sum(axis=0))
+    fix = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))])  # a rotation, never a reflection
+    return make_pose(u @ fix @ vt, poses[:, :3, 3].mean(axis=0))
+
+
+def _seed(*parts) -> int:
+    return int.from_bytes(hashlib.sha256("/".join(map(str, parts)).encode()).digest()[:4], "little")
+
+
+def _load(storage, key: str):
+    return io.BytesIO(storage.read_bytes(key))
+
+
+def _with_methods(cfg, methods: list[str]):
+    return dataclasses.replace(cfg, evaluate=dataclasses.replace(cfg.evaluate, methods=methods))
+
+
+def per_scene_key(scene: str, epochs: int) -> str:
+    return f"bench/per_scene_e{epochs}/{scene}/regressor.pt"
+
+
+def per_scene_regressor(cfg, run_storage, scene: str, epochs: int) -> tuple[nn.Module, float]:
+    """The scene's from-scratch regressor (trained once, then read back) and its data + training
+    seconds. Architecture and schedule: ``regressor`` of the config, for ``epochs`` epochs."""
+    key = per_scene_key(scene, epochs)
+    info_key = key.removesuffix(".pt") + ".json"
+    if run_storage.exists(key) and run_storage.exists(info_key):
+        return load_marepo_regressor(_load(run_storage, key)), float(run_storage.read_json(info_key)["seconds"])
+    t0 = time.perf_counter()
+    data, index = finetune.mapping_correspondences(cfg, run_storage, scene)
+    regressor_cfg = dataclasses.replace(cfg.regressor, optim=dataclasses.replace(cfg.regressor.optim, epochs=epochs))
+    train_cfg = TrainConfig(name=f"per-scene-{scene}", num_workers=1, use_gpu=False, seed=cfg.run.seed,
+                            shuffle_window=cfg.finetune.shuffle_window)
+    model, _ = train_worker(regressor_cfg, train_cfg, data, index, WorkerEnv(device=pick_device(cfg.finetune.device)))
+    seconds = time.perf_counter() - t0
+    buf = io.BytesIO()
+    save_marepo_regressor(model.cpu().eval(), buf, meta={"scene": scene, "frames": index.n_frames, "epochs": epochs})
+    run_storage.write_bytes(key, buf.getvalue())
+    run_storage.write_json(info_key, {"scene": scene, "epochs": epochs, "frames": index.n_frames, "seconds": seconds})
+    return model.eval(), seconds
+
+
+def _finetune_seconds(run_storage) -> dict[str, float]:
+    """Fine-tuning seconds (data + training) per scene, from the finetune stage's summary."""
+    if not run_storage.exists("finetune/_SUCCESS"):
+        return {}
+    entries = run_storage.read_json("finetune/_SUCCESS").get("scenes", [])
+    return {e["scene"]: float(e["data_s"]) + float(e["train_s"]) for e in entries if "train_s" in e}
+
+
+def _metrics_dict(metrics: SceneMetrics, mapping_s: float | None) -> dict:
+    out = metrics.to_dict()
+    out["mapping_s"] = mapping_s
+    return out
+
+
+def _summarise(per_scene: list[SceneMetrics], mapping_s: list[float | None]) -> dict:
+    avg = average_over_scenes(per_scene)
+    known = [s for s in mapping_s if s is not None]
+    avg["mapping_s"] = float(np.mean(known)) if len(known) == len(mapping_s) else None
+    return {"scenes": [_metrics_dict(m, s) for m, s in zip(per_scene, mapping_s)], "average": avg}
+
+
+def run_accuracy(cfg, run_storage, per_scene_epochs: int | None = None,
+                 noise_half_width_m: float = NOISE_HALF_WIDTH_M,
+                 noise_fractions: tuple[float, ...] = NOISE_FRACTIONS) -> dict:
+    """Every comparison of the module docstring on a finished run folder; returns the report."""
+    _, eval_scenes = resolve_scenes(cfg.run)
+    if not eval_scenes:
+        raise ValueError("run.eval_scenes: the accuracy benchmark needs held-out evaluation scenes")
+    epochs = per_scene_epochs or cfg.regressor.optim.epochs
+    device = pick_device(cfg.evaluate.device)
+    encoder = load_ace_encoder(_load(run_storage, ENCODER_KEY)).to(device).eval()
+    marepo = load_marepo_regressor(_load(run_storage, evaluate.regressor_key(cfg.train.name))).to(device).eval()
+    finetune_s = _finetune_seconds(run_storage)
+    metrics: dict[str, list[SceneMetrics]] = {m: [] for m in METHODS}
+    mapping: dict[str, list[float | None]] = {m: [] for m in METHODS}
+    noise: dict[float, list[SceneMetrics]] = {f: [] for f in noise_fractions}
+    for scene_id in eval_scenes:
+        scene_dir = Path(cfg.run.dataset) / scene_id
+        head = load_ace_head(_load(run_storage, head_key(scene_id, "orig"))).to(device).eval()
+        head_s = float(run_storage.read_json(report_key(scene_id, "orig"))["train_s"])
+        regressors = {"marepo": marepo}
+        if run_storage.exists(evaluate.finetuned_key(scene_id)):
+            regressors["marepo_s"] = load_marepo_regressor(_load(run_storage, evaluate.finetuned_key(scene_id))).to(device).eval()
+        scratch, scratch_s = per_scene_regressor(cfg, run_storage, scene_id, epochs)
+        regressors["per_scene"] = scratch.to(device).eval()
+        result = evaluate.evaluate_scene(scene_dir, cfg.run.layout, head, encoder, regressors,
+                                         _with_methods(cfg, ["ace", "marepo"]), device)
+        extra_s = {"ace": 0.0, "marepo": 0.0, "marepo_s": finetune_s.get(scene_id), "per_scene": scratch_s}
+        for method in ("ace", *regressors):
+            metrics[method].append(result.metrics(method)[0])
+            mapping[method].append(None if extra_s[method] is None else head_s + extra_s[method])
+
+        scene = read_scene(scene_dir, cfg.run.layout)
+        constant_c2w_44 = mean_pose_c2w(np.stack([f.pose_c2w_44 for f in scene.scans[map_scan_index("orig")].frames]))
+        truth = result.poses_gt_c2w_n44
+        t_err, r_err = pose_errors(np.broadcast_to(constant_c2w_44, truth.shape), truth)
+        metrics["constant"].append(scene_metrics(scene_id, t_err, r_err))
+        mapping["constant"].append(None)
+
+        for i, fraction in enumerate(noise_fractions):
+            noisy = NoisyCoordinates(head, fraction, noise_half_width_m, _seed(cfg.run.seed, scene_id, i))
+            noisy_result = evaluate.evaluate_scene(scene_dir, cfg.run.layout, noisy, encoder, {"marepo": marepo},
+                                                   _with_methods(cfg, ["marepo"]), device)
+            noise[fraction].append(noisy_result.metrics("marepo")[0])
+        log.info("accuracy: scene %s done (query frames: %d)", scene_id, len(result.frame_names))
+
+    methods = {m: _summarise(metrics[m], mapping[m]) for m in METHODS if metrics[m]}
+    return {
+        "run": cfg.run.name, "scenes": eval_scenes, "query_scan": query_scan_index("orig"),
+        "per_scene_epochs": epochs, "methods": methods,
+        "noise": {"half_width_m": noise_half_width_m, "model": "marepo",
+                  "rows": [{"fraction": f, **_summarise(noise[f], [None] * len(noise[f]))} for f in noise_fractions]},
+    }
+
+
+def _cm_deg(entry: dict) -> str:
+    return f"{entry['median_t_m'] * 100:.1f} / {entry['median_r_deg']:.2f}"
+
+
+def _number(value: float | None, fmt: str) -> str:
+    return "-" if value is None else format(value, fmt)
+
+
+def markdown(report: dict) -> str:
+    """Three tables: median cm / deg per scene and averaged; thresholds, fps and mapping time (means
+    over scenes); marepo under coordinate noise."""
+    scenes, methods = report["scenes"], report["methods"]
+    lines = [f"Median error, translation (cm) / rotation (deg), query scan of each held-out scene "
+             f"({len(scenes)} scenes):", "",
+             "| method | " + " | ".join(scenes) + " | Avg. |", "|" + "---|" * (len(scenes) + 2)]
+    for m, result in methods.items():
+        per = {s["scene"]: s for s in result["scenes"]}
+        cells = [_cm_deg(per[s]) if s in per else "-" for s in scenes]
+        lines.append(f"| {METHODS[m]} | " + " | ".join(cells) + f" | {_cm_deg(result['average'])} |")
+    lines += ["", "Frames within thresholds (%), fps and mapping time (s), means over scenes:", "",
+              "| method | " + " | ".join(f"{n.replace('cm5deg', ' cm')} / 5°" for n in TABLE_THRESHOLDS) +
+              " | fps | mapping (s) |", "|" + "---|" * (len(TABLE_THRESHOLDS) + 3)]
+    for m, result in methods.items():
+        avg = result["average"]
+        lines.append(f"| {METHODS[m]} | " + " | ".join(f"{avg['pct'][n]:.1f}" for n in TABLE_THRESHOLDS) +
+                     f" | {_number(avg['fps'], '.1f')} | {_number(avg['mapping_s'], '.0f')} |")
+    noise = report["noise"]
+    lines += ["", f"marepo under uniform noise of ±{noise['half_width_m'] * 100:.0f} cm on a fraction of the "
+              "scene coordinates (means over scenes):", "",
+              "| noisy coordinates | median cm / deg | " + " | ".join(f"{n.replace('cm5deg', ' cm')} / 5°"
+                                                               for n in TABLE_THRESHOLDS) + " |",
+              "|" + "---|" * (len(TABLE_THRESHOLDS) + 2)]
+    for row in noise["rows"]:
+        avg = row["average"]
+        lines.append(f"| {row['fraction'] * 100:.0f}% | {_cm_deg(avg)} | " +
+                     " | ".join(f"{avg['pct'][n]:.1f}" for n in TABLE_THRESHOLDS) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    from marepo.logs import setup_logging
+    from orchestration.pipeline import run_pipeline
+    from pipelines.config import load_config
+    from pipelines.storage import Storage
+
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("config", help="preset name (configs/<name>.yaml) or YAML path")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    parser.add_argument("--storage", help="root of all runs (overrides run.storage)")
+    parser.add_argument("--no-pipeline", action="store_true", help="use the run folder as it is")
+    parser.add_argument("--per-scene-epochs", type=int, default=0,
+                        help="epochs of the from-scratch per-scene regressor (default: regressor.optim.epochs)")
+    parser.add_argument("--noise-m", type=float, default=NOISE_HALF_WIDTH_M, help="noise half-width in metres")
+    parser.add_argument("--out", default=str(REPO / "bench_out" / "accuracy.json"))
+    args = parser.parse_args(argv)
+    setup_logging()
+    cfg = load_config(args.config, args.overrides)
+    if args.storage:
+        cfg.run.storage = args.storage
+    t0 = time.monotonic()
+    if not args.no_pipeline:
+        result = run_pipeline(cfg)
+        print(result.summary())
+        if not result.ok:
+            print("error: the pipeline did not complete; rerun to continue", file=sys.stderr)
+            return 1
+    pipeline_s = time.monotonic() - t0
+    run_storage = Storage.from_uri(cfg.run.storage).child(cfg.run.name)
+    report = run_accuracy(cfg, run_storage, args.per_scene_epochs or None, args.noise_m)
+    report["meta"] = {"command": " ".join([Path(sys.argv[0]).name, *(argv if argv is not None else sys.argv[1:])]),
+                      "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, torch {torch.__version__}",
+                      "pipeline_s": pipeline_s, "benchmark_s": time.monotonic() - t0 - pipeline_s}
+    table = markdown(report)
+    print(table)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(report, indent=2) + "\n")
+    out.with_suffix(".md").write_text(table)
+    print(f"wrote {out} and {out.with_suffix('.md')}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,160 @@
+"""Training throughput: the shard loader alone vs what the Ray Train job consumes, and evaluation fps.
+
+    .venv/bin/python benchmarks/train.py [--map 23x30] [--heads 8] [--frames 40] [--variants 4]
+                                         [--epochs 2] [--skip-ray]
+
+In one run, on synthetic correspondences (:mod:`marepo.regressor.synthetic`) encoded into real shards
+(:mod:`pipelines.shards`) on a local folder, with the demo preset's regressor and batch:
+
+* loader samples/s: :func:`pipelines.train_data.iterate_batches` over one epoch plan (one rank of 1
+  and of 2), decoding included, no model;
+* training samples/s on 1 and 2 Ray Train workers (DDP, gloo): the ``samples_per_s`` the job logs to
+  MLflow (median of its points, the first point of each attempt left out as warm-up);
+* evaluation fps of the regressor alone (batch of the evaluate section) and of ACE's RANSAC per frame,
+  on the same maps (encoder + head cost excluded: see benchmarks/ace.py for those).
+
+Prints a table and writes bench_out/train.json. The loader target is >= 3x the 2-worker trainer.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import torch
+
+from marepo.ace.ransac import relocalize
+from marepo.config import to_dict
+from marepo.regressor import MarepoRegressor
+from marepo.regressor.synthetic import random_correspondences
+from pipelines import manifest as manifest_lib
+from pipelines import shards, train_data
+from pipelines.config import load_config
+from pipelines.storage import Storage
+
+
+def write_shards(storage, heads: int, frames: int, variants: int, h: int, w: int, seed: int) -> pa.Table:
+    """``heads`` heads of ``frames`` frames x (1 + variants) rows, one shard per head, and the manifest."""
+    rng = np.random.default_rng(seed)
+    rows = {name: [] for name in manifest_lib.MANIFEST_SCHEMA.names}
+    versions = 1 + variants
+    for k in range(heads):
+        batch = random_correspondences(rng, frames * versions, h, w, rot_deg=180.0)
+        scene = f"s{k:05d}"
+        names = [f"frame_{f:05d}" for f in range(frames) for _ in range(versions)]
+        table = shards.encode_rows(scene, "orig", names, np.tile(np.arange(versions) - 1, frames),
+                                   batch["sc_b3hw"], batch["mask_b1hw"], batch["K_b33"], batch["pose_c2w_b44"],
+                                   np.zeros(3), "bench")
+        key = f"shards/{scene}/orig/part-00000.parquet"
+        data = shards.table_to_parquet_bytes(table)
+        storage.write_bytes(key, data)
+        for name, value in (("unit", f"generate/{scene}.orig"), ("scene", scene), ("direction", "orig"),
+                            ("key", key), ("rows", table.num_rows), ("bytes", len(data)), ("sha256", ""),
+                            ("fingerprint", "bench"), ("frames", names[::versions]),
+                            ("frame_row_start", list(range(0, table.num_rows, versions))),
+                            ("variants_per_frame", versions)):
+            rows[name].append(value)
+    table = pa.Table.from_pydict(rows, schema=manifest_lib.MANIFEST_SCHEMA)
+    storage.write_parquet(manifest_lib.manifest_key("generate"), table)
+    return table
+
+
+def loader_rate(storage, index, world: int, batch: int, window: int) -> float:
+    plan = train_data.epoch_plan(index, seed=0, epoch=0, world_size=world, rank=0, shuffle_window=window)
+    t0 = time.perf_counter()
+    n = sum(len(b["frame"]) for b in train_data.iterate_batches(storage, index, plan, batch))
+    return n / (time.perf_counter() - t0)
+
+
+def trainer_rate(cfg, run_dir: Path, workers: int, epochs: int) -> tuple[float, float]:
+    """(median samples/s the job logged, wall seconds of the fit incl. Ray Train start-up)."""
+    from orchestration import tracking
+    from orchestration.train_runner import run_train
+    from pipelines.config import config_from_dict
+
+    data = to_dict(cfg)
+    data["run"].update(name=f"w{workers}", storage=str(run_dir))
+    data["train"].update(num_workers=workers, val_scenes=[], log_every_steps=2, checkpoint_every_epochs=epochs,
+                         health_check_interval_s=0.2, name="bench")
+    data["regressor"]["optim"]["epochs"] = epochs
+    data["regressor"]["optim"]["batch_size"] = cfg.regressor.optim.batch_size // 2 * workers  # same per worker
+    run_cfg = config_from_dict(data)
+    run_storage = Storage.from_uri(run_dir).child(run_cfg.run.name)
+    shards_src = Storage.from_uri(run_dir).child("data")
+    for key in shards_src.list():
+        run_storage.write_bytes(key, shards_src.read_bytes(key))
+    uri = f"sqlite:///{run_dir / f'mlflow-{workers}.db'}"
+    t0 = time.perf_counter()
+    run_train(run_cfg, tracking_uri=uri)
+    wall = time.perf_counter() - t0
+    run_id = run_storage.read_json("train/_SUCCESS")["mlflow_run_id"]
+    points = sorted(tracking.client(uri).get_metric_history(run_id, "samples_per_s"), key=lambda m: m.step)
+    return statistics.median(m.value for m in points[1:] or points), wall
+
+
+def eval_fps(cfg, h: int, w: int, frames: int = 32) -> dict[str, float]:
+    rng = np.random.default_rng(1)
+    batch = random_correspondences(rng, frames, h, w, rot_deg=180.0)
+    model = MarepoRegressor(cfg.regressor).eval()
+    sc = torch.from_numpy(batch["sc_b3hw"])
+    K = torch.from_numpy(batch["K_b33"])
+    b = cfg.evaluate.batch_size
+    with torch.no_grad():
+        model(sc[:b], K[:b], None, torch.zeros(b, 3))  # warm-up
+        t0 = time.perf_counter()
+        for s in range(0, frames, b):
+            model(sc[s:s + b], K[s:s + b], None, torch.zeros(len(sc[s:s + b]), 3))
+        regressor_fps = frames / (time.perf_counter() - t0)
+    t0 = time.perf_counter()
+    for i in range(frames):
+        relocalize(batch["sc_b3hw"][i], batch["K_b33"][i], cfg.ransac)
+    return {"regressor_fps": regressor_fps, "ransac_fps": frames / (time.perf_counter() - t0)}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--map", default="23x30", help="map size HxW (demo: 23x30; paper: 60x80)")
+    parser.add_argument("--heads", type=int, default=8)
+    parser.add_argument("--frames", type=int, default=40)
+    parser.add_argument("--variants", type=int, default=4)
+    parser.add_argument("--epochs", type=int, default=2)
+    parser.add_argument("--skip-ray", action="store_true", help="loader and evaluation only")
+    args = parser.parse_args()
+    h, w = (int(v) for v in args.map.split("x"))
+    cfg = load_config("demo")
+    batch = cfg.regressor.optim.batch_size // 2  # per worker in the demo's 2-worker job
+    out: dict = {"map": [h, w], "heads": args.heads, "frames": args.frames, "variants": args.variants,
+                 "batch_per_worker": batch, "load_avg_start": os.getloadavg()[0]}
+    with tempfile.TemporaryDirectory() as tmp:
+        data = Storage.from_uri(Path(tmp) / "data")
+        index = train_data.index_from_manifest(write_shards(data, args.heads, args.frames, args.variants, h, w, 0))
+        out["bytes_per_sample"] = sum(data.size(k) for k in index.shard_keys) / (args.heads * args.frames * (1 + args.variants))
+        out["loader_samples_per_s_rank_of_1"] = loader_rate(data, index, 1, batch, cfg.train.shuffle_window)
+        out["loader_samples_per_s_rank_of_2"] = loader_rate(data, index, 2, batch, cfg.train.shuffle_window)
+        out.update(eval_fps(cfg, h, w))
+        if not args.skip_ray:
+            from orchestration.runtime import init_ray
+            os.environ.setdefault("RAY_TRAIN_HEALTH_CHECK_INTERVAL_S", "0.2")
+            init_ray(cfg.ray)
+            for workers in (1, 2):
+                rate, wall = trainer_rate(cfg, Path(tmp), workers, args.epochs)
+                out[f"train_samples_per_s_{workers}w"] = rate
+                out[f"train_fit_wall_s_{workers}w"] = wall
+            out["loader_over_trainer_2w"] = (2 * out["loader_samples_per_s_rank_of_2"]) / out["train_samples_per_s_2w"]
+    out["load_avg_end"] = os.getloadavg()[0]
+    print(f"{'measurement':<34} value")
+    for key, value in out.items():
+        print(f"{key:<34} {value:.2f}" if isinstance(value, float) else f"{key:<34} {value}")
+    Path("bench_out").mkdir(exist_ok=True)
+    Path("bench_out/train.json").write_text(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()
