@@ -28,6 +28,15 @@ generate:  # 4 variants of every query frame, cropped to the frames' own 180x240
   crop_width: 240
   rows_per_shard: 500
   num_cpus: 1
+head:  # ACE head sized for the demo: ~20 s of mapping per head on one core (docs/benchmarks/ace.md)
+  width: 128
+  num_blocks: 1
+mapping:
+  buffer_size: 131072  # 128 frames x 1024 cells
+  batch_size: 1024
+  epochs: 16  # 2,048 iterations
+ransac:
+  max_tries: 1000  # per hypothesis; bounds the time spent on a hopeless map
 pretrain:  # the committed weights/ace_encoder_synth.pt (docs/benchmarks/ace.md has the exact command)
   synth:  # 8 scenes of their own world (seed 1000), disjoint from every benchmark scene (seed 0)
     scenes: 8

@@ -27,3 +27,12 @@ finetune:
   device: cpu
 evaluate:
   device: cpu
+head:  # smaller than the paper's 512 x 1 so that 64 heads map in minutes on 2 cores
+  width: 256
+  num_blocks: 1
+mapping:
+  buffer_size: 262144  # 256 frames x 1024 cells
+  batch_size: 2048
+  epochs: 16  # 2,048 iterations
+ransac:
+  max_tries: 10000

@@ -57,6 +57,9 @@ def _save(state: dict[str, torch.Tensor], dst: PathOrFile) -> None:
     try:
         with os.fdopen(fd, "wb") as fh:
             torch.save(state, fh)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp's 0600 would hide the file from other users
         os.replace(tmp, dst)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

@@ -13,6 +13,7 @@ A fingerprint is the hash of everything that determines a unit's output. It is k
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 from collections.abc import Callable
@@ -86,7 +87,13 @@ def frames_digest(frames) -> str:
 
 def code_version(modules: list[str]) -> str:
     """Package version + sha256 of the source files of ``modules`` (dotted names, e.g.
-    ``marepo.ace.mapping``); any edit to code that shapes a unit's output changes it."""
+    ``marepo.ace.mapping``); any edit to code that shapes a unit's output changes it. Computed once
+    per process: it describes the code this process runs, even if the files are edited meanwhile."""
+    return _code_version(tuple(modules))
+
+
+@functools.lru_cache(maxsize=None)
+def _code_version(modules: tuple[str, ...]) -> str:
     try:
         version = metadata.version("marepo-scale")
     except metadata.PackageNotFoundError:

@@ -37,21 +37,23 @@ SCENE = "s00000"
 @pytest.fixture(scope="module")
 def bench(tmp_path_factory):
     root = tmp_path_factory.mktemp("accworld")
-    generate_dataset(SynthConfig(scenes=1, frames_per_scan=8, width=72, height=96, objects=6), "mapfree", root / "data")
+    t0 = time.perf_counter()
+    generate_dataset(SynthConfig(scenes=1, frames_per_scan=10, width=96, height=128, objects=6), "mapfree", root / "data")
     cfg = from_dict(PipelineConfig, {
         "run": {"name": "acc", "storage": str(root / "runs"), "dataset": str(root / "data"), "layout": "mapfree",
                 "eval_scenes": [SCENE], "train_scenes": []},
-        "preprocess": {"short_side": 72},
-        "generate": {"variants": 1, "crop_height": 72, "crop_width": 96, "batch_size": 4, "device": "cpu"},
+        "preprocess": {"short_side": 96},
+        "generate": {"variants": 1, "crop_height": 96, "crop_width": 128, "batch_size": 4, "device": "cpu"},
         "regressor": {"d_model": 32, "nhead": 4, "nlayers": 3, "groups": 3, "optim": {"batch_size": 4}},
         "evaluate": {"device": "cpu", "batch_size": 4},
         "finetune": {"device": "cpu", "shuffle_window": 8},
     })
     scene = read_scene(root / "data" / SCENE, "mapfree")
     encoder = load_ace_encoder(cfg.encoder.resolved_path()).eval()
-    head, _ = train_head(scene.scans[0].frames, encoder, HeadConfig(width=64, num_blocks=0),
-                         MappingConfig(buffer_size=8192, samples_per_image=1024, batch_size=1024, epochs=6,
+    head, _ = train_head(scene.scans[0].frames, encoder, HeadConfig(width=128, num_blocks=1),
+                         MappingConfig(buffer_size=16384, samples_per_image=1024, batch_size=1024, epochs=10,
                                        augment=AugmentConfig()), cfg.preprocess, 0, torch.device("cpu"))
+    print(f"world + head: {time.perf_counter() - t0:.1f}s")
     run_storage = Storage.from_uri(cfg.run.storage).child(cfg.run.name)
     for key, save, module in ((ENCODER_KEY, save_ace_encoder, encoder), (head_key(SCENE, "orig"), save_ace_head, head),
                               (evaluate.regressor_key(cfg.train.name), save_marepo_regressor, MarepoRegressor(cfg.regressor))):

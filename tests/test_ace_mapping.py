@@ -47,8 +47,8 @@ def trained(demo, scene):
     return train_head(scene.scans[0].frames, encoder, cfg.head, cfg.mapping, cfg.preprocess, 0, CPU)
 
 
-def query_report(head, encoder, scene, cfg):
-    queries = scene.scans[1].frames[::2]
+def query_report(head, encoder, scene, cfg, every=2):
+    queries = scene.scans[1].frames[::every]
     return head_quality(head, encoder, scene.scans[0].frames, queries, cfg.preprocess, cfg.ransac, CPU, THRESHOLDS)
 
 
@@ -64,7 +64,7 @@ def test_demo_head_relocalises_query_scan(demo, scene, trained):
 def test_untrained_head_fails_the_same_gate(demo, scene):
     cfg, encoder = demo
     head = new_head(cfg.head, camera_centre_mean(scene.scans[0].frames), seed=0).eval()
-    report = query_report(head, encoder, scene, cfg)
+    report = query_report(head, encoder, scene, cfg, every=5)  # a hopeless map costs the full RANSAC budget
     print("untrained head:", report)
     assert not report["passed"]
     assert report["median_t_m"] > 3 * THRESHOLDS.max_median_t_m

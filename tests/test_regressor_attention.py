@@ -20,7 +20,8 @@ def test_two_step_einsum_is_bit_identical_to_reference():
         assert torch.equal(linear_attention(q, k, v, mask, mask), linear_attention_reference(q, k, v, mask, mask))
     # The in-place steps keep autograd intact: same gradients as the reference form.
     q, k, v = (x.requires_grad_() for x in qkv(2, 64))
-    grads = [torch.autograd.grad(fn(q, k, v, mask[:, :64], mask[:, :64]).square().sum(), (q, k, v))
+    mask = torch.rand(2, 64, generator=torch.Generator().manual_seed(2)) > 0.3
+    grads = [torch.autograd.grad(fn(q, k, v, mask, mask).square().sum(), (q, k, v))
              for fn in (linear_attention, linear_attention_reference)]
     assert all(torch.equal(a, b) for a, b in zip(*grads))
 
