@@ -150,6 +150,7 @@ def main() -> None:
     parser.add_argument("--step-repeats", type=int, default=2, help="timed paper-size training steps")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--demo", action="store_true", help="also time small candidate models for the demo preset")
+    parser.add_argument("--no-train-step", action="store_true", help="skip the (slow) paper-size training step")
     parser.add_argument("--out", default="bench_out/regressor.json")
     args = parser.parse_args()
     device = pick_device(args.device)
@@ -158,13 +159,13 @@ def main() -> None:
     model = MarepoRegressor(paper).to(device).eval()
     result = {"device": str(device), "threads": torch.get_num_threads(), "torch": torch.__version__,
               "forward": [bench_forward(model, b, args.repeats, device) for b in (1, 8)],
-              "train_step": [bench_train_step(paper, 8, 60, 80, args.step_repeats, device,
-                                              reference=device.type == "cpu")]}
+              "train_step": [] if args.no_train_step else [
+                  bench_train_step(paper, 8, 60, 80, args.step_repeats, device, reference=device.type == "cpu")]}
     for row in result["forward"]:
         key = "forward_b1_per_frame" if row["batch"] == 1 else "forward_b8_per_frame"
         row["speedup_vs_spec_reference"] = REFERENCE_S[key] / row["ours_s_per_frame"]
-    step = result["train_step"][0]
-    step["speedup_vs_spec_reference"] = [r / step["ours_s_per_step"] for r in REFERENCE_S["train_step_b8"]]
+    for step in result["train_step"]:
+        step["speedup_vs_spec_reference"] = [r / step["ours_s_per_step"] for r in REFERENCE_S["train_step_b8"]]
     if args.demo:
         result["demo_candidates"] = []
         for d, layers, heads in ((64, 3, 4), (64, 6, 4), (128, 6, 8)):
@@ -178,10 +179,11 @@ def main() -> None:
         print(f"{'forward B=%d (s/frame)' % row['batch']:34s} {row['ours_s_per_frame']:10.3f} "
               f"{row.get('reference_path_s_per_frame', float('nan')):10.3f} "
               f"{row.get('speedup_vs_reference_path', float('nan')):7.2f} {row['speedup_vs_spec_reference']:12.2f}")
-    spec = step["speedup_vs_spec_reference"]
-    print(f"{'train step B=8 (s/step)':34s} {step['ours_s_per_step']:10.3f} "
-          f"{step.get('reference_path_s_per_step', float('nan')):10.3f} "
-          f"{step.get('speedup_vs_reference_path', float('nan')):7.2f} {spec[0]:5.1f}-{spec[1]:<5.1f}")
+    for step in result["train_step"]:
+        spec = step["speedup_vs_spec_reference"]
+        print(f"{'train step B=8 (s/step)':34s} {step['ours_s_per_step']:10.3f} "
+              f"{step.get('reference_path_s_per_step', float('nan')):10.3f} "
+              f"{step.get('speedup_vs_reference_path', float('nan')):7.2f} {spec[0]:5.1f}-{spec[1]:<5.1f}")
     for row in result.get("demo_candidates", []):
         print(f"demo candidate d={row['d_model']} L={row['nlayers']} h={row['nhead']} map {row['map']}: "
               f"{row['ours_s_per_step']:.3f} s per B=8 step")

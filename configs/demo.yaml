@@ -32,9 +32,9 @@ head:  # ACE head sized for the demo: ~20 s of mapping per head on one core (doc
   width: 128
   num_blocks: 1
 mapping:
-  buffer_size: 131072  # 128 frames x 1024 cells
+  buffer_size: 65536  # 64 frame visits x 1024 cells
   batch_size: 1024
-  epochs: 16  # 2,048 iterations
+  epochs: 16  # 1,024 iterations
 ransac:
   max_tries: 1000  # per hypothesis; bounds the time spent on a hopeless map
 pretrain:  # the committed weights/ace_encoder_synth.pt (docs/benchmarks/ace.md has the exact command)

@@ -19,6 +19,7 @@ import logging
 import os
 import re
 import shlex
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -41,6 +42,7 @@ DEFAULT_FORWARDED_ENV: tuple[str, ...] = (
 # Forwarding these would leak the cluster token into the runtime env, which the dashboard shows.
 NEVER_FORWARDED_ENV: frozenset[str] = frozenset({"RAY_AUTH_TOKEN", "RAY_AUTH_TOKEN_PATH"})
 ACTIVE_STATUSES = frozenset({"PENDING", "RUNNING"})
+CONNECT_TIMEOUT_S = 60.0
 _SECRET_HINT = re.compile(r"SECRET|TOKEN|PASSWORD|SESSION|PRIVATE", re.IGNORECASE)
 
 
@@ -79,13 +81,29 @@ def check_auth_token() -> None:
         "RAY_AUTH_MODE=disabled if the cluster was started with auth disabled).")
 
 
+def _retrying(call, what: str, timeout_s: float = CONNECT_TIMEOUT_S):
+    """``call()``, retried while the dashboard drops connections (it does while a fresh or busy head
+    is still bringing up its modules), until ``timeout_s``; other errors pass through at once."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            return call()
+        except OSError as exc:  # requests' ConnectionError is an OSError, like a refused socket
+            if time.monotonic() > deadline:
+                raise JobsError(f"{what}: {exc}") from None
+            log.warning("%s: %s; retrying", what, exc)
+            time.sleep(1.0)
+
+
 def client(address: str):
     """A JobSubmissionClient for ``http://HOST:8265`` with the auth token checked first."""
     from ray.job_submission import JobSubmissionClient
     check_auth_token()
     try:
-        return JobSubmissionClient(address)
-    except (ConnectionError, RuntimeError, ValueError) as exc:
+        return _retrying(lambda: JobSubmissionClient(address), f"cannot reach the Ray Jobs API at {address}")
+    except JobsError:
+        raise
+    except (RuntimeError, ValueError) as exc:
         raise JobsError(f"cannot reach the Ray Jobs API at {address}: {exc}") from None
 
 
@@ -184,8 +202,9 @@ def submit(address: str, cfg: PipelineConfig, config: str, overrides: list[str],
     metadata = {"marepo_run": cfg.run.name, "marepo_fingerprint": base.rsplit("-", 1)[-1],
                 "marepo_attempt": str(attempt), "marepo_config": config_arg}
     try:
-        jobs.submit_job(entrypoint=entrypoint, runtime_env=runtime_env, metadata=metadata,
-                        submission_id=submission_id)
+        # A retry after a dropped upload is safe: the id makes a second registration a duplicate.
+        _retrying(lambda: jobs.submit_job(entrypoint=entrypoint, runtime_env=runtime_env, metadata=metadata,
+                                          submission_id=submission_id), f"submitting {submission_id}")
     except RuntimeError as exc:
         # Ray answers a duplicate id with a bare HTTP 500: another submitter won the race.
         if submission_id in {j.submission_id for j in jobs.list_jobs()}:

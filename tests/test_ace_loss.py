@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 
 import cv2
 import numpy as np
@@ -31,11 +32,12 @@ def test_one_cycle_quirk_real_learning_rates():
     cfg = MappingConfig()
     opt, sched = make_optimizer([torch.nn.Parameter(torch.zeros(1))], cfg, cfg.iterations_per_epoch())
     lrs = []
-    for _ in range(cfg.total_iterations()):
-        lrs.append(opt.param_groups[0]["lr"])
-        opt.step()
-        if sched.last_epoch < cfg.total_iterations() - 1:
-            sched.step()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "scheduler.step() before optimizer.step()": no gradients here
+        for _ in range(cfg.total_iterations()):
+            lrs.append(opt.param_groups[0]["lr"])
+            if sched.last_epoch < cfg.total_iterations() - 1:
+                sched.step()
     assert lrs[0] == pytest.approx(2e-4)  # not the optimiser's 5e-4
     assert max(lrs) == pytest.approx(5e-3) and abs(int(np.argmax(lrs)) - 7_497) <= 1
     assert lrs[-1] == pytest.approx(2e-8, rel=1e-3)
