@@ -1,38 +1,54 @@
 # synth-bench: the synthetic benchmark (CPU, about an hour end to end). See BENCHMARKS.md.
+# Sizes only differ from the paper's; the method is the same. The estimate per stage is in
+# docs/benchmarks/accuracy.md; `benchmarks/accuracy.py synth-bench` runs it and prints the tables.
 run:
   name: synth-bench
   dataset: ./data/synth-bench
   layout: mapfree
+  # 28 training scenes (both directions: 56 heads feed the regressor) and 4 held-out scenes that
+  # are mapped (orig head) and evaluated only, never seen by training (as Map-free val/test vs train).
+  train_scenes: []  # = every scene not in eval_scenes
+  eval_scenes: [s00028, s00029, s00030, s00031]
 
-synth:  # 32 scenes x 2 scans x 50 frames at 180x240: a few minutes on 2 cores
+synth:  # 32 scenes x 2 scans x 40 frames at 180x240: a few minutes on 2 cores
   scenes: 32
-  frames_per_scan: 50
+  frames_per_scan: 40
   width: 180
   height: 240
-preprocess:
-  short_side: 180
+preprocess:  # 120x160 network input (15x20 coordinate maps): generation is ~1.5x the cost of 96x128
+  short_side: 120
 map:
   num_cpus: 1
-generate:  # 8 variants (the paper stores 16) keep the benchmark near an hour on 2 cores
-  variants: 8
-  crop_height: 180
-  crop_width: 240
+generate:  # 4 variants (the paper stores 16): 56 heads x 40 frames x 5 = 11,200 samples
+  variants: 4
+  crop_height: 120
+  crop_width: 160
   num_cpus: 1
+regressor:  # the demo's small model (the paper's 256/12/8 needs a GPU)
+  d_model: 64
+  nhead: 4
+  nlayers: 6
+  groups: 3
+  optim:
+    batch_size: 16
+    epochs: 25
+    max_lr: 2.0e-3
 train:  # DDP over both CPU cores (gloo)
   num_workers: 2
   use_gpu: false
   cpus_per_worker: 1
+  val_every_epochs: 5
   health_check_interval_s: 0.5
 finetune:
   device: cpu
 evaluate:
   device: cpu
-head:  # smaller than the paper's 512 x 1 so that 64 heads map in minutes on 2 cores
-  width: 256
+head:  # the demo's head (~20 s of mapping each on one core): 60 heads map in ~10-15 min on 2 cores
+  width: 128
   num_blocks: 1
 mapping:
-  buffer_size: 262144  # 256 frames x 1024 cells
-  batch_size: 2048
+  buffer_size: 131072  # 128 frames x 1024 cells
+  batch_size: 1024
   epochs: 16  # 2,048 iterations
 ransac:
   max_tries: 10000
