@@ -27,10 +27,11 @@ from pipelines.config import REPO_ROOT, PipelineConfig, preset_path
 
 log = logging.getLogger(__name__)
 
-# Never uploaded with the working dir: data, run outputs, environments and caches (.gitignore is
-# honoured by Ray as well; these also cover checkouts without one).
+# Never uploaded with the working dir: data, model weights, run outputs, environments and caches
+# (.gitignore is honoured by Ray as well; these also cover checkouts without one). Weights are read
+# from a path the cluster shares, like the dataset (the image has them under /app/weights).
 WORKING_DIR_EXCLUDES: list[str] = [
-    ".git", ".venv", "data", "runs", "mlruns", "mlflow", "*.db", "bench_out", "__pycache__",
+    ".git", ".venv", "data", "weights", "runs", "mlruns", "mlflow", "*.db", "bench_out", "__pycache__",
     ".pytest_cache", "*.egg-info",
 ]
 # Non-secret settings forwarded when set on the submitting machine (credentials come from the
@@ -179,6 +180,7 @@ def submit(address: str, cfg: PipelineConfig, config: str, overrides: list[str],
     """Submit the pipeline for ``cfg`` (already resolved from ``config`` + ``overrides``) as a Ray Job."""
     _require_shared_path("run.storage", cfg.run.storage)
     _require_shared_path("run.dataset", cfg.run.dataset)
+    _require_shared_path("encoder.path", cfg.encoder.path)
     if "://" in cfg.run.storage and not cfg.mlflow.tracking_uri:
         raise JobsError("run.storage is an object store, so the default SQLite MLflow store would be created "
                         "inside the job's temporary directory and lost: pass --mlflow-uri with a tracking "

@@ -228,11 +228,6 @@ class PipelineResult:
     def exit_code(self) -> int:
         return 0 if self.ok else 1
 
-    def to_json(self) -> dict:
-        return {"run": self.run_name, "run_uri": self.run_uri, "config_fingerprint": self.config_fingerprint,
-                "ok": self.ok, "ran": self.ran, "skipped": self.skipped,
-                "stages": [vars(o) for o in self.outcomes], "mlflow_run_id": self.mlflow_run_id}
-
     def summary(self) -> str:
         lines = [f"\n== marepo run '{self.run_name}' (config {self.config_fingerprint}) at {self.run_uri}"]
         for o in self.outcomes:

@@ -17,7 +17,7 @@ TINY: list[str] = [
     "ransac.hypotheses=16",
     "generate.variants=1", "generate.crop_height=120", "generate.crop_width=160",
     "regressor.optim.epochs=1", "regressor.optim.finetune_epochs=1",
-    "evaluate.max_frames=4", "encoder.path=/tmp/b8/enc.pt",  # SCRATCH
+    "evaluate.max_frames=4",
 ]
 
 

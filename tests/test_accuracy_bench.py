@@ -8,7 +8,6 @@ benchmark run itself reports it.)"""
 
 import io
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -41,7 +40,6 @@ SCENE = "s00000"
 @pytest.fixture(scope="module")
 def bench(tmp_path_factory):
     root = tmp_path_factory.mktemp("accworld")
-    t0 = time.perf_counter()
     generate_dataset(SynthConfig(scenes=1, frames_per_scan=6, width=48, height=64, objects=4), "mapfree", root / "data")
     cfg = from_dict(PipelineConfig, {
         "run": {"name": "acc", "storage": str(root / "runs"), "dataset": str(root / "data"), "layout": "mapfree",
@@ -58,7 +56,6 @@ def bench(tmp_path_factory):
     head, _ = train_head(scene.scans[0].frames, encoder, HeadConfig(width=32, num_blocks=0),
                          MappingConfig(buffer_size=4096, samples_per_image=256, batch_size=512, epochs=2,
                                        augment=AugmentConfig()), cfg.preprocess, 0, torch.device("cpu"))
-    print(f"world + head: {time.perf_counter() - t0:.1f}s")
     run_storage = Storage.from_uri(cfg.run.storage).child(cfg.run.name)
     for key, save, module in ((ENCODER_KEY, save_ace_encoder, encoder), (head_key(SCENE, "orig"), save_ace_head, head),
                               (evaluate.regressor_key(cfg.train.name), save_marepo_regressor, MarepoRegressor(cfg.regressor))):
@@ -66,9 +63,7 @@ def bench(tmp_path_factory):
         save(module, buf)
         run_storage.write_bytes(key, buf.getvalue())
     run_storage.write_json(report_key(SCENE, "orig"), {"train_s": 12.5})
-    t0 = time.perf_counter()
     report = accuracy.run_accuracy(cfg, run_storage, per_scene_epochs=2, noise_fractions=(0.0, 0.5, 1.0))
-    print(f"accuracy benchmark on the tiny run: {time.perf_counter() - t0:.1f}s", report["methods"])
     return cfg, scene, run_storage, report
 
 
@@ -131,3 +126,17 @@ def test_noisy_coordinates_touch_the_requested_fraction():
     assert torch.equal(noisy, again)
     with pytest.raises(ValueError, match="fraction"):
         accuracy.NoisyCoordinates(Identity(), 1.5, 0.1, seed=0)
+
+
+def test_rerun_reproduces_every_error_and_reuses_the_per_scene_model(bench):
+    cfg, _, run_storage, report = bench
+    model_bytes = run_storage.read_bytes(accuracy.per_scene_key(SCENE, 2))
+    again = accuracy.run_accuracy(cfg, run_storage, per_scene_epochs=2, noise_fractions=(0.0, 0.5, 1.0))
+    assert run_storage.read_bytes(accuracy.per_scene_key(SCENE, 2)) == model_bytes
+
+    def errors(r):
+        rows = [(m, s["median_t_m"], s["median_r_deg"], s["pct"]) for m, v in r["methods"].items() for s in v["scenes"]]
+        return rows + [(row["fraction"], row["average"]["median_t_m"], row["average"]["median_r_deg"])
+                       for row in r["noise"]["rows"]]
+
+    assert errors(again) == errors(report)

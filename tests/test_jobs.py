@@ -32,7 +32,8 @@ def _wait(address: str, submission_id: str) -> str:
 def test_submit_runs_the_pipeline_and_resubmitting_resumes_it(ray_head, tmp_path, capsys):
     address = ray_head.dashboard_url
     storage = tmp_path / "runs"
-    overrides = [*TINY, f"run.dataset={tiny_world()}"]
+    # Data and weights are not uploaded with the job: the cluster reads them from shared paths.
+    overrides = [*TINY, f"run.dataset={tiny_world()}", f"encoder.path={load_config('demo').encoder.resolved_path()}"]
     argv = ["submit", "demo", *set_args(overrides), "--address", address, "--storage", str(storage),
             "--python", sys.executable]
     cfg = load_config("demo", overrides)
@@ -82,7 +83,10 @@ def test_submit_refuses_paths_the_cluster_cannot_see():
     cfg = load_config("demo")  # run.storage ./runs and run.dataset ./data/demo are relative
     with pytest.raises(jobs.JobsError, match=r"run.storage './runs' is a relative local path"):
         jobs.submit("http://127.0.0.1:9", cfg, "demo", [])
-    cfg = load_config("demo", ["run.storage=s3://bucket/runs", "run.dataset=/data/demo"])
+    cfg = load_config("demo", ["run.storage=/runs", "run.dataset=/data/demo"])
+    with pytest.raises(jobs.JobsError, match=r"encoder.path 'weights/.*' is a relative local path"):
+        jobs.submit("http://127.0.0.1:9", cfg, "demo", [])
+    cfg = load_config("demo", ["run.storage=s3://bucket/runs", "run.dataset=/data/demo", "encoder.path=/w/e.pt"])
     with pytest.raises(jobs.JobsError, match="pass --mlflow-uri"):
         jobs.submit("http://127.0.0.1:9", cfg, "demo", [])
 
