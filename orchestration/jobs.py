@@ -199,8 +199,10 @@ def submit(address: str, cfg: PipelineConfig, config: str, overrides: list[str],
     attempt = attempts[-1][0] + 1 if attempts else 1
     submission_id = base if attempt == 1 else f"{base}-a{attempt}"
     entrypoint = build_entrypoint(config_arg, list(overrides), storage, mlflow_uri, python)
-    runtime_env = {"working_dir": str(REPO_ROOT), "excludes": WORKING_DIR_EXCLUDES,
-                   "env_vars": forwarded_env(list(env_names))}
+    # The job's driver calls init_ray, which forwards the S3 settings it finds in its environment; Ray
+    # refuses two runtime envs naming the same variables unless told to merge them (the values agree).
+    env_vars = {**forwarded_env(list(env_names)), "RAY_OVERRIDE_JOB_RUNTIME_ENV": "1"}
+    runtime_env = {"working_dir": str(REPO_ROOT), "excludes": WORKING_DIR_EXCLUDES, "env_vars": env_vars}
     metadata = {"marepo_run": cfg.run.name, "marepo_fingerprint": base.rsplit("-", 1)[-1],
                 "marepo_attempt": str(attempt), "marepo_config": config_arg}
     try:

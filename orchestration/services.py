@@ -394,7 +394,11 @@ class RayHead(_Service):
         names = ["port", "dashboard-port", "ray-client-server-port", "node-manager-port", "object-manager-port",
                  "dashboard-agent-listen-port", "dashboard-agent-grpc-port", "runtime-env-agent-port",
                  "metrics-export-port"]
-        ports = dict(zip(names, free_ports(len(names))))
+        chosen = free_ports(len(names) + 2)
+        ports = dict(zip(names, chosen))
+        # Ray's own metric ports are fixed (44217, 44227) unless set through the environment; a second
+        # cluster on the same host (a test session's local Ray, a user's) would otherwise collide there.
+        metric_ports = chosen[len(names):]
         min_worker, max_worker = free_port_range(100)
         argv = [venv_bin("ray"), "start", "--head", "--block", "--disable-usage-stats",
                 f"--num-cpus={self.num_cpus}", f"--node-ip-address={LOOPBACK}", f"--dashboard-host={LOOPBACK}",
@@ -404,7 +408,8 @@ class RayHead(_Service):
         env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0", "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0",
                "RAY_AUTH_TOKEN_PATH": str(self.auth_token_path),
                # SIGTERM would otherwise drain the node for up to 30 s (meant for Serve on Kubernetes).
-               "RAY_GRACEFUL_SHUTDOWN_DRAIN_TIMEOUT_S": "0"}
+               "RAY_GRACEFUL_SHUTDOWN_DRAIN_TIMEOUT_S": "0",
+               "AUTOSCALER_METRIC_PORT": str(metric_ports[0]), "DASHBOARD_METRIC_PORT": str(metric_ports[1])}
         env.pop("RAY_ADDRESS", None)
         self._process.spawn(argv, env)
         self.gcs_port, self.dashboard_port = ports["port"], ports["dashboard-port"]

@@ -2,8 +2,8 @@
 
 The scene is the demo preset's world (``configs/demo.yaml``: 180x240 frames, short side 180) and the
 head, buffer and RANSAC settings are the demo preset's, with the committed pretrained encoder. The
-thresholds below come from measurements on this scene (docs/benchmarks/ace.md) with margin; the same
-evaluation must fail for an untrained head.
+relocalisation thresholds below are the demo's targets (see THRESHOLDS); the same evaluation must fail
+for an untrained head. The mapping trainer is also checked on its own, with oracle features.
 """
 
 from __future__ import annotations
@@ -14,16 +14,22 @@ import numpy as np
 import pytest
 import torch
 
+from marepo.ace.buffer import TrainingBuffer, augment_view
 from marepo.ace.head import HeadConfig
-from marepo.ace.mapping import MappingConfig, camera_centre_mean, new_head, train_head
+from marepo.ace.mapping import MappingConfig, camera_centre_mean, new_head, optimise_head, train_head
+from marepo.ace.pretrain import cell_targets
 from marepo.ace.quality import QualityThresholds, head_quality
 from marepo.checkpoints import load_ace_encoder, load_ace_head, save_ace_head
-from marepo.datasets import read_scene
+from marepo.datasets import load_depth, read_scene
 from marepo.datasets.synth import generate_scene
+from marepo.geometry import invert_pose
+from marepo.image import load_gray
 from pipelines.config import load_config
 
 CPU = torch.device("cpu")
-# Measured on the demo scene (see module docstring); a head must meet all of them.
+# The demo's targets, not yet met: with the committed (barely pretrained) encoder the demo head reaches
+# 4.1 m / 124 deg and a 4.8% mapping inlier ratio (docs/benchmarks/ace.md); the trainer itself fits (see
+# test_mapping_trainer_fits_a_scene_given_informative_features), the encoder is what is missing.
 THRESHOLDS = QualityThresholds(max_median_t_m=0.30, max_median_r_deg=5.0, min_inlier_ratio=0.2)
 
 
@@ -96,3 +102,57 @@ def test_train_head_is_deterministic_under_a_seed(demo, scene):
             for seed in (5, 5, 6)]
     assert all(torch.equal(runs[0][k], runs[1][k]) for k in runs[0])
     assert not torch.equal(runs[0]["fc3.weight"], runs[2]["fc3.weight"])
+
+
+def oracle_buffer(frames, cfg, visits: int, gen: torch.Generator) -> TrainingBuffer:
+    """A training buffer of augmented mapping views whose features are random Fourier features of each
+    cell's true world point (from the rendered depth): what a perfect encoder could provide."""
+    rng = np.random.default_rng(0)
+    proj_3F = torch.randn(3, 256, generator=gen) * 1.5  # wavelengths ~0.7 m in a 7.5 m world
+    feats, uvs, views, w2c, Ks, K_invs = [], [], [], [], [], []
+    for k in range(visits):
+        f = frames[k % len(frames)]
+        view = augment_view(load_gray(f.image_path), f.K_33, f.pose_c2w_44, cfg.preprocess, cfg.mapping.augment,
+                            rng, depth_hw=load_depth(f.depth_path))
+        h, w = -(-view.image_1hw.shape[1] // 8), -(-view.image_1hw.shape[2] // 8)
+        X_n3, valid_n = cell_targets(view, h, w)
+        idx = torch.multinomial(valid_n.float(), cfg.mapping.samples_per_image, replacement=True, generator=gen)
+        z_nF = X_n3[idx] @ proj_3F
+        feats.append(torch.cat([torch.sin(z_nF), torch.cos(z_nF)], dim=1))
+        uvs.append(torch.stack([idx % w * 8 + 4, idx // w * 8 + 4], dim=1).float())
+        views.append(torch.full((len(idx),), k))
+        w2c.append(invert_pose(view.pose_c2w_44)[:3])
+        Ks.append(view.K_33)
+        K_invs.append(np.linalg.inv(view.K_33))
+
+    def table(arrays):
+        return torch.from_numpy(np.stack(arrays).astype(np.float32))
+
+    return TrainingBuffer(torch.cat(feats), torch.cat(uvs), torch.cat(views), table(w2c), table(Ks), table(K_invs))
+
+
+def buffer_inlier_fraction(head, buffer: TrainingBuffer, threshold_px: float = 10.0) -> float:
+    """Fraction of buffer entries whose predicted point reprojects within ``threshold_px`` in its view."""
+    with torch.no_grad():
+        sc_n3 = head.forward_flat(buffer.features_nC)
+        w2c = buffer.w2c_v34[buffer.view_n]
+        c_n3 = (w2c[:, :, :3] @ sc_n3[:, :, None]).squeeze(2) + w2c[:, :, 3]
+        p_n3 = (buffer.K_v33[buffer.view_n] @ c_n3[:, :, None]).squeeze(2)
+        err_n = (p_n3[:, :2] / p_n3[:, 2:3].clamp(min=1e-3) - buffer.uv_n2).norm(dim=1)
+    return float(((c_n3[:, 2] > 0) & (err_n < threshold_px)).float().mean())
+
+
+def test_mapping_trainer_fits_a_scene_given_informative_features(demo, scene):
+    """Isolates the trainer (loss, clamp schedule, optimiser, augmented K and pose, homogeneous output)
+    from the encoder: with oracle features the demo head must explain its own mapping views."""
+    cfg, _ = demo
+    gen = torch.Generator().manual_seed(0)
+    buffer = oracle_buffer(scene.scans[0].frames, cfg, visits=8, gen=gen)
+    head = new_head(cfg.head, camera_centre_mean(scene.scans[0].frames), seed=0)
+    before = buffer_inlier_fraction(head.eval(), buffer)
+    mapping = dataclasses.replace(cfg.mapping, buffer_size=len(buffer), epochs=32)  # 256 iterations
+    optimise_head(head, buffer, mapping, gen, CPU)
+    after = buffer_inlier_fraction(head.eval(), buffer)
+    print(f"oracle-feature buffer inliers: untrained {before:.3f}, trained {after:.3f}")
+    assert before < 0.05
+    assert after > 0.8

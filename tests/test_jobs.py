@@ -18,7 +18,7 @@ from pipeline_helpers import TINY, assert_pipeline_outputs, marker_snapshot, set
 from pipelines.config import load_config
 from pipelines.storage import Storage
 
-JOB_DEADLINE_S = 240
+JOB_DEADLINE_S = 540  # a tiny pipeline takes ~3 min on idle 2 cores; much longer under load
 
 
 def _wait(address: str, submission_id: str) -> str:
@@ -29,6 +29,7 @@ def _wait(address: str, submission_id: str) -> str:
     return status
 
 
+@pytest.mark.timeout(1500)
 def test_submit_runs_the_pipeline_and_resubmitting_resumes_it(ray_head, tmp_path, capsys):
     address = ray_head.dashboard_url
     storage = tmp_path / "runs"
