@@ -11,6 +11,7 @@ import argparse
 import importlib
 import sys
 
+from marepo.config import ConfigError
 from marepo.logs import setup_logging
 
 # Order is the order shown by `marepo --help`.
@@ -50,7 +51,11 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
-    return int(args.func(args) or 0)
+    try:
+        return int(args.func(args) or 0)
+    except ConfigError as exc:  # one place turns a bad config into a clear message and exit code 2
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

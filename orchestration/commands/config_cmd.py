@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from marepo.config import ConfigError, dump_yaml
+from marepo.config import dump_yaml
 
 
 def add_config_args(parser: argparse.ArgumentParser) -> None:
@@ -26,10 +26,6 @@ def register(subparsers) -> None:
 
 def _show(args) -> int:
     from pipelines.config import load_config
-    try:
-        cfg = load_config(args.config, args.overrides)
-    except ConfigError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    cfg = load_config(args.config, args.overrides)
     sys.stdout.write(dump_yaml(cfg))
     return 0

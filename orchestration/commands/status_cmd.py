@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import sys
 
-from marepo.config import ConfigError
 from orchestration.commands.config_cmd import add_config_args
 
 
@@ -27,11 +26,7 @@ def _status(args) -> int:
     from orchestration.pipeline import pipeline_status
     from pipelines.status import format_status
     from pipelines.storage import Storage
-    try:
-        cfg = load_config(args.config, args.overrides)
-    except ConfigError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    cfg = load_config(args.config, args.overrides)
     if args.storage:
         cfg.run.storage = args.storage
     storage = Storage.from_uri(cfg.run.storage).child(cfg.run.name)
