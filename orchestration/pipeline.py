@@ -28,6 +28,7 @@ import yaml
 
 from marepo.config import ConfigError, to_dict
 from marepo.logs import Progress
+from pipelines import placement
 from pipelines.config import PipelineConfig
 
 log = logging.getLogger(__name__)
@@ -36,15 +37,6 @@ STAGES: tuple[str, ...] = ("map", "generate", "train", "finetune", "evaluate")
 # Folder of each stage in the run layout (docs/architecture.md); its ``_SUCCESS`` marks completion.
 STAGE_FOLDER: dict[str, str] = {"map": "map", "generate": "generate", "train": "train",
                                 "finetune": "finetune", "evaluate": "eval"}
-# Settings that decide where and how observably the work runs, never what it produces: changing them
-# between invocations of one run is allowed (e.g. first locally, then submitted to a GPU cluster).
-# Whole sections, dotted keys, and field names left out in every section (the same placement fields
-# the stages leave out of their unit fingerprints).
-PLACEMENT_SECTIONS: tuple[str, ...] = ("ray", "mlflow")
-PLACEMENT_KEYS: tuple[str, ...] = ("run.storage",)
-PLACEMENT_FIELDS: frozenset[str] = frozenset({
-    "num_cpus", "num_gpus", "cpus_per_worker", "use_gpu", "device", "max_retries", "max_failures",
-    "verify", "prefetch_batches", "health_check_interval_s"})
 CONFIG_KEY = "config.yaml"
 MLFLOW_RECORD_KEY = "_pipeline/mlflow_run.json"
 
@@ -56,18 +48,9 @@ class PipelineError(RuntimeError):
 # --- config identity ---------------------------------------------------------------------------------
 
 def output_config(cfg: PipelineConfig | dict) -> dict:
-    """The resolved config without its placement settings: what determines the run's outputs."""
-    data = to_dict(cfg) if not isinstance(cfg, dict) else json.loads(json.dumps(cfg))
-    for section in PLACEMENT_SECTIONS:
-        data.pop(section, None)
-    for dotted in PLACEMENT_KEYS:
-        section, key = dotted.split(".", 1)
-        data.get(section, {}).pop(key, None)
-    for section in data.values():
-        if isinstance(section, dict):
-            for name in PLACEMENT_FIELDS & section.keys():
-                del section[name]
-    return data
+    """The resolved config without its placement settings (:mod:`pipelines.placement`): what determines
+    the run's outputs."""
+    return placement.without_placement(to_dict(cfg) if not isinstance(cfg, dict) else json.loads(json.dumps(cfg)))
 
 
 def config_fingerprint(cfg: PipelineConfig | dict) -> str:

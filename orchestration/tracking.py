@@ -29,13 +29,12 @@ from mlflow.tracking import MlflowClient
 from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME
 
 from marepo.config import to_dict
+from pipelines import placement
 
 log = logging.getLogger(__name__)
 
 STAGE_TAG = "marepo.stage"
 RUN_TAG = "marepo.run"
-# Settings that say where the work runs, not what it computes (cf. orchestration.pipeline).
-PLACEMENT_PREFIXES = ("ray.", "mlflow.", "run.storage")
 _BATCH = 100  # MLflow's per-request cap on params (and a sensible one for metrics)
 _SECRET_KEY = re.compile(r"(secret|password|passwd|token|credential|api_?key|access_?key|session_?key|private)",
                          re.IGNORECASE)
@@ -48,10 +47,12 @@ def redact_value(value: str) -> str:
     if not _URI.match(value):
         return value
     parts = urlsplit(value)
+    pairs = parse_qsl(parts.query, keep_blank_values=True)
+    kept = [(k, v) for k, v in pairs if not _SECRET_KEY.search(k)]
+    if "@" not in parts.netloc and len(kept) == len(pairs):
+        return value  # urlunsplit would not round-trip e.g. sqlite:////abs/path (it drops a slash)
     netloc = parts.netloc.rsplit("@", 1)[-1]
-    query = urlencode([(k, v) for k, v in parse_qsl(parts.query, keep_blank_values=True)
-                       if not _SECRET_KEY.search(k)])
-    return urlunsplit((parts.scheme, netloc, parts.path, query, parts.fragment))
+    return urlunsplit((parts.scheme, netloc, parts.path, urlencode(kept), parts.fragment))
 
 
 def flatten_params(cfg: Any, prefix: str = "") -> dict[str, str]:
@@ -99,7 +100,7 @@ def log_params(mlc: MlflowClient, run_id: str, params: dict[str, str]) -> None:
     already holds means the config changed under a resumed run: refuse rather than fork its meaning."""
     existing = mlc.get_run(run_id).data.params
     changed = {k: (existing[k], v) for k, v in params.items() if k in existing and existing[k] != v}
-    moved = {k: changed.pop(k) for k in list(changed) if k.startswith(PLACEMENT_PREFIXES)}
+    moved = {k: changed.pop(k) for k in list(changed) if placement.is_placement(k)}
     if moved:  # where the work runs may change between invocations; MLflow keeps the first values
         log.info("run %s continues with new placement settings %s", run_id, sorted(moved))
     if changed:
@@ -248,8 +249,24 @@ def register_model(tracking_uri: str, run_id: str, model, registered_model_name:
     import mlflow.pytorch
     with _active(tracking_uri, run_id):
         info = mlflow.pytorch.log_model(model, name="model", serialization_format="pickle",
+                                        pip_requirements=model_requirements(),
                                         registered_model_name=registered_model_name)
     return str(info.registered_model_version)
+
+
+def model_requirements() -> list[str]:
+    """What loading the logged model needs: torch, numpy and this project (the pickled class lives in
+    ``marepo``). Stated, not inferred: MLflow's inference takes ~10 s and keeps torch's ``+cpu`` label."""
+    import importlib.metadata
+
+    import numpy
+    import torch
+    reqs = [f"torch=={torch.__version__.split('+')[0]}", f"numpy=={numpy.__version__}"]
+    try:
+        reqs.append(f"marepo-scale=={importlib.metadata.version('marepo-scale')}")
+    except importlib.metadata.PackageNotFoundError:  # running from a source tree without installing
+        pass
+    return reqs
 
 
 class _active:

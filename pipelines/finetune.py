@@ -2,11 +2,8 @@
 
 Per evaluation scene (spec §2.10): the scene's ``orig`` head (mapped on scan 0) gives correspondences
 for its own mapping frames, the original plus the generate section's augmented variants, produced by
-the generate stage's unit function (:func:`pipelines.generate.run_generate_unit`) so the data are made
-exactly as the training data are. That function serves the scan a head did *not* map, which for a
-``flip`` unit is scan 0; so the unit runs as ``flip`` on a scene folder ``finetune/<scene>/data/``
-whose ``heads/<scene>/flip.pt`` is a copy of the ``orig`` head (the shards' direction column then
-reads ``flip``; the frames are scan 0's, seen by the ``orig`` head).
+the generate stage's unit function (:func:`pipelines.generate.run_generate_unit`, asked for scan 0) so
+the data are made exactly as the training data are; they go to ``finetune/<scene>/data/``.
 
 Training starts from ``train/<name>/regressor.pt`` with marepo_S's schedule (``regressor.optim``:
 constant ``finetune_lr``, ``finetune_epochs``, ``finetune_batch_size``; jitter as in training) in one
@@ -67,22 +64,13 @@ def mapping_correspondences(cfg, run_storage, scene: str) -> tuple[object, Datas
     data = run_storage.child(f"{scene_prefix(scene)}/data")
     encoder_bytes = run_storage.read_bytes(ENCODER_KEY)
     head_bytes = run_storage.read_bytes(head_key(scene, "orig"))
-    data.write_bytes(ENCODER_KEY, encoder_bytes)
-    data.write_bytes(head_key(scene, "flip"), head_bytes)
-    payload = {"dataset": cfg.run.dataset, "layout": cfg.run.layout, "seed": cfg.run.seed,
+    payload = {"dataset": cfg.run.dataset, "layout": cfg.run.layout, "seed": cfg.run.seed, "query_scan": 0,
                "encoder_sha256": hashlib.sha256(encoder_bytes).hexdigest(),
                "head_sha256": hashlib.sha256(head_bytes).hexdigest()}
-    unit = Unit(STAGE, scene, "flip", Fingerprint({"head": payload["head_sha256"]}), payload)
-    result = run_generate_unit(cfg.generate, cfg.preprocess, unit, data, attempt=1)
+    unit = Unit(STAGE, scene, "orig", Fingerprint({"head": payload["head_sha256"]}), payload)
+    result = run_generate_unit(cfg.generate, cfg.preprocess, unit, run_storage, attempt=1, out=data)
     rows = {name: [] for name in manifest_lib.MANIFEST_SCHEMA.names}
-    for obj in result.objects:
-        frames = obj.get("frames", [])
-        for name, value in (("unit", unit.key), ("scene", scene), ("direction", "flip"), ("key", obj["key"]),
-                            ("rows", int(obj["rows"])), ("bytes", int(obj["bytes"])), ("sha256", obj["sha256"]),
-                            ("fingerprint", payload["head_sha256"]), ("frames", [f[0] for f in frames]),
-                            ("frame_row_start", [int(f[1]) for f in frames]),
-                            ("variants_per_frame", int(obj["variants_per_frame"]))):
-            rows[name].append(value)
+    manifest_lib.add_object_rows(rows, unit, payload["head_sha256"], result.objects)
     table = pa.Table.from_pydict(rows, schema=manifest_lib.MANIFEST_SCHEMA)
     data.write_parquet("manifest.parquet", table)
     return data, index_from_manifest(table, where=data.uri_of("manifest.parquet"))

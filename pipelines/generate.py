@@ -32,7 +32,7 @@ import torch
 from marepo.config import to_dict
 from marepo.datasets import DatasetError, read_scene
 from marepo.image import load_gray
-from pipelines import markers, shards
+from pipelines import markers, placement, shards
 from pipelines.units import (DIRECTIONS, Fingerprint, StageDef, Unit, UnitResult, code_version,
                              config_digest, frames_digest, query_scan_index, unit_name)
 from pipelines.variants import Variant, VariantSpec, augmented, original, to_uint8, variant_rng
@@ -84,8 +84,7 @@ class GenerateConfig:
 
     def output_settings(self) -> dict:
         """The fields that determine the rows (fingerprinted); placement and checking are left out."""
-        placement = {"prefetch_batches", "num_cpus", "num_gpus", "max_retries", "device", "verify"}
-        return {k: v for k, v in to_dict(self).items() if k not in placement}
+        return {k: v for k, v in to_dict(self).items() if k not in placement.FIELDS}
 
     @property
     def variant_spec(self) -> VariantSpec:
@@ -207,14 +206,21 @@ def _get(q: queue.Queue, stop: threading.Event):
     raise _Stopped()
 
 
-def run_generate_unit(gen_cfg: GenerateConfig, preprocess_cfg, unit: Unit, storage, attempt: int) -> UnitResult:
-    """Generate and write one head's shards; returns the object records for the marker."""
+def run_generate_unit(gen_cfg: GenerateConfig, preprocess_cfg, unit: Unit, storage, attempt: int,
+                      out=None) -> UnitResult:
+    """Generate and write one head's shards; returns the object records for the marker.
+
+    The encoder and the head of ``unit.direction`` are read from ``storage``, the shards are written to
+    ``out`` (default ``storage``). The frames are the scan the head did not map, unless the payload
+    names another (``query_scan``: marepo_S fine-tunes on the head's own mapping scan).
+    """
     from marepo.checkpoints import load_ace_head
     from marepo.device import autocast, pick_device
 
     payload = unit.payload
+    out = storage if out is None else out
     scene = read_scene(Path(payload["dataset"]) / unit.scene, payload["layout"])
-    frames = scene.scans[query_scan_index(unit.direction)].frames
+    frames = scene.scans[payload.get("query_scan", query_scan_index(unit.direction))].frames
     set_threads(gen_cfg.num_cpus)
     device = pick_device(gen_cfg.device)
     encoder = cached_encoder(storage, payload["encoder_sha256"], device)
@@ -255,7 +261,7 @@ def run_generate_unit(gen_cfg: GenerateConfig, preprocess_cfg, unit: Unit, stora
                 np.stack([sc for _, sc in rows]), np.stack([it.sample.mask_hw[None] for it, _ in rows]),
                 np.stack([it.sample.K_33 for it, _ in rows]), np.stack([it.sample.pose_c2w_44 for it, _ in rows]),
                 mean_3, head_fp, _pngs([it for it, _ in rows]) if gen_cfg.store_images else None)
-            record = markers.put(storage, key, shards.table_to_parquet_bytes(table, rows_per_group))
+            record = markers.put(out, key, shards.table_to_parquet_bytes(table, rows_per_group))
             starts = [i for i, (it, _) in enumerate(rows) if i == 0 or rows[i - 1][0].frame_index != it.frame_index]
             record.update(rows=len(rows), variants_per_frame=1 + gen_cfg.variants,
                           frames=[[rows[i][0].frame_id, i] for i in starts])

@@ -47,20 +47,25 @@ def build_manifest(storage, stage: str, units: list[Unit]) -> pa.Table:
         marker = markers.read_marker(storage, stage, unit.name)
         if marker is None or "corrupt" in marker or marker["fingerprint"] != unit.fingerprint.value:
             continue
-        for obj in marker["objects"]:
-            frames = obj.get("frames", [])
-            rows["unit"].append(unit.key)
-            rows["scene"].append(unit.scene)
-            rows["direction"].append(unit.direction)
-            rows["key"].append(obj["key"])
-            rows["rows"].append(int(obj.get("rows", 0)))
-            rows["bytes"].append(int(obj["bytes"]))
-            rows["sha256"].append(obj["sha256"])
-            rows["fingerprint"].append(marker["fingerprint"])
-            rows["frames"].append([f[0] for f in frames])
-            rows["frame_row_start"].append([int(f[1]) for f in frames])
-            rows["variants_per_frame"].append(int(obj.get("variants_per_frame", 0)))
+        add_object_rows(rows, unit, marker["fingerprint"], marker["objects"])
     return pa.Table.from_pydict(rows, schema=MANIFEST_SCHEMA)
+
+
+def add_object_rows(rows: dict[str, list], unit: Unit, fingerprint: str, objects: list[dict]) -> None:
+    """Append one manifest row per shard object of ``unit`` (records as returned by its unit function)."""
+    for obj in objects:
+        frames = obj.get("frames", [])
+        rows["unit"].append(unit.key)
+        rows["scene"].append(unit.scene)
+        rows["direction"].append(unit.direction)
+        rows["key"].append(obj["key"])
+        rows["rows"].append(int(obj.get("rows", 0)))
+        rows["bytes"].append(int(obj["bytes"]))
+        rows["sha256"].append(obj["sha256"])
+        rows["fingerprint"].append(fingerprint)
+        rows["frames"].append([f[0] for f in frames])
+        rows["frame_row_start"].append([int(f[1]) for f in frames])
+        rows["variants_per_frame"].append(int(obj.get("variants_per_frame", 0)))
 
 
 def write_manifest(storage, stage: str, units: list[Unit], quarantined: dict[str, str]) -> dict:

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -95,10 +93,9 @@ def test_unknown_preset_lists_known_ones():
         load_config("no-such-preset")
 
 
-def test_cli_config_show_and_error_exit_code():
-    ok = subprocess.run([sys.executable, "-m", "orchestration.cli", "config", "show", "demo", "--set", "run.seed=3"],
-                        capture_output=True, text=True, check=True)
-    assert yaml.safe_load(ok.stdout)["run"]["seed"] == 3
-    bad = subprocess.run([sys.executable, "-m", "orchestration.cli", "config", "show", "demo", "--set", "run.sed=3"],
-                         capture_output=True, text=True)
-    assert bad.returncode == 2 and "run.sed: unknown key" in bad.stderr
+def test_cli_config_show_and_error_exit_code(capsys):
+    from orchestration.cli import main  # in process: test_cli.py runs the real entry point once
+    assert main(["config", "show", "demo", "--set", "run.seed=3"]) == 0
+    assert yaml.safe_load(capsys.readouterr().out)["run"]["seed"] == 3
+    assert main(["config", "show", "demo", "--set", "run.sed=3"]) == 2
+    assert "run.sed: unknown key" in capsys.readouterr().err

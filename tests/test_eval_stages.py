@@ -83,6 +83,9 @@ def test_finetune_trains_on_the_mapping_scan_only(world):
     mapping_ids = [f.frame_id for f in world.scene.scans[0].frames]
     rows = shards.decode_batch(table)
     assert sorted(set(rows["frame"])) == sorted(mapping_ids)
+    # Seen by the scene's own orig head, read in place (no copies of the head or encoder under data/).
+    assert set(data.read_parquet("manifest.parquet").column("direction").to_pylist()) == {"orig"}
+    assert not data.list("heads/") and not data.list("encoder/")
     assert len(rows["frame"]) == len(mapping_ids) * 3  # original + 2 variants each
     # The originals carry the mapping scan's poses (frame ids alone may repeat across scans).
     mapping_poses = {f.frame_id: f.pose_c2w_44 for f in world.scene.scans[0].frames}

@@ -31,6 +31,9 @@ def test_flatten_params_drops_credentials():
     text = repr(params)
     for secret in ("wJalrSECRET", "AKIAXYZ", "hunter2", "k-123", "tok"):
         assert secret not in text
+    # Values without credentials pass through byte for byte (SQLite's four-slash absolute form included).
+    for plain in ("sqlite:////abs/mlflow.db", "sqlite:///rel.db", "file:///tmp/x", "s3://b/p?region=x"):
+        assert tracking.redact_value(plain) == plain
 
 
 def test_stage_run_is_a_child_with_config_params_and_artifact(sqlite_uri, tmp_path):
@@ -63,7 +66,7 @@ def test_metric_logger_continues_curves_after_a_restart(mlflow_server):
 
 def test_resume_or_start_reopens_the_recorded_run(sqlite_uri, tmp_path):
     storage = Storage.from_uri(tmp_path / "run")
-    cfg = {"train": {"epochs": 3}, "ray": {"address": ""}}
+    cfg = {"train": {"epochs": 3, "cpus_per_worker": 1}, "map": {"num_cpus": 1}, "ray": {"address": ""}}
     run_id, resumed = tracking.resume_or_start(storage, "train/x/mlflow_run.json", sqlite_uri, "exp", None, "train", cfg)
     assert not resumed
     tracking.finish_run(sqlite_uri, run_id, "FAILED")
@@ -71,7 +74,7 @@ def test_resume_or_start_reopens_the_recorded_run(sqlite_uri, tmp_path):
     assert (again, resumed) == (run_id, True)
     assert tracking.client(sqlite_uri).get_run(run_id).info.status == "RUNNING"
     # Where the work runs may change between invocations (first local, then on a cluster).
-    moved = {"train": {"epochs": 3}, "ray": {"address": "10.0.0.5:6379"}}
+    moved = {"train": {"epochs": 3, "cpus_per_worker": 4}, "map": {"num_cpus": 2}, "ray": {"address": "10.0.0.5:6379"}}
     assert tracking.resume_or_start(storage, "train/x/mlflow_run.json", sqlite_uri, "exp", None, "train",
                                     moved) == (run_id, True)
     with pytest.raises(ValueError, match=r"different config \(train.epochs: '3' -> '4'\)"):

@@ -18,6 +18,7 @@ import time
 import uuid
 from pathlib import Path
 
+import mlflow.artifacts
 import pytest
 import torch
 
@@ -164,6 +165,11 @@ def test_artifacts_registry_and_no_credentials(crashed_fit, s3_server):
     name = crashed_fit["cfg"].mlflow.registered_model_name
     versions = mlc.search_model_versions(f"name = '{name}'")
     assert [v.run_id for v in versions] == [run.info.run_id]
+    requirements = Path(mlflow.artifacts.download_artifacts(
+        artifact_uri=f"models:/{name}/{versions[0].version}/requirements.txt", dst_path=str(crashed_fit["flag"].parent),
+        tracking_uri=crashed_fit["tracking_uri"])).read_text().split()
+    assert f"torch=={torch.__version__.split('+')[0]}" in requirements
+    assert any(r.startswith("marepo-scale==") for r in requirements)
     assert run.inputs.dataset_inputs and run.inputs.dataset_inputs[0].dataset.digest == \
         run.data.tags["marepo.dataset_digest"]
     assert run.data.params["train.num_workers"] == "2" and run.data.params["regressor.d_model"] == "32"

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import logging
+import multiprocessing
 import shutil
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -130,7 +131,9 @@ def generate_dataset(cfg: SynthConfig, layout: str, out_root: Path | str, worker
         for job in progress(jobs, "synth scenes"):
             _generate_one(job)
     else:
-        with ProcessPoolExecutor(max_workers=workers, initializer=_single_thread) as pool:
+        # spawn, not fork: a caller with threads (a Ray driver, an MLflow client) deadlocks forked children.
+        ctx = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=workers, initializer=_single_thread, mp_context=ctx) as pool:
             for _ in progress(pool.map(_generate_one, jobs), "synth scenes", total=len(jobs)):
                 pass
     return out_root
