@@ -6,7 +6,6 @@ is far closer in rotation than an untrained regressor. (ACE + RANSAC vs the cons
 converged head: minutes of mapping with the pretrained encoder, beyond this test's budget; the
 benchmark run itself reports it.)"""
 
-import io
 import sys
 from pathlib import Path
 
@@ -14,54 +13,18 @@ import numpy as np
 import pytest
 import torch
 
-from marepo.ace.buffer import AugmentConfig
-from marepo.ace.encoder import Encoder
-from marepo.ace.head import HeadConfig
-from marepo.ace.mapping import MappingConfig, train_head
-from marepo.checkpoints import save_ace_encoder, save_ace_head
-from marepo.config import from_dict
-from marepo.datasets import read_scene
-from marepo.datasets.synth import SynthConfig, generate_dataset
+from eval_helpers import SCENE, tiny_eval_run
 from marepo.geometry import rotation_angle_deg
-from marepo.regressor import MarepoRegressor
-from marepo.regressor.checkpoint import save_marepo_regressor
-from pipelines import evaluate
-from pipelines.config import PipelineConfig
-from pipelines.generate import ENCODER_KEY, head_key
 from pipelines.map_stage import report_key
-from pipelines.storage import Storage
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 import accuracy  # noqa: E402
 
-SCENE = "s00000"
-
 
 @pytest.fixture(scope="module")
 def bench(tmp_path_factory):
-    root = tmp_path_factory.mktemp("accworld")
-    generate_dataset(SynthConfig(scenes=1, frames_per_scan=6, width=48, height=64, objects=4), "mapfree", root / "data")
-    cfg = from_dict(PipelineConfig, {
-        "run": {"name": "acc", "storage": str(root / "runs"), "dataset": str(root / "data"), "layout": "mapfree",
-                "eval_scenes": [SCENE], "train_scenes": []},
-        "preprocess": {"short_side": 48},
-        "generate": {"variants": 1, "crop_height": 48, "crop_width": 64, "batch_size": 4, "device": "cpu"},
-        "regressor": {"d_model": 32, "nhead": 4, "nlayers": 3, "groups": 3, "optim": {"batch_size": 4}},
-        "evaluate": {"device": "cpu", "batch_size": 4},
-        "finetune": {"device": "cpu", "shuffle_window": 8},
-    })
-    scene = read_scene(root / "data" / SCENE, "mapfree")
-    torch.manual_seed(0)
-    encoder = Encoder().eval()
-    head, _ = train_head(scene.scans[0].frames, encoder, HeadConfig(width=32, num_blocks=0),
-                         MappingConfig(buffer_size=4096, samples_per_image=256, batch_size=512, epochs=2,
-                                       augment=AugmentConfig()), cfg.preprocess, 0, torch.device("cpu"))
-    run_storage = Storage.from_uri(cfg.run.storage).child(cfg.run.name)
-    for key, save, module in ((ENCODER_KEY, save_ace_encoder, encoder), (head_key(SCENE, "orig"), save_ace_head, head),
-                              (evaluate.regressor_key(cfg.train.name), save_marepo_regressor, MarepoRegressor(cfg.regressor))):
-        buf = io.BytesIO()
-        save(module, buf)
-        run_storage.write_bytes(key, buf.getvalue())
+    cfg, scene, run_storage = tiny_eval_run(tmp_path_factory.mktemp("accworld"), "acc",
+                                            {"regressor": {"optim": {"batch_size": 4}}})
     run_storage.write_json(report_key(SCENE, "orig"), {"train_s": 12.5})
     report = accuracy.run_accuracy(cfg, run_storage, per_scene_epochs=2, noise_fractions=(0.0, 0.5, 1.0))
     return cfg, scene, run_storage, report

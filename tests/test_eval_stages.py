@@ -8,27 +8,14 @@ import numpy as np
 import pytest
 import torch
 
-from marepo.ace.buffer import AugmentConfig
-from marepo.ace.encoder import Encoder
-from marepo.ace.head import HeadConfig
-from marepo.ace.mapping import MappingConfig, train_head
-from marepo.checkpoints import save_ace_encoder, save_ace_head
-from marepo.config import from_dict
-from marepo.datasets import read_scene
-from marepo.datasets.synth import SynthConfig, generate_dataset
+from eval_helpers import SCENE, tiny_eval_run
 from marepo.geometry import invert_pose, pose_w2c_from_quat_t
 from marepo.metrics import pose_errors
-from marepo.regressor import MarepoRegressor
-from marepo.regressor.checkpoint import load_marepo_regressor, save_marepo_regressor
+from marepo.regressor.checkpoint import load_marepo_regressor
 from orchestration import tracking
 from orchestration.cli import main as cli_main
 from orchestration.eval_runner import run_evaluate, run_finetune
 from pipelines import evaluate, finetune, shards
-from pipelines.config import PipelineConfig
-from pipelines.generate import ENCODER_KEY, head_key
-from pipelines.storage import Storage
-
-SCENE = "s00000"
 
 
 def _read_pose_file(text: str) -> dict[str, np.ndarray]:
@@ -43,31 +30,9 @@ def _read_pose_file(text: str) -> dict[str, np.ndarray]:
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
     root = tmp_path_factory.mktemp("evalworld")
-    generate_dataset(SynthConfig(scenes=1, frames_per_scan=6, width=48, height=64, objects=4), "mapfree", root / "data")
-    cfg = from_dict(PipelineConfig, {
-        "run": {"name": "e", "storage": str(root / "runs"), "dataset": str(root / "data"), "layout": "mapfree",
-                "eval_scenes": [SCENE], "train_scenes": []},
-        "preprocess": {"short_side": 48},
-        "generate": {"variants": 2, "crop_height": 48, "crop_width": 64, "batch_size": 4, "device": "cpu"},
-        "regressor": {"d_model": 32, "nhead": 4, "nlayers": 3, "groups": 3,
-                      "optim": {"finetune_batch_size": 4, "finetune_epochs": 2, "finetune_lr": 1e-3}},
-        "evaluate": {"device": "cpu", "batch_size": 4},
-        "finetune": {"device": "cpu", "shuffle_window": 8},
-    })
-    scene = read_scene(root / "data" / SCENE, "mapfree")
-    torch.manual_seed(0)
-    encoder = Encoder().eval()
-    head, _ = train_head(scene.scans[0].frames, encoder, HeadConfig(width=32, num_blocks=0),
-                         MappingConfig(buffer_size=4096, samples_per_image=256, batch_size=512, epochs=2,
-                                       augment=AugmentConfig()), cfg.preprocess, 0, torch.device("cpu"))
-    run_storage = Storage.from_uri(cfg.run.storage).child(cfg.run.name)
-    for key, save, module in ((ENCODER_KEY, save_ace_encoder, encoder), (head_key(SCENE, "orig"), save_ace_head, head)):
-        buf = io.BytesIO()
-        save(module, buf)
-        run_storage.write_bytes(key, buf.getvalue())
-    buf = io.BytesIO()
-    save_marepo_regressor(MarepoRegressor(cfg.regressor), buf)
-    run_storage.write_bytes(evaluate.regressor_key(cfg.train.name), buf.getvalue())
+    cfg, scene, run_storage = tiny_eval_run(root, "e", {
+        "generate": {"variants": 2},
+        "regressor": {"optim": {"finetune_batch_size": 4, "finetune_epochs": 2, "finetune_lr": 1e-3}}})
     tracking_uri = f"sqlite:///{root / 'mlflow.db'}"
     parent = tracking.start_stage_run(tracking_uri, "eval-tests", None, "pipeline", {})
     run_finetune(cfg, parent, run_storage, tracking_uri)
