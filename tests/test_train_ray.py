@@ -194,7 +194,8 @@ def _driver_script(cfg: PipelineConfig, parent: str, tracking_uri: str, tmp: Pat
 
 
 def test_killed_driver_rerun_resumes(ray_cluster, tmp_path, tracking_uri):
-    cfg = _config(str(tmp_path / "runs"), tracking_uri, val_scenes=[], checkpoint_every_steps=3)
+    # One worker: resuming after a lost driver does not depend on DDP (crashed_fit covers 2 workers).
+    cfg = _config(str(tmp_path / "runs"), tracking_uri, val_scenes=[], checkpoint_every_steps=3, num_workers=1)
     cfg.ray.address = ray_cluster.get_runtime_context().gcs_address
     cfg.regressor.optim.epochs = 3
     run_storage = Storage.from_uri(cfg.run.storage).child(cfg.run.name)
