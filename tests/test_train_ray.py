@@ -165,8 +165,9 @@ def test_artifacts_registry_and_no_credentials(crashed_fit, s3_server):
     name = crashed_fit["cfg"].mlflow.registered_model_name
     versions = mlc.search_model_versions(f"name = '{name}'")
     assert [v.run_id for v in versions] == [run.info.run_id]
+    model_uri = mlc.get_model_version_download_uri(name, versions[0].version)
     requirements = Path(mlflow.artifacts.download_artifacts(
-        artifact_uri=f"models:/{name}/{versions[0].version}/requirements.txt", dst_path=str(crashed_fit["flag"].parent),
+        artifact_uri=f"{model_uri}/requirements.txt", dst_path=str(crashed_fit["flag"].parent),
         tracking_uri=crashed_fit["tracking_uri"])).read_text().split()
     assert f"torch=={torch.__version__.split('+')[0]}" in requirements
     assert any(r.startswith("marepo-scale==") for r in requirements)

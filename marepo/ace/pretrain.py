@@ -22,7 +22,7 @@ from marepo.ace.buffer import AugmentConfig, AugmentedView, augment_view, cell_m
 from marepo.ace.encoder import Encoder, EncoderConfig
 from marepo.ace.head import Head, HeadConfig
 from marepo.ace.mapping import camera_centre_mean
-from marepo.checkpoints import save_ace_encoder
+from marepo.checkpoints import load_ace_encoder, save_ace_encoder
 from marepo.datasets import list_scenes, load_depth, read_scene
 from marepo.datasets.synth.config import SynthConfig
 from marepo.device import autocast, mixed_precision
@@ -55,6 +55,9 @@ class PretrainConfig:
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     seed: int = 0
     out: str = "weights/ace_encoder_synth.pt"
+    # Encoder weights to continue from (official key format); empty = a fresh encoder. The scene heads
+    # always start fresh: they are cheap to relearn on good features.
+    init: str = ""
 
     def validate(self) -> None:
         if self.steps < 1 or self.images_per_step < 1:
@@ -85,7 +88,7 @@ def pretrain_encoder(scenes, cfg: PretrainConfig, device: torch.device) -> tuple
     rng = np.random.default_rng(cfg.seed)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(cfg.seed)
-        encoder = Encoder()
+        encoder = load_ace_encoder(cfg.init) if cfg.init else Encoder()
         heads = torch.nn.ModuleList(
             Head(cfg.head, mean_3=torch.as_tensor(camera_centre_mean(s.scans[0].frames), dtype=torch.float32))
             for s in scenes)

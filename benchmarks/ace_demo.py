@@ -1,0 +1,80 @@
+"""ACE at demo scale: map one demo scene with a given encoder and relocalise its query scan.
+
+    .venv/bin/python benchmarks/ace_demo.py [--encoder weights/ace_encoder_synth.pt] [--scenes 0,1]
+                                            [--every 2] [--set mapping.epochs=8 ...]
+
+Scene ``i`` of the demo world (``configs/demo.yaml``: 180x240 frames, seed 0) is rendered under
+``bench_out/ace_demo_world/``; a head is trained with the demo preset's head, mapping and
+preprocessing settings (``--set`` overrides them), then :func:`marepo.ace.quality.head_quality`
+relocalises every ``--every``-th query frame with the demo RANSAC. Prints a table (median error,
+strict-threshold percentages, mapping inlier ratio, CPU and wall seconds) and writes
+``bench_out/ace_demo.json``. The thresholds of ``tests/test_ace_mapping.py`` are set from its output.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import platform
+import time
+from pathlib import Path
+
+import torch
+
+from marepo.ace.mapping import train_head
+from marepo.ace.quality import QualityThresholds, head_quality
+from marepo.checkpoints import load_ace_encoder
+from marepo.datasets import read_scene
+from marepo.datasets.synth import generate_scene
+from pipelines.config import load_config
+
+CPU = torch.device("cpu")
+
+
+def map_and_relocalise(cfg, encoder, root: Path, index: int, every: int) -> dict:
+    scene = read_scene(generate_scene(dataclasses.replace(cfg.synth, scenes=index + 1), "mapfree", root, index),
+                       "mapfree")
+    cpu, wall = time.process_time(), time.perf_counter()
+    head, stats = train_head(scene.scans[0].frames, encoder, cfg.head, cfg.mapping, cfg.preprocess, 0, CPU)
+    train_cpu_s, train_wall_s = time.process_time() - cpu, time.perf_counter() - wall
+    wall = time.perf_counter()
+    report = head_quality(head, encoder, scene.scans[0].frames, scene.scans[1].frames[::every], cfg.preprocess,
+                          cfg.ransac, CPU, QualityThresholds())
+    return {"scene": scene.scene_id, "train_cpu_s": train_cpu_s, "train_wall_s": train_wall_s,
+            "quality_wall_s": time.perf_counter() - wall, "buffer": stats.get("buffer"),
+            **{k: v for k, v in report.items() if k not in ("problems",)}}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--encoder", default=None, help="encoder weights (default: the demo preset's)")
+    parser.add_argument("--scenes", default="0", help="comma-separated demo scene indices")
+    parser.add_argument("--every", type=int, default=2, help="relocalise every N-th query frame")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    cfg = load_config("demo", args.overrides)
+    encoder_path = args.encoder or str(cfg.encoder.resolved_path())
+    encoder = load_ace_encoder(encoder_path)
+    out = Path("bench_out")
+    results = [map_and_relocalise(cfg, encoder, out / "ace_demo_world", int(i), args.every)
+               for i in args.scenes.split(",")]
+    print(f"encoder {encoder_path}; overrides {args.overrides or 'none'}; {args.threads} threads")
+    print(f"{'scene':8} {'median t':>9} {'median r':>9} {'10cm/5d':>8} {'50cm/5d':>8} {'inliers':>8} "
+          f"{'train cpu s':>11} {'train wall s':>12}")
+    for r in results:
+        pct = r.get("pct", {})
+        print(f"{r['scene']:8} {r['median_t_m']:8.3f}m {r['median_r_deg']:8.2f}d {pct.get('10cm5deg', float('nan')):8.1f} "
+              f"{pct.get('50cm5deg', float('nan')):8.1f} {r['inlier_ratio']:8.3f} {r['train_cpu_s']:11.1f} "
+              f"{r['train_wall_s']:12.1f}")
+    out.mkdir(exist_ok=True)
+    meta = {"encoder": encoder_path, "overrides": args.overrides, "threads": args.threads, "every": args.every,
+            "machine": platform.machine(), "cpus": torch.get_num_threads(), "time": time.time()}
+    (out / "ace_demo.json").write_text(json.dumps({"meta": meta, "results": results}, indent=2, default=str) + "\n")
+    print(f"wrote {out / 'ace_demo.json'}")
+
+
+if __name__ == "__main__":
+    main()
