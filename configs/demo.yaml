@@ -37,9 +37,9 @@ mapping:
   epochs: 16  # 1,024 iterations
 ransac:
   max_tries: 1000  # per hypothesis; bounds the time spent on a hopeless map
-pretrain:  # the committed weights/ace_encoder_synth.pt (docs/benchmarks/ace.md has the exact command)
-  synth:  # 8 scenes of their own world (seed 1000), disjoint from every benchmark scene (seed 0)
-    scenes: 8
+pretrain:  # weights/ace_encoder_synth.pt: this, then 1800 more steps (docs/benchmarks/ace.md has both commands)
+  synth:  # 16 scenes of their own world (seed 1000), disjoint from every benchmark scene (seed 0)
+    scenes: 16
     frames_per_scan: 40
     width: 180
     height: 240
@@ -48,8 +48,8 @@ pretrain:  # the committed weights/ace_encoder_synth.pt (docs/benchmarks/ace.md 
   short_side: 120
   head:
     width: 128
-  steps: 120
-  images_per_step: 2
+  steps: 1500
+  images_per_step: 4
   lr: 1.0e-3
 train:  # DDP over both CPU cores (gloo); the global batch regressor.optim.batch_size is split over them
   num_workers: 2
