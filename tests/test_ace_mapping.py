@@ -29,7 +29,7 @@ from pipelines.config import load_config
 CPU = torch.device("cpu")
 # Measured with the committed encoder (benchmarks/ace_demo.py, demo scene s00000, every 2nd query frame,
 # 2 threads; docs/benchmarks/ace.md): the demo head reaches 0.64 m / 10.1 deg median with a 0.41 mapping
-# inlier ratio; an untrained head ~4 m / >100 deg and ~0 inliers. The gate sits between with ~1.5x margin
+# inlier ratio; an untrained head 1.38 m / 110 deg and 0.0003. The gate sits between with ~1.5x margin
 # on the errors. It is far from ACE's published accuracy: the encoder is the project's own, pretrained
 # for ~1.5 CPU-hours on 16 synthetic scenes (the official one is not available here).
 THRESHOLDS = QualityThresholds(max_median_t_m=1.0, max_median_r_deg=15.0, min_inlier_ratio=0.3)
@@ -75,7 +75,10 @@ def test_untrained_head_fails_the_same_gate(demo, scene):
     report = query_report(head, encoder, scene, cfg, every=5)  # a hopeless map costs the full RANSAC budget
     print("untrained head:", report)
     assert not report["passed"]
-    assert report["median_t_m"] > 3 * THRESHOLDS.max_median_t_m
+    # Measured: 1.38 m / 110 deg, inlier ratio 0.0003 (a mean-centred untrained head still places the
+    # camera near the map, so rotation and inliers are what separate it by far).
+    assert report["median_r_deg"] > 3 * THRESHOLDS.max_median_r_deg
+    assert report["inlier_ratio"] < 0.1 * THRESHOLDS.min_inlier_ratio
 
 
 def test_trained_head_reloads_bit_identically(demo, scene, trained, tmp_path):
