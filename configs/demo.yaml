@@ -1,4 +1,4 @@
-# demo: the whole pipeline on a 2-core CPU in minutes (tiny synthetic world, small networks).
+# demo: the whole pipeline on a 2-core CPU (~35 min end to end, docs/benchmarks/pipeline.md; small world and networks).
 run:
   name: demo
   dataset: ./data/demo
