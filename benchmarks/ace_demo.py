@@ -71,7 +71,7 @@ def main() -> None:
               f"{r['train_wall_s']:12.1f}")
     out.mkdir(exist_ok=True)
     meta = {"encoder": encoder_path, "overrides": args.overrides, "threads": args.threads, "every": args.every,
-            "machine": platform.machine(), "cpus": torch.get_num_threads(), "time": time.time()}
+            "machine": platform.machine(), "time": time.time()}
     (out / "ace_demo.json").write_text(json.dumps({"meta": meta, "results": results}, indent=2, default=str) + "\n")
     print(f"wrote {out / 'ace_demo.json'}")
 

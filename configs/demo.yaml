@@ -3,6 +3,7 @@ run:
   name: demo
   dataset: ./data/demo
   layout: mapfree
+  eval_scenes: [s00005]  # held out: mapped (orig head) and evaluated only, never seen by training
 synth:  # 6 scenes x 2 scans x 40 frames at 180x240: under a minute on 2 cores (docs/benchmarks/render.md)
   scenes: 6
   frames_per_scan: 40

@@ -99,3 +99,10 @@ def test_cli_config_show_and_error_exit_code(capsys):
     assert yaml.safe_load(capsys.readouterr().out)["run"]["seed"] == 3
     assert main(["config", "show", "demo", "--set", "run.sed=3"]) == 2
     assert "run.sed: unknown key" in capsys.readouterr().err
+
+
+def test_every_preset_names_held_out_evaluation_scenes():
+    # finetune and evaluate run on run.eval_scenes; a preset without them fails at its last stage.
+    for name in ("demo", "synth-bench"):
+        cfg = load_config(name)
+        assert cfg.run.eval_scenes and not set(cfg.run.eval_scenes) & set(cfg.run.train_scenes), name
