@@ -301,6 +301,10 @@ def run_pipeline(cfg: PipelineConfig, stages: list[str] | tuple[str, ...] = STAG
     if unknown:
         raise ConfigError(f"stages: unknown {unknown}; expected a subset of {', '.join(STAGES)}")
     stages = [s for s in STAGES if s in stages]
+    if {"finetune", "evaluate"} & set(stages) and not cfg.run.eval_scenes:
+        # Refused before any mapping, not after an hour of it at the last stage.
+        raise ConfigError("run.eval_scenes: empty, but finetune and evaluate run on held-out scenes; name them "
+                          "(e.g. --set 'run.eval_scenes=[s00005]') or leave those stages out with --stages")
     run_storage = Storage.from_uri(cfg.run.storage).child(cfg.run.name)
     check_and_write_config(run_storage, cfg, force)
     fingerprint = config_fingerprint(cfg)

@@ -6,11 +6,13 @@ from __future__ import annotations
 import json
 import os
 
+import pytest
 import yaml
 from mlflow.tracking import MlflowClient
 
+from marepo.config import ConfigError
 from orchestration.cli import main
-from orchestration.pipeline import MLFLOW_RECORD_KEY, STAGES, PipelineError, check_and_write_config
+from orchestration.pipeline import MLFLOW_RECORD_KEY, STAGES, PipelineError, check_and_write_config, run_pipeline
 from pipeline_helpers import TINY, assert_pipeline_outputs, marker_snapshot, set_args, tiny_world
 from pipelines.config import load_config
 from pipelines.storage import Storage
@@ -36,6 +38,13 @@ def test_changed_output_settings_are_refused_with_the_changed_keys(local_uri):
     assert check_and_write_config(run_storage, changed, force=True) == [
         f"generate.variants: {cfg.generate.variants!r} -> 3", "run.seed: 0 -> 7"]
     assert yaml.safe_load(run_storage.read_bytes("config.yaml"))["run"]["seed"] == 7
+
+
+def test_missing_eval_scenes_are_refused_before_anything_runs(local_uri):
+    cfg = load_config("demo", ["run.eval_scenes=[]", f"run.storage={local_uri}"])
+    with pytest.raises(ConfigError, match=r"run.eval_scenes: empty"):
+        run_pipeline(cfg)
+    assert not Storage.from_uri(local_uri).list("")  # not even config.yaml was written
 
 
 def test_pipeline_on_s3_and_mlflow_server(s3_uri, mlflow_server, ray_cluster, capsys):
