@@ -1,11 +1,11 @@
-# demo: the whole pipeline on a 2-core CPU (~35 min end to end, docs/benchmarks/pipeline.md; small world and networks).
+# demo: the whole pipeline on a 2-core CPU (docs/benchmarks/pipeline.md has the measured time; small world and networks).
 run:
   name: demo
   dataset: ./data/demo
   layout: mapfree
-  eval_scenes: [s00005]  # held out: mapped (orig head) and evaluated only, never seen by training
-synth:  # 6 scenes x 2 scans x 40 frames at 180x240: under a minute on 2 cores (docs/benchmarks/render.md)
-  scenes: 6
+  eval_scenes: [s00004]  # held out: mapped (orig head) and evaluated only, never seen by training
+synth:  # 5 scenes x 2 scans x 40 frames at 180x240: under a minute on 2 cores (docs/benchmarks/render.md)
+  scenes: 5  # 4 training scenes (8 heads) + 1 held out
   frames_per_scan: 40
   width: 180
   height: 240
@@ -23,8 +23,8 @@ regressor:  # a small model that trains in minutes on 2 CPU cores (see docs/benc
     max_lr: 2.0e-3
 map:  # one head per scene direction on each CPU core
   num_cpus: 1
-generate:  # 4 variants of every query frame, cropped to the frames' own 180x240 size (23x30 maps)
-  variants: 4
+generate:  # 2 variants of every query frame, cropped to the frames' own 180x240 size (23x30 maps)
+  variants: 2
   crop_height: 180
   crop_width: 240
   rows_per_shard: 500
@@ -59,7 +59,9 @@ train:  # DDP over both CPU cores (gloo); the global batch regressor.optim.batch
   shuffle_window: 512
   val_every_epochs: 5
   log_every_steps: 5
-  health_check_interval_s: 0.2  # each report waits for Ray Train's poll (2 s by default)
+  # Each report waits for Ray Train's poll (2 s by default), but polling costs the workers CPU:
+  # 0.2 s made a 2-worker step 1.46x slower than 1.0 s (docs/benchmarks/train.md).
+  health_check_interval_s: 1.0
 finetune:
   device: cpu
 evaluate:
