@@ -1,6 +1,6 @@
 """ACE component speed on this machine, as ratios to the reference's CPU figures (spec §1.7, §5).
 
-    .venv/bin/python benchmarks/ace.py [--repeats 5] [--buffer-images 6]
+    .venv/bin/python benchmarks/ace.py [--repeats 5] [--buffer-images 6] [--only ransac,head]
 
 Measures, in one run: encoder forward at 480x640; one head training step at batch 5120 (ours: flat
 matrix products; reference-style: the fake (b/512, 512, 16, 32) image through 1x1 convs, with the
@@ -177,13 +177,19 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--buffer-images", type=int, default=6)
+    parser.add_argument("--only", default="", help="comma-separated subset: encoder,head,buffer,ransac")
     args = parser.parse_args()
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
-    results = {"encoder_fwd_480x640_s": bench_encoder(args.repeats),
-               "head_train_step_b5120_s": bench_head_step(args.repeats),
-               "buffer_fill_s_per_image": bench_buffer(max(1, args.repeats // 2), args.buffer_images),
-               "ransac_per_frame_s": bench_ransac(args.repeats * 4)}
+    benches = {"encoder": ("encoder_fwd_480x640_s", lambda: bench_encoder(args.repeats)),
+               "head": ("head_train_step_b5120_s", lambda: bench_head_step(args.repeats)),
+               "buffer": ("buffer_fill_s_per_image", lambda: bench_buffer(max(1, args.repeats // 2), args.buffer_images)),
+               "ransac": ("ransac_per_frame_s", lambda: bench_ransac(args.repeats * 4))}
+    chosen = args.only.split(",") if args.only else list(benches)
+    unknown = set(chosen) - set(benches)
+    if unknown:
+        parser.error(f"--only: unknown {sorted(unknown)}; expected a subset of {list(benches)}")
+    results = {benches[name][0]: benches[name][1]() for name in chosen}
     print(f"{'measurement':28s} {'ours':>10s} {'ref-style':>10s} {'reference':>13s} {'ours/ref':>12s}")
     for name, res in results.items():
         lo, hi = REFERENCE[name]

@@ -7,7 +7,7 @@ skipped). The issue's target: synth + run of ``configs/demo.yaml`` within 15 min
     .venv/bin/python benchmarks/pipeline.py                       # the demo preset as shipped
     .venv/bin/python benchmarks/pipeline.py --set synth.scenes=3  # a smaller world
 
-Prints a table and writes ``bench_out/pipeline.json``.
+Prints a table and the run's summary (with its evaluation table) and writes ``bench_out/pipeline.json``.
 """
 
 from __future__ import annotations
@@ -56,7 +56,7 @@ def main() -> None:
     result = {"machine": f"{platform.machine()} {os.cpu_count()} cores, {platform.python_version()}",
               "config": args.config, "overrides": args.overrides, "synth_s": synth_s, "run_s": run_s,
               "stages_s": stages, "total_s": synth_s + run_s, "target_s": TARGET_S,
-              "rerun_s": rerun_s, "rerun_skipped": skipped}
+              "rerun_s": rerun_s, "rerun_skipped": skipped, "run_summary": summary}
     print(f"{'step':<22}{'seconds':>10}")
     print(f"{'marepo synth':<22}{synth_s:>10.1f}")
     for stage, seconds in stages.items():
@@ -64,6 +64,7 @@ def main() -> None:
     print(f"{'marepo run (process)':<22}{run_s:>10.1f}")
     print(f"{'total (target 900)':<22}{synth_s + run_s:>10.1f}  ({(synth_s + run_s) / TARGET_S:.0%} of the target)")
     print(f"{'rerun, all skipped':<22}{rerun_s:>10.1f}  skipped: {', '.join(skipped) or 'nothing'}")
+    print("\nthe run's own summary:\n" + summary)
     out = REPO / "bench_out"
     out.mkdir(exist_ok=True)
     (out / "pipeline.json").write_text(json.dumps(result, indent=2))

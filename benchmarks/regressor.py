@@ -4,7 +4,8 @@ same run, and as ratios to the reference's CPU figures of spec §5.
 
 The reference path (here only) is the reference's way of computing the same numbers: a full
 ``[d_model, 480, 640]`` 2-D embedding table built and deep-copied per frame, then subsampled and
-cropped, and the 3-operand einsum in the linear attention. Outputs are asserted bit-identical.
+cropped, and the 3-operand einsum in the linear attention. Outputs are asserted bit-identical (over the
+same chunks of a batch: CPU inference runs a batch in cache-sized chunks, ``MarepoRegressor.inference_chunk``).
 
     .venv/bin/python benchmarks/regressor.py                  # paper model, both paths
     .venv/bin/python benchmarks/regressor.py --demo           # also: candidate small models for the demo preset
@@ -100,9 +101,16 @@ def bench_forward(model: MarepoRegressor, b: int, repeats: int, device) -> dict:
         row = {"batch": b, "ours_s_per_frame": fast_s / b}
         if device.type == "cpu":
             ref_s, ref = timed(lambda: reference_forward_all(model, sc, K)[-1], repeats)
-            if not torch.equal(fast, ref):
-                raise AssertionError(f"B={b}: outputs differ from the reference path by {(fast - ref).abs().max()}")
-            row.update(reference_path_s_per_frame=ref_s / b, identical_outputs=True,
+            # Ours runs a CPU batch in chunks (MarepoRegressor.inference_chunk): the same frames through
+            # the reference path in the same chunks must give the same bits; the whole-batch reference
+            # differs by GEMM rounding only (a batch's size changes the reference's own bits as much).
+            chunk = model.inference_chunk(b, 60, 80, device)
+            ref_chunked = torch.cat([reference_forward_all(model, sc[i:i + chunk], K[i:i + chunk])[-1]
+                                     for i in range(0, b, chunk)])
+            if not torch.equal(fast, ref_chunked):
+                raise AssertionError(f"B={b}: outputs differ from the reference path by {(fast - ref_chunked).abs().max()}")
+            row.update(reference_path_s_per_frame=ref_s / b, identical_outputs=True, chunk=chunk,
+                       max_abs_diff_vs_whole_batch_reference=float((fast - ref).abs().max()),
                        speedup_vs_reference_path=ref_s / fast_s)
     return row
 

@@ -1,7 +1,7 @@
 """Training throughput: the shard loader alone vs what the Ray Train job consumes, and evaluation fps.
 
     .venv/bin/python benchmarks/train.py [--map 23x30] [--heads 8] [--frames 40] [--variants 4]
-                                         [--epochs 2] [--skip-ray]
+                                         [--epochs 2] [--skip-ray] [--poll-s 0.2,1.0]
 
 In one run, on synthetic correspondences (:mod:`marepo.regressor.synthetic`) encoded into real shards
 (:mod:`pipelines.shards`) on a local folder, with the demo preset's regressor and batch:
@@ -9,7 +9,8 @@ In one run, on synthetic correspondences (:mod:`marepo.regressor.synthetic`) enc
 * loader samples/s: :func:`pipelines.train_data.iterate_batches` over one epoch plan (one rank of 1
   and of 2), decoding included, no model;
 * training samples/s on 1 and 2 Ray Train workers (DDP, gloo): the ``samples_per_s`` the job logs to
-  MLflow (median of its points, the first point of each attempt left out as warm-up);
+  MLflow (median of its points, the first point of each attempt left out as warm-up), for each Ray
+  Train health-check interval of ``--poll-s`` (the controller's polling costs the workers CPU);
 * evaluation fps of the regressor alone (batch of the evaluate section) and of ACE's RANSAC per frame,
   on the same maps (encoder + head cost excluded: see benchmarks/ace.py for those).
 
@@ -34,6 +35,7 @@ from marepo.ace.ransac import relocalize
 from marepo.config import to_dict
 from marepo.regressor import MarepoRegressor
 from marepo.regressor.synthetic import random_correspondences
+from orchestration.train_runner import HEALTH_CHECK_ENV
 from pipelines import manifest as manifest_lib
 from pipelines import shards, train_data
 from pipelines.config import load_config
@@ -73,16 +75,18 @@ def loader_rate(storage, index, world: int, batch: int, window: int) -> float:
     return n / (time.perf_counter() - t0)
 
 
-def trainer_rate(cfg, run_dir: Path, workers: int, epochs: int) -> tuple[float, float]:
-    """(median samples/s the job logged, wall seconds of the fit incl. Ray Train start-up)."""
+def trainer_rate(cfg, run_dir: Path, workers: int, epochs: int, poll_s: float) -> tuple[float, float]:
+    """(median samples/s the job logged, wall seconds of the fit incl. Ray Train start-up); ``poll_s``:
+    Ray Train's health-check interval."""
     from orchestration import tracking
     from orchestration.train_runner import run_train
     from pipelines.config import config_from_dict
 
     data = to_dict(cfg)
-    data["run"].update(name=f"w{workers}", storage=str(run_dir))
+    data["run"].update(name=f"w{workers}-poll{poll_s:g}", storage=str(run_dir))
     data["train"].update(num_workers=workers, val_scenes=[], log_every_steps=2, checkpoint_every_epochs=epochs,
-                         health_check_interval_s=0.2, name="bench")
+                         health_check_interval_s=poll_s, name="bench")
+    os.environ[HEALTH_CHECK_ENV] = str(poll_s)  # read by Ray Train at each fit
     data["regressor"]["optim"]["epochs"] = epochs
     data["regressor"]["optim"]["batch_size"] = cfg.regressor.optim.batch_size // 2 * workers  # same per worker
     run_cfg = config_from_dict(data)
@@ -90,7 +94,7 @@ def trainer_rate(cfg, run_dir: Path, workers: int, epochs: int) -> tuple[float, 
     shards_src = Storage.from_uri(run_dir).child("data")
     for key in shards_src.list():
         run_storage.write_bytes(key, shards_src.read_bytes(key))
-    uri = f"sqlite:///{run_dir / f'mlflow-{workers}.db'}"
+    uri = f"sqlite:///{run_dir / f'mlflow-{run_cfg.run.name}.db'}"
     t0 = time.perf_counter()
     run_train(run_cfg, tracking_uri=uri)
     wall = time.perf_counter() - t0
@@ -126,6 +130,8 @@ def main() -> None:
     parser.add_argument("--variants", type=int, default=4)
     parser.add_argument("--epochs", type=int, default=2)
     parser.add_argument("--skip-ray", action="store_true", help="loader and evaluation only")
+    parser.add_argument("--poll-s", default=None,
+                        help="Ray Train health-check intervals to compare, comma-separated (default: the demo preset's)")
     args = parser.parse_args()
     h, w = (int(v) for v in args.map.split("x"))
     cfg = load_config("demo")
@@ -141,13 +147,17 @@ def main() -> None:
         out.update(eval_fps(cfg, h, w))
         if not args.skip_ray:
             from orchestration.runtime import init_ray
-            os.environ.setdefault("RAY_TRAIN_HEALTH_CHECK_INTERVAL_S", "0.2")
             init_ray(cfg.ray)
-            for workers in (1, 2):
-                rate, wall = trainer_rate(cfg, Path(tmp), workers, args.epochs)
-                out[f"train_samples_per_s_{workers}w"] = rate
-                out[f"train_fit_wall_s_{workers}w"] = wall
-            out["loader_over_trainer_2w"] = (2 * out["loader_samples_per_s_rank_of_2"]) / out["train_samples_per_s_2w"]
+            polls = [float(v) for v in args.poll_s.split(",")] if args.poll_s else [cfg.train.health_check_interval_s]
+            for poll_s in polls:
+                tag = f"_poll{poll_s:g}s" if len(polls) > 1 else ""
+                for workers in (1, 2):
+                    rate, wall = trainer_rate(cfg, Path(tmp), workers, args.epochs, poll_s)
+                    out[f"train_samples_per_s_{workers}w{tag}"] = rate
+                    out[f"train_fit_wall_s_{workers}w{tag}"] = wall
+                out[f"scaling_2w_over_1w{tag}"] = out[f"train_samples_per_s_2w{tag}"] / out[f"train_samples_per_s_1w{tag}"]
+            slowest = min(v for k, v in out.items() if k.startswith("train_samples_per_s_2w"))
+            out["loader_over_trainer_2w"] = (2 * out["loader_samples_per_s_rank_of_2"]) / slowest
     out["load_avg_end"] = os.getloadavg()[0]
     print(f"{'measurement':<34} value")
     for key, value in out.items():

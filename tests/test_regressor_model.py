@@ -112,3 +112,27 @@ def test_config_and_input_validation():
     with pytest.raises(ValueError, match=r"mask_b1hw: expected shape \[2, 1, 4, 4\]"):
         model(torch.zeros(2, 3, 4, 4), torch.eye(3).expand(2, 3, 3), torch.ones(2, 4, 4, dtype=torch.bool))
     assert MarepoRegressor(RegressorConfig(d_model=32, nhead=4, nlayers=3, groups=3, rotation="9d")).fc_rot.out_features == 9
+
+
+def test_cpu_inference_in_chunks_matches_the_whole_batch():
+    """Without autograd on CPU a batch runs in chunks (cache); the poses are the whole batch's, masks and
+    per-sample means included, and training (autograd on) never chunks."""
+    torch.manual_seed(0)
+    model = MarepoRegressor(SMALL).eval()
+    b, h, w = 12, 60, 80
+    cpu = torch.device("cpu")
+    assert model.inference_chunk(b, h, w, cpu) == b  # autograd on
+    data = {k: torch.from_numpy(v) for k, v in random_correspondences(np.random.default_rng(0), b, h, w).items()}
+    args = (data["sc_b3hw"], data["K_b33"], data["mask_b1hw"].bool(), torch.randn(b, 3))
+    whole = model(*args, all_outputs=True)
+    assert whole[-1].requires_grad
+    with torch.no_grad():
+        assert model.inference_chunk(b, h, w, cpu) == 9  # 1.5 M activations / (4800 tokens x 32): 9 + 3
+        assert MarepoRegressor().inference_chunk(8, 60, 80, cpu) == 1  # the paper model: a frame at a time
+        chunked = model(*args, all_outputs=True)
+        final = model(*args)
+    assert len(chunked) == len(whole) == 3
+    for a, c in zip(whole, chunked):
+        assert c.shape == (b, 4, 4)
+        torch.testing.assert_close(c, a.detach(), rtol=0, atol=1e-5)
+    assert torch.equal(final, chunked[-1])

@@ -1,7 +1,8 @@
-"""Pose from a scene-coordinate map with DSAC*'s RANSAC semantics (spec §1.8), in Python + OpenCV.
+"""Pose from a scene-coordinate map with DSAC*'s RANSAC semantics (spec §1.8), in NumPy + OpenCV.
 
-1. Hypotheses: 4 random cells (uniform, repeats possible) -> ``cv2.solvePnP(P3P)``; a hypothesis is
-   kept only if all 4 points reproject within the inlier threshold (retry up to ``max_tries``).
+1. Hypotheses: 4 random cells (uniform, repeats possible) -> P3P on three of them, the solution that
+   best reprojects the fourth; a hypothesis is kept only if all 4 points reproject within the inlier
+   threshold (retry up to ``max_tries``). Samples are solved in blocks (:mod:`marepo.ace.p3p`).
 2. Reprojection errors of every cell under every hypothesis at once (L2 px, clamped at
    ``max_pixel_error``; points behind the camera get the clamp value).
 3. Soft inlier score ``alpha/N * sum(1 - sigmoid(beta (e - tau)))``; the best hypothesis wins (argmax).
@@ -19,6 +20,7 @@ import cv2
 import numpy as np
 import torch
 
+from marepo.ace.p3p import bearings, p3p_w2c
 from marepo.geometry import ACE_SUBSAMPLE, cell_centres_uv, invert_pose, make_pose
 
 
@@ -50,54 +52,84 @@ class RansacConfig:
 def _reprojection_errors(R_k33: np.ndarray, t_k3: np.ndarray, X_n3: np.ndarray, uv_n2: np.ndarray,
                          K_33: np.ndarray, max_error: float) -> np.ndarray:
     """L2 pixel errors ``[k, n]`` of world points under w2c poses ``(R, t)``, clamped at ``max_error``."""
-    # u, v, z rows for all hypotheses as three GEMMs: homogeneous points [n, 4] against K [R | t].
+    k = R_k33.shape[0]
+    # Image-plane rows u, v, z of every point under every hypothesis as one GEMM: K [R | t] against
+    # homogeneous points; the element-wise steps below work in place (this is RANSAC's hot loop).
     P_k34 = K_33[None] @ np.concatenate([R_k33, t_k3[:, :, None]], axis=2)
-    Xh_4n = np.concatenate([X_n3, np.ones((X_n3.shape[0], 1))], axis=1).T
-    z_kn = P_k34[:, 2] @ Xh_4n
-    front = z_kn > 1e-6
-    safe_z = np.where(front, z_kn, 1.0)
-    du = (P_k34[:, 0] @ Xh_4n) / safe_z - uv_n2[None, :, 0]
-    dv = (P_k34[:, 1] @ Xh_4n) / safe_z - uv_n2[None, :, 1]
-    err = np.sqrt(du * du + dv * dv)
-    return np.minimum(np.where(front, err, max_error), max_error)
-
-
-def _passes_check(rvec: np.ndarray, tvec: np.ndarray, X_43: np.ndarray, uv_42: np.ndarray, K_33: np.ndarray,
-                  threshold: float) -> bool:
-    """DSAC*'s self-check: all 4 sample points in front of the camera and within the threshold."""
-    p_43 = (X_43 @ cv2.Rodrigues(rvec)[0].T + tvec.reshape(1, 3)) @ K_33.T
-    if p_43[:, 2].min() <= 1e-6:
-        return False
-    d_42 = p_43[:, :2] / p_43[:, 2:] - uv_42
-    return bool((d_42 * d_42).sum(axis=1).max() < threshold * threshold)
+    Xh_4n = np.concatenate([X_n3.T, np.ones((1, X_n3.shape[0]))], axis=0)
+    p_k3n = (P_k34.reshape(3 * k, 4) @ Xh_4n).reshape(k, 3, -1)
+    front_kn = p_k3n[:, 2] > 1e-6
+    inv_z_kn = np.reciprocal(np.where(front_kn, p_k3n[:, 2], 1.0))
+    du_kn = p_k3n[:, 0] * inv_z_kn
+    du_kn -= uv_n2[:, 0]
+    dv_kn = p_k3n[:, 1] * inv_z_kn
+    dv_kn -= uv_n2[:, 1]
+    du_kn *= du_kn
+    dv_kn *= dv_kn
+    du_kn += dv_kn
+    err_kn = np.sqrt(du_kn, out=du_kn)
+    err_kn[~front_kn] = max_error
+    return np.minimum(err_kn, max_error, out=err_kn)
 
 
 def _pose_rt(rvec: np.ndarray, tvec: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return cv2.Rodrigues(rvec)[0], tvec.reshape(3)
 
 
+def _checked_p3p(X_m43: np.ndarray, f_m43: np.ndarray, uv_m42: np.ndarray, K_33: np.ndarray,
+                 threshold: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """P3P on the first three points of each 4-point sample, the solution that best reprojects the
+    fourth (as ``cv2.solvePnP(SOLVEPNP_P3P)`` picks it), and DSAC*'s self-check of that pose: all four
+    points in front of the camera and within ``threshold`` px. Returns ``passed_m``, ``R_m33``, ``t_m3``."""
+    R_m433, t_m43, valid_m4 = p3p_w2c(X_m43[:, :3], f_m43[:, :3])
+    # The 4 sample points under each of the 4 solutions, in pixels: [m, solution, point, 3].
+    p_m443 = (X_m43[:, None] @ np.swapaxes(R_m433, -1, -2) + t_m43[:, :, None]) @ K_33.T
+    z_m44 = p_m443[..., 2]
+    with np.errstate(all="ignore"):
+        d_m442 = p_m443[..., :2] / z_m44[..., None] - uv_m42[:, None]
+    err2_m44 = np.where(z_m44 > 1e-6, (d_m442 * d_m442).sum(-1), np.inf)
+    fourth_m4 = np.where(valid_m4, err2_m44[..., 3], np.inf)
+    best_m = np.argmin(fourth_m4, axis=1)
+    rows = np.arange(len(best_m))
+    passed_m = valid_m4[rows, best_m] & np.all(err2_m44[rows, best_m] < threshold * threshold, axis=1)
+    return passed_m, R_m433[rows, best_m], t_m43[rows, best_m]
+
+
 def _sample_hypotheses(X_n3: np.ndarray, uv_n2: np.ndarray, K_33: np.ndarray, cfg: RansacConfig,
-                       rng: np.random.Generator) -> list[tuple[np.ndarray, np.ndarray]]:
-    n = X_n3.shape[0]
-    hyps: list[tuple[np.ndarray, np.ndarray]] = []
-    chunk = 256  # random indices are drawn in blocks; the sequence is the same as one draw at a time
-    for _ in range(cfg.hypotheses):
-        tries = 0
-        while tries < cfg.max_tries:
-            block = rng.integers(0, n, size=(min(chunk, cfg.max_tries - tries), 4))
-            found = None
-            for idx in block:
-                tries += 1
-                ok, rvec, tvec = cv2.solvePnP(X_n3[idx], uv_n2[idx], K_33, None, flags=cv2.SOLVEPNP_P3P)
-                if not ok:
-                    continue
-                if _passes_check(rvec, tvec, X_n3[idx], uv_n2[idx], K_33, cfg.threshold_px):
-                    found = (rvec, tvec)
-                    break
-            if found is not None:
-                hyps.append(found)
+                       rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """DSAC*'s hypothesis loop over a stream of random 4-point samples, solved a block at a time:
+    hypothesis ``k`` is the first sample after hypothesis ``k-1``'s that passes :func:`_checked_p3p`,
+    and is given up after ``max_tries`` samples without one. Returns w2c ``R_k33``, ``t_k3``."""
+    n, H = X_n3.shape[0], cfg.hypotheses
+    f_n3 = bearings(uv_n2, K_33)
+    Rs, ts = [], []
+    resolved, tries = 0, 0  # hypotheses found or given up; samples spent on the current one
+    drawn, passed = 0, 0
+    block = 4 * H
+    while resolved < H:
+        size = min(block, (H - resolved) * cfg.max_tries - tries)
+        idx_m4 = rng.integers(0, n, size=(size, 4))
+        ok_m, R_m33, t_m3 = _checked_p3p(X_n3[idx_m4], f_n3[idx_m4], uv_n2[idx_m4], K_33, cfg.threshold_px)
+        passes = np.flatnonzero(ok_m)
+        drawn, passed = drawn + size, passed + len(passes)
+        cursor, next_pass = 0, 0
+        while resolved < H:
+            budget = cfg.max_tries - tries
+            if next_pass < len(passes) and passes[next_pass] - cursor < budget:
+                q = passes[next_pass]
+                Rs.append(R_m33[q])
+                ts.append(t_m3[q])
+                cursor, next_pass, tries, resolved = q + 1, next_pass + 1, 0, resolved + 1
+            elif size - cursor >= budget:
+                cursor, tries, resolved = cursor + budget, 0, resolved + 1
+            else:
+                tries += size - cursor
                 break
-    return hyps
+        # Size the next block for the hypotheses still missing at the pass rate seen so far.
+        block = int(np.clip(1.25 * (H - resolved) * drawn / max(passed, 1), 64, 4096))
+    if not Rs:
+        return np.zeros((0, 3, 3)), np.zeros((0, 3))
+    return np.stack(Rs), np.stack(ts)
 
 
 def relocalize(sc_3hw, K_33, cfg: RansacConfig | None = None) -> tuple[np.ndarray, int]:
@@ -123,17 +155,15 @@ def relocalize(sc_3hw, K_33, cfg: RansacConfig | None = None) -> tuple[np.ndarra
     if X_n3.shape[0] < 4:
         return failed
     rng = np.random.default_rng(cfg.seed)
-    hyps = _sample_hypotheses(X_n3, uv_n2, K, cfg, rng)
-    if not hyps:
+    R_k33, t_k3 = _sample_hypotheses(X_n3, uv_n2, K, cfg, rng)
+    if not len(R_k33):
         return failed
-    R_k33 = np.stack([_pose_rt(r, t)[0] for r, t in hyps])
-    t_k3 = np.stack([_pose_rt(r, t)[1] for r, t in hyps])
     err_kn = _reprojection_errors(R_k33, t_k3, X_n3, uv_n2, K, cfg.max_pixel_error)
     # 1 - sigmoid(x) = (1 - tanh(x / 2)) / 2, without overflow for large errors.
     soft_inliers_kn = 0.5 * (1.0 - np.tanh(0.5 * cfg.inlier_beta * (err_kn - cfg.threshold_px)))
     scores_k = soft_inliers_kn.sum(axis=1) * cfg.inlier_alpha / X_n3.shape[0]
     best = int(np.argmax(scores_k))
-    rvec, tvec = hyps[best]
+    rvec, tvec = cv2.Rodrigues(R_k33[best])[0], t_k3[best].reshape(3, 1).copy()
     err_n = err_kn[best]
     prev_inliers = 0
     for _ in range(cfg.max_refine_steps):

@@ -23,6 +23,12 @@ from marepo.regressor.pose_head import (ResConvBlock, decode_translation_homogen
                                         rotation_9d_to_matrix_svd, rotation_output_dim)
 from marepo.regressor.transformer import ReAttentionTransformer
 
+# CPU inference runs a batch in chunks of about this many activations (frames x tokens x d_model): past
+# it the per-frame time grows (cache), e.g. the paper model on 60x80 maps costs 1.31 s/frame at B=8 and
+# 0.65 s one frame at a time, while the demo model on 23x30 maps is fastest at B=32
+# (docs/benchmarks/regressor.md). Training (autograd on) and GPUs always take the whole batch.
+CPU_CHUNK_ACTIVATIONS = 1_500_000
+
 
 @dataclass
 class RegressorConfig:
@@ -88,6 +94,13 @@ class MarepoRegressor(nn.Module):
         map mean per sample (several scenes in one batch; zeros for mean-subtracted training data).
         """
         b, h, w = self._check_inputs(sc_b3hw, K_b33, mask_b1hw, map_mean_b3)
+        chunk = self.inference_chunk(b, h, w, sc_b3hw.device)
+        if chunk < b:
+            def part(x, i):
+                return None if x is None else x[i:i + chunk]
+            parts = [self(sc_b3hw[i:i + chunk], K_b33[i:i + chunk], part(mask_b1hw, i), part(map_mean_b3, i),
+                          all_outputs) for i in range(0, b, chunk)]
+            return [torch.cat(group) for group in zip(*parts)] if all_outputs else torch.cat(parts)
         mean_b311 = self.transformer_pose_mean if map_mean_b3 is None else map_mean_b3.reshape(b, 3, 1, 1)
         mean_b311 = mean_b311.to(sc_b3hw.dtype)
         mask_bl = None if mask_b1hw is None else mask_b1hw.reshape(b, h * w)
@@ -100,6 +113,12 @@ class MarepoRegressor(nn.Module):
             logits = [self._pose_logits(t, h, w) for t in outputs]
         poses = [self._decode(t4.float(), rot.float(), mean_b311.reshape(-1, 3)) for t4, rot in logits]
         return poses if all_outputs else poses[0]
+
+    def inference_chunk(self, b: int, h: int, w: int, device: torch.device) -> int:
+        """Frames per chunk of a forward pass of ``b`` frames of ``h x w`` maps (``CPU_CHUNK_ACTIVATIONS``)."""
+        if device.type != "cpu" or torch.is_grad_enabled():
+            return b
+        return min(b, max(1, CPU_CHUNK_ACTIVATIONS // (h * w * self.cfg.d_model)))
 
     def forward_all(self, sc_b3hw: torch.Tensor, K_b33: torch.Tensor, mask_b1hw: torch.Tensor | None = None,
                     map_mean_b3: torch.Tensor | None = None) -> list[torch.Tensor]:
