@@ -1,4 +1,4 @@
-# demo: the whole pipeline on a 2-core CPU (docs/benchmarks/pipeline.md has the measured time; small world and networks).
+# demo: the whole pipeline on a 2-core CPU in 10-13 min (docs/benchmarks/pipeline.md; small world and networks).
 run:
   name: demo
   dataset: ./data/demo
@@ -59,8 +59,8 @@ train:  # DDP over both CPU cores (gloo); the global batch regressor.optim.batch
   shuffle_window: 512
   val_every_epochs: 5
   log_every_steps: 5
-  # Each report waits for Ray Train's poll (2 s by default), but polling costs the workers CPU:
-  # 0.2 s made a 2-worker step 1.46x slower than 1.0 s (docs/benchmarks/train.md).
+  # Each report (one per epoch) waits for Ray Train's poll (2 s by default); 0.2 s and 1.0 s gave the
+  # same step times within this machine's noise (docs/benchmarks/train.md).
   health_check_interval_s: 1.0
 finetune:
   device: cpu

@@ -38,7 +38,7 @@ train:  # DDP over both CPU cores (gloo)
   use_gpu: false
   cpus_per_worker: 1
   val_every_epochs: 5
-  health_check_interval_s: 0.5
+  health_check_interval_s: 1.0  # each epoch's report waits for a poll (docs/benchmarks/train.md)
 finetune:
   device: cpu
 evaluate:
