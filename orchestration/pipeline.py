@@ -2,6 +2,8 @@
 
 :func:`run_pipeline` is what ``marepo run`` (and a submitted Ray Job) executes:
 
+0. the run's driver lease is taken (:mod:`pipelines.driver_lease`): a second driver on the same
+   run folder is refused, naming the one at work;
 1. the resolved config is compared with ``<storage>/<run>/config.yaml`` if the run exists: a change in
    an output-determining setting stops the run with the changed keys listed (``--force`` continues;
    the stages' own fingerprints then decide which units are stale), else the config is written;
@@ -28,7 +30,7 @@ import yaml
 
 from marepo.config import ConfigError, to_dict
 from marepo.logs import Progress
-from pipelines import placement
+from pipelines import driver_lease, placement
 from pipelines.config import PipelineConfig
 
 log = logging.getLogger(__name__)
@@ -293,8 +295,6 @@ def _run_one(stage: str, cfg: PipelineConfig, ctx: StageContext) -> StageOutcome
 def run_pipeline(cfg: PipelineConfig, stages: list[str] | tuple[str, ...] = STAGES,
                  force: bool = False) -> PipelineResult:
     """Run ``stages`` (in pipeline order) for ``cfg``'s run folder; see the module docstring."""
-    from orchestration import tracking
-    from orchestration.runtime import init_ray, resolve_mlflow_uri
     from pipelines.storage import Storage
 
     unknown = [s for s in stages if s not in STAGES]
@@ -306,6 +306,19 @@ def run_pipeline(cfg: PipelineConfig, stages: list[str] | tuple[str, ...] = STAG
         raise ConfigError("run.eval_scenes: empty, but finetune and evaluate run on held-out scenes; name them "
                           "(e.g. --set 'run.eval_scenes=[s00005]') or leave those stages out with --stages")
     run_storage = Storage.from_uri(cfg.run.storage).child(cfg.run.name)
+    # One driver per run folder: a second `marepo run` (or job) on it is refused with the holder named.
+    lease = driver_lease.acquire(run_storage)
+    try:
+        return _run_with_lease(cfg, stages, force, run_storage, lease)
+    finally:
+        lease.release()
+
+
+def _run_with_lease(cfg: PipelineConfig, stages: list[str], force: bool, run_storage,
+                    lease: driver_lease.DriverLease) -> PipelineResult:
+    from orchestration import tracking
+    from orchestration.runtime import init_ray, resolve_mlflow_uri
+
     check_and_write_config(run_storage, cfg, force)
     fingerprint = config_fingerprint(cfg)
 
@@ -334,6 +347,7 @@ def run_pipeline(cfg: PipelineConfig, stages: list[str] | tuple[str, ...] = STAG
     try:
         with Progress("pipeline stages", total=len(stages), logger=log) as bar:
             for stage in stages:
+                lease.check()
                 if blocked:
                     outcomes.append(StageOutcome(stage, "not run", error=f"stage {blocked} did not complete"))
                 elif not force and not upstream_changed and stage_done(run_storage, stage):

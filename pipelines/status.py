@@ -19,7 +19,7 @@ import json
 import time
 from collections.abc import Callable
 
-from pipelines import markers
+from pipelines import driver_lease, markers
 from pipelines.units import DIRECTIONS, resolve_scenes, unit_name
 
 STATES = ("done", "running", "failed", "quarantined", "interrupted", "pending")
@@ -109,7 +109,7 @@ def run_status(cfg, storage, now: float | None = None) -> dict:
         stages |= {key.split("/")[1] for key in storage.list(root + "/") if key.count("/") >= 2}
     ordered = [s for s in STAGE_ORDER if s in stages] + sorted(stages - set(STAGE_ORDER))
     report = {"run": cfg.run.name, "uri": storage.uri_of("config.yaml").rsplit("/", 1)[0], "time": time.time(),
-              "stages": []}
+              "driver": driver_lease.lease_status(storage, now), "stages": []}
     for stage in ordered:
         expected = EXPECTED_UNITS[stage](cfg, storage) if stage in EXPECTED_UNITS else None
         report["stages"].append(stage_status(storage, stage, expected, now))
@@ -127,7 +127,11 @@ def format_status(report: dict) -> str:
     """The human table of :func:`run_status`."""
     header = f"{'stage':<10}{'done':>6}{'running':>9}{'failed':>8}{'quar.':>7}{'interr.':>9}{'pending':>9}" \
              f"{'rows':>10}{'MiB':>9}{'units/s':>9}{'ETA':>9}  complete"
-    lines = [f"run '{report['run']}' at {report['uri']}", header, "-" * len(header)]
+    driver = report.get("driver")
+    lines = [f"run '{report['run']}' at {report['uri']}",
+             "driver: " + ("none (no marepo run is working on it)" if driver is None else
+                           f"{driver['state']}: {driver.get('summary', 'unreadable lease record')}"),
+             header, "-" * len(header)]
     for st in report["stages"]:
         c = st["counts"]
         lines.append(f"{st['stage']:<10}{c['done']:>6}{c['running']:>9}{c['failed']:>8}{c['quarantined']:>7}"

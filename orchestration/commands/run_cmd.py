@@ -55,6 +55,7 @@ def parse_stages(text: str) -> list[str]:
 
 
 def _run(args) -> int:
+    from pipelines.driver_lease import RunLocked
     from orchestration.pipeline import PipelineError, run_pipeline
     from pipelines.config import load_config
     try:
@@ -66,7 +67,7 @@ def _run(args) -> int:
         return 2
     try:
         result = run_pipeline(cfg, stages, force=args.force)
-    except PipelineError as exc:
+    except (PipelineError, ConfigError, RunLocked) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     sys.stdout.write(result.summary())
