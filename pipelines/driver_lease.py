@@ -46,7 +46,10 @@ def _pid_alive(pid: int) -> bool:
 
 def holder_state(record: dict, now: float, stale_after_s: float) -> str:
     """``"alive"``, ``"dead"`` (same host, process gone) or ``"stale"`` (heartbeat too old) for a lease record."""
-    if record.get("host") == socket.gethostname() and not _pid_alive(int(record.get("pid", -1))):
+    pid = record.get("pid")
+    if not isinstance(pid, int) or pid <= 0:  # malformed: no process to wait for (and kill(<=0) means groups)
+        return "dead"
+    if record.get("host") == socket.gethostname() and not _pid_alive(pid):
         return "dead"
     if now - float(record.get("heartbeat", 0.0)) >= stale_after_s:
         return "stale"
@@ -114,7 +117,7 @@ class DriverLease:
         try:
             if self.storage.read_json(LEASE_KEY).get("token") == self.record["token"]:
                 self.storage.delete(LEASE_KEY)
-        except FileNotFoundError:
+        except (FileNotFoundError, ValueError):  # gone, or not ours to judge: left for the next acquire
             pass
 
     def __enter__(self) -> DriverLease:

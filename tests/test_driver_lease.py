@@ -68,7 +68,10 @@ def test_dead_or_stale_holders_are_taken_over(storage):
     assert driver_lease.lease_status(storage, stale_after_s=30)["state"] == "stale"
     with driver_lease.acquire(storage, interval_s=1, stale_after_s=30) as lease:
         assert driver_lease.lease_status(storage, stale_after_s=30)["state"] == "alive"
-    # An unreadable record (a crash mid-write on a store without atomic puts) has no holder.
+    # A record without a valid pid, or an unreadable one (a crash mid-write on a store without atomic
+    # puts), has no holder.
+    storage.write_json(LEASE_KEY, {"token": "z", "host": socket.gethostname(), "pid": -1, "heartbeat": now})
+    assert driver_lease.lease_status(storage)["state"] == "dead"
     storage.write_bytes(LEASE_KEY, b"{not json")
     with driver_lease.acquire(storage, interval_s=1, stale_after_s=30):
         pass
