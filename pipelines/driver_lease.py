@@ -24,6 +24,8 @@ import time
 import uuid
 from dataclasses import dataclass, field
 
+from pipelines import markers
+
 log = logging.getLogger(__name__)
 
 LEASE_KEY = "_pipeline/driver.json"
@@ -81,26 +83,21 @@ class DriverLease:
     record: dict
     interval_s: float
     lost: threading.Event = field(default_factory=threading.Event)
-    _stop: threading.Event = field(default_factory=threading.Event)
-    _thread: threading.Thread | None = None
+    _heartbeat: markers.Heartbeat | None = None
 
-    def _beat(self) -> None:
-        while not self._stop.wait(self.interval_s):
-            try:
-                held = self.storage.read_json(LEASE_KEY)
-                if held.get("token") != self.record["token"]:
-                    log.error("%s: another driver took over this run (%s); stopping after this stage",
-                              self.storage.uri_of(LEASE_KEY), describe(held, time.time()))
-                    self.lost.set()
-                    return
-                self.record["heartbeat"] = time.time()
-                self.storage.write_json(LEASE_KEY, self.record)
-            except Exception as exc:  # a storage hiccup must not kill the driver; the next beat retries
-                log.warning("%s: heartbeat failed (%s)", self.storage.uri_of(LEASE_KEY), exc)
+    def _beat(self) -> bool:
+        held = self.storage.read_json(LEASE_KEY)
+        if held.get("token") != self.record["token"]:
+            log.error("%s: another driver took over this run (%s); stopping after this stage",
+                      self.storage.uri_of(LEASE_KEY), describe(held, time.time()))
+            self.lost.set()
+            return False
+        self.record["heartbeat"] = time.time()
+        self.storage.write_json(LEASE_KEY, self.record)
+        return True
 
     def start(self) -> DriverLease:
-        self._thread = threading.Thread(target=self._beat, name="driver-lease", daemon=True)
-        self._thread.start()
+        self._heartbeat = markers.Heartbeat(self._beat, self.interval_s, "driver-lease heartbeat").start()
         return self
 
     def check(self) -> None:
@@ -111,9 +108,8 @@ class DriverLease:
 
     def release(self) -> None:
         """Stop the heartbeat and delete the lease if it is still ours."""
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=self.interval_s + 5)
+        if self._heartbeat is not None:
+            self._heartbeat.stop(timeout_s=self.interval_s + 5)
         try:
             if self.storage.read_json(LEASE_KEY).get("token") == self.record["token"]:
                 self.storage.delete(LEASE_KEY)

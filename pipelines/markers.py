@@ -32,7 +32,7 @@ import socket
 import threading
 import time
 import traceback
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from typing import Literal
 
 from pipelines.units import Fingerprint, StageDef, Unit, UnitResult
@@ -192,35 +192,54 @@ def fault_point(unit: Unit, attempt: int, point: str) -> None:
             os.kill(os.getpid(), sig)
 
 
-class _Heartbeat:
+class Heartbeat:
+    """Calls ``beat()`` every ``interval_s`` seconds in a daemon thread until :meth:`stop`, or until
+    ``beat`` returns False. A beat that raises is logged and tried again at the next tick: a missed
+    heartbeat only makes a record look older, it must not stop the work it describes."""
+
+    def __init__(self, beat: Callable[[], bool | None], interval_s: float, name: str):
+        self._fn, self.interval_s, self.name = beat, interval_s, name
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, daemon=True, name=name)
+
+    def _loop(self) -> None:
+        while not self._stop.wait(self.interval_s):
+            try:
+                if self._fn() is False:
+                    return
+            except Exception as exc:
+                log.warning("%s failed: %s", self.name, exc)
+
+    def start(self) -> "Heartbeat":
+        self._thread.start()
+        return self
+
+    def stop(self, timeout_s: float | None = None) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout_s)
+
+
+class _UnitHeartbeat:
     """Keeps ``_running/<stage>/<unit>.json`` fresh while the unit runs."""
 
     def __init__(self, storage, unit: Unit, attempt: int, interval_s: float):
-        self.storage, self.unit, self.interval_s = storage, unit, interval_s
+        self.storage, self.unit = storage, unit
         self.record = {"unit": unit.key, "attempt": attempt, "host": socket.gethostname(), "pid": os.getpid(),
                        "started": time.time(), "heartbeat": time.time(), "heartbeat_s": interval_s}
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._loop, daemon=True, name=f"heartbeat-{unit.name}")
+        self._heartbeat = Heartbeat(self._beat, interval_s, f"heartbeat-{unit.name}")
 
     def _beat(self) -> None:
         self.record["heartbeat"] = time.time()
         self.storage.write_json(running_key(self.unit.stage, self.unit.name), self.record)
 
-    def _loop(self) -> None:
-        while not self._stop.wait(self.interval_s):
-            try:
-                self._beat()
-            except Exception as exc:  # a missed heartbeat only makes status less precise
-                log.warning("heartbeat of %s failed: %s", self.unit.key, exc)
-
-    def __enter__(self) -> "_Heartbeat":
+    def __enter__(self) -> "_UnitHeartbeat":
         self._beat()
-        self._thread.start()
+        self._heartbeat.start()
         return self
 
     def __exit__(self, *exc) -> None:
-        self._stop.set()
-        self._thread.join()
+        self._heartbeat.stop()
 
 
 def run_unit(stage: StageDef, unit: Unit, storage, heartbeat_s: float = HEARTBEAT_S) -> dict:
@@ -233,7 +252,7 @@ def run_unit(stage: StageDef, unit: Unit, storage, heartbeat_s: float = HEARTBEA
     attempt = previous_attempts(storage, unit) + 1
     started = time.time()
     try:
-        with _Heartbeat(storage, unit, attempt, heartbeat_s):
+        with _UnitHeartbeat(storage, unit, attempt, heartbeat_s):
             clean_unit(storage, unit, stage.outputs(unit))
             result: UnitResult = stage.run(unit, storage, attempt)
             finished = time.time()
