@@ -75,13 +75,19 @@ def real_roots(coeffs_m5: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return x, real & np.isfinite(x)
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    # np.cross spends most of its time moving axes around on arrays this small.
+    a0, a1, a2, b0, b1, b2 = a[..., 0], a[..., 1], a[..., 2], b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
 def _triangle_frames(p1: np.ndarray, p2: np.ndarray, p3: np.ndarray) -> np.ndarray:
     """Orthonormal frames ``[..., 3, 3]`` (columns e1, e2, e3) of triangles ``p1 p2 p3`` (``[..., 3]``)."""
     e1 = p2 - p1
     e1 = e1 / np.linalg.norm(e1, axis=-1, keepdims=True)
-    e3 = np.cross(e1, p3 - p1)
+    e3 = _cross(e1, p3 - p1)
     e3 = e3 / np.linalg.norm(e3, axis=-1, keepdims=True)
-    return np.stack([e1, np.cross(e3, e1), e3], axis=-1)
+    return np.stack([e1, _cross(e3, e1), e3], axis=-1)
 
 
 def p3p_w2c(X_m33: np.ndarray, f_m33: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -112,8 +118,12 @@ def p3p_w2c(X_m33: np.ndarray, f_m33: np.ndarray) -> tuple[np.ndarray, np.ndarra
         Q1 = s1_m4[..., None] * j1[:, None]
         Q2 = (s1_m4 * u_m4)[..., None] * j2[:, None]
         Q3 = (s1_m4 * v_m4)[..., None] * j3[:, None]
-        # R maps the world triangle's frame onto the camera triangle's: R F_world = F_cam.
-        R_m433 = _triangle_frames(Q1, Q2, Q3) @ np.swapaxes(_triangle_frames(P1, P2, P3), -1, -2)[:, None]
-        t_m43 = Q1 - (R_m433 @ P1[:, None, :, None])[..., 0]
+        # R maps the world triangle's frame onto the camera triangle's: R F_world = F_cam. The products
+        # stack a sample's 4 solutions as one (12, 3) matrix: one small GEMM per sample, not four.
+        m = len(P1)
+        F_cam_m433 = _triangle_frames(Q1, Q2, Q3)
+        R_m433 = np.matmul(F_cam_m433.reshape(m, 12, 3), np.swapaxes(_triangle_frames(P1, P2, P3), -1, -2))
+        R_m433 = R_m433.reshape(m, 4, 3, 3)
+        t_m43 = Q1 - np.matmul(R_m433.reshape(m, 12, 3), P1[:, :, None]).reshape(m, 4, 3)
     valid_m4 &= np.isfinite(R_m433).all(axis=(-1, -2)) & np.isfinite(t_m43).all(axis=-1)
     return R_m433, t_m43, valid_m4

@@ -3,8 +3,8 @@
 1. Hypotheses: 4 random cells (uniform, repeats possible) -> P3P on three of them, the solution that
    best reprojects the fourth; a hypothesis is kept only if all 4 points reproject within the inlier
    threshold (retry up to ``max_tries``). Samples are solved in blocks (:mod:`marepo.ace.p3p`).
-2. Reprojection errors of every cell under every hypothesis at once (L2 px, clamped at
-   ``max_pixel_error``; points behind the camera get the clamp value).
+2. Reprojection errors of every cell under every hypothesis (L2 px, clamped at ``max_pixel_error``;
+   points behind the camera get the clamp value), in float32 blocks of hypotheses.
 3. Soft inlier score ``alpha/N * sum(1 - sigmoid(beta (e - tau)))``; the best hypothesis wins (argmax).
 4. Refinement: refit on the inliers with ``solvePnP(ITERATIVE)`` warm-started from the current pose,
    up to ``max_refine_steps`` times, until the inlier count stops growing.
@@ -49,27 +49,57 @@ class RansacConfig:
                              f"got {self.threshold_px}, {self.max_pixel_error}")
 
 
-def _reprojection_errors(R_k33: np.ndarray, t_k3: np.ndarray, X_n3: np.ndarray, uv_n2: np.ndarray,
+def _homogeneous(X_n3: np.ndarray, dtype) -> np.ndarray:
+    """World points as homogeneous columns ``[4, n]``."""
+    return np.concatenate([X_n3.T, np.ones((1, X_n3.shape[0]))], axis=0).astype(dtype)
+
+
+def _reprojection_errors(R_k33: np.ndarray, t_k3: np.ndarray, Xh_4n: np.ndarray, uv_n2: np.ndarray,
                          K_33: np.ndarray, max_error: float) -> np.ndarray:
-    """L2 pixel errors ``[k, n]`` of world points under w2c poses ``(R, t)``, clamped at ``max_error``."""
+    """L2 pixel errors ``[k, n]`` of homogeneous world points ``Xh_4n`` under w2c poses ``(R, t)``,
+    clamped at ``max_error``, computed in the dtype of ``Xh_4n`` (``K [R | t]`` formed in float64 first)."""
     k = R_k33.shape[0]
     # Image-plane rows u, v, z of every point under every hypothesis as one GEMM: K [R | t] against
     # homogeneous points; the element-wise steps below work in place (this is RANSAC's hot loop).
-    P_k34 = K_33[None] @ np.concatenate([R_k33, t_k3[:, :, None]], axis=2)
-    Xh_4n = np.concatenate([X_n3.T, np.ones((1, X_n3.shape[0]))], axis=0)
+    P_k34 = (K_33[None] @ np.concatenate([R_k33, t_k3[:, :, None]], axis=2)).astype(Xh_4n.dtype)
     p_k3n = (P_k34.reshape(3 * k, 4) @ Xh_4n).reshape(k, 3, -1)
-    front_kn = p_k3n[:, 2] > 1e-6
-    inv_z_kn = np.reciprocal(np.where(front_kn, p_k3n[:, 2], 1.0))
-    du_kn = p_k3n[:, 0] * inv_z_kn
-    du_kn -= uv_n2[:, 0]
-    dv_kn = p_k3n[:, 1] * inv_z_kn
-    dv_kn -= uv_n2[:, 1]
-    du_kn *= du_kn
-    dv_kn *= dv_kn
-    du_kn += dv_kn
-    err_kn = np.sqrt(du_kn, out=du_kn)
-    err_kn[~front_kn] = max_error
+    behind_kn = p_k3n[:, 2] <= 1e-6
+    with np.errstate(divide="ignore", invalid="ignore"):  # points behind the camera are overwritten below
+        inv_z_kn = np.reciprocal(p_k3n[:, 2])
+        du_kn = p_k3n[:, 0] * inv_z_kn
+        du_kn -= uv_n2[:, 0]
+        dv_kn = p_k3n[:, 1] * inv_z_kn
+        dv_kn -= uv_n2[:, 1]
+        du_kn *= du_kn
+        dv_kn *= dv_kn
+        du_kn += dv_kn
+        err_kn = np.sqrt(du_kn, out=du_kn)
+    np.copyto(err_kn, max_error, where=behind_kn)
     return np.minimum(err_kn, max_error, out=err_kn)
+
+
+# Hypotheses scored per block: a block's [k, n] errors stay in cache through the element-wise steps.
+_SCORE_BLOCK = 8
+
+
+def _soft_inlier_scores(R_k33: np.ndarray, t_k3: np.ndarray, X_n3: np.ndarray, uv_n2: np.ndarray,
+                        K_33: np.ndarray, cfg: RansacConfig) -> np.ndarray:
+    """DSAC*'s soft inlier score ``alpha/N * sum_n (1 - sigmoid(beta (e_kn - tau)))`` of every hypothesis.
+
+    Errors in float32 (pixel coordinates of a few hundred carry ~1e-4 px of rounding, far below any
+    threshold) and in blocks of hypotheses: scoring 64 hypotheses against every cell is RANSAC's
+    largest cost, and this is ~3x faster than float64 over the whole [k, n] at once."""
+    Xh32_4n, uv32_n2 = _homogeneous(X_n3, np.float32), uv_n2.astype(np.float32)
+    scores_k = np.empty(len(R_k33))
+    for s in range(0, len(R_k33), _SCORE_BLOCK):
+        x_kn = _reprojection_errors(R_k33[s:s + _SCORE_BLOCK], t_k3[s:s + _SCORE_BLOCK], Xh32_4n, uv32_n2, K_33,
+                                    cfg.max_pixel_error)
+        # 1 - sigmoid(x) = (1 - tanh(x / 2)) / 2, without overflow for large errors.
+        x_kn -= cfg.threshold_px
+        x_kn *= 0.5 * cfg.inlier_beta
+        np.tanh(x_kn, out=x_kn)
+        scores_k[s:s + _SCORE_BLOCK] = 0.5 * (X_n3.shape[0] - x_kn.sum(axis=1))  # pairwise: exact enough
+    return scores_k * cfg.inlier_alpha / X_n3.shape[0]
 
 
 def _pose_rt(rvec: np.ndarray, tvec: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -82,8 +112,11 @@ def _checked_p3p(X_m43: np.ndarray, f_m43: np.ndarray, uv_m42: np.ndarray, K_33:
     fourth (as ``cv2.solvePnP(SOLVEPNP_P3P)`` picks it), and DSAC*'s self-check of that pose: all four
     points in front of the camera and within ``threshold`` px. Returns ``passed_m``, ``R_m33``, ``t_m3``."""
     R_m433, t_m43, valid_m4 = p3p_w2c(X_m43[:, :3], f_m43[:, :3])
-    # The 4 sample points under each of the 4 solutions, in pixels: [m, solution, point, 3].
-    p_m443 = (X_m43[:, None] @ np.swapaxes(R_m433, -1, -2) + t_m43[:, :, None]) @ K_33.T
+    m = len(X_m43)
+    # The 4 sample points under each of the 4 solutions, in pixels: [m, solution, point, 3]; a sample's
+    # solutions stacked as one (12, 3) matrix, and K applied as one flat GEMM (tiny batched ones are slow).
+    x_m434 = np.matmul(R_m433.reshape(m, 12, 3), np.swapaxes(X_m43, 1, 2)).reshape(m, 4, 3, 4)
+    p_m443 = ((np.swapaxes(x_m434, 2, 3) + t_m43[:, :, None]).reshape(-1, 3) @ K_33.T).reshape(m, 4, 4, 3)
     z_m44 = p_m443[..., 2]
     with np.errstate(all="ignore"):
         d_m442 = p_m443[..., :2] / z_m44[..., None] - uv_m42[:, None]
@@ -101,7 +134,6 @@ def _sample_hypotheses(X_n3: np.ndarray, uv_n2: np.ndarray, K_33: np.ndarray, cf
     hypothesis ``k`` is the first sample after hypothesis ``k-1``'s that passes :func:`_checked_p3p`,
     and is given up after ``max_tries`` samples without one. Returns w2c ``R_k33``, ``t_k3``."""
     n, H = X_n3.shape[0], cfg.hypotheses
-    f_n3 = bearings(uv_n2, K_33)
     Rs, ts = [], []
     resolved, tries = 0, 0  # hypotheses found or given up; samples spent on the current one
     drawn, passed = 0, 0
@@ -109,7 +141,8 @@ def _sample_hypotheses(X_n3: np.ndarray, uv_n2: np.ndarray, K_33: np.ndarray, cf
     while resolved < H:
         size = min(block, (H - resolved) * cfg.max_tries - tries)
         idx_m4 = rng.integers(0, n, size=(size, 4))
-        ok_m, R_m33, t_m3 = _checked_p3p(X_n3[idx_m4], f_n3[idx_m4], uv_n2[idx_m4], K_33, cfg.threshold_px)
+        f_m43 = bearings(uv_n2[idx_m4].reshape(-1, 2), K_33).reshape(size, 4, 3)
+        ok_m, R_m33, t_m3 = _checked_p3p(X_n3[idx_m4], f_m43, uv_n2[idx_m4], K_33, cfg.threshold_px)
         passes = np.flatnonzero(ok_m)
         drawn, passed = drawn + size, passed + len(passes)
         cursor, next_pass = 0, 0
@@ -158,13 +191,10 @@ def relocalize(sc_3hw, K_33, cfg: RansacConfig | None = None) -> tuple[np.ndarra
     R_k33, t_k3 = _sample_hypotheses(X_n3, uv_n2, K, cfg, rng)
     if not len(R_k33):
         return failed
-    err_kn = _reprojection_errors(R_k33, t_k3, X_n3, uv_n2, K, cfg.max_pixel_error)
-    # 1 - sigmoid(x) = (1 - tanh(x / 2)) / 2, without overflow for large errors.
-    soft_inliers_kn = 0.5 * (1.0 - np.tanh(0.5 * cfg.inlier_beta * (err_kn - cfg.threshold_px)))
-    scores_k = soft_inliers_kn.sum(axis=1) * cfg.inlier_alpha / X_n3.shape[0]
-    best = int(np.argmax(scores_k))
+    best = int(np.argmax(_soft_inlier_scores(R_k33, t_k3, X_n3, uv_n2, K, cfg)))
     rvec, tvec = cv2.Rodrigues(R_k33[best])[0], t_k3[best].reshape(3, 1).copy()
-    err_n = err_kn[best]
+    Xh_4n = _homogeneous(X_n3, np.float64)
+    err_n = _reprojection_errors(R_k33[best:best + 1], t_k3[best:best + 1], Xh_4n, uv_n2, K, cfg.max_pixel_error)[0]
     prev_inliers = 0
     for _ in range(cfg.max_refine_steps):
         inliers = err_n < cfg.threshold_px
@@ -178,6 +208,6 @@ def relocalize(sc_3hw, K_33, cfg: RansacConfig | None = None) -> tuple[np.ndarra
             break
         rvec, tvec = rvec_new, tvec_new
         R, t = _pose_rt(rvec, tvec)
-        err_n = _reprojection_errors(R[None], t[None], X_n3, uv_n2, K, cfg.max_pixel_error)[0]
+        err_n = _reprojection_errors(R[None], t[None], Xh_4n, uv_n2, K, cfg.max_pixel_error)[0]
     R, t = _pose_rt(rvec, tvec)
     return invert_pose(make_pose(R, t)), int((err_n < cfg.threshold_px).sum())
