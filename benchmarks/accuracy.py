@@ -26,6 +26,15 @@ Noise robustness (paper supplement): uniform noise in [-h, h] metres per axis (h
 scene coordinates, for fractions 0..100 %, then marepo (no fine-tuning). Seeds derive from
 ``run.seed``: a rerun reproduces every number except the timings.
 
+Upper bound (``--coordinates depth``): the same comparisons with every method given the *true*
+scene coordinates (from the rendered depth, :func:`marepo.geometry.scene_coordinates_from_depth`)
+instead of a head's, in the run folder ``<run.name>-depth``: the generate stage writes the same
+samples from depth (:func:`orchestration.executor.run_generate_from_depth`, no map stage), the train
+stage trains on them unchanged, the per-scene regressor learns from its mapping scan's true
+coordinates, and evaluation feeds the query frames' true coordinates (sky cells masked). No head
+exists there, so marepo_S is left out. It separates what the regressor can learn on this world from
+what the heads (the encoder) give it.
+
 Prints markdown tables; writes JSON (``--out``, default ``bench_out/accuracy.json``) and the tables
 next to it (``.md``). The per-scene models are kept under ``<run>/bench/`` so a rerun skips training.
 """
@@ -52,6 +61,7 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
+from marepo.ace.mapping import camera_centre_mean  # noqa: E402
 from marepo.checkpoints import load_ace_encoder, load_ace_head  # noqa: E402
 from marepo.datasets import read_scene  # noqa: E402
 from marepo.device import pick_device  # noqa: E402
@@ -59,10 +69,10 @@ from marepo.geometry import make_pose  # noqa: E402
 from marepo.metrics import THRESHOLDS, SceneMetrics, average_over_scenes, pose_errors, scene_metrics  # noqa: E402
 from marepo.regressor.checkpoint import load_marepo_regressor, save_marepo_regressor  # noqa: E402
 from pipelines import evaluate, finetune  # noqa: E402
-from pipelines.generate import ENCODER_KEY, head_key  # noqa: E402
+from pipelines.generate import ENCODER_KEY, head_key, run_depth_unit  # noqa: E402
 from pipelines.map_stage import report_key  # noqa: E402
 from pipelines.train import TrainConfig, WorkerEnv, train_worker  # noqa: E402
-from pipelines.units import map_scan_index, query_scan_index, resolve_scenes  # noqa: E402
+from pipelines.units import Fingerprint, Unit, map_scan_index, query_scan_index, resolve_scenes  # noqa: E402
 
 log = logging.getLogger("accuracy")
 
@@ -73,33 +83,42 @@ METHODS: dict[str, str] = {
     "per_scene": "per-scene regressor (from scratch)",
     "constant": "constant pose (mean mapping pose)",
 }
+# Row names when every method gets the true coordinates (``--coordinates depth``).
+DEPTH_METHODS: dict[str, str] = {
+    "ace": "RANSAC on true coordinates",
+    "marepo": "marepo (trained on true coordinates)",
+    "per_scene": "per-scene regressor (from scratch, true coordinates)",
+    "constant": METHODS["constant"],
+}
 NOISE_FRACTIONS: tuple[float, ...] = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
 NOISE_HALF_WIDTH_M = 0.10
 TABLE_THRESHOLDS = tuple(name for name, _, _ in THRESHOLDS[:3])
 
 
-class NoisyCoordinates(nn.Module):
-    """A head whose scene coordinates get uniform noise in ``[-half_width_m, half_width_m]`` (each axis)
-    on a random ``fraction`` of the cells of every image; the draws come from one seeded generator, so
+class UniformNoise:
+    """Uniform noise in ``[-half_width_m, half_width_m]`` (each axis) on a random ``fraction`` of the
+    cells of every scene-coordinate map ``[B, 3, H, W]``; the draws come from one seeded generator, so
     the same frames in the same order get the same noise."""
 
-    def __init__(self, head: nn.Module, fraction: float, half_width_m: float, seed: int):
-        super().__init__()
+    def __init__(self, fraction: float, half_width_m: float, seed: int):
         if not 0.0 <= fraction <= 1.0 or half_width_m < 0:
             raise ValueError(f"fraction: expected 0..1, got {fraction}; half_width_m: expected >= 0")
-        self.head, self.fraction, self.half_width_m = head, fraction, half_width_m
+        self.fraction, self.half_width_m = fraction, half_width_m
         self.generator = torch.Generator().manual_seed(seed)
 
-    @property
-    def mean(self) -> torch.Tensor:  # the map mean the regressor is given (evaluate_scene reads it)
-        return self.head.mean
-
-    def forward(self, features_bChw: torch.Tensor) -> torch.Tensor:
-        sc_b3hw = self.head(features_bChw)
+    def __call__(self, sc_b3hw: torch.Tensor) -> torch.Tensor:
         b, _, h, w = sc_b3hw.shape
         chosen_b1hw = torch.rand((b, 1, h, w), generator=self.generator) < self.fraction
         noise_b3hw = (torch.rand((b, 3, h, w), generator=self.generator) * 2 - 1) * self.half_width_m
         return sc_b3hw + (noise_b3hw * chosen_b1hw).to(sc_b3hw.device, sc_b3hw.dtype)
+
+
+def with_noise(coordinates, noise: UniformNoise):
+    """A ``coordinates(frames)`` source (:func:`pipelines.evaluate.head_coordinates`) with ``noise``."""
+    def noisy(frames):
+        sc_b3hw, K_b33, mask_b1hw = coordinates(frames)
+        return noise(sc_b3hw), K_b33, mask_b1hw
+    return noisy
 
 
 def mean_pose_c2w(poses_c2w_n44: np.ndarray) -> np.ndarray:
@@ -129,15 +148,26 @@ def per_scene_key(scene: str, epochs: int) -> str:
     return f"bench/per_scene_e{epochs}/{scene}/regressor.pt"
 
 
-def per_scene_regressor(cfg, run_storage, scene: str, epochs: int) -> tuple[nn.Module, float]:
+def depth_mapping_correspondences(cfg, run_storage, scene: str):
+    """:func:`pipelines.finetune.mapping_correspondences` with true coordinates from depth
+    (:func:`pipelines.generate.run_depth_unit` on the mapping scan); returns the data storage and index."""
+    data = run_storage.child(f"{finetune.scene_prefix(scene)}/data")
+    payload = {"dataset": cfg.run.dataset, "layout": cfg.run.layout, "seed": cfg.run.seed, "query_scan": 0}
+    unit = Unit(finetune.STAGE, scene, "orig", Fingerprint({"coordinates": "depth"}), payload)
+    return data, finetune.write_unit_manifest(data, unit, run_depth_unit(cfg.generate, cfg.preprocess, unit, data, 1))
+
+
+def per_scene_regressor(cfg, run_storage, scene: str, epochs: int,
+                        correspondences=finetune.mapping_correspondences) -> tuple[nn.Module, float]:
     """The scene's from-scratch regressor (trained once, then read back) and its data + training
-    seconds. Architecture and schedule: ``regressor`` of the config, for ``epochs`` epochs."""
+    seconds. Architecture and schedule: ``regressor`` of the config, for ``epochs`` epochs; data:
+    ``correspondences(cfg, run_storage, scene) -> (storage, index)`` of its mapping scan."""
     key = per_scene_key(scene, epochs)
     info_key = key.removesuffix(".pt") + ".json"
     if run_storage.exists(key) and run_storage.exists(info_key):
         return load_marepo_regressor(_load(run_storage, key)), float(run_storage.read_json(info_key)["seconds"])
     t0 = time.perf_counter()
-    data, index = finetune.mapping_correspondences(cfg, run_storage, scene)
+    data, index = correspondences(cfg, run_storage, scene)
     regressor_cfg = dataclasses.replace(cfg.regressor, optim=dataclasses.replace(cfg.regressor.optim, epochs=epochs))
     train_cfg = TrainConfig(name=f"per-scene-{scene}", num_workers=1, use_gpu=False, seed=cfg.run.seed,
                             shuffle_window=cfg.finetune.shuffle_window)
@@ -173,53 +203,71 @@ def _summarise(per_scene: list[SceneMetrics], mapping_s: list[float | None]) -> 
 
 def run_accuracy(cfg, run_storage, per_scene_epochs: int | None = None,
                  noise_half_width_m: float = NOISE_HALF_WIDTH_M,
-                 noise_fractions: tuple[float, ...] = NOISE_FRACTIONS) -> dict:
-    """Every comparison of the module docstring on a finished run folder; returns the report."""
+                 noise_fractions: tuple[float, ...] = NOISE_FRACTIONS, coordinates: str = "head") -> dict:
+    """Every comparison of the module docstring on a finished run folder; returns the report.
+
+    ``coordinates="depth"``: the run folder holds a regressor trained on true coordinates
+    (:func:`orchestration.executor.run_generate_from_depth`) and every method gets the query frames'
+    true coordinates; no head or encoder exists there, so marepo_S and the mapping time are left out
+    and the per-scene regressor learns from the mapping scan's true coordinates."""
+    if coordinates not in ("head", "depth"):
+        raise ValueError(f"coordinates: expected 'head' or 'depth', got {coordinates!r}")
     _, eval_scenes = resolve_scenes(cfg.run)
     if not eval_scenes:
         raise ValueError("run.eval_scenes: the accuracy benchmark needs held-out evaluation scenes")
     epochs = per_scene_epochs or cfg.regressor.optim.epochs
     device = pick_device(cfg.evaluate.device)
-    encoder = load_ace_encoder(_load(run_storage, ENCODER_KEY)).to(device).eval()
+    from_depth = coordinates == "depth"
+    encoder = None if from_depth else load_ace_encoder(_load(run_storage, ENCODER_KEY)).to(device).eval()
     marepo = load_marepo_regressor(_load(run_storage, evaluate.regressor_key(cfg.train.name))).to(device).eval()
     finetune_s = _finetune_seconds(run_storage)
     metrics: dict[str, list[SceneMetrics]] = {m: [] for m in METHODS}
     mapping: dict[str, list[float | None]] = {m: [] for m in METHODS}
     noise: dict[float, list[SceneMetrics]] = {f: [] for f in noise_fractions}
     for scene_id in eval_scenes:
-        scene_dir = Path(cfg.run.dataset) / scene_id
-        head = load_ace_head(_load(run_storage, head_key(scene_id, "orig"))).to(device).eval()
-        head_s = float(run_storage.read_json(report_key(scene_id, "orig"))["train_s"])
+        scene = read_scene(Path(cfg.run.dataset) / scene_id, cfg.run.layout)
+        map_frames = scene.scans[map_scan_index("orig")].frames
+        if from_depth:
+            source = evaluate.depth_coordinates(cfg, device)
+            mean_13 = torch.as_tensor(camera_centre_mean(map_frames), dtype=torch.float32).reshape(1, 3)
+            head_s = None
+        else:
+            head = load_ace_head(_load(run_storage, head_key(scene_id, "orig"))).to(device).eval()
+            source, mean_13 = evaluate.head_coordinates(head, encoder, cfg, device), head.mean.reshape(1, 3).float()
+            head_s = float(run_storage.read_json(report_key(scene_id, "orig"))["train_s"])
         regressors = {"marepo": marepo}
         if run_storage.exists(evaluate.finetuned_key(scene_id)):
             regressors["marepo_s"] = load_marepo_regressor(_load(run_storage, evaluate.finetuned_key(scene_id))).to(device).eval()
-        scratch, scratch_s = per_scene_regressor(cfg, run_storage, scene_id, epochs)
+        scratch, scratch_s = per_scene_regressor(cfg, run_storage, scene_id, epochs,
+                                                 depth_mapping_correspondences if from_depth
+                                                 else finetune.mapping_correspondences)
         regressors["per_scene"] = scratch.to(device).eval()
-        result = evaluate.evaluate_scene(scene_dir, cfg.run.layout, head, encoder, regressors,
-                                         _with_methods(cfg, ["ace", "marepo"]), device)
+        ecfg = _with_methods(cfg, ["ace", "marepo"])
+        result = evaluate.evaluate_frames(scene, source, mean_13, regressors, ecfg, device)
         extra_s = {"ace": 0.0, "marepo": 0.0, "marepo_s": finetune_s.get(scene_id), "per_scene": scratch_s}
         for method in ("ace", *regressors):
             metrics[method].append(result.metrics(method)[0])
-            mapping[method].append(None if extra_s[method] is None else head_s + extra_s[method])
+            # From depth there is no head: only the per-scene regressor's training counts as mapping.
+            known = extra_s[method] is not None and (head_s is not None or method == "per_scene")
+            mapping[method].append((head_s or 0.0) + extra_s[method] if known else None)
 
-        scene = read_scene(scene_dir, cfg.run.layout)
-        constant_c2w_44 = mean_pose_c2w(np.stack([f.pose_c2w_44 for f in scene.scans[map_scan_index("orig")].frames]))
+        constant_c2w_44 = mean_pose_c2w(np.stack([f.pose_c2w_44 for f in map_frames]))
         truth = result.poses_gt_c2w_n44
         t_err, r_err = pose_errors(np.broadcast_to(constant_c2w_44, truth.shape), truth)
         metrics["constant"].append(scene_metrics(scene_id, t_err, r_err))
         mapping["constant"].append(None)
 
         for i, fraction in enumerate(noise_fractions):
-            noisy = NoisyCoordinates(head, fraction, noise_half_width_m, _seed(cfg.run.seed, scene_id, i))
-            noisy_result = evaluate.evaluate_scene(scene_dir, cfg.run.layout, noisy, encoder, {"marepo": marepo},
-                                                   _with_methods(cfg, ["marepo"]), device)
+            noisy = with_noise(source, UniformNoise(fraction, noise_half_width_m, _seed(cfg.run.seed, scene_id, i)))
+            noisy_result = evaluate.evaluate_frames(scene, noisy, mean_13, {"marepo": marepo},
+                                                    _with_methods(cfg, ["marepo"]), device)
             noise[fraction].append(noisy_result.metrics("marepo")[0])
         log.info("accuracy: scene %s done (query frames: %d)", scene_id, len(result.frame_names))
 
     methods = {m: _summarise(metrics[m], mapping[m]) for m in METHODS if metrics[m]}
     return {
         "run": cfg.run.name, "scenes": eval_scenes, "query_scan": query_scan_index("orig"),
-        "per_scene_epochs": epochs, "methods": methods,
+        "coordinates": coordinates, "per_scene_epochs": epochs, "methods": methods,
         "noise": {"half_width_m": noise_half_width_m, "model": "marepo",
                   "rows": [{"fraction": f, **_summarise(noise[f], [None] * len(noise[f]))} for f in noise_fractions]},
     }
@@ -237,19 +285,20 @@ def markdown(report: dict) -> str:
     """Three tables: median cm / deg per scene and averaged; thresholds, fps and mapping time (means
     over scenes); marepo under coordinate noise."""
     scenes, methods = report["scenes"], report["methods"]
+    names = DEPTH_METHODS if report.get("coordinates") == "depth" else METHODS
     lines = [f"Median error, translation (cm) / rotation (deg), query scan of each held-out scene "
              f"({len(scenes)} scenes):", "",
              "| method | " + " | ".join(scenes) + " | Avg. |", "|" + "---|" * (len(scenes) + 2)]
     for m, result in methods.items():
         per = {s["scene"]: s for s in result["scenes"]}
         cells = [_cm_deg(per[s]) if s in per else "-" for s in scenes]
-        lines.append(f"| {METHODS[m]} | " + " | ".join(cells) + f" | {_cm_deg(result['average'])} |")
+        lines.append(f"| {names[m]} | " + " | ".join(cells) + f" | {_cm_deg(result['average'])} |")
     lines += ["", "Frames within thresholds (%), fps and mapping time (s), means over scenes:", "",
               "| method | " + " | ".join(f"{n.replace('cm5deg', ' cm')} / 5°" for n in TABLE_THRESHOLDS) +
               " | fps | mapping (s) |", "|" + "---|" * (len(TABLE_THRESHOLDS) + 3)]
     for m, result in methods.items():
         avg = result["average"]
-        lines.append(f"| {METHODS[m]} | " + " | ".join(f"{avg['pct'][n]:.1f}" for n in TABLE_THRESHOLDS) +
+        lines.append(f"| {names[m]} | " + " | ".join(f"{avg['pct'][n]:.1f}" for n in TABLE_THRESHOLDS) +
                      f" | {_number(avg['fps'], '.1f')} | {_number(avg['mapping_s'], '.0f')} |")
     noise = report["noise"]
     lines += ["", f"marepo under uniform noise of ±{noise['half_width_m'] * 100:.0f} cm on a fraction of the "
@@ -278,14 +327,26 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--per-scene-epochs", type=int, default=0,
                         help="epochs of the from-scratch per-scene regressor (default: regressor.optim.epochs)")
     parser.add_argument("--noise-m", type=float, default=NOISE_HALF_WIDTH_M, help="noise half-width in metres")
+    parser.add_argument("--coordinates", choices=["head", "depth"], default="head",
+                        help="depth: the upper bound, every method on true coordinates from the rendered depth, "
+                             "in the run folder <run.name>-depth (generate from depth + train; no map stage)")
     parser.add_argument("--out", default=str(REPO / "bench_out" / "accuracy.json"))
     args = parser.parse_args(argv)
     setup_logging()
     cfg = load_config(args.config, args.overrides)
     if args.storage:
         cfg.run.storage = args.storage
+    if args.coordinates == "depth":
+        cfg.run.name = f"{cfg.run.name}-depth"
     t0 = time.monotonic()
-    if not args.no_pipeline:
+    if args.no_pipeline:
+        pass
+    elif args.coordinates == "depth":
+        from orchestration.executor import run_generate_from_depth
+        from orchestration.train_runner import run_train
+        print(run_generate_from_depth(cfg))
+        print(run_train(cfg))
+    else:
         result = run_pipeline(cfg)
         print(result.summary())
         if not result.ok:
@@ -293,7 +354,8 @@ def main(argv: list[str] | None = None) -> int:
             return 1
     pipeline_s = time.monotonic() - t0
     run_storage = Storage.from_uri(cfg.run.storage).child(cfg.run.name)
-    report = run_accuracy(cfg, run_storage, args.per_scene_epochs or None, args.noise_m)
+    report = run_accuracy(cfg, run_storage, args.per_scene_epochs or None, args.noise_m,
+                          coordinates=args.coordinates)
     report["meta"] = {"command": " ".join([Path(sys.argv[0]).name, *(argv if argv is not None else sys.argv[1:])]),
                       "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, torch {torch.__version__}",
                       "pipeline_s": pipeline_s, "benchmark_s": time.monotonic() - t0 - pipeline_s}

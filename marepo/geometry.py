@@ -186,3 +186,42 @@ def cell_centres_uv(h: int, w: int, subsample: int = ACE_SUBSAMPLE) -> np.ndarra
     """Pixel centres ``(h, w, 2)`` of the ACE output cells: cell ``(i, j)`` -> ``(8 j + 4, 8 i + 4)``."""
     v, u = np.mgrid[0:h, 0:w].astype(np.float64)
     return np.stack([u * subsample + subsample / 2, v * subsample + subsample / 2], axis=-1)
+
+
+def scene_coordinates_from_depth(depth_hw: np.ndarray, K_depth_33: np.ndarray, pose_depth_c2w_44: np.ndarray,
+                                 K_view_33: np.ndarray, pose_view_c2w_44: np.ndarray, map_hw: tuple[int, int],
+                                 subsample: int = ACE_SUBSAMPLE) -> tuple[np.ndarray, np.ndarray]:
+    """True scene coordinates ``sc_3hw`` (world frame, float64) and ``valid_hw`` at the ACE cells of a
+    *view* of a z-depth frame: the depth camera resized, rotated about its centre and/or cropped (the
+    mapping and the generate stage augmentations), so both share the camera centre.
+
+    The view's cell centre ``(8 j + 4, 8 i + 4)`` is cast as a ray, rotated into the depth camera
+    (``R_depth^T R_view``), looked up at the depth pixel it hits (``floor`` of its coordinates), and the
+    point put on the ray at that z-depth. Invalid (coordinates 0): rays that leave the depth image or
+    point backwards, and pixels without depth (0).
+    """
+    depth = np.asarray(depth_hw, dtype=np.float64)
+    if depth.ndim != 2:
+        raise ValueError(f"depth_hw: expected shape (H, W), got {depth.shape}")
+    for name, array in (("K_depth_33", K_depth_33), ("K_view_33", K_view_33)):
+        _check_shape(name, np.asarray(array), (3, 3))
+    for name, array in (("pose_depth_c2w_44", pose_depth_c2w_44), ("pose_view_c2w_44", pose_view_c2w_44)):
+        _check_shape(name, np.asarray(array), (4, 4))
+    pose_d, pose_v = np.asarray(pose_depth_c2w_44, np.float64), np.asarray(pose_view_c2w_44, np.float64)
+    if not np.allclose(pose_d[:3, 3], pose_v[:3, 3], rtol=0.0, atol=1e-6 * max(1.0, np.abs(pose_d[:3, 3]).max())):
+        raise ValueError(f"pose_view_c2w_44: expected the depth camera's centre {pose_d[:3, 3]}, got {pose_v[:3, 3]}")
+    h, w = map_hw
+    uv_n2 = cell_centres_uv(h, w, subsample).reshape(-1, 2)
+    rays_view_n3 = np.concatenate([uv_n2, np.ones((len(uv_n2), 1))], axis=1) @ np.linalg.inv(K_view_33).T
+    rays_n3 = rays_view_n3 @ (pose_d[:3, :3].T @ pose_v[:3, :3]).T  # in the depth camera's frame
+    p_n3 = rays_n3 @ np.asarray(K_depth_33, np.float64).T
+    H, W = depth.shape
+    with np.errstate(divide="ignore", invalid="ignore"):  # +1e-6 px: integer coordinates survive K^-1 then K
+        col, row = np.floor(p_n3[:, 0] / p_n3[:, 2] + 1e-6), np.floor(p_n3[:, 1] / p_n3[:, 2] + 1e-6)
+    inside = (p_n3[:, 2] > 1e-9) & (col >= 0) & (col < W) & (row >= 0) & (row < H)
+    z_n = np.zeros(len(uv_n2))
+    z_n[inside] = depth[row[inside].astype(int), col[inside].astype(int)]
+    valid_n = inside & (z_n > 0)
+    X_c_n3 = np.where(valid_n[:, None], rays_n3 / np.where(valid_n, rays_n3[:, 2], 1.0)[:, None] * z_n[:, None], 0.0)
+    X_w_n3 = np.where(valid_n[:, None], X_c_n3 @ pose_d[:3, :3].T + pose_d[:3, 3], 0.0)
+    return X_w_n3.T.reshape(3, h, w), valid_n.reshape(h, w)

@@ -212,3 +212,25 @@ def run_generate(cfg, force: bool = False) -> str:
         return storage.uri_of("shards")
 
     return _with_ray(cfg, go)
+
+
+def run_generate_from_depth(cfg, force: bool = False) -> str:
+    """Stage ``generate`` with true scene coordinates from the rendered depth instead of heads
+    (:func:`pipelines.generate.run_depth_unit`; no map stage needed): the same units, shards and
+    manifest, so ``train`` runs on them unchanged. The upper-bound ablation of ``benchmarks/accuracy.py
+    --coordinates depth``. Returns the shards' location."""
+    from pipelines import generate
+    from pipelines.storage import Storage
+    from pipelines.units import resolve_scenes
+
+    storage = Storage.from_uri(cfg.run.storage).child(cfg.run.name)
+
+    def go() -> str:
+        train, _ = resolve_scenes(cfg.run)
+        units = generate.plan_depth(cfg, train)
+        report = run_stage(generate.depth_stage_def(cfg), units, storage, force=force, verify=cfg.generate.verify,
+                           runtime_env=_task_runtime_env())
+        _finish(storage, generate.STAGE, units, report)
+        return storage.uri_of("shards")
+
+    return _with_ray(cfg, go)

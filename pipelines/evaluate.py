@@ -27,8 +27,9 @@ import torch
 
 from marepo.ace.ransac import relocalize
 from marepo.checkpoints import load_ace_encoder, load_ace_head
-from marepo.datasets import read_scene
+from marepo.datasets import DatasetError, Problem, load_depth, read_scene
 from marepo.device import autocast, pick_device
+from marepo.geometry import scene_coordinates_from_depth
 from marepo.image import load_gray, preprocess
 from marepo.logs import progress
 from marepo.metrics import THRESHOLDS, SceneMetrics, average_over_scenes, pose_errors, scene_metrics
@@ -37,6 +38,7 @@ from pipelines import plots
 from pipelines.generate import ENCODER_KEY, head_key
 from pipelines.pose_files import reference_pose_lines
 from pipelines.units import query_scan_index, resolve_scenes
+from pipelines.variants import original
 
 log = logging.getLogger(__name__)
 
@@ -84,38 +86,76 @@ class SceneResult:
         return scene_metrics(self.scene, t_err, r_err, fps=n / max(self.seconds[method], 1e-9)), t_err, r_err
 
 
+def head_coordinates(head, encoder, cfg, device: torch.device):
+    """``coordinates(frames) -> (sc_b3hw, K_b33, mask_b1hw)``: encoder + head on the preprocessed frames
+    (mask ``None``: a head predicts every cell), with the intrinsics of the preprocessed images."""
+    def coordinates(frames) -> tuple[torch.Tensor, np.ndarray, None]:
+        prepared = [preprocess(load_gray(f.image_path), f.K_33, cfg.preprocess) for f in frames]
+        images = torch.stack([p[0] for p in prepared]).to(device)
+        with torch.no_grad(), autocast(device, cfg.evaluate.mixed_precision):
+            sc_b3hw = head(encoder(images)).float()
+        return sc_b3hw, np.stack([p[1] for p in prepared]), None
+    return coordinates
+
+
+def depth_coordinates(cfg, device: torch.device):
+    """``coordinates(frames)`` like :func:`head_coordinates`, but the true scene coordinates of the
+    preprocessed frames from their rendered depth (:func:`marepo.geometry.scene_coordinates_from_depth`;
+    cells without depth are masked): the upper-bound ablation of ``benchmarks/accuracy.py``."""
+    def coordinates(frames) -> tuple[torch.Tensor, np.ndarray, torch.Tensor]:
+        maps, masks, Ks = [], [], []
+        for f in frames:
+            if f.depth_path is None:
+                raise DatasetError([Problem(str(f.image_path), None, "no depth map for this frame")])
+            sample = original(load_gray(f.image_path), f.K_33, f.pose_c2w_44, cfg.preprocess)
+            sc_3hw, valid_hw = scene_coordinates_from_depth(load_depth(f.depth_path), f.K_33, f.pose_c2w_44,
+                                                            sample.K_33, sample.pose_c2w_44, sample.mask_hw.shape)
+            maps.append(sc_3hw)
+            masks.append(valid_hw & sample.mask_hw)
+            Ks.append(sample.K_33)
+        return (torch.as_tensor(np.stack(maps), dtype=torch.float32, device=device),
+                np.stack(Ks), torch.as_tensor(np.stack(masks)[:, None], device=device))
+    return coordinates
+
+
 def evaluate_scene(scene_dir: Path, layout: str, head, encoder, regressors: dict[str, torch.nn.Module],
                    cfg, device: torch.device) -> SceneResult:
     """Localise the query scan of one scene with ACE + RANSAC (if ``"ace"`` in ``cfg.evaluate.methods``)
     and each regressor of ``regressors`` (method name -> model); all methods share the coordinates."""
+    return evaluate_frames(read_scene(scene_dir, layout), head_coordinates(head, encoder, cfg, device),
+                           head.mean.reshape(1, 3).float(), regressors, cfg, device)
+
+
+def evaluate_frames(scene, coordinates, mean_13: torch.Tensor, regressors: dict[str, torch.nn.Module],
+                    cfg, device: torch.device) -> SceneResult:
+    """:func:`evaluate_scene` given the scene coordinates' source: ``coordinates(frames) -> (sc_b3hw
+    world frame, K_b33, mask_b1hw or None)`` and the map mean ``mean_13`` the regressors are given.
+    Masked cells are left out of RANSAC and of the regressors' attention."""
     ecfg = cfg.evaluate
-    scene = read_scene(scene_dir, layout)
     frames = scene.scans[query_scan_index("orig")].frames
     if ecfg.max_frames:
         frames = frames[:ecfg.max_frames]
     methods = (["ace"] if "ace" in ecfg.methods else []) + list(regressors)
     poses = {m: np.zeros((len(frames), 4, 4)) for m in methods}
     seconds = {m: 0.0 for m in methods}
-    mean_13 = head.mean.reshape(1, 3).float()
     for start in progress(range(0, len(frames), ecfg.batch_size), f"evaluate {scene.scene_id}"):
         chunk = frames[start:start + ecfg.batch_size]
         t0 = time.perf_counter()
-        prepared = [preprocess(load_gray(f.image_path), f.K_33, cfg.preprocess) for f in chunk]
-        images = torch.stack([p[0] for p in prepared]).to(device)
-        K_b33 = torch.as_tensor(np.stack([p[1] for p in prepared]), dtype=torch.float32, device=device)
-        with torch.no_grad(), autocast(device, ecfg.mixed_precision):
-            sc_b3hw = head(encoder(images)).float()
+        sc_b3hw, K_n33, mask_b1hw = coordinates(chunk)
+        K_b33 = torch.as_tensor(K_n33, dtype=torch.float32, device=device)
         shared = time.perf_counter() - t0
         if "ace" in methods:
             t0 = time.perf_counter()
             sc_cpu = sc_b3hw.cpu()
-            for i, (_, K_33) in enumerate(prepared):
+            if mask_b1hw is not None:
+                sc_cpu = sc_cpu.masked_fill(~mask_b1hw.cpu(), float("nan"))  # relocalize skips non-finite cells
+            for i, K_33 in enumerate(K_n33):
                 poses["ace"][start + i] = relocalize(sc_cpu[i], K_33, cfg.ransac)[0]
             seconds["ace"] += shared + time.perf_counter() - t0
         for name, model in regressors.items():
             t0 = time.perf_counter()
             with torch.no_grad():
-                pose = model(sc_b3hw, K_b33, None, mean_13.to(device).expand(len(chunk), 3))
+                pose = model(sc_b3hw, K_b33, mask_b1hw, mean_13.to(device).expand(len(chunk), 3))
             poses[name][start:start + len(chunk)] = pose.double().cpu().numpy()
             seconds[name] += shared + time.perf_counter() - t0
     return SceneResult(scene.scene_id, [f.frame_id for f in frames], np.stack([f.pose_c2w_44 for f in frames]),

@@ -69,11 +69,17 @@ def mapping_correspondences(cfg, run_storage, scene: str) -> tuple[object, Datas
                "head_sha256": hashlib.sha256(head_bytes).hexdigest()}
     unit = Unit(STAGE, scene, "orig", Fingerprint({"head": payload["head_sha256"]}), payload)
     result = run_generate_unit(cfg.generate, cfg.preprocess, unit, run_storage, attempt=1, out=data)
+    return data, write_unit_manifest(data, unit, result)
+
+
+def write_unit_manifest(data, unit: Unit, result) -> DatasetIndex:
+    """``manifest.parquet`` in ``data`` for one unit's shards (a :class:`pipelines.units.UnitResult`)
+    and the trainer's index of them."""
     rows = {name: [] for name in manifest_lib.MANIFEST_SCHEMA.names}
-    manifest_lib.add_object_rows(rows, unit, payload["head_sha256"], result.objects)
+    manifest_lib.add_object_rows(rows, unit, unit.fingerprint.value, result.objects)
     table = pa.Table.from_pydict(rows, schema=manifest_lib.MANIFEST_SCHEMA)
     data.write_parquet("manifest.parquet", table)
-    return data, index_from_manifest(table, where=data.uri_of("manifest.parquet"))
+    return index_from_manifest(table, where=data.uri_of("manifest.parquet"))
 
 
 def finetune_scene(cfg, run_storage, scene: str, base_model_bytes: bytes) -> dict:

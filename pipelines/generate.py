@@ -11,10 +11,14 @@ Throughput: the encoder is loaded once per worker process (a per-process cache k
 sha256; the executor reuses task workers), frames are batched, and decoding/augmentation (a
 prefetch thread) and row encoding/writes (a writer thread) overlap with the network compute. The
 unit's marker records where the time went.
+
+:func:`run_depth_unit` writes the same samples with the true scene coordinates from the rendered
+depth instead of a head's (the upper-bound ablation; planned by :func:`plan_depth`, no heads needed).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import io
 import logging
@@ -34,7 +38,7 @@ from marepo.datasets import DatasetError, read_scene
 from marepo.image import load_gray
 from pipelines import markers, placement, shards
 from pipelines.units import (DIRECTIONS, Fingerprint, StageDef, Unit, UnitResult, code_version,
-                             config_digest, frames_digest, query_scan_index, unit_name)
+                             config_digest, frames_digest, map_scan_index, query_scan_index, unit_name)
 from pipelines.variants import Variant, VariantSpec, augmented, original, to_uint8, variant_rng
 
 log = logging.getLogger(__name__)
@@ -218,7 +222,6 @@ def run_generate_unit(gen_cfg: GenerateConfig, preprocess_cfg, unit: Unit, stora
     from marepo.device import autocast, pick_device
 
     payload = unit.payload
-    out = storage if out is None else out
     scene = read_scene(Path(payload["dataset"]) / unit.scene, payload["layout"])
     frames = scene.scans[payload.get("query_scan", query_scan_index(unit.direction))].frames
     set_threads(gen_cfg.num_cpus)
@@ -230,7 +233,59 @@ def run_generate_unit(gen_cfg: GenerateConfig, preprocess_cfg, unit: Unit, stora
                            "(sha256 differs from the map marker); rerun map, then generate")
     head = load_ace_head(io.BytesIO(head_bytes)).to(device).eval()
     mean_3 = head.mean.detach().double().cpu().numpy().reshape(3)  # the fp16-rounded mean of the file
-    head_fp = payload["head_sha256"]
+
+    def coordinates(batch: list[_Item]) -> tuple[np.ndarray, None]:
+        images = torch.from_numpy(np.stack([it.sample.image_hw for it in batch])[:, None]).to(device)
+        with torch.no_grad(), autocast(device, gen_cfg.mixed_precision):
+            return head(encoder(images)).float().cpu().numpy(), None
+
+    return write_unit(gen_cfg, preprocess_cfg, unit, frames, coordinates, mean_3, payload["head_sha256"],
+                      storage if out is None else out, attempt, str(device))
+
+
+def run_depth_unit(gen_cfg: GenerateConfig, preprocess_cfg, unit: Unit, storage, attempt: int) -> UnitResult:
+    """The same samples as :func:`run_generate_unit` (same frames, variants, layout and shards) with
+    *true* scene coordinates from the rendered depth instead of a head's: the upper bound of what the
+    regressor can learn from perfect maps (``benchmarks/accuracy.py --coordinates depth``). No encoder
+    or head is read; ``query_scan`` in the payload picks another scan, as for :func:`run_generate_unit`.
+
+    The map mean is the mapping scan's camera-centre mean, as a head stores it; cells without depth
+    (sky) or whose ray leaves the depth image are masked. Frames without depth are a
+    :class:`marepo.datasets.DatasetError` naming them.
+    """
+    from marepo.ace.mapping import camera_centre_mean
+    from marepo.datasets import Problem, load_depth
+    from marepo.geometry import scene_coordinates_from_depth
+
+    payload = unit.payload
+    scene = read_scene(Path(payload["dataset"]) / unit.scene, payload["layout"])
+    frames = scene.scans[payload.get("query_scan", query_scan_index(unit.direction))].frames
+    missing = [Problem(str(f.image_path), None, "no depth map for this frame") for f in frames if f.depth_path is None]
+    if missing:
+        raise DatasetError(missing)
+    mean_3 = np.asarray(camera_centre_mean(scene.scans[map_scan_index(unit.direction)].frames), np.float64)
+    depth_of: dict[int, np.ndarray] = {}  # the frame's variants come in one run of items
+
+    def coordinates(batch: list[_Item]) -> tuple[np.ndarray, np.ndarray]:
+        maps = []
+        for it in batch:
+            frame = frames[it.frame_index]
+            if it.frame_index not in depth_of:
+                depth_of.clear()
+                depth_of[it.frame_index] = load_depth(frame.depth_path)
+            maps.append(scene_coordinates_from_depth(depth_of[it.frame_index], frame.K_33, frame.pose_c2w_44,
+                                                     it.sample.K_33, it.sample.pose_c2w_44, it.sample.mask_hw.shape))
+        return np.stack([sc for sc, _ in maps]).astype(np.float32), np.stack([valid for _, valid in maps])
+
+    return write_unit(gen_cfg, preprocess_cfg, unit, frames, coordinates, mean_3, unit.fingerprint.value,
+                      storage, attempt, "cpu")
+
+
+def write_unit(gen_cfg: GenerateConfig, preprocess_cfg, unit: Unit, frames, coordinates, mean_3: np.ndarray,
+               source_fingerprint: str, out, attempt: int, device: str) -> UnitResult:
+    """The original + variants of ``frames``, their scene coordinates from ``coordinates(batch) ->
+    (sc_b3hw world frame, valid_bhw or None)`` (cells not valid are masked), written to ``out`` as
+    the unit's shards. Decoding/augmentation and writing run in threads beside ``coordinates``."""
     frames_per_shard = max(1, gen_cfg.rows_per_shard // (1 + gen_cfg.variants))
     # Row groups of whole frames, ~128 rows (~1.5 MB at 60x80): a reader's unit of random access.
     rows_per_group = (1 + gen_cfg.variants) * max(1, ROW_GROUP_TARGET_ROWS // (1 + gen_cfg.variants))
@@ -241,7 +296,7 @@ def run_generate_unit(gen_cfg: GenerateConfig, preprocess_cfg, unit: Unit, stora
     timings = {"decode_augment_s": 0.0, "compute_s": 0.0, "encode_write_s": 0.0, "compute_wait_s": 0.0}
 
     def produce(me: _Worker) -> None:
-        items = _items(frames, gen_cfg, preprocess_cfg, payload["seed"], unit.scene, unit.direction)
+        items = _items(frames, gen_cfg, preprocess_cfg, unit.payload["seed"], unit.scene, unit.direction)
         t = time.perf_counter()
         for batch in _batches(items, gen_cfg.batch_size):
             me.busy_s += time.perf_counter() - t
@@ -260,7 +315,7 @@ def run_generate_unit(gen_cfg: GenerateConfig, preprocess_cfg, unit: Unit, stora
                 unit.scene, unit.direction, [it.frame_id for it, _ in rows], [it.variant for it, _ in rows],
                 np.stack([sc for _, sc in rows]), np.stack([it.sample.mask_hw[None] for it, _ in rows]),
                 np.stack([it.sample.K_33 for it, _ in rows]), np.stack([it.sample.pose_c2w_44 for it, _ in rows]),
-                mean_3, head_fp, _pngs([it for it, _ in rows]) if gen_cfg.store_images else None)
+                mean_3, source_fingerprint, _pngs([it for it, _ in rows]) if gen_cfg.store_images else None)
             record = markers.put(out, key, shards.table_to_parquet_bytes(table, rows_per_group))
             starts = [i for i, (it, _) in enumerate(rows) if i == 0 or rows[i - 1][0].frame_index != it.frame_index]
             record.update(rows=len(rows), variants_per_frame=1 + gen_cfg.variants,
@@ -301,9 +356,10 @@ def run_generate_unit(gen_cfg: GenerateConfig, preprocess_cfg, unit: Unit, stora
             if batch is _END:
                 break
             t = time.perf_counter()
-            images = torch.from_numpy(np.stack([it.sample.image_hw for it in batch])[:, None]).to(device)
-            with torch.no_grad(), autocast(device, gen_cfg.mixed_precision):
-                sc_b3hw = head(encoder(images)).float().cpu().numpy()
+            sc_b3hw, valid_bhw = coordinates(batch)
+            if valid_bhw is not None:
+                for it, valid_hw in zip(batch, valid_bhw):
+                    it.sample.mask_hw = it.sample.mask_hw & valid_hw
             timings["compute_s"] += time.perf_counter() - t
             n_samples += len(batch)
             _put(results_q, list(zip(batch, sc_b3hw)), stop)
@@ -321,7 +377,7 @@ def run_generate_unit(gen_cfg: GenerateConfig, preprocess_cfg, unit: Unit, stora
     timings["decode_augment_s"] = producer.busy_s
     timings["encode_write_s"] = writer.busy_s
     timings["wall_s"] = time.perf_counter() - t_unit
-    info = {"frames": len(frames), "samples": n_samples, "shards": len(objects), "device": str(device),
+    info = {"frames": len(frames), "samples": n_samples, "shards": len(objects), "device": device,
             "timings": timings}
     return UnitResult(objects=objects, rows=n_samples, info=info)
 
@@ -363,6 +419,24 @@ def plan(cfg, storage, scenes: list[str], map_markers: dict[str, dict]) -> list[
     return units
 
 
+def plan_depth(cfg, scenes: list[str]) -> list[Unit]:
+    """Units of :func:`run_depth_unit` for both directions of ``scenes`` (no heads needed); fingerprints
+    cover the generate/preprocess config, code, seed and both scans' frames (the mean comes from the
+    mapping scan)."""
+    code = code_version(CODE_MODULES + ["marepo.geometry"])
+    conf = config_digest(cfg.generate.output_settings(), cfg.preprocess)
+    units = []
+    for scene_id in scenes:
+        scene = read_scene(Path(cfg.run.dataset) / scene_id, cfg.run.layout)
+        for direction in DIRECTIONS:
+            parts = {"config": conf, "code": code, "coordinates": "depth", "seed": str(cfg.run.seed),
+                     "inputs": frames_digest(scene.scans[query_scan_index(direction)].frames
+                                             + scene.scans[map_scan_index(direction)].frames)}
+            units.append(Unit(STAGE, scene_id, direction, Fingerprint(parts),
+                              {"dataset": cfg.run.dataset, "layout": cfg.run.layout, "seed": cfg.run.seed}))
+    return units
+
+
 def map_markers_encoder(map_markers: dict[str, dict]) -> str:
     hashes = {m["parts"]["encoder"] for m in map_markers.values()}
     if len(hashes) > 1:
@@ -376,3 +450,8 @@ def stage_def(cfg) -> StageDef:
                     outputs=lambda unit: [shard_prefix(unit.scene, unit.direction)],
                     num_cpus=g.num_cpus, num_gpus=g.num_gpus, max_retries=g.max_retries,
                     quarantine_on=(DatasetError,))
+
+
+def depth_stage_def(cfg) -> StageDef:
+    """The generate stage with true coordinates from depth (:func:`run_depth_unit`), same outputs."""
+    return dataclasses.replace(stage_def(cfg), run=partial(run_depth_unit, cfg.generate, cfg.preprocess))

@@ -16,6 +16,7 @@ import torch
 from eval_helpers import SCENE, tiny_eval_run
 from marepo.geometry import rotation_angle_deg
 from pipelines.map_stage import report_key
+from pipelines.storage import Storage
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 import accuracy  # noqa: E402
@@ -73,22 +74,40 @@ def test_constant_pose_matches_its_definition_and_beats_an_untrained_regressor(b
     assert noise[-1]["average"]["median_t_m"] != noise[0]["average"]["median_t_m"]
 
 
-def test_noisy_coordinates_touch_the_requested_fraction():
-    class Identity(torch.nn.Module):
-        mean = torch.zeros(3)
-
-        def forward(self, x):
-            return x
-
+def test_noise_touches_the_requested_fraction():
     sc_b3hw = torch.zeros(2, 3, 40, 50)
-    noisy = accuracy.NoisyCoordinates(Identity(), 0.4, 0.1, seed=3)(sc_b3hw)
+    noisy = accuracy.UniformNoise(0.4, 0.1, seed=3)(sc_b3hw)
     moved = (noisy != 0).any(dim=1)
     assert abs(moved.float().mean().item() - 0.4) < 0.03
     assert noisy.abs().max().item() <= 0.1
-    again = accuracy.NoisyCoordinates(Identity(), 0.4, 0.1, seed=3)(sc_b3hw)
+    again = accuracy.UniformNoise(0.4, 0.1, seed=3)(sc_b3hw)
     assert torch.equal(noisy, again)
     with pytest.raises(ValueError, match="fraction"):
-        accuracy.NoisyCoordinates(Identity(), 1.5, 0.1, seed=0)
+        accuracy.UniformNoise(1.5, 0.1, seed=0)
+
+
+def test_true_coordinates_mode_solves_ransac_exactly_and_trains_per_scene_from_depth(bench):
+    cfg, scene, run_storage, _ = bench
+    # Its own run folder, as the benchmark's ``<run.name>-depth``, holding only the regressor.
+    depth_storage = Storage.from_uri(cfg.run.storage).child(f"{cfg.run.name}-depth")
+    key = accuracy.evaluate.regressor_key(cfg.train.name)
+    depth_storage.write_bytes(key, run_storage.read_bytes(key))
+    report = accuracy.run_accuracy(cfg, depth_storage, per_scene_epochs=2, noise_fractions=(0.0, 1.0),
+                                   coordinates="depth")
+    assert report["coordinates"] == "depth"
+    assert list(report["methods"]) == ["ace", "marepo", "per_scene", "constant"]
+    ace = report["methods"]["ace"]["average"]
+    # True coordinates lie on the cells' rays: RANSAC recovers the query poses to numerical precision
+    # (a head's coordinates in the same run are metres off).
+    assert ace["median_t_m"] < 1e-3 and ace["median_r_deg"] < 0.01 and ace["pct"]["5cm5deg"] == 100.0
+    assert ace["mapping_s"] is None  # no head was mapped
+    assert report["methods"]["per_scene"]["average"]["mapping_s"] > 0
+    # The per-scene model of this mode learned from depth shards of the mapping scan (sky masked).
+    assert depth_storage.exists(accuracy.per_scene_key(SCENE, 2))
+    manifest = depth_storage.child(f"finetune/{SCENE}/data").read_parquet("manifest.parquet")
+    assert sum(manifest.column("rows").to_pylist()) == len(scene.scans[0].frames) * (1 + cfg.generate.variants)
+    marepo_noise = [row["average"]["median_t_m"] for row in report["noise"]["rows"]]
+    assert marepo_noise[0] == pytest.approx(report["methods"]["marepo"]["average"]["median_t_m"], abs=1e-9)
 
 
 def test_rerun_reproduces_every_error_and_reuses_the_per_scene_model(bench):

@@ -249,3 +249,20 @@ def test_status_command_reports_stages_and_failures(world, reference, tmp_path, 
         assert "generate/s00009.orig (quarantined): DatasetError: s00009/poses.txt:4" in table
     finally:
         storage.delete("_failures/generate/s00009.orig.json")
+
+
+def test_generate_from_depth_writes_the_same_samples_on_ray_and_resumes(world, reference):
+    cfg = config_from_dict(config_dict(world, reference["root"], "from-depth"))
+    executor.run_generate_from_depth(cfg)  # no map stage: this run folder has no heads
+    storage = Storage.from_uri(reference["root"]).child("from-depth")
+    assert storage.list("heads/") == []
+    rows, head_rows = dataset_rows(storage), reference["rows"]
+    # Same samples as the heads' run (same units, frames, variants, crops), other coordinates.
+    for key in ("scene", "direction", "frame", "variant"):
+        assert list(rows[key]) == list(head_rows[key]), key
+    assert np.array_equal(rows["K_b33"], head_rows["K_b33"])
+    assert not np.array_equal(rows["sc_b3hw"], head_rows["sc_b3hw"])
+    assert storage.read_json("generate/_SUCCESS")["units"] == UNITS
+    markers_before = {k: storage.read_bytes(k) for k in storage.list("_markers/generate/")}
+    executor.run_generate_from_depth(cfg)  # a rerun skips every finished unit
+    assert {k: storage.read_bytes(k) for k in storage.list("_markers/generate/")} == markers_before

@@ -2,6 +2,7 @@
 
 import hashlib
 import io
+import shutil
 from types import SimpleNamespace
 
 import cv2
@@ -14,7 +15,8 @@ from marepo.ace.encoder import Encoder
 from marepo.ace.head import HeadConfig
 from marepo.ace.mapping import MappingConfig, train_head
 from marepo.checkpoints import save_ace_encoder, save_ace_head
-from marepo.datasets import load_depth, read_scene
+from marepo.datasets import DatasetError, load_depth, read_scene
+from marepo.geometry import scene_coordinates_from_depth
 from marepo.datasets.synth import SynthConfig, generate_dataset
 from marepo.image import PreprocessConfig, load_gray, preprocess
 from pipelines import generate, markers, shards
@@ -133,25 +135,14 @@ def test_generated_coordinates_agree_with_depth_within_the_heads_accuracy(unit_w
     mean = rows["mean_b3"][0].astype(np.float64)
 
     def gt_errors(r, frame):
-        K_v = rows["K_b33"][r].astype(np.float64)
         pose_v = rows["pose_c2w_b44"][r].astype(np.float64)
         pose_v[:3, 3] += mean
-        depth = load_depth(frame.depth_path)
-        h, w_ = rows["sc_b3hw"].shape[2:]
-        jj, ii = np.meshgrid(np.arange(w_), np.arange(h))
-        uv = np.c_[8 * jj.ravel() + 4.0, 8 * ii.ravel() + 4.0]
-        rays_v = np.linalg.inv(K_v) @ np.c_[uv, np.ones(len(uv))].T
-        rays_o = frame.pose_c2w_44[:3, :3].T @ pose_v[:3, :3] @ rays_v
-        p = frame.K_33 @ rays_o
-        src = (p[:2] / p[2]).T
-        x = np.clip(src[:, 0].astype(int), 0, depth.shape[1] - 1)
-        y = np.clip(src[:, 1].astype(int), 0, depth.shape[0] - 1)
-        z = depth[y, x]
-        X_c = rays_o * (z / rays_o[2])
-        X_w = (frame.pose_c2w_44[:3, :3] @ X_c).T + frame.pose_c2w_44[:3, 3]
-        valid = rows["mask_b1hw"][r].ravel() & (z > 0)
+        X_3hw, valid_hw = scene_coordinates_from_depth(load_depth(frame.depth_path), frame.K_33, frame.pose_c2w_44,
+                                                       rows["K_b33"][r].astype(np.float64), pose_v,
+                                                       rows["sc_b3hw"].shape[2:])
+        valid = rows["mask_b1hw"][r].ravel() & valid_hw.ravel()
         sc = rows["sc_b3hw"][r].reshape(3, -1).T.astype(np.float64) + mean
-        return np.linalg.norm(sc - X_w, axis=1)[valid]
+        return np.linalg.norm(sc - X_3hw.reshape(3, -1).T, axis=1)[valid]
 
     frames = w.scene.scans[1].frames
     original = np.concatenate([gt_errors(4 * n, f) for n, f in enumerate(frames)])
@@ -161,6 +152,52 @@ def test_generated_coordinates_agree_with_depth_within_the_heads_accuracy(unit_w
     head_median = float(np.median(original))
     assert np.isfinite(head_median)
     assert float(np.median(variants)) <= 1.5 * head_median + 0.1
+
+
+def test_depth_unit_writes_the_same_samples_with_true_coordinates(unit_world, tmp_path):
+    w = unit_world
+    storage = Storage.from_uri(tmp_path / "depth-run")
+    unit = Unit("generate", "s00000", "orig", Fingerprint({"coordinates": "depth"}),
+                {k: w.unit.payload[k] for k in ("dataset", "layout", "seed")})
+    stage = generate.depth_stage_def(SimpleNamespace(generate=GEN, preprocess=PRE))
+    assert markers.run_unit(stage, unit, storage)["rows"] == w.summary["rows"]
+    marker = storage.read_json(markers.marker_key("generate", unit.name))
+    rows = shards.decode_batch(storage.read_parquet([o["key"] for o in marker["objects"]]))
+    head_rows = shards.decode_batch(w.table)
+    # Same frames, variants and geometry as the head's unit (same seed); the mean is the mapping
+    # scan's camera-centre mean, as a head stores it (fp16-rounded there).
+    for key in ("frame", "variant"):
+        assert list(rows[key]) == list(head_rows[key])
+    assert np.allclose(rows["K_b33"], head_rows["K_b33"])
+    assert np.allclose(rows["mean_b3"][0], w.head.mean.numpy().reshape(3), atol=2e-2)
+    pose_world = rows["pose_c2w_b44"].astype(np.float64)
+    pose_world[:, :3, 3] += rows["mean_b3"].astype(np.float64)
+    head_pose = head_rows["pose_c2w_b44"].astype(np.float64)
+    head_pose[:, :3, 3] += head_rows["mean_b3"].astype(np.float64)
+    assert np.allclose(pose_world, head_pose, atol=1e-4)
+    # Coordinates: the true ones up to the shards' quantisation (2^-9 m steps); cells without depth are
+    # masked. Recomputed here from the float32 rows, a ray right on a pixel border may pick the
+    # neighbouring pixel's depth, hence the quantile.
+    frames = {f.frame_id: f for f in w.scene.scans[1].frames}
+    errors = []
+    for r in range(len(rows["frame"])):
+        f = frames[rows["frame"][r]]
+        X_3hw, valid_hw = scene_coordinates_from_depth(load_depth(f.depth_path), f.K_33, f.pose_c2w_44,
+                                                       rows["K_b33"][r].astype(np.float64), pose_world[r],
+                                                       rows["sc_b3hw"].shape[2:])
+        assert np.array_equal(rows["mask_b1hw"][r, 0], head_rows["mask_b1hw"][r, 0] & valid_hw)
+        sc = rows["sc_b3hw"][r].astype(np.float64) + rows["mean_b3"][r].astype(np.float64)[:, None, None]
+        errors.append(np.abs(sc - X_3hw)[:, rows["mask_b1hw"][r, 0]].max(axis=0))
+    errors = np.concatenate(errors)
+    assert np.quantile(errors, 0.98) <= 2.0 ** -10 + 1e-6 and errors.max() < 0.05
+    # A query frame without depth is bad input, named (and the stage quarantines it: DatasetError).
+    data = tmp_path / "data"
+    shutil.copytree(w.unit.payload["dataset"], data)
+    (data / "s00000" / "seq1" / "frame_00002.depth.png").unlink()
+    bad_unit = Unit("generate", "s00000", "orig", unit.fingerprint, {**unit.payload, "dataset": str(data)})
+    with pytest.raises(DatasetError, match=r"seq1/frame_00002\.jpg.*no depth"):
+        generate.run_depth_unit(GEN, PRE, bad_unit, storage, 1)
+    assert DatasetError in stage.quarantine_on
 
 
 def test_rerun_produces_identical_objects(unit_world):

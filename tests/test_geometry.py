@@ -69,6 +69,38 @@ def test_cell_centres_follow_ace_convention():
     assert uv[0, 0].tolist() == [4.0, 4.0] and uv[1, 2].tolist() == [20.0, 12.0]
 
 
+def test_scene_coordinates_from_depth_of_a_rotated_rescaled_cropped_view():
+    # A depth camera in front of a wall at z = 4 m (its own frame, fronto-parallel: the nearest-pixel
+    # lookup is exact), one corner of the image without depth. The view: same centre, rolled 10 deg,
+    # half the resolution, principal point shifted by a crop.
+    rng = np.random.default_rng(0)
+    pose_d = g.make_pose(random_rotation(rng), rng.uniform(-3, 3, 3))
+    K_d = g.make_K(100.0, 100.0, 32.0, 24.0)
+    depth = np.full((48, 64), 4.0)
+    depth[:8, :8] = 0.0
+    K_v = g.make_K(50.0, 50.0, 16.0 - 3.0, 12.0 + 2.0)
+    pose_v = pose_d @ g.make_pose(g.rotation_z_33(np.radians(10.0)), np.zeros(3))
+    sc_3hw, valid_hw = g.scene_coordinates_from_depth(depth, K_d, pose_d, K_v, pose_v, (4, 5))
+    X_w = sc_3hw.reshape(3, -1).T[valid_hw.reshape(-1)]
+    assert 0 < valid_hw.sum() < valid_hw.size  # the corner without depth and rays outside are invalid
+    assert np.all(sc_3hw[:, ~valid_hw] == 0)
+    # On the wall, and each point projects into the view at its own cell centre.
+    X_d = (X_w - pose_d[:3, 3]) @ pose_d[:3, :3]
+    assert np.allclose(X_d[:, 2], 4.0, atol=1e-9)
+    uv, _ = g.project_points(X_w, g.invert_pose(pose_v), K_v)
+    assert np.allclose(uv, g.cell_centres_uv(4, 5).reshape(-1, 2)[valid_hw.reshape(-1)], atol=1e-6)
+    # Same camera: the plain back-projection of the cell centres.
+    sc_same, valid_same = g.scene_coordinates_from_depth(depth, K_d, pose_d, K_d, pose_d, (6, 8))
+    uv_n2 = g.cell_centres_uv(6, 8).reshape(-1, 2)
+    expected = g.backproject_depth(np.full(len(uv_n2), 4.0), K_d, pose_d, uv_n2)
+    assert valid_same.reshape(-1).tolist() == [not (u < 8 and v < 8) for u, v in uv_n2]
+    assert np.allclose(sc_same.reshape(3, -1).T[valid_same.reshape(-1)], expected[valid_same.reshape(-1)])
+    with pytest.raises(ValueError, match="centre"):
+        g.scene_coordinates_from_depth(depth, K_d, pose_d, K_v, g.make_pose(pose_v[:3, :3], pose_v[:3, 3] + 0.1), (4, 5))
+    with pytest.raises(ValueError, match="depth_hw"):
+        g.scene_coordinates_from_depth(depth[None], K_d, pose_d, K_v, pose_v, (4, 5))
+
+
 def test_pose_errors_and_aggregation():
     rng = np.random.default_rng(3)
     gt = np.stack([g.make_pose(random_rotation(rng), rng.normal(size=3)) for _ in range(5)])

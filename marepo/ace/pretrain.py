@@ -26,7 +26,7 @@ from marepo.checkpoints import load_ace_encoder, save_ace_encoder
 from marepo.datasets import list_scenes, load_depth, read_scene
 from marepo.datasets.synth.config import SynthConfig
 from marepo.device import autocast, mixed_precision
-from marepo.geometry import cell_centres_uv
+from marepo.geometry import scene_coordinates_from_depth
 from marepo.image import PreprocessConfig, load_gray
 from marepo.logs import Progress
 
@@ -68,16 +68,10 @@ class PretrainConfig:
 
 def cell_targets(view: AugmentedView, h: int, w: int) -> tuple[torch.Tensor, torch.Tensor]:
     """World points ``[h*w, 3]`` of the cell centres from the view's depth, and the valid mask ``[h*w]``."""
-    uv_n2 = cell_centres_uv(h, w).reshape(-1, 2)
-    H, W = view.depth_hw.shape
-    col = np.clip(uv_n2[:, 0].astype(int), 0, W - 1)
-    row = np.clip(uv_n2[:, 1].astype(int), 0, H - 1)
-    z_n = view.depth_hw[row, col].astype(np.float64)
-    rays_n3 = np.concatenate([uv_n2, np.ones((len(uv_n2), 1))], axis=1) @ np.linalg.inv(view.K_33).T
-    X_w = (rays_n3 * z_n[:, None]) @ view.pose_c2w_44[:3, :3].T + view.pose_c2w_44[:3, 3]
-    inside = (uv_n2[:, 0] < W) & (uv_n2[:, 1] < H)
-    valid = (z_n > 0) & inside & cell_mask(view.mask_hw, h, w).flatten().numpy()
-    return torch.from_numpy(X_w.astype(np.float32)), torch.from_numpy(valid)
+    X_3hw, valid_hw = scene_coordinates_from_depth(view.depth_hw, view.K_33, view.pose_c2w_44, view.K_33,
+                                                   view.pose_c2w_44, (h, w))
+    valid = valid_hw.reshape(-1) & cell_mask(view.mask_hw, h, w).flatten().numpy()
+    return torch.from_numpy(X_3hw.reshape(3, -1).T.astype(np.float32)), torch.from_numpy(valid)
 
 
 def pretrain_encoder(scenes, cfg: PretrainConfig, device: torch.device) -> tuple[Encoder, dict]:
