@@ -69,6 +69,17 @@ class RayHandle:
             self.started = False
 
 
+# Ray Train's PlacementGroupCleaner asks the state API (served by the dashboard) every second whether
+# the training controller still lives and warns on every failed query. Without a dashboard no query
+# can succeed, and on a local Ray the placement groups end with the driver's Ray anyway: noise only.
+PG_CLEANER_LOGGER = "ray.train.v2._internal.execution.controller.placement_group_cleaner"
+
+
+def quiet_placement_group_cleaner() -> None:
+    """Worker setup hook of a local Ray without dashboard (see :data:`PG_CLEANER_LOGGER`)."""
+    logging.getLogger(PG_CLEANER_LOGGER).setLevel(logging.ERROR)
+
+
 def init_ray(ray_cfg: RayConfig, runtime_env: dict | None = None,
              temp_dir: str | os.PathLike | None = None) -> RayHandle:
     """Connect to ``ray_cfg.address``, or start a local Ray sized to this machine (``ray_cfg.num_cpus``
@@ -98,6 +109,8 @@ def init_ray(ray_cfg: RayConfig, runtime_env: dict | None = None,
     temp_dir = Path(temp_dir) if temp_dir else default_ray_temp_dir()
     temp_dir.mkdir(parents=True, exist_ok=True)
     object_store = ray_cfg.object_store_memory_mb * 2**20 if ray_cfg.object_store_memory_mb else None
+    if not ray_cfg.include_dashboard:
+        runtime_env = {**runtime_env, "worker_process_setup_hook": f"{__name__}.quiet_placement_group_cleaner"}
     log.info("starting local Ray: %d CPUs, dashboard %s, temp dir %s", num_cpus,
              "on 127.0.0.1" if ray_cfg.include_dashboard else "off", temp_dir)
     # address="local" so that a RAY_ADDRESS left in the environment cannot redirect the embedded default.

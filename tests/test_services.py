@@ -286,16 +286,18 @@ def test_forward_s3_env_copies_present_variables_and_keeps_explicit_ones(monkeyp
 
 
 _INIT_RAY = """
-import os, stat, ray
+import logging, os, stat, ray
 from pathlib import Path
-from orchestration.runtime import init_ray
+from orchestration.runtime import PG_CLEANER_LOGGER, init_ray
 from pipelines.config import RayConfig
 handle = init_ray(RayConfig(num_cpus=1), temp_dir=os.environ["TEST_RAY_TMP"])
 again = init_ray(RayConfig(num_cpus=2))
 token = Path(os.environ["HOME"]) / ".cache/marepo/ray_auth_token"
 node = ray.nodes()[0]
+cleaner_level = ray.get(ray.remote(lambda: logging.getLogger(PG_CLEANER_LOGGER).level).remote())
 print(handle.started, again.started, ray.cluster_resources()["CPU"], node["NodeManagerAddress"],
-      oct(stat.S_IMODE(token.stat().st_mode)), os.environ["RAY_AUTH_TOKEN_PATH"] == str(token))
+      oct(stat.S_IMODE(token.stat().st_mode)), os.environ["RAY_AUTH_TOKEN_PATH"] == str(token),
+      logging.getLevelName(cleaner_level))
 again.shutdown()
 assert ray.is_initialized()
 handle.shutdown()
@@ -314,4 +316,6 @@ def test_init_ray_starts_a_sized_loopback_local_ray_once(tmp_path):
     finally:
         shutil.rmtree(ray_tmp, ignore_errors=True)
     assert out.returncode == 0, out.stderr[-3000:]
-    assert out.stdout.split() == ["True", "False", "1.0", "127.0.0.1", "0o600", "True"]
+    # Workers of a local Ray without dashboard run the hook that mutes the PlacementGroupCleaner's
+    # once-a-second state-API warning (measured: 64 lines a minute of a Ray Train run without it).
+    assert out.stdout.split() == ["True", "False", "1.0", "127.0.0.1", "0o600", "True", "ERROR"]
