@@ -52,3 +52,18 @@ mapping:
   epochs: 16  # 2,048 iterations
 ransac:
   max_tries: 10000
+pretrain:  # the GPU encoder run this benchmark waits for (benchmarks/gpu_pretrain.sh, sized to a 15-min device lease)
+  synth:  # 100 scenes of their own world (seed 1000, disjoint from the benchmark's seed 0), as ACE's 100
+    scenes: 100
+    frames_per_scan: 40
+    width: 180
+    height: 240
+    seed: 1000
+  dataset: ./data/pretrain-synth-bench
+  short_side: 120  # the benchmark's network input
+  head:
+    width: 128
+  steps: 100000  # an upper bound: the time budget decides
+  time_budget_s: 360
+  images_per_step: 8
+  lr: 1.0e-3

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import logging
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -32,6 +33,9 @@ from marepo.logs import Progress
 
 log = logging.getLogger(__name__)
 
+ONE_CYCLE_DIV = 25.0  # initial LR = lr / 25 (OneCycleLR's default div_factor)
+CALIBRATION_STEPS = 12  # steps that time the rate for ``time_budget_s``
+
 
 def _pretrain_world() -> SynthConfig:
     # ACE pretrained on 100 scenes; seed 1000 keeps these scenes apart from the benchmark worlds (seed 0).
@@ -48,6 +52,10 @@ class PretrainConfig:
     short_side: int = 480
     head: HeadConfig = field(default_factory=HeadConfig)
     steps: int = 100_000
+    # > 0: train for about this many seconds instead (``steps`` is then an upper bound): the step rate
+    # is measured on the first CALIBRATION_STEPS steps (always run) and the one-cycle schedule is
+    # sized to fit the rest of the budget.
+    time_budget_s: float = 0.0
     images_per_step: int = 8
     lr: float = 5e-4
     weight_decay: float = 0.01
@@ -62,6 +70,8 @@ class PretrainConfig:
     def validate(self) -> None:
         if self.steps < 1 or self.images_per_step < 1:
             raise ValueError("steps, images_per_step: expected >= 1")
+        if self.time_budget_s < 0:
+            raise ValueError(f"time_budget_s: expected >= 0 (0 = run `steps`), got {self.time_budget_s}")
         if self.short_side < 8:
             raise ValueError(f"short_side: expected >= 8, got {self.short_side}")
 
@@ -89,41 +99,63 @@ def pretrain_encoder(scenes, cfg: PretrainConfig, device: torch.device) -> tuple
     encoder.to(device).train()
     heads.to(device).train()
     params = list(encoder.parameters()) + list(heads.parameters())
-    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=cfg.steps, cycle_momentum=False)
+    opt = torch.optim.AdamW(params, lr=cfg.lr / ONE_CYCLE_DIV, weight_decay=cfg.weight_decay)
     half = mixed_precision(device, cfg.use_half)
     scaler = torch.amp.GradScaler("cuda", enabled=half)
     preprocess_cfg = PreprocessConfig(short_side=cfg.short_side)
     losses: list[float] = []
+
+    def train_step() -> None:
+        total = torch.zeros((), device=device)
+        for _ in range(cfg.images_per_step):
+            s = int(rng.integers(len(scenes)))
+            frame = frames[s][int(rng.integers(len(frames[s])))]
+            view = augment_view(load_gray(frame.image_path), frame.K_33, frame.pose_c2w_44, preprocess_cfg,
+                                cfg.augment, rng, depth_hw=load_depth(frame.depth_path))
+            with autocast(device, cfg.use_half):
+                f_1chw = encoder(view.image_1hw[None].to(device))
+                _, C, h, w = f_1chw.shape
+                sc_n3 = heads[s].forward_flat(f_1chw[0].reshape(C, -1).T)
+            target_n3, valid_n = cell_targets(view, h, w)
+            if bool(valid_n.any()):
+                diff = sc_n3.float()[valid_n.to(device)] - target_n3.to(device)[valid_n.to(device)]
+                total = total + diff.norm(dim=1).mean()
+        loss = total / cfg.images_per_step
+        opt.zero_grad(set_to_none=True)
+        scaler.scale(loss).backward()
+        scaler.step(opt)
+        scaler.update()
+        losses.append(float(loss.detach()))
+
     t0 = time.perf_counter()
-    with Progress("pretrain", cfg.steps, log) as bar:
-        for step in range(cfg.steps):
-            total = torch.zeros((), device=device)
-            for _ in range(cfg.images_per_step):
-                s = int(rng.integers(len(scenes)))
-                frame = frames[s][int(rng.integers(len(frames[s])))]
-                view = augment_view(load_gray(frame.image_path), frame.K_33, frame.pose_c2w_44, preprocess_cfg,
-                                    cfg.augment, rng, depth_hw=load_depth(frame.depth_path))
-                with autocast(device, cfg.use_half):
-                    f_1chw = encoder(view.image_1hw[None].to(device))
-                    _, C, h, w = f_1chw.shape
-                    sc_n3 = heads[s].forward_flat(f_1chw[0].reshape(C, -1).T)
-                target_n3, valid_n = cell_targets(view, h, w)
-                if bool(valid_n.any()):
-                    diff = sc_n3.float()[valid_n.to(device)] - target_n3.to(device)[valid_n.to(device)]
-                    total = total + diff.norm(dim=1).mean()
-            loss = total / cfg.images_per_step
-            opt.zero_grad(set_to_none=True)
-            scaler.scale(loss).backward()
-            scaler.step(opt)
-            scaler.update()
-            if sched.last_epoch < cfg.steps - 1:
+    total_steps, calibration = cfg.steps, 0
+    if cfg.time_budget_s > 0:
+        # The first steps run at the schedule's initial LR and time the step rate (the very first,
+        # with its one-off setup costs, is left out of the rate).
+        calibration = min(CALIBRATION_STEPS, cfg.steps - 1)
+        for k in range(calibration):
+            if k == 1:
+                t_rate = time.perf_counter()
+            train_step()
+        rate = (calibration - 1) / max(time.perf_counter() - t_rate, 1e-9) if calibration > 1 else 0.0
+        left_s = cfg.time_budget_s - (time.perf_counter() - t0)
+        total_steps = int(np.clip(calibration + left_s * rate, calibration + 1, cfg.steps))
+        log.info("pretrain: %.2f steps/s, %d steps fit the %.0f s budget", rate, total_steps, cfg.time_budget_s)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=total_steps, cycle_momentum=False,
+                                                div_factor=ONE_CYCLE_DIV)
+    with warnings.catch_warnings():  # the calibration steps were the schedule's first: fast-forward it
+        warnings.filterwarnings("ignore", message="Detected call of `lr_scheduler.step\\(\\)`")
+        for _ in range(calibration):
+            sched.step()
+    with Progress("pretrain", total_steps, log, initial=calibration) as bar:
+        for _ in range(calibration, total_steps):
+            train_step()
+            if sched.last_epoch < total_steps - 1:
                 sched.step()
-            losses.append(float(loss.detach()))
             bar.update()
     seconds = time.perf_counter() - t0
     tail = losses[-max(1, len(losses) // 10):]
-    stats = {"steps": cfg.steps, "scenes": len(scenes), "seconds": seconds, "first_loss_m": losses[0],
+    stats = {"steps": total_steps, "scenes": len(scenes), "seconds": seconds, "first_loss_m": losses[0],
              "final_loss_m": float(np.mean(tail))}
     return encoder.eval(), stats
 

@@ -1,0 +1,64 @@
+"""Encoder pretraining (:mod:`marepo.ace.pretrain`) on a tiny rendered world: it learns, it is
+deterministic under its seed, it writes the official key format, and a time budget bounds it."""
+
+import time
+
+import pytest
+import torch
+
+from marepo.ace.head import HeadConfig
+from marepo.ace.pretrain import CALIBRATION_STEPS, PretrainConfig, pretrain_encoder, run
+from marepo.checkpoints import load_ace_encoder
+from marepo.datasets import list_scenes, read_scene
+from marepo.datasets.synth import SynthConfig, generate_dataset
+
+WORLD = SynthConfig(scenes=2, frames_per_scan=4, width=48, height=64, objects=4, seed=1000)
+
+
+def tiny(tmp_path, **kw) -> PretrainConfig:
+    kw = {"lr": 2e-3, **kw}
+    return PretrainConfig(synth=WORLD, dataset=str(tmp_path / "pretrain"), short_side=48,
+                          head=HeadConfig(width=32, num_blocks=0), images_per_step=2, **kw)
+
+
+@pytest.fixture(scope="module")
+def scenes(tmp_path_factory):
+    root = tmp_path_factory.mktemp("pretrainworld")
+    generate_dataset(WORLD, "mapfree", root)
+    return [read_scene(root / sid, "mapfree") for sid in list_scenes(root, "mapfree")]
+
+
+def test_pretraining_learns_and_is_deterministic(scenes, tmp_path):
+    cfg = tiny(tmp_path, steps=60)
+    encoder, stats = pretrain_encoder(scenes, cfg, torch.device("cpu"))
+    again, stats_again = pretrain_encoder(scenes, cfg, torch.device("cpu"))
+    # The same seed draws the same images and augmentations, so a run that cannot learn (LR ~0) is a
+    # paired baseline: measured 3.69 m against 4.27 m of L2 error to the depth points over the last
+    # tenth of the steps (the first step: 4.52 m in both).
+    _, frozen = pretrain_encoder(scenes, tiny(tmp_path, steps=60, lr=1e-12), torch.device("cpu"))
+    assert stats["steps"] == 60 and stats["scenes"] == 2
+    assert frozen["first_loss_m"] == pytest.approx(stats["first_loss_m"], rel=1e-6)
+    assert stats["final_loss_m"] < 0.92 * frozen["final_loss_m"]
+    assert stats_again["final_loss_m"] == stats["final_loss_m"]
+    assert all(torch.equal(a, b) for a, b in zip(encoder.state_dict().values(), again.state_dict().values()))
+
+
+def test_time_budget_bounds_the_run_and_the_file_has_the_official_keys(tmp_path):
+    cfg = tiny(tmp_path, steps=100_000, time_budget_s=4.0)
+    cfg.validate()
+    t0 = time.perf_counter()
+    path = run(cfg, tmp_path / "encoder.pt", "cpu")  # renders the world first (not in the budget)
+    elapsed = time.perf_counter() - t0
+    encoder = load_ace_encoder(path)  # strict load of the official key layout
+    assert set(encoder.state_dict()) >= {"conv1.weight", "res2_skip.bias"}
+    # Rendering 16 tiny frames and the budget; far below what 100,000 steps would take.
+    assert elapsed < 60
+    with pytest.raises(ValueError, match="time_budget_s"):
+        tiny(tmp_path, time_budget_s=-1.0).validate()
+
+
+def test_time_budget_sizes_the_schedule_from_the_measured_rate(scenes, tmp_path):
+    cfg = tiny(tmp_path, steps=100_000, time_budget_s=3.0)
+    _, stats = pretrain_encoder(scenes, cfg, torch.device("cpu"))
+    assert CALIBRATION_STEPS < stats["steps"] < 100_000
+    assert stats["seconds"] < 3 * cfg.time_budget_s  # the rate estimate is rough, never off by 3x
