@@ -5,7 +5,8 @@
 # the encoder into $OUT (else bench_out/) in parts under the device's 16 MiB file limit, with its sha256.
 #   benchmarks/gpu_pretrain.sh [--set pretrain.time_budget_s=300 ...]
 # Back here: cat <files_at>/ace_encoder_gpu.pt.part* > weights/ace_encoder_gpu.pt; check the sha256;
-# then the benchmark with it: benchmarks/accuracy.py synth-bench --set encoder.path=weights/ace_encoder_gpu.pt
+# then the benchmark with it (own run folder: the stages fingerprint the encoder):
+#   benchmarks/accuracy.py synth-bench --set encoder.path=weights/ace_encoder_gpu.pt --set run.name=synth-bench-gpu
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PYTHON="${PYTHON:-.venv/bin/python}"
