@@ -222,6 +222,7 @@ def scene_coordinates_from_depth(depth_hw: np.ndarray, K_depth_33: np.ndarray, p
     z_n = np.zeros(len(uv_n2))
     z_n[inside] = depth[row[inside].astype(int), col[inside].astype(int)]
     valid_n = inside & (z_n > 0)
-    X_c_n3 = np.where(valid_n[:, None], rays_n3 / np.where(valid_n, rays_n3[:, 2], 1.0)[:, None] * z_n[:, None], 0.0)
-    X_w_n3 = np.where(valid_n[:, None], X_c_n3 @ pose_d[:3, :3].T + pose_d[:3, 3], 0.0)
+    rays_v3 = rays_n3[valid_n]
+    X_w_n3 = np.zeros((len(uv_n2), 3))
+    X_w_n3[valid_n] = rays_v3 / rays_v3[:, 2:] * z_n[valid_n, None] @ pose_d[:3, :3].T + pose_d[:3, 3]
     return X_w_n3.T.reshape(3, h, w), valid_n.reshape(h, w)

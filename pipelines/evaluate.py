@@ -27,7 +27,7 @@ import torch
 
 from marepo.ace.ransac import relocalize
 from marepo.checkpoints import load_ace_encoder, load_ace_head
-from marepo.datasets import DatasetError, Problem, load_depth, read_scene
+from marepo.datasets import load_depth, read_scene
 from marepo.device import autocast, pick_device
 from marepo.geometry import scene_coordinates_from_depth
 from marepo.image import load_gray, preprocess
@@ -35,7 +35,7 @@ from marepo.logs import progress
 from marepo.metrics import THRESHOLDS, SceneMetrics, average_over_scenes, pose_errors, scene_metrics
 from marepo.regressor.checkpoint import load_marepo_regressor
 from pipelines import plots
-from pipelines.generate import ENCODER_KEY, head_key
+from pipelines.generate import ENCODER_KEY, head_key, require_depth
 from pipelines.pose_files import reference_pose_lines
 from pipelines.units import query_scan_index, resolve_scenes
 from pipelines.variants import original
@@ -103,10 +103,9 @@ def depth_coordinates(cfg, device: torch.device):
     preprocessed frames from their rendered depth (:func:`marepo.geometry.scene_coordinates_from_depth`;
     cells without depth are masked): the upper-bound ablation of ``benchmarks/accuracy.py``."""
     def coordinates(frames) -> tuple[torch.Tensor, np.ndarray, torch.Tensor]:
+        require_depth(frames)
         maps, masks, Ks = [], [], []
         for f in frames:
-            if f.depth_path is None:
-                raise DatasetError([Problem(str(f.image_path), None, "no depth map for this frame")])
             sample = original(load_gray(f.image_path), f.K_33, f.pose_c2w_44, cfg.preprocess)
             sc_3hw, valid_hw = scene_coordinates_from_depth(load_depth(f.depth_path), f.K_33, f.pose_c2w_44,
                                                             sample.K_33, sample.pose_c2w_44, sample.mask_hw.shape)

@@ -254,15 +254,13 @@ def run_depth_unit(gen_cfg: GenerateConfig, preprocess_cfg, unit: Unit, storage,
     :class:`marepo.datasets.DatasetError` naming them.
     """
     from marepo.ace.mapping import camera_centre_mean
-    from marepo.datasets import Problem, load_depth
+    from marepo.datasets import load_depth
     from marepo.geometry import scene_coordinates_from_depth
 
     payload = unit.payload
     scene = read_scene(Path(payload["dataset"]) / unit.scene, payload["layout"])
     frames = scene.scans[payload.get("query_scan", query_scan_index(unit.direction))].frames
-    missing = [Problem(str(f.image_path), None, "no depth map for this frame") for f in frames if f.depth_path is None]
-    if missing:
-        raise DatasetError(missing)
+    require_depth(frames)
     mean_3 = np.asarray(camera_centre_mean(scene.scans[map_scan_index(unit.direction)].frames), np.float64)
     depth_of: dict[int, np.ndarray] = {}  # the frame's variants come in one run of items
 
@@ -279,6 +277,14 @@ def run_depth_unit(gen_cfg: GenerateConfig, preprocess_cfg, unit: Unit, storage,
 
     return write_unit(gen_cfg, preprocess_cfg, unit, frames, coordinates, mean_3, unit.fingerprint.value,
                       storage, attempt, "cpu")
+
+
+def require_depth(frames) -> None:
+    """:class:`marepo.datasets.DatasetError` naming every frame without a depth map."""
+    from marepo.datasets import Problem
+    missing = [Problem(str(f.image_path), None, "no depth map for this frame") for f in frames if f.depth_path is None]
+    if missing:
+        raise DatasetError(missing)
 
 
 def write_unit(gen_cfg: GenerateConfig, preprocess_cfg, unit: Unit, frames, coordinates, mean_3: np.ndarray,

@@ -133,11 +133,13 @@ def pretrain_encoder(scenes, cfg: PretrainConfig, device: torch.device) -> tuple
         # The first steps run at the schedule's initial LR and time the step rate (the very first,
         # with its one-off setup costs, is left out of the rate).
         calibration = min(CALIBRATION_STEPS, cfg.steps - 1)
-        for k in range(calibration):
-            if k == 1:
-                t_rate = time.perf_counter()
+        if calibration:
             train_step()
-        rate = (calibration - 1) / max(time.perf_counter() - t_rate, 1e-9) if calibration > 1 else 0.0
+        timed = max(calibration - 1, 0)
+        t_rate = time.perf_counter()
+        for _ in range(timed):
+            train_step()
+        rate = timed / max(time.perf_counter() - t_rate, 1e-9)
         left_s = cfg.time_budget_s - (time.perf_counter() - t0)
         total_steps = int(np.clip(calibration + left_s * rate, calibration + 1, cfg.steps))
         log.info("pretrain: %.2f steps/s, %d steps fit the %.0f s budget", rate, total_steps, cfg.time_budget_s)

@@ -141,8 +141,9 @@ def _sample_hypotheses(X_n3: np.ndarray, uv_n2: np.ndarray, K_33: np.ndarray, cf
     while resolved < H:
         size = min(block, (H - resolved) * cfg.max_tries - tries)
         idx_m4 = rng.integers(0, n, size=(size, 4))
-        f_m43 = bearings(uv_n2[idx_m4].reshape(-1, 2), K_33).reshape(size, 4, 3)
-        ok_m, R_m33, t_m3 = _checked_p3p(X_n3[idx_m4], f_m43, uv_n2[idx_m4], K_33, cfg.threshold_px)
+        uv_m42 = uv_n2[idx_m4]
+        f_m43 = bearings(uv_m42.reshape(-1, 2), K_33).reshape(size, 4, 3)
+        ok_m, R_m33, t_m3 = _checked_p3p(X_n3[idx_m4], f_m43, uv_m42, K_33, cfg.threshold_px)
         passes = np.flatnonzero(ok_m)
         drawn, passed = drawn + size, passed + len(passes)
         cursor, next_pass = 0, 0
