@@ -26,6 +26,10 @@ Noise robustness (paper supplement): uniform noise in [-h, h] metres per axis (h
 scene coordinates, for fractions 0..100 %, then marepo (no fine-tuning). Seeds derive from
 ``run.seed``: a rerun reproduces every number except the timings.
 
+Training data: :func:`coordinate_quality` measures how well the generate stage's samples fit their
+own true pose (share of valid cells reprojecting within ``ransac.threshold_px``; 100 % for true
+coordinates), which tells a regressor that learned nothing apart from one that had nothing to learn.
+
 Upper bound (``--coordinates depth``): the same comparisons with every method given the *true*
 scene coordinates (from the rendered depth, :func:`marepo.geometry.scene_coordinates_from_depth`)
 instead of a head's, in the run folder ``<run.name>-depth``: the generate stage writes the same
@@ -62,6 +66,7 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from marepo.ace.mapping import camera_centre_mean  # noqa: E402
+from marepo.ace.quality import reprojection_inlier_ratio  # noqa: E402
 from marepo.checkpoints import load_ace_encoder, load_ace_head  # noqa: E402
 from marepo.datasets import read_scene  # noqa: E402
 from marepo.device import pick_device  # noqa: E402
@@ -70,7 +75,9 @@ from marepo.metrics import THRESHOLDS, SceneMetrics, average_over_scenes, pose_e
 from marepo.regressor.checkpoint import load_marepo_regressor, save_marepo_regressor  # noqa: E402
 from pipelines import evaluate, finetune  # noqa: E402
 from pipelines.generate import ENCODER_KEY, head_key, run_depth_unit  # noqa: E402
+from pipelines.manifest import manifest_key, read_manifest  # noqa: E402
 from pipelines.map_stage import report_key  # noqa: E402
+from pipelines.shards import decode_batch  # noqa: E402
 from pipelines.train import TrainConfig, WorkerEnv, train_worker  # noqa: E402
 from pipelines.units import Fingerprint, Unit, map_scan_index, query_scan_index, resolve_scenes  # noqa: E402
 
@@ -180,6 +187,30 @@ def per_scene_regressor(cfg, run_storage, scene: str, epochs: int,
     return model.eval(), seconds
 
 
+def coordinate_quality(storage, manifest, threshold_px: float, subsample: int, max_objects: int = 64) -> dict | None:
+    """How well training samples' scene coordinates fit their own true pose: per sample, the fraction
+    of its valid cells that reproject within ``threshold_px`` of their cell centre (the map stage's
+    inlier ratio, here on the scan the regressor learns from). Reads up to ``max_objects`` shard
+    objects of ``manifest`` (rows: ``key`` under ``storage``), evenly spaced; None for no manifest."""
+    if manifest is None or manifest.num_rows == 0:
+        return None
+    keys = manifest.column("key").to_pylist()
+    keys = [keys[int(i)] for i in np.unique(np.linspace(0, len(keys) - 1, min(max_objects, len(keys))).round())]
+    ratios, originals = [], []
+    for key in keys:
+        rows = decode_batch(storage.read_parquet(key))
+        for sc_3hw, valid_1hw, K_33, pose_c2w_44, variant in zip(rows["sc_b3hw"], rows["mask_b1hw"], rows["K_b33"],
+                                                                 rows["pose_c2w_b44"], rows["variant"]):
+            ratio = reprojection_inlier_ratio(torch.from_numpy(sc_3hw), K_33.astype(np.float64),
+                                              pose_c2w_44.astype(np.float64), threshold_px, subsample, valid_1hw[0])
+            ratios.append(ratio)
+            if variant < 0:
+                originals.append(ratio)
+    p10, median, p90 = np.nanquantile(ratios, [0.1, 0.5, 0.9])
+    return {"threshold_px": threshold_px, "objects": len(keys), "samples": len(ratios), "median": float(median),
+            "p10": float(p10), "p90": float(p90), "originals_median": float(np.nanmedian(originals))}
+
+
 def _finetune_seconds(run_storage) -> dict[str, float]:
     """Fine-tuning seconds (data + training) per scene, from the finetune stage's summary."""
     if not run_storage.exists("finetune/_SUCCESS"):
@@ -265,9 +296,12 @@ def run_accuracy(cfg, run_storage, per_scene_epochs: int | None = None,
         log.info("accuracy: scene %s done (query frames: %d)", scene_id, len(result.frame_names))
 
     methods = {m: _summarise(metrics[m], mapping[m]) for m in METHODS if metrics[m]}
+    has_manifest = run_storage.exists(manifest_key("generate"))
+    training_data = coordinate_quality(run_storage, read_manifest(run_storage, "generate") if has_manifest else None,
+                                       cfg.ransac.threshold_px, cfg.ransac.subsample)
     return {
         "run": cfg.run.name, "scenes": eval_scenes, "query_scan": query_scan_index("orig"),
-        "coordinates": coordinates, "per_scene_epochs": epochs, "methods": methods,
+        "coordinates": coordinates, "per_scene_epochs": epochs, "methods": methods, "training_data": training_data,
         "noise": {"half_width_m": noise_half_width_m, "model": "marepo",
                   "rows": [{"fraction": f, **_summarise(noise[f], [None] * len(noise[f]))} for f in noise_fractions]},
     }
@@ -310,6 +344,12 @@ def markdown(report: dict) -> str:
         avg = row["average"]
         lines.append(f"| {row['fraction'] * 100:.0f}% | {_cm_deg(avg)} | " +
                      " | ".join(f"{avg['pct'][n]:.1f}" for n in TABLE_THRESHOLDS) + " |")
+    data = report.get("training_data")
+    if data:
+        lines += ["", f"Training samples' scene coordinates under their true pose: median {data['median'] * 100:.1f} % "
+                  f"of valid cells within {data['threshold_px']:g} px (10th-90th percentile "
+                  f"{data['p10'] * 100:.1f}-{data['p90'] * 100:.1f} %; originals {data['originals_median'] * 100:.1f} %; "
+                  f"{data['samples']} samples of {data['objects']} shard objects)."]
     return "\n".join(lines) + "\n"
 
 

@@ -38,7 +38,7 @@ mapping:
   epochs: 16  # 1,024 iterations
 ransac:
   max_tries: 1000  # per hypothesis; bounds the time spent on a hopeless map
-pretrain:  # weights/ace_encoder_synth.pt: this, then 1800 more steps (docs/benchmarks/ace.md has both commands)
+pretrain:  # weights/ace_encoder_synth.pt: this, then 1800 and 4000 more steps (docs/benchmarks/ace.md has the commands)
   synth:  # 16 scenes of their own world (seed 1000), disjoint from every benchmark scene (seed 0)
     scenes: 16
     frames_per_scan: 40

@@ -110,6 +110,22 @@ def test_true_coordinates_mode_solves_ransac_exactly_and_trains_per_scene_from_d
     assert marepo_noise[0] == pytest.approx(report["methods"]["marepo"]["average"]["median_t_m"], abs=1e-9)
 
 
+def test_coordinate_quality_is_one_on_true_coordinates_and_low_on_a_weak_head(bench):
+    cfg, _, run_storage, report = bench
+    assert report["training_data"] is None  # this folder has no generate manifest
+    threshold, subsample = cfg.ransac.threshold_px, cfg.ransac.subsample
+    depth_data, depth_manifest = accuracy.depth_mapping_correspondences(cfg, run_storage.child("quality"), SCENE)
+    truth = accuracy.coordinate_quality(depth_data, depth_data.read_parquet("manifest.parquet"), threshold, subsample)
+    # True coordinates lie on their cells' rays: every valid cell of every sample, variants included.
+    assert truth["p10"] == 1.0 and truth["originals_median"] == 1.0
+    assert truth["samples"] == depth_manifest.n_frames * (1 + cfg.generate.variants)
+    head_data = run_storage.child(f"finetune/{SCENE}/data")  # the per-scene model's data: the head's coordinates
+    head = accuracy.coordinate_quality(head_data, head_data.read_parquet("manifest.parquet"), threshold, subsample)
+    assert head["samples"] == truth["samples"] and head["median"] < 0.5
+    text = accuracy.markdown({**report, "training_data": head})
+    assert f"median {head['median'] * 100:.1f} % of valid cells within 10 px" in text
+
+
 def test_rerun_reproduces_every_error_and_reuses_the_per_scene_model(bench):
     cfg, _, run_storage, report = bench
     model_bytes = run_storage.read_bytes(accuracy.per_scene_key(SCENE, 2))

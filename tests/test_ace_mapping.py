@@ -28,11 +28,11 @@ from pipelines.config import load_config
 
 CPU = torch.device("cpu")
 # Measured with the committed encoder (benchmarks/ace_demo.py, demo scene s00000, every 2nd query frame,
-# 2 threads; docs/benchmarks/ace.md): the demo head reaches 0.64 m / 10.1 deg median with a 0.41 mapping
-# inlier ratio; an untrained head 1.38 m / 110 deg and 0.0003. The gate sits between with ~1.5x margin
-# on the errors. It is far from ACE's published accuracy: the encoder is the project's own, pretrained
-# for ~1.5 CPU-hours on 16 synthetic scenes (the official one is not available here).
-THRESHOLDS = QualityThresholds(max_median_t_m=1.0, max_median_r_deg=15.0, min_inlier_ratio=0.3)
+# 2 threads; docs/benchmarks/ace.md): the demo head reaches 0.81 m / 12.5 deg median with a 0.57 mapping
+# inlier ratio; an untrained head 1.38 m / 110 deg and 0.0003. The gate sits between (~1.2x margin on
+# the errors, 1.4x on the inlier ratio). It is far from ACE's published accuracy: the encoder is the
+# project's own, pretrained for ~2 CPU-hours on 16 synthetic scenes (the official one is not available).
+THRESHOLDS = QualityThresholds(max_median_t_m=1.0, max_median_r_deg=15.0, min_inlier_ratio=0.4)
 
 
 @pytest.fixture(scope="module")
