@@ -296,9 +296,8 @@ def run_accuracy(cfg, run_storage, per_scene_epochs: int | None = None,
         log.info("accuracy: scene %s done (query frames: %d)", scene_id, len(result.frame_names))
 
     methods = {m: _summarise(metrics[m], mapping[m]) for m in METHODS if metrics[m]}
-    has_manifest = run_storage.exists(manifest_key("generate"))
-    training_data = coordinate_quality(run_storage, read_manifest(run_storage, "generate") if has_manifest else None,
-                                       cfg.ransac.threshold_px, cfg.ransac.subsample)
+    manifest = read_manifest(run_storage, "generate") if run_storage.exists(manifest_key("generate")) else None
+    training_data = coordinate_quality(run_storage, manifest, cfg.ransac.threshold_px, cfg.ransac.subsample)
     return {
         "run": cfg.run.name, "scenes": eval_scenes, "query_scan": query_scan_index("orig"),
         "coordinates": coordinates, "per_scene_epochs": epochs, "methods": methods, "training_data": training_data,
