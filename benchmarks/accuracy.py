@@ -28,7 +28,8 @@ scene coordinates, for fractions 0..100 %, then marepo (no fine-tuning). Seeds d
 
 Training data: :func:`coordinate_quality` measures how well the generate stage's samples fit their
 own true pose (share of valid cells reprojecting within ``ransac.threshold_px``; 100 % for true
-coordinates), which tells a regressor that learned nothing apart from one that had nothing to learn.
+coordinates), which tells a regressor that learned nothing apart from one that had nothing to learn,
+also binned by the distance from the sample's camera to the nearest camera of its head's mapping scan.
 
 Upper bound (``--coordinates depth``): the same comparisons with every method given the *true*
 scene coordinates (from the rendered depth, :func:`marepo.geometry.scene_coordinates_from_depth`)
@@ -100,6 +101,7 @@ DEPTH_METHODS: dict[str, str] = {
 NOISE_FRACTIONS: tuple[float, ...] = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
 NOISE_HALF_WIDTH_M = 0.10
 TABLE_THRESHOLDS = tuple(name for name, _, _ in THRESHOLDS[:3])
+VIEW_DISTANCE_EDGES_M = (0.5, 1.0, 2.0)  # training data's coordinate quality by distance to the mapping scan
 
 
 class UniformNoise:
@@ -187,28 +189,67 @@ def per_scene_regressor(cfg, run_storage, scene: str, epochs: int,
     return model.eval(), seconds
 
 
-def coordinate_quality(storage, manifest, threshold_px: float, subsample: int, max_objects: int = 64) -> dict | None:
+def coordinate_quality(storage, manifest, threshold_px: float, subsample: int, mapping_centres=None,
+                       max_objects: int = 64) -> dict | None:
     """How well training samples' scene coordinates fit their own true pose: per sample, the fraction
     of its valid cells that reproject within ``threshold_px`` of their cell centre (the map stage's
     inlier ratio, here on the scan the regressor learns from). Reads up to ``max_objects`` shard
-    objects of ``manifest`` (rows: ``key`` under ``storage``), evenly spaced; None for no manifest."""
+    objects of ``manifest`` (rows: ``key`` under ``storage``), evenly spaced; None for no manifest.
+
+    ``mapping_centres(scene, direction) -> (N, 3)`` (the camera centres of the head's mapping scan,
+    world frame) adds ``by_view_distance``: the same measure binned by the distance from the sample's
+    camera centre to the nearest mapping camera, which separates what the encoder does not carry
+    across scans (lighting, small viewpoint changes) from views the mapping scan never came near."""
     if manifest is None or manifest.num_rows == 0:
         return None
     keys = manifest.column("key").to_pylist()
     keys = [keys[int(i)] for i in np.unique(np.linspace(0, len(keys) - 1, min(max_objects, len(keys))).round())]
-    ratios, originals = [], []
+    ratios, originals, distances = [], [], []
     for key in keys:
         rows = decode_batch(storage.read_parquet(key))
-        for sc_3hw, valid_1hw, K_33, pose_c2w_44, variant in zip(rows["sc_b3hw"], rows["mask_b1hw"], rows["K_b33"],
-                                                                 rows["pose_c2w_b44"], rows["variant"]):
+        for i, (sc_3hw, valid_1hw, K_33, pose_c2w_44) in enumerate(zip(rows["sc_b3hw"], rows["mask_b1hw"],
+                                                                       rows["K_b33"], rows["pose_c2w_b44"])):
             ratio = reprojection_inlier_ratio(torch.from_numpy(sc_3hw), K_33.astype(np.float64),
                                               pose_c2w_44.astype(np.float64), threshold_px, subsample, valid_1hw[0])
             ratios.append(ratio)
-            if variant < 0:
+            if rows["variant"][i] < 0:
                 originals.append(ratio)
+            if mapping_centres is not None:
+                # Shard poses are relative to the head's mean; the dataset's centres are in the world frame.
+                centre_3 = pose_c2w_44[:3, 3].astype(np.float64) + rows["mean_b3"][i]
+                centres_n3 = mapping_centres(rows["scene"][i], rows["direction"][i])
+                distances.append(float(np.linalg.norm(centres_n3 - centre_3, axis=1).min()))
     p10, median, p90 = np.nanquantile(ratios, [0.1, 0.5, 0.9])
-    return {"threshold_px": threshold_px, "objects": len(keys), "samples": len(ratios), "median": float(median),
-            "p10": float(p10), "p90": float(p90), "originals_median": float(np.nanmedian(originals))}
+    out = {"threshold_px": threshold_px, "objects": len(keys), "samples": len(ratios), "median": float(median),
+           "p10": float(p10), "p90": float(p90), "originals_median": float(np.nanmedian(originals))}
+    if mapping_centres is not None:
+        out["by_view_distance"] = _binned_medians(np.asarray(distances), np.asarray(ratios), VIEW_DISTANCE_EDGES_M)
+    return out
+
+
+def _binned_medians(x_n: np.ndarray, y_n: np.ndarray, edges: tuple[float, ...]) -> list[dict]:
+    """Median of ``y`` in the bins ``[0, e0), [e0, e1), ..., [e_last, inf)`` of ``x``; empty bins left out.
+    The open bin's ``to_m`` is None (JSON has no infinity)."""
+    bounds = (0.0, *edges, float("inf"))
+    bins = []
+    for lo, hi in zip(bounds[:-1], bounds[1:]):
+        inside = (x_n >= lo) & (x_n < hi)
+        if inside.any():
+            bins.append({"from_m": lo, "to_m": None if hi == float("inf") else hi, "samples": int(inside.sum()),
+                         "median": float(np.nanmedian(y_n[inside]))})
+    return bins
+
+
+def scan_centres(cfg):
+    """``(scene, direction) -> (N, 3)`` camera centres of the direction's mapping scan, from the dataset."""
+    cache: dict[tuple[str, str], np.ndarray] = {}
+
+    def centres(scene: str, direction: str) -> np.ndarray:
+        if (scene, direction) not in cache:
+            frames = read_scene(Path(cfg.run.dataset) / scene, cfg.run.layout).scans[map_scan_index(direction)].frames
+            cache[scene, direction] = np.stack([np.asarray(f.pose_c2w_44, np.float64)[:3, 3] for f in frames])
+        return cache[scene, direction]
+    return centres
 
 
 def _finetune_seconds(run_storage) -> dict[str, float]:
@@ -297,7 +338,8 @@ def run_accuracy(cfg, run_storage, per_scene_epochs: int | None = None,
 
     methods = {m: _summarise(metrics[m], mapping[m]) for m in METHODS if metrics[m]}
     manifest = read_manifest(run_storage, "generate") if run_storage.exists(manifest_key("generate")) else None
-    training_data = coordinate_quality(run_storage, manifest, cfg.ransac.threshold_px, cfg.ransac.subsample)
+    training_data = coordinate_quality(run_storage, manifest, cfg.ransac.threshold_px, cfg.ransac.subsample,
+                                       scan_centres(cfg))
     return {
         "run": cfg.run.name, "scenes": eval_scenes, "query_scan": query_scan_index("orig"),
         "coordinates": coordinates, "per_scene_epochs": epochs, "methods": methods, "training_data": training_data,
@@ -308,6 +350,10 @@ def run_accuracy(cfg, run_storage, per_scene_epochs: int | None = None,
 
 def _cm_deg(entry: dict) -> str:
     return f"{entry['median_t_m'] * 100:.1f} / {entry['median_r_deg']:.2f}"
+
+
+def _range_m(lo: float, hi: float | None) -> str:
+    return f">= {lo:g} m" if hi is None else f"{lo:g}-{hi:g} m"
 
 
 def _number(value: float | None, fmt: str) -> str:
@@ -349,6 +395,11 @@ def markdown(report: dict) -> str:
                   f"of valid cells within {data['threshold_px']:g} px (10th-90th percentile "
                   f"{data['p10'] * 100:.1f}-{data['p90'] * 100:.1f} %; originals {data['originals_median'] * 100:.1f} %; "
                   f"{data['samples']} samples of {data['objects']} shard objects)."]
+        if data.get("by_view_distance"):
+            lines += ["", "By distance from the sample's camera to the nearest camera of its head's mapping scan:", "",
+                      "| distance | samples | median share within threshold |", "|---|---|---|"]
+            lines += [f"| {_range_m(b['from_m'], b['to_m'])} | {b['samples']} | {b['median'] * 100:.1f} % |"
+                      for b in data["by_view_distance"]]
     return "\n".join(lines) + "\n"
 
 

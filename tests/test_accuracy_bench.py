@@ -115,15 +115,33 @@ def test_coordinate_quality_is_one_on_true_coordinates_and_low_on_a_weak_head(be
     assert report["training_data"] is None  # this folder has no generate manifest
     threshold, subsample = cfg.ransac.threshold_px, cfg.ransac.subsample
     depth_data, depth_manifest = accuracy.depth_mapping_correspondences(cfg, run_storage.child("quality"), SCENE)
-    truth = accuracy.coordinate_quality(depth_data, depth_data.read_parquet("manifest.parquet"), threshold, subsample)
+    truth = accuracy.coordinate_quality(depth_data, depth_data.read_parquet("manifest.parquet"), threshold, subsample,
+                                        accuracy.scan_centres(cfg))
     # True coordinates lie on their cells' rays: every valid cell of every sample, variants included.
     assert truth["p10"] == 1.0 and truth["originals_median"] == 1.0
     assert truth["samples"] == depth_manifest.n_frames * (1 + cfg.generate.variants)
+    # These samples are the mapping scan's own frames: each is 0 m from a mapping camera (the shard
+    # poses are mean-relative, so a centre not moved back to the world frame would land metres away).
+    assert truth["by_view_distance"] == [{"from_m": 0.0, "to_m": accuracy.VIEW_DISTANCE_EDGES_M[0],
+                                          "samples": truth["samples"], "median": 1.0}]
     head_data = run_storage.child(f"finetune/{SCENE}/data")  # the per-scene model's data: the head's coordinates
     head = accuracy.coordinate_quality(head_data, head_data.read_parquet("manifest.parquet"), threshold, subsample)
     assert head["samples"] == truth["samples"] and head["median"] < 0.5
+    assert "by_view_distance" not in head
     text = accuracy.markdown({**report, "training_data": head})
     assert f"median {head['median'] * 100:.1f} % of valid cells within 10 px" in text
+    bins = [{"from_m": 0.0, "to_m": 0.5, "samples": 3, "median": 0.25},
+            {"from_m": 2.0, "to_m": None, "samples": 1, "median": 0.0}]
+    text = accuracy.markdown({**report, "training_data": {**head, "by_view_distance": bins}})
+    assert "| 0-0.5 m | 3 | 25.0 % |" in text and "| >= 2 m | 1 | 0.0 % |" in text
+
+
+def test_binned_medians_puts_each_value_in_its_half_open_bin():
+    x_n = np.array([0.0, 0.49, 0.5, 1.5, 7.0, 2.0])
+    y_n = np.array([1.0, 0.0, 0.3, 0.5, 0.2, 0.4])
+    bins = accuracy._binned_medians(x_n, y_n, (0.5, 1.0, 2.0))
+    assert [(b["from_m"], b["to_m"], b["samples"], b["median"]) for b in bins] == [
+        (0.0, 0.5, 2, 0.5), (0.5, 1.0, 1, 0.3), (1.0, 2.0, 1, 0.5), (2.0, None, 2, pytest.approx(0.3))]
 
 
 def test_rerun_reproduces_every_error_and_reuses_the_per_scene_model(bench):
