@@ -71,6 +71,10 @@ class GenerateConfig:
     device: str = "auto"
     mixed_precision: bool = False  # fp16 autocast, CUDA only
     verify: Literal["size", "checksum"] = "size"  # how finished units are checked on resume
+    # > 0: only query frames whose camera centre lies within this many metres of a camera of the
+    # head's mapping scan (true poses) become samples; 0 = every query frame, as the paper. A view the
+    # mapping scan never came near gets coordinates that carry almost no pose (docs/benchmarks/accuracy.md).
+    max_view_distance_m: float = 0.0
 
     def validate(self) -> None:
         if self.variants < 0:
@@ -85,10 +89,14 @@ class GenerateConfig:
             raise ValueError("batch_size, rows_per_shard and prefetch_batches must be >= 1")
         if self.num_cpus <= 0 or self.num_gpus < 0 or self.max_retries < 0:
             raise ValueError("num_cpus must be > 0, num_gpus and max_retries >= 0")
+        if self.max_view_distance_m < 0:
+            raise ValueError(f"max_view_distance_m: expected >= 0 (0 = every frame), got {self.max_view_distance_m}")
 
     def output_settings(self) -> dict:
-        """The fields that determine the rows (fingerprinted); placement and checking are left out."""
-        return {k: v for k, v in to_dict(self).items() if k not in placement.FIELDS}
+        """The fields that determine the rows (fingerprinted); placement and checking are left out, and
+        ``max_view_distance_m`` while it is 0 (it came later: earlier run folders keep their fingerprints)."""
+        return {k: v for k, v in to_dict(self).items()
+                if k not in placement.FIELDS and not (k == "max_view_distance_m" and v == 0)}
 
     @property
     def variant_spec(self) -> VariantSpec:
@@ -210,6 +218,22 @@ def _get(q: queue.Queue, stop: threading.Event):
     raise _Stopped()
 
 
+def unit_frames(gen_cfg: GenerateConfig, scene, unit: Unit) -> list:
+    """The frames unit ``unit`` turns into samples: its query scan (the payload's ``query_scan``, else
+    the scan the head did not map), within ``gen_cfg.max_view_distance_m`` of the mapping scan's cameras."""
+    frames = scene.scans[unit.payload.get("query_scan", query_scan_index(unit.direction))].frames
+    if gen_cfg.max_view_distance_m <= 0:
+        return list(frames)
+    centres_n3 = np.stack([f.pose_c2w_44[:3, 3] for f in scene.scans[map_scan_index(unit.direction)].frames])
+    near = [f for f in frames
+            if np.linalg.norm(centres_n3 - f.pose_c2w_44[:3, 3], axis=1).min() <= gen_cfg.max_view_distance_m]
+    if not near:  # a scene whose scans never meet: recorded and skipped (DatasetError quarantines)
+        from marepo.datasets import Problem
+        raise DatasetError([Problem(str(scene.root), None, f"{unit.name}: no query frame within "
+                                    f"generate.max_view_distance_m={gen_cfg.max_view_distance_m} m of the mapping scan")])
+    return near
+
+
 def run_generate_unit(gen_cfg: GenerateConfig, preprocess_cfg, unit: Unit, storage, attempt: int,
                       out=None) -> UnitResult:
     """Generate and write one head's shards; returns the object records for the marker.
@@ -223,7 +247,7 @@ def run_generate_unit(gen_cfg: GenerateConfig, preprocess_cfg, unit: Unit, stora
 
     payload = unit.payload
     scene = read_scene(Path(payload["dataset"]) / unit.scene, payload["layout"])
-    frames = scene.scans[payload.get("query_scan", query_scan_index(unit.direction))].frames
+    frames = unit_frames(gen_cfg, scene, unit)
     set_threads(gen_cfg.num_cpus)
     device = pick_device(gen_cfg.device)
     encoder = cached_encoder(storage, payload["encoder_sha256"], device)
@@ -259,7 +283,7 @@ def run_depth_unit(gen_cfg: GenerateConfig, preprocess_cfg, unit: Unit, storage,
 
     payload = unit.payload
     scene = read_scene(Path(payload["dataset"]) / unit.scene, payload["layout"])
-    frames = scene.scans[payload.get("query_scan", query_scan_index(unit.direction))].frames
+    frames = unit_frames(gen_cfg, scene, unit)
     require_depth(frames)
     mean_3 = np.asarray(camera_centre_mean(scene.scans[map_scan_index(unit.direction)].frames), np.float64)
     depth_of: dict[int, np.ndarray] = {}  # the frame's variants come in one run of items

@@ -1,5 +1,6 @@
 """One ``generate`` unit end to end without Ray: row layout, geometry of the variants, determinism."""
 
+import dataclasses
 import hashlib
 import io
 import shutil
@@ -198,6 +199,36 @@ def test_depth_unit_writes_the_same_samples_with_true_coordinates(unit_world, tm
     with pytest.raises(DatasetError, match=r"seq1/frame_00002\.jpg.*no depth"):
         generate.run_depth_unit(GEN, PRE, bad_unit, storage, 1)
     assert DatasetError in stage.quarantine_on
+
+
+def test_max_view_distance_keeps_only_query_frames_near_the_mapping_scan(unit_world, tmp_path):
+    w = unit_world
+    centres_n3 = np.stack([f.pose_c2w_44[:3, 3] for f in w.scene.scans[0].frames])
+    nearest = {f.frame_id: np.linalg.norm(centres_n3 - f.pose_c2w_44[:3, 3], axis=1).min()
+               for f in w.scene.scans[1].frames}
+    limit = float(np.median(list(nearest.values())))
+    near_ids = [i for i, d in nearest.items() if d <= limit]
+    assert 0 < len(near_ids) < len(nearest)
+    cfg = dataclasses.replace(GEN, max_view_distance_m=limit)
+    unit = Unit("generate", "s00000", "orig", Fingerprint({"coordinates": "depth"}),
+                {k: w.unit.payload[k] for k in ("dataset", "layout", "seed")})
+    assert [f.frame_id for f in generate.unit_frames(cfg, w.scene, unit)] == near_ids
+    assert len(generate.unit_frames(GEN, w.scene, unit)) == len(nearest)  # 0: every query frame
+    storage = Storage.from_uri(tmp_path / "near-run")
+    stage = generate.depth_stage_def(SimpleNamespace(generate=cfg, preprocess=PRE))
+    assert markers.run_unit(stage, unit, storage)["rows"] == len(near_ids) * (1 + cfg.variants)
+    marker = storage.read_json(markers.marker_key("generate", unit.name))
+    rows = shards.decode_batch(storage.read_parquet([o["key"] for o in marker["objects"]]))
+    assert sorted(set(rows["frame"])) == sorted(near_ids)
+    # Fingerprinted when set; left out at 0 so run folders from before the option keep theirs.
+    assert cfg.output_settings()["max_view_distance_m"] == limit
+    assert "max_view_distance_m" not in GEN.output_settings()
+    # Scans that never meet: the scene is named and quarantined, not silently empty.
+    far = dataclasses.replace(GEN, max_view_distance_m=0.5 * min(nearest.values()))
+    with pytest.raises(DatasetError, match=r"s00000.*no query frame within generate\.max_view_distance_m"):
+        generate.unit_frames(far, w.scene, unit)
+    with pytest.raises(ValueError, match="max_view_distance_m"):
+        dataclasses.replace(GEN, max_view_distance_m=-1.0).validate()
 
 
 def test_rerun_produces_identical_objects(unit_world):
