@@ -240,7 +240,7 @@ def run_generate_unit(gen_cfg: GenerateConfig, preprocess_cfg, unit: Unit, stora
 
     The encoder and the head of ``unit.direction`` are read from ``storage``, the shards are written to
     ``out`` (default ``storage``). The frames are the scan the head did not map, unless the payload
-    names another (``query_scan``: marepo_S fine-tunes on the head's own mapping scan).
+    names another (``query_scan``: marepo_S fine-tunes on the head's own mapping scan); :func:`unit_frames`.
     """
     from marepo.checkpoints import load_ace_head
     from marepo.device import autocast, pick_device
