@@ -66,7 +66,7 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from marepo.ace.mapping import camera_centre_mean  # noqa: E402
+from marepo.ace.mapping import camera_centre_mean, camera_centres_n3  # noqa: E402
 from marepo.ace.quality import reprojection_inlier_ratio  # noqa: E402
 from marepo.checkpoints import load_ace_encoder, load_ace_head  # noqa: E402
 from marepo.datasets import read_scene  # noqa: E402
@@ -75,12 +75,13 @@ from marepo.geometry import make_pose  # noqa: E402
 from marepo.metrics import THRESHOLDS, SceneMetrics, average_over_scenes, pose_errors, scene_metrics  # noqa: E402
 from marepo.regressor.checkpoint import load_marepo_regressor, save_marepo_regressor  # noqa: E402
 from pipelines import evaluate, finetune  # noqa: E402
-from pipelines.generate import ENCODER_KEY, head_key, run_depth_unit  # noqa: E402
+from pipelines.generate import ENCODER_KEY, head_key, nearest_camera_distance_m, run_depth_unit  # noqa: E402
 from pipelines.manifest import manifest_key, read_manifest  # noqa: E402
 from pipelines.map_stage import report_key  # noqa: E402
 from pipelines.shards import decode_batch  # noqa: E402
 from pipelines.train import TrainConfig, WorkerEnv, train_worker  # noqa: E402
-from pipelines.units import Fingerprint, Unit, map_scan_index, query_scan_index, resolve_scenes  # noqa: E402
+from pipelines.units import (DIRECTIONS, Fingerprint, Unit, map_scan_index, query_scan_index,  # noqa: E402
+                             resolve_scenes)
 
 log = logging.getLogger("accuracy")
 
@@ -217,8 +218,8 @@ def coordinate_quality(storage, manifest, threshold_px: float, subsample: int, m
             if mapping_centres is not None:
                 # Shard poses are relative to the head's mean; the dataset's centres are in the world frame.
                 centre_3 = pose_c2w_44[:3, 3].astype(np.float64) + rows["mean_b3"][i]
-                centres_n3 = mapping_centres(rows["scene"][i], rows["direction"][i])
-                distances.append(float(np.linalg.norm(centres_n3 - centre_3, axis=1).min()))
+                scan_n3 = mapping_centres(rows["scene"][i], rows["direction"][i])
+                distances.append(float(nearest_camera_distance_m(centre_3[None], scan_n3)[0]))
     p10, median, p90 = np.nanquantile(ratios, [0.1, 0.5, 0.9])
     out = {"threshold_px": threshold_px, "objects": len(keys), "samples": len(ratios), "median": float(median),
            "p10": float(p10), "p90": float(p90), "originals_median": float(np.nanmedian(originals))}
@@ -241,13 +242,14 @@ def _binned_medians(x_n: np.ndarray, y_n: np.ndarray, edges: tuple[float, ...]) 
 
 
 def scan_centres(cfg):
-    """``(scene, direction) -> (N, 3)`` camera centres of the direction's mapping scan, from the dataset."""
+    """``(scene, direction) -> (N, 3)`` camera centres of the direction's mapping scan, from the dataset
+    (each scene read once)."""
     cache: dict[tuple[str, str], np.ndarray] = {}
 
     def centres(scene: str, direction: str) -> np.ndarray:
         if (scene, direction) not in cache:
-            frames = read_scene(Path(cfg.run.dataset) / scene, cfg.run.layout).scans[map_scan_index(direction)].frames
-            cache[scene, direction] = np.stack([np.asarray(f.pose_c2w_44, np.float64)[:3, 3] for f in frames])
+            scans = read_scene(Path(cfg.run.dataset) / scene, cfg.run.layout).scans
+            cache.update({(scene, d): camera_centres_n3(scans[map_scan_index(d)].frames) for d in DIRECTIONS})
         return cache[scene, direction]
     return centres
 

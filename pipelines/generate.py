@@ -218,15 +218,21 @@ def _get(q: queue.Queue, stop: threading.Event):
     raise _Stopped()
 
 
+def nearest_camera_distance_m(centres_m3: np.ndarray, scan_centres_n3: np.ndarray) -> np.ndarray:
+    """Distance (m) from each camera centre ``(M, 3)`` to the nearest of a scan's ``(N, 3)``: ``(M,)``."""
+    return np.linalg.norm(centres_m3[:, None, :] - scan_centres_n3[None, :, :], axis=2).min(axis=1)
+
+
 def unit_frames(gen_cfg: GenerateConfig, scene, unit: Unit) -> list:
     """The frames unit ``unit`` turns into samples: its query scan (the payload's ``query_scan``, else
     the scan the head did not map), within ``gen_cfg.max_view_distance_m`` of the mapping scan's cameras."""
+    from marepo.ace.mapping import camera_centres_n3
     frames = scene.scans[unit.payload.get("query_scan", query_scan_index(unit.direction))].frames
     if gen_cfg.max_view_distance_m <= 0:
         return list(frames)
-    centres_n3 = np.stack([f.pose_c2w_44[:3, 3] for f in scene.scans[map_scan_index(unit.direction)].frames])
-    near = [f for f in frames
-            if np.linalg.norm(centres_n3 - f.pose_c2w_44[:3, 3], axis=1).min() <= gen_cfg.max_view_distance_m]
+    distance_n = nearest_camera_distance_m(camera_centres_n3(frames),
+                                           camera_centres_n3(scene.scans[map_scan_index(unit.direction)].frames))
+    near = [f for f, d in zip(frames, distance_n) if d <= gen_cfg.max_view_distance_m]
     if not near:  # a scene whose scans never meet: recorded and skipped (DatasetError quarantines)
         from marepo.datasets import Problem
         raise DatasetError([Problem(str(scene.root), None, f"{unit.name}: no query frame within "
@@ -240,7 +246,8 @@ def run_generate_unit(gen_cfg: GenerateConfig, preprocess_cfg, unit: Unit, stora
 
     The encoder and the head of ``unit.direction`` are read from ``storage``, the shards are written to
     ``out`` (default ``storage``). The frames are the scan the head did not map, unless the payload
-    names another (``query_scan``: marepo_S fine-tunes on the head's own mapping scan); :func:`unit_frames`.
+    names another (``query_scan``: marepo_S fine-tunes on the head's own mapping scan), as
+    :func:`unit_frames` selects them.
     """
     from marepo.checkpoints import load_ace_head
     from marepo.device import autocast, pick_device

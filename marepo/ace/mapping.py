@@ -92,9 +92,14 @@ def reprojection_loss(sc_n3: torch.Tensor, uv_n2: torch.Tensor, w2c_n34: torch.T
     return (loss_valid + loss_invalid) / sc_n3.shape[0], valid
 
 
+def camera_centres_n3(frames) -> np.ndarray:
+    """World-frame camera centres ``(N, 3)`` float64 of dataset frames (their c2w translations)."""
+    return np.stack([np.asarray(f.pose_c2w_44, np.float64)[:3, 3] for f in frames])
+
+
 def camera_centre_mean(frames) -> np.ndarray:
     """ACE's map mean: the mean camera centre of the mapping frames (un-augmented c2w translations)."""
-    return np.mean([np.asarray(f.pose_c2w_44, np.float64)[:3, 3] for f in frames], axis=0)
+    return camera_centres_n3(frames).mean(axis=0)
 
 
 def round_to_fp16(head: Head) -> Head:
