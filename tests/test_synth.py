@@ -93,6 +93,37 @@ def test_depth_agrees_between_the_two_scans(scene):
     assert gaps.max() > 0.5
 
 
+def test_relight_query_off_lights_both_scans_alike(tmp_path):
+    """Off (7-Scenes-like): a surface point has the colour in the query scan that it has in the mapping
+    scan (diffuse shading, same sun and exposure); on (the default, Map-free-like) it does not. The
+    mapping scan and the geometry are the same either way."""
+    relit_root = generate_dataset(CONSISTENCY, "mapfree", tmp_path / "relit")
+    same_cfg = dataclasses.replace(CONSISTENCY, relight_query=False)
+    same_root = generate_dataset(same_cfg, "mapfree", tmp_path / "same")
+    assert same_cfg.scene_fingerprint("mapfree", 0) != CONSISTENCY.scene_fingerprint("mapfree", 0)
+    relit, same = (read_scene(root / "s00000", "mapfree") for root in (relit_root, same_root))
+    for a, b in zip(relit.scans[0].frames, same.scans[0].frames):
+        assert a.image_path.read_bytes() == b.image_path.read_bytes()
+    for a, b in zip(relit.scans[1].frames, same.scans[1].frames):
+        assert np.array_equal(a.pose_c2w_44, b.pose_c2w_44)
+        assert np.array_equal(load_depth(a.depth_path), load_depth(b.depth_path))
+
+    def colour_gap(scene):
+        """Median |grey level difference| of pixels that see the same surface point in both scans."""
+        gaps = []
+        for a in scene.scans[0].frames[::2]:
+            for b in scene.scans[1].frames[::2]:
+                agree, _, visible, src, dst = reproject(a, b)
+                if agree * visible > 0.2:
+                    gaps.append(np.abs(load_gray(a.image_path)[src].astype(float)
+                                       - load_gray(b.image_path)[dst].astype(float)))
+        assert gaps, "no overlapping frame pair"
+        return float(np.median(np.concatenate(gaps)))
+
+    same_gap, relit_gap = colour_gap(same), colour_gap(relit)
+    assert same_gap < 0.5 * relit_gap, (same_gap, relit_gap)
+
+
 def test_scans_are_smooth_hand_held_paths(scene):
     for scan in scene.scans:
         poses = np.array([f.pose_c2w_44 for f in scan.frames])

@@ -33,6 +33,9 @@ class SynthConfig:
     write_depth: bool = True   # 16-bit mm z-depth next to every frame
     calibration: Literal["focal", "K"] = "focal"  # dsac layout: single focal (7-Scenes style) or 3x3 K
     sensor_noise: float = 1.5  # std of per-pixel noise in 8-bit levels
+    # True: the query scan is another visit (sun moved, new exposure and white balance), as Map-free;
+    # False: both scans under the mapping scan's light, as 7-Scenes (same room, same lamps).
+    relight_query: bool = True
 
     def validate(self) -> None:
         if self.scenes < 1 or self.frames_per_scan < 2:
@@ -60,6 +63,8 @@ class SynthConfig:
         """Hash of everything that determines scene ``index``'s files (not the scene count)."""
         settings = asdict(self)
         settings.pop("scenes")
+        if self.relight_query:  # the default, and the only behaviour before the option: scenes keep their hash
+            settings.pop("relight_query")
         payload = json.dumps({"version": GENERATOR_VERSION, "layout": layout, "index": index, **settings},
                              sort_keys=True)
         return hashlib.sha256(payload.encode()).hexdigest()[:16]
