@@ -15,16 +15,22 @@ the same scene coordinates of the scene's ``orig`` head (:func:`pipelines.evalua
   :func:`pipelines.finetune.mapping_correspondences`, and the training loop
   :func:`pipelines.train.train_worker`), with the main training's schedule (``regressor.optim``:
   one-cycle, batch, jitter) for ``--per-scene-epochs`` epochs (default ``regressor.optim.epochs``);
+* ``marepo_true`` (with ``--true-regressor RUN``): the regressor of the upper-bound run below, trained
+  on true coordinates, given the heads' coordinates: do they carry the pose for a regressor that has
+  learned map-relative pose?
 * ``constant``: every query gets the mean mapping pose (mean camera centre, chordal mean rotation).
 
 Metrics (:mod:`marepo.metrics`): per-scene median cm / deg, % within 5cm/5deg, 10cm/5deg, 50cm/5deg,
 fps (encoder + head + the method's solver on this device) and mapping time (ACE head training, plus
 the fine-tuning / from-scratch training where the method needs it), averaged as the mean over scenes.
 
-Noise robustness (paper supplement): uniform noise in [-h, h] metres per axis (h = ``--noise-m``,
-0.10 by default: our world is metric at Map-free scale) added to a random fraction of each image's
-scene coordinates, for fractions 0..100 %, then marepo (no fine-tuning). Seeds derive from
-``run.seed``: a rerun reproduces every number except the timings.
+Noise robustness (paper supplement): uniform noise in [-h, h] metres per axis added to a random
+fraction of each image's scene coordinates, for fractions 0..100 %, then marepo (no fine-tuning);
+one table per h of ``--noise-m`` (0.10 and 0.50 m by default, the paper's two rows: our world is
+metric at Map-free scale). Seeds derive from ``run.seed``: a rerun reproduces every number except
+the timings. Beside it, :func:`query_coordinate_error` measures the heads' own coordinates on the
+query scans in the same units (3D error against the rendered depth; share within 10 and 50 cm), so
+the two read together: how much error marepo tolerates, and how much the heads hand it.
 
 Training data: :func:`coordinate_quality` measures how well the generate stage's samples fit their
 own true pose (share of valid cells reprojecting within ``ransac.threshold_px``; 100 % for true
@@ -90,6 +96,7 @@ METHODS: dict[str, str] = {
     "marepo": "marepo",
     "marepo_s": "marepo_S",
     "per_scene": "per-scene regressor (from scratch)",
+    "marepo_true": "marepo trained on true coordinates, given the heads'",
     "constant": "constant pose (mean mapping pose)",
 }
 # Row names when every method gets the true coordinates (``--coordinates depth``).
@@ -100,7 +107,8 @@ DEPTH_METHODS: dict[str, str] = {
     "constant": METHODS["constant"],
 }
 NOISE_FRACTIONS: tuple[float, ...] = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
-NOISE_HALF_WIDTH_M = 0.10
+NOISE_HALF_WIDTHS_M: tuple[float, ...] = (0.10, 0.50)  # the paper supplement's two rows
+COORDINATE_ERROR_EDGES_M = (0.10, 0.50)  # heads' 3D errors on the query scans, at the same magnitudes
 TABLE_THRESHOLDS = tuple(name for name, _, _ in THRESHOLDS[:3])
 VIEW_DISTANCE_EDGES_M = (0.5, 1.0, 2.0)  # training data's coordinate quality by distance to the mapping scan
 
@@ -275,17 +283,38 @@ def _summarise(per_scene: list[SceneMetrics], mapping_s: list[float | None]) -> 
     return {"scenes": [_metrics_dict(m, s) for m, s in zip(per_scene, mapping_s)], "average": avg}
 
 
+def query_coordinate_error(cfg, source, frames, device: torch.device) -> dict:
+    """How far ``source``'s scene coordinates (a head's, world frame) lie from the true ones of the same
+    cells (rendered depth, :func:`pipelines.evaluate.depth_coordinates`) on ``frames``: the median 3D
+    error and the share of cells within each of ``COORDINATE_ERROR_EDGES_M`` (the noise magnitudes of
+    the paper's robustness table), over the cells with depth."""
+    sc_b3hw, _, _ = source(frames)
+    true_b3hw, _, valid_b1hw = evaluate.depth_coordinates(cfg, device)(frames)
+    if sc_b3hw.shape != true_b3hw.shape:
+        raise ValueError(f"coordinate maps: head {tuple(sc_b3hw.shape)} vs depth {tuple(true_b3hw.shape)}")
+    error_n = torch.linalg.vector_norm(sc_b3hw.float() - true_b3hw, dim=1)[valid_b1hw[:, 0]].cpu().numpy()
+    return {"cells": int(error_n.size), "median_m": float(np.median(error_n)),
+            "within": {f"{edge:g}": float((error_n < edge).mean()) for edge in COORDINATE_ERROR_EDGES_M}}
+
+
 def run_accuracy(cfg, run_storage, per_scene_epochs: int | None = None,
-                 noise_half_width_m: float = NOISE_HALF_WIDTH_M,
-                 noise_fractions: tuple[float, ...] = NOISE_FRACTIONS, coordinates: str = "head") -> dict:
+                 noise_half_widths_m: tuple[float, ...] = NOISE_HALF_WIDTHS_M,
+                 noise_fractions: tuple[float, ...] = NOISE_FRACTIONS, coordinates: str = "head",
+                 true_regressor: nn.Module | None = None) -> dict:
     """Every comparison of the module docstring on a finished run folder; returns the report.
 
     ``coordinates="depth"``: the run folder holds a regressor trained on true coordinates
     (:func:`orchestration.executor.run_generate_from_depth`) and every method gets the query frames'
     true coordinates; no head or encoder exists there, so marepo_S and the mapping time are left out
-    and the per-scene regressor learns from the mapping scan's true coordinates."""
+    and the per-scene regressor learns from the mapping scan's true coordinates.
+
+    ``true_regressor`` (head coordinates only): a regressor trained on true coordinates (the
+    ``--coordinates depth`` run's), localising from the heads' coordinates as a row ``marepo_true``:
+    whether the heads' coordinates carry the pose for a regressor that learned map-relative pose."""
     if coordinates not in ("head", "depth"):
         raise ValueError(f"coordinates: expected 'head' or 'depth', got {coordinates!r}")
+    if true_regressor is not None and coordinates == "depth":
+        raise ValueError("true_regressor: only with head coordinates (the depth run's own marepo already is one)")
     _, eval_scenes = resolve_scenes(cfg.run)
     if not eval_scenes:
         raise ValueError("run.eval_scenes: the accuracy benchmark needs held-out evaluation scenes")
@@ -297,7 +326,9 @@ def run_accuracy(cfg, run_storage, per_scene_epochs: int | None = None,
     finetune_s = _finetune_seconds(run_storage)
     metrics: dict[str, list[SceneMetrics]] = {m: [] for m in METHODS}
     mapping: dict[str, list[float | None]] = {m: [] for m in METHODS}
-    noise: dict[float, list[SceneMetrics]] = {f: [] for f in noise_fractions}
+    noise: dict[tuple[float, float], list[SceneMetrics]] = {(h, f): [] for h in noise_half_widths_m
+                                                             for f in noise_fractions}
+    query_errors: list[dict] = []
     for scene_id in eval_scenes:
         scene = read_scene(Path(cfg.run.dataset) / scene_id, cfg.run.layout)
         map_frames = scene.scans[map_scan_index("orig")].frames
@@ -309,6 +340,8 @@ def run_accuracy(cfg, run_storage, per_scene_epochs: int | None = None,
             head = load_ace_head(_load(run_storage, head_key(scene_id, "orig"))).to(device).eval()
             source, mean_13 = evaluate.head_coordinates(head, encoder, cfg, device), head.mean.reshape(1, 3).float()
             head_s = float(run_storage.read_json(report_key(scene_id, "orig"))["train_s"])
+            query_errors.append({"scene": scene_id, **query_coordinate_error(
+                cfg, source, scene.scans[query_scan_index("orig")].frames, device)})
         regressors = {"marepo": marepo}
         if run_storage.exists(evaluate.finetuned_key(scene_id)):
             regressors["marepo_s"] = load_marepo_regressor(_load(run_storage, evaluate.finetuned_key(scene_id))).to(device).eval()
@@ -316,9 +349,12 @@ def run_accuracy(cfg, run_storage, per_scene_epochs: int | None = None,
                                                  depth_mapping_correspondences if from_depth
                                                  else finetune.mapping_correspondences)
         regressors["per_scene"] = scratch.to(device).eval()
+        if true_regressor is not None:
+            regressors["marepo_true"] = true_regressor.to(device).eval()
         ecfg = _with_methods(cfg, ["ace", "marepo"])
         result = evaluate.evaluate_frames(scene, source, mean_13, regressors, ecfg, device)
-        extra_s = {"ace": 0.0, "marepo": 0.0, "marepo_s": finetune_s.get(scene_id), "per_scene": scratch_s}
+        extra_s = {"ace": 0.0, "marepo": 0.0, "marepo_s": finetune_s.get(scene_id), "per_scene": scratch_s,
+                   "marepo_true": 0.0}
         for method in ("ace", *regressors):
             metrics[method].append(result.metrics(method)[0])
             # From depth there is no head: only the per-scene regressor's training counts as mapping.
@@ -331,11 +367,13 @@ def run_accuracy(cfg, run_storage, per_scene_epochs: int | None = None,
         metrics["constant"].append(scene_metrics(scene_id, t_err, r_err))
         mapping["constant"].append(None)
 
-        for i, fraction in enumerate(noise_fractions):
-            noisy = with_noise(source, UniformNoise(fraction, noise_half_width_m, _seed(cfg.run.seed, scene_id, i)))
-            noisy_result = evaluate.evaluate_frames(scene, noisy, mean_13, {"marepo": marepo},
-                                                    _with_methods(cfg, ["marepo"]), device)
-            noise[fraction].append(noisy_result.metrics("marepo")[0])
+        for half_width in noise_half_widths_m:
+            for i, fraction in enumerate(noise_fractions):
+                seed = _seed(cfg.run.seed, scene_id, half_width, i)
+                noisy = with_noise(source, UniformNoise(fraction, half_width, seed))
+                noisy_result = evaluate.evaluate_frames(scene, noisy, mean_13, {"marepo": marepo},
+                                                        _with_methods(cfg, ["marepo"]), device)
+                noise[half_width, fraction].append(noisy_result.metrics("marepo")[0])
         log.info("accuracy: scene %s done (query frames: %d)", scene_id, len(result.frame_names))
 
     methods = {m: _summarise(metrics[m], mapping[m]) for m in METHODS if metrics[m]}
@@ -345,9 +383,18 @@ def run_accuracy(cfg, run_storage, per_scene_epochs: int | None = None,
     return {
         "run": cfg.run.name, "scenes": eval_scenes, "query_scan": query_scan_index("orig"),
         "coordinates": coordinates, "per_scene_epochs": epochs, "methods": methods, "training_data": training_data,
-        "noise": {"half_width_m": noise_half_width_m, "model": "marepo",
-                  "rows": [{"fraction": f, **_summarise(noise[f], [None] * len(noise[f]))} for f in noise_fractions]},
+        "noise": [{"half_width_m": h, "model": "marepo",
+                   "rows": [{"fraction": f, **_summarise(noise[h, f], [None] * len(noise[h, f]))}
+                            for f in noise_fractions]} for h in noise_half_widths_m],
+        "query_coordinates": _mean_errors(query_errors) if query_errors else None,
     }
+
+
+def _mean_errors(per_scene: list[dict]) -> dict:
+    """Per-scene :func:`query_coordinate_error` entries and their means over scenes."""
+    return {"scenes": per_scene, "average": {
+        "median_m": float(np.mean([e["median_m"] for e in per_scene])),
+        "within": {k: float(np.mean([e["within"][k] for e in per_scene])) for k in per_scene[0]["within"]}}}
 
 
 def _cm_deg(entry: dict) -> str:
@@ -381,16 +428,26 @@ def markdown(report: dict) -> str:
         avg = result["average"]
         lines.append(f"| {names[m]} | " + " | ".join(f"{avg['pct'][n]:.1f}" for n in TABLE_THRESHOLDS) +
                      f" | {_number(avg['fps'], '.1f')} | {_number(avg['mapping_s'], '.0f')} |")
-    noise = report["noise"]
-    lines += ["", f"marepo under uniform noise of ±{noise['half_width_m'] * 100:.0f} cm on a fraction of the "
-              "scene coordinates (means over scenes):", "",
-              "| noisy coordinates | median cm / deg | " + " | ".join(f"{n.replace('cm5deg', ' cm')} / 5°"
-                                                               for n in TABLE_THRESHOLDS) + " |",
-              "|" + "---|" * (len(TABLE_THRESHOLDS) + 2)]
-    for row in noise["rows"]:
-        avg = row["average"]
-        lines.append(f"| {row['fraction'] * 100:.0f}% | {_cm_deg(avg)} | " +
-                     " | ".join(f"{avg['pct'][n]:.1f}" for n in TABLE_THRESHOLDS) + " |")
+    for noise in report["noise"]:
+        lines += ["", f"marepo under uniform noise of ±{noise['half_width_m'] * 100:.0f} cm on a fraction of the "
+                  "scene coordinates (means over scenes):", "",
+                  "| noisy coordinates | median cm / deg | " + " | ".join(f"{n.replace('cm5deg', ' cm')} / 5°"
+                                                                   for n in TABLE_THRESHOLDS) + " |",
+                  "|" + "---|" * (len(TABLE_THRESHOLDS) + 2)]
+        for row in noise["rows"]:
+            avg = row["average"]
+            lines.append(f"| {row['fraction'] * 100:.0f}% | {_cm_deg(avg)} | " +
+                         " | ".join(f"{avg['pct'][n]:.1f}" for n in TABLE_THRESHOLDS) + " |")
+    query = report.get("query_coordinates")
+    if query:
+        edges = list(query["average"]["within"])
+        lines += ["", "The heads' scene coordinates on the query scans against the true ones (rendered depth):", "",
+                  "| scene | cells | median 3D error (cm) | " + " | ".join(f"within {float(e) * 100:.0f} cm"
+                                                                      for e in edges) + " |",
+                  "|" + "---|" * (len(edges) + 3)]
+        for e in [*query["scenes"], {"scene": "Avg.", "cells": None, **query["average"]}]:
+            lines.append(f"| {e['scene']} | {_number(e['cells'], 'd')} | {e['median_m'] * 100:.1f} | " +
+                         " | ".join(f"{e['within'][k] * 100:.1f} %" for k in edges) + " |")
     data = report.get("training_data")
     if data:
         lines += ["", f"Training samples' scene coordinates under their true pose: median {data['median'] * 100:.1f} % "
@@ -403,6 +460,16 @@ def markdown(report: dict) -> str:
             lines += [f"| {_range_m(b['from_m'], b['to_m'])} | {b['samples']} | {b['median'] * 100:.1f} % |"
                       for b in data["by_view_distance"]]
     return "\n".join(lines) + "\n"
+
+
+def _half_widths(text: str) -> tuple[float, ...]:
+    try:
+        widths = tuple(float(h) for h in text.split(","))
+    except ValueError:
+        widths = ()
+    if not widths or min(widths) < 0:
+        raise argparse.ArgumentTypeError(f"expected comma-separated half-widths >= 0 in metres, e.g. 0.1,0.5; got {text!r}")
+    return widths
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -418,10 +485,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-pipeline", action="store_true", help="use the run folder as it is")
     parser.add_argument("--per-scene-epochs", type=int, default=0,
                         help="epochs of the from-scratch per-scene regressor (default: regressor.optim.epochs)")
-    parser.add_argument("--noise-m", type=float, default=NOISE_HALF_WIDTH_M, help="noise half-width in metres")
+    parser.add_argument("--noise-m", type=_half_widths, default=NOISE_HALF_WIDTHS_M,
+                        help="comma-separated noise half-widths in metres, one table each (default 0.1,0.5)")
     parser.add_argument("--coordinates", choices=["head", "depth"], default="head",
                         help="depth: the upper bound, every method on true coordinates from the rendered depth, "
                              "in the run folder <run.name>-depth (generate from depth + train; no map stage)")
+    parser.add_argument("--true-regressor", metavar="RUN",
+                        help="also localise from the heads' coordinates with the regressor of run folder RUN "
+                             "(same storage), one trained on true coordinates, e.g. <run.name>-depth")
     parser.add_argument("--out", default=str(REPO / "bench_out" / "accuracy.json"))
     args = parser.parse_args(argv)
     setup_logging()
@@ -446,8 +517,13 @@ def main(argv: list[str] | None = None) -> int:
             return 1
     pipeline_s = time.monotonic() - t0
     run_storage = Storage.from_uri(cfg.run.storage).child(cfg.run.name)
-    report = run_accuracy(cfg, run_storage, args.per_scene_epochs or None, args.noise_m,
-                          coordinates=args.coordinates)
+    true_regressor = None
+    if args.true_regressor:
+        key = evaluate.regressor_key(cfg.train.name)
+        true_regressor = load_marepo_regressor(_load(Storage.from_uri(cfg.run.storage).child(args.true_regressor), key))
+    report = run_accuracy(cfg, run_storage, args.per_scene_epochs or None,
+                          args.noise_m,
+                          coordinates=args.coordinates, true_regressor=true_regressor)
     report["meta"] = {"command": " ".join([Path(sys.argv[0]).name, *(argv if argv is not None else sys.argv[1:])]),
                       "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, torch {torch.__version__}",
                       "pipeline_s": pipeline_s, "benchmark_s": time.monotonic() - t0 - pipeline_s}

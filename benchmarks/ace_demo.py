@@ -1,14 +1,15 @@
 """ACE at demo scale: map one demo scene with a given encoder and relocalise its query scan.
 
     .venv/bin/python benchmarks/ace_demo.py [--encoder weights/ace_encoder_synth.pt] [--scenes 0,1]
-                                            [--every 2] [--set mapping.epochs=8 ...]
+                                            [--every 2] [--set mapping.epochs=8 ...] [--out F.json]
 
 Scene ``i`` of the demo world (``configs/demo.yaml``: 180x240 frames, seed 0) is rendered under
-``bench_out/ace_demo_world/``; a head is trained with the demo preset's head, mapping and
-preprocessing settings (``--set`` overrides them), then :func:`marepo.ace.quality.head_quality`
-relocalises every ``--every``-th query frame with the demo RANSAC. Prints a table (median error,
-strict-threshold percentages, mapping inlier ratio, CPU and wall seconds) and writes
-``bench_out/ace_demo.json``. The thresholds of ``tests/test_ace_mapping.py`` are set from its output.
+``--world`` (default ``bench_out/ace_demo_world/``; another folder for other ``synth`` settings); a
+head is trained with the demo preset's head, mapping and preprocessing settings (``--set`` overrides
+them), then :func:`marepo.ace.quality.head_quality` relocalises every ``--every``-th query frame with
+the demo RANSAC. Prints a table (median error, strict-threshold percentages, mapping inlier ratio,
+CPU and wall seconds) and writes ``--out`` (default ``bench_out/ace_demo.json``). The thresholds of
+``tests/test_ace_mapping.py`` are set from its output.
 """
 
 from __future__ import annotations
@@ -53,13 +54,15 @@ def main() -> None:
     parser.add_argument("--every", type=int, default=2, help="relocalise every N-th query frame")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    parser.add_argument("--out", default="bench_out/ace_demo.json", help="where the JSON goes")
+    parser.add_argument("--world", default="bench_out/ace_demo_world",
+                        help="where the scenes are rendered (another folder for other synth settings)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     cfg = load_config("demo", args.overrides)
     encoder_path = args.encoder or str(cfg.encoder.resolved_path())
     encoder = load_ace_encoder(encoder_path)
-    out = Path("bench_out")
-    results = [map_and_relocalise(cfg, encoder, out / "ace_demo_world", int(i), args.every)
+    results = [map_and_relocalise(cfg, encoder, Path(args.world), int(i), args.every)
                for i in args.scenes.split(",")]
     print(f"encoder {encoder_path}; overrides {args.overrides or 'none'}; {args.threads} threads")
     print(f"{'scene':8} {'median t':>9} {'median r':>9} {'10cm/5d':>8} {'50cm/5d':>8} {'inliers':>8} "
@@ -69,11 +72,11 @@ def main() -> None:
         print(f"{r['scene']:8} {r['median_t_m']:8.3f}m {r['median_r_deg']:8.2f}d {pct.get('10cm5deg', float('nan')):8.1f} "
               f"{pct.get('50cm5deg', float('nan')):8.1f} {r['inlier_ratio']:8.3f} {r['train_cpu_s']:11.1f} "
               f"{r['train_wall_s']:12.1f}")
-    out.mkdir(exist_ok=True)
     meta = {"encoder": encoder_path, "overrides": args.overrides, "threads": args.threads, "every": args.every,
             "machine": platform.machine(), "time": time.time()}
-    (out / "ace_demo.json").write_text(json.dumps({"meta": meta, "results": results}, indent=2, default=str) + "\n")
-    print(f"wrote {out / 'ace_demo.json'}")
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps({"meta": meta, "results": results}, indent=2, default=str) + "\n")
+    print(f"wrote {args.out}")
 
 
 if __name__ == "__main__":

@@ -31,6 +31,10 @@ def bench(tmp_path_factory):
     return cfg, scene, run_storage, report
 
 
+def _noise_rows(report):
+    return [row for table in report["noise"] for row in table["rows"]]
+
+
 def test_report_and_tables_have_every_method_and_noise_level(bench):
     cfg, scene, run_storage, report = bench
     assert report["scenes"] == [SCENE] and report["per_scene_epochs"] == 2
@@ -47,14 +51,21 @@ def test_report_and_tables_have_every_method_and_noise_level(bench):
     assert report["methods"]["constant"]["average"]["fps"] is None
     assert report["methods"]["marepo"]["average"]["fps"] > 0
     assert run_storage.exists(accuracy.per_scene_key(SCENE, 2))
-    assert [row["fraction"] for row in report["noise"]["rows"]] == [0.0, 0.5, 1.0]
+    assert [t["half_width_m"] for t in report["noise"]] == list(accuracy.NOISE_HALF_WIDTHS_M)
+    assert [[row["fraction"] for row in t["rows"]] for t in report["noise"]] == [[0.0, 0.5, 1.0]] * 2
 
     table = accuracy.markdown(report)
     rows = [line for line in table.splitlines() if line.startswith("| ")]
     for method, result in report["methods"].items():
         assert f"| {accuracy.METHODS[method]} | {accuracy._cm_deg(result['scenes'][0])} |" in table
     assert "| 50% |" in table and "| 100% |" in table
-    assert len(rows) == 3 + 2 * len(report["methods"]) + len(report["noise"]["rows"])  # + 3 header rows
+    assert "±10 cm" in table and "±50 cm" in table
+    query = report["query_coordinates"]
+    assert f"| {SCENE} | {query['scenes'][0]['cells']} | {query['scenes'][0]['median_m'] * 100:.1f} |" in table
+    within = query["average"]["within"]
+    assert list(within) == ["0.1", "0.5"] and 0.0 <= within["0.1"] <= within["0.5"] <= 1.0
+    # header rows: 2 method tables, 2 noise tables, the heads' coordinate table (+ its Avg. row)
+    assert len(rows) == 5 + 2 * len(report["methods"]) + len(_noise_rows(report)) + 2
 
 
 def test_constant_pose_matches_its_definition_and_beats_an_untrained_regressor(bench):
@@ -69,9 +80,10 @@ def test_constant_pose_matches_its_definition_and_beats_an_untrained_regressor(b
     assert avg["constant"]["median_r_deg"] == pytest.approx(float(np.median(r_err)), rel=1e-9)
     # Measured: constant pose ~20 deg (the scans look the same way on average), untrained ~130 deg.
     assert avg["constant"]["median_r_deg"] < 0.5 * avg["marepo"]["median_r_deg"]
-    noise = report["noise"]["rows"]
-    assert noise[0]["average"]["median_t_m"] == pytest.approx(avg["marepo"]["median_t_m"], abs=1e-9)
-    assert noise[-1]["average"]["median_t_m"] != noise[0]["average"]["median_t_m"]
+    for table in report["noise"]:
+        noise = table["rows"]
+        assert noise[0]["average"]["median_t_m"] == pytest.approx(avg["marepo"]["median_t_m"], abs=1e-9)
+        assert noise[-1]["average"]["median_t_m"] != noise[0]["average"]["median_t_m"]
 
 
 def test_noise_touches_the_requested_fraction():
@@ -106,8 +118,9 @@ def test_true_coordinates_mode_solves_ransac_exactly_and_trains_per_scene_from_d
     assert depth_storage.exists(accuracy.per_scene_key(SCENE, 2))
     manifest = depth_storage.child(f"finetune/{SCENE}/data").read_parquet("manifest.parquet")
     assert sum(manifest.column("rows").to_pylist()) == len(scene.scans[0].frames) * (1 + cfg.generate.variants)
-    marepo_noise = [row["average"]["median_t_m"] for row in report["noise"]["rows"]]
+    marepo_noise = [row["average"]["median_t_m"] for row in report["noise"][0]["rows"]]
     assert marepo_noise[0] == pytest.approx(report["methods"]["marepo"]["average"]["median_t_m"], abs=1e-9)
+    assert report["query_coordinates"] is None  # no head here: nothing to compare with the truth
 
 
 def test_coordinate_quality_is_one_on_true_coordinates_and_low_on_a_weak_head(bench):
@@ -136,6 +149,37 @@ def test_coordinate_quality_is_one_on_true_coordinates_and_low_on_a_weak_head(be
     assert "| 0-0.5 m | 3 | 25.0 % |" in text and "| >= 2 m | 1 | 0.0 % |" in text
 
 
+def test_a_true_coordinate_regressor_row_uses_the_heads_coordinates(bench):
+    cfg, _, run_storage, report = bench
+    # The run's own regressor stands in for one trained on true coordinates: given the same heads'
+    # coordinates it must reproduce the marepo row exactly, under its own name.
+    model = accuracy.load_marepo_regressor(accuracy._load(run_storage, accuracy.evaluate.regressor_key(cfg.train.name)))
+    again = accuracy.run_accuracy(cfg, run_storage, per_scene_epochs=2, noise_fractions=(0.0,), true_regressor=model)
+    assert list(again["methods"]) == ["ace", "marepo", "per_scene", "marepo_true", "constant"]
+    true_row, marepo_row = again["methods"]["marepo_true"]["average"], report["methods"]["marepo"]["average"]
+    assert (true_row["median_t_m"], true_row["median_r_deg"]) == (marepo_row["median_t_m"], marepo_row["median_r_deg"])
+    assert true_row["mapping_s"] == 12.5  # the head's mapping only
+    assert f"| {accuracy.METHODS['marepo_true']} |" in accuracy.markdown(again)
+    with pytest.raises(ValueError, match="true_regressor"):
+        accuracy.run_accuracy(cfg, run_storage, coordinates="depth", true_regressor=model)
+
+
+def test_query_coordinate_error_is_zero_on_the_truth_and_the_shift_of_a_shifted_truth(bench):
+    cfg, scene, _, _ = bench
+    frames = scene.scans[1].frames[:3]
+    truth = accuracy.evaluate.depth_coordinates(cfg, torch.device("cpu"))
+    exact = accuracy.query_coordinate_error(cfg, truth, frames, torch.device("cpu"))
+    assert exact["cells"] > 0 and exact["median_m"] == 0.0 and exact["within"] == {"0.1": 1.0, "0.5": 1.0}
+
+    def shifted(frames):  # every cell 0.3 m off along x: outside 10 cm, inside 50 cm
+        sc_b3hw, K_b33, mask_b1hw = truth(frames)
+        return sc_b3hw + torch.tensor([0.3, 0.0, 0.0]).reshape(1, 3, 1, 1), K_b33, mask_b1hw
+
+    off = accuracy.query_coordinate_error(cfg, shifted, frames, torch.device("cpu"))
+    assert off["cells"] == exact["cells"] and off["median_m"] == pytest.approx(0.3, abs=1e-5)
+    assert off["within"] == {"0.1": 0.0, "0.5": 1.0}
+
+
 def test_binned_medians_puts_each_value_in_its_half_open_bin():
     x_n = np.array([0.0, 0.49, 0.5, 1.5, 7.0, 2.0])
     y_n = np.array([1.0, 0.0, 0.3, 0.5, 0.2, 0.4])
@@ -153,6 +197,14 @@ def test_rerun_reproduces_every_error_and_reuses_the_per_scene_model(bench):
     def errors(r):
         rows = [(m, s["median_t_m"], s["median_r_deg"], s["pct"]) for m, v in r["methods"].items() for s in v["scenes"]]
         return rows + [(row["fraction"], row["average"]["median_t_m"], row["average"]["median_r_deg"])
-                       for row in r["noise"]["rows"]]
+                       for row in _noise_rows(r)] + [r["query_coordinates"]]
 
     assert errors(again) == errors(report)
+
+
+def test_noise_widths_option_parses_metres_and_names_bad_input():
+    import argparse
+    assert accuracy._half_widths("0.1,0.5,2") == (0.1, 0.5, 2.0)
+    for bad in ("0.1,x", "", "-0.1"):
+        with pytest.raises(argparse.ArgumentTypeError, match="half-widths >= 0 in metres"):
+            accuracy._half_widths(bad)
