@@ -77,7 +77,7 @@ from marepo.ace.quality import reprojection_inlier_ratio  # noqa: E402
 from marepo.checkpoints import load_ace_encoder, load_ace_head  # noqa: E402
 from marepo.datasets import read_scene  # noqa: E402
 from marepo.device import pick_device  # noqa: E402
-from marepo.geometry import make_pose  # noqa: E402
+from marepo.geometry import cell_centres_uv, invert_pose, make_pose, project_points  # noqa: E402
 from marepo.metrics import THRESHOLDS, SceneMetrics, average_over_scenes, pose_errors, scene_metrics  # noqa: E402
 from marepo.regressor.checkpoint import load_marepo_regressor, save_marepo_regressor  # noqa: E402
 from pipelines import evaluate, finetune  # noqa: E402
@@ -285,16 +285,33 @@ def _summarise(per_scene: list[SceneMetrics], mapping_s: list[float | None]) -> 
 
 def query_coordinate_error(cfg, source, frames, device: torch.device) -> dict:
     """How far ``source``'s scene coordinates (a head's, world frame) lie from the true ones of the same
-    cells (rendered depth, :func:`pipelines.evaluate.depth_coordinates`) on ``frames``: the median 3D
-    error and the share of cells within each of ``COORDINATE_ERROR_EDGES_M`` (the noise magnitudes of
-    the paper's robustness table), over the cells with depth."""
-    sc_b3hw, _, _ = source(frames)
+    cells (rendered depth, :func:`pipelines.evaluate.depth_coordinates`) on ``frames``, over the cells
+    with depth: the median 3D error and the share within each of ``COORDINATE_ERROR_EDGES_M`` (the noise
+    magnitudes of the paper's robustness table); and the share that reprojects within
+    ``ransac.threshold_px`` under the true pose (what RANSAC can use) with the median depth error of
+    those cells (error along the ray, which reprojection does not see)."""
+    sc_b3hw, K_b33, _ = source(frames)
     true_b3hw, _, valid_b1hw = evaluate.depth_coordinates(cfg, device)(frames)
     if sc_b3hw.shape != true_b3hw.shape:
         raise ValueError(f"coordinate maps: head {tuple(sc_b3hw.shape)} vs depth {tuple(true_b3hw.shape)}")
-    error_n = torch.linalg.vector_norm(sc_b3hw.float() - true_b3hw, dim=1)[valid_b1hw[:, 0]].cpu().numpy()
+    _, _, h, w = sc_b3hw.shape
+    centres_n2 = cell_centres_uv(h, w, cfg.ransac.subsample).reshape(-1, 2)
+    errors, reprojected, depth_errors = [], [], []
+    for sc_3hw, true_3hw, valid_1hw, K_33, frame in zip(sc_b3hw.double().cpu().numpy(), true_b3hw.double().cpu().numpy(),
+                                                        valid_b1hw.cpu().numpy(), K_b33, frames):
+        valid_n = valid_1hw.reshape(-1)
+        w2c_44 = invert_pose(frame.pose_c2w_44)
+        uv_n2, z_n = project_points(sc_3hw.reshape(3, -1).T, w2c_44, K_33)
+        _, z_true_n = project_points(true_3hw.reshape(3, -1).T, w2c_44, K_33)
+        inside_n = (z_n > 0) & (np.linalg.norm(uv_n2 - centres_n2, axis=1) < cfg.ransac.threshold_px)
+        errors.append(np.linalg.norm(sc_3hw - true_3hw, axis=0).reshape(-1)[valid_n])
+        reprojected.append(inside_n[valid_n])
+        depth_errors.append(np.abs(z_n - z_true_n)[valid_n & inside_n])
+    error_n, reprojected_n, depth_error_n = (np.concatenate(x) for x in (errors, reprojected, depth_errors))
     return {"cells": int(error_n.size), "median_m": float(np.median(error_n)),
-            "within": {f"{edge:g}": float((error_n < edge).mean()) for edge in COORDINATE_ERROR_EDGES_M}}
+            "within": {f"{edge:g}": float((error_n < edge).mean()) for edge in COORDINATE_ERROR_EDGES_M},
+            "within_px": float(reprojected_n.mean()),
+            "within_px_depth_error_m": float(np.median(depth_error_n)) if depth_error_n.size else None}
 
 
 def run_accuracy(cfg, run_storage, per_scene_epochs: int | None = None,
@@ -392,9 +409,12 @@ def run_accuracy(cfg, run_storage, per_scene_epochs: int | None = None,
 
 def _mean_errors(per_scene: list[dict]) -> dict:
     """Per-scene :func:`query_coordinate_error` entries and their means over scenes."""
+    known = [e["within_px_depth_error_m"] for e in per_scene if e["within_px_depth_error_m"] is not None]
     return {"scenes": per_scene, "average": {
         "median_m": float(np.mean([e["median_m"] for e in per_scene])),
-        "within": {k: float(np.mean([e["within"][k] for e in per_scene])) for k in per_scene[0]["within"]}}}
+        "within": {k: float(np.mean([e["within"][k] for e in per_scene])) for k in per_scene[0]["within"]},
+        "within_px": float(np.mean([e["within_px"] for e in per_scene])),
+        "within_px_depth_error_m": float(np.mean(known)) if len(known) == len(per_scene) else None}}
 
 
 def _cm_deg(entry: dict) -> str:
@@ -441,13 +461,17 @@ def markdown(report: dict) -> str:
     query = report.get("query_coordinates")
     if query:
         edges = list(query["average"]["within"])
-        lines += ["", "The heads' scene coordinates on the query scans against the true ones (rendered depth):", "",
+        lines += ["", "The heads' scene coordinates on the query scans against the true ones (rendered depth); "
+                  "'reproject' = within the RANSAC threshold under the true pose, with those cells' median "
+                  "depth error:", "",
                   "| scene | cells | median 3D error (cm) | " + " | ".join(f"within {float(e) * 100:.0f} cm"
-                                                                      for e in edges) + " |",
-                  "|" + "---|" * (len(edges) + 3)]
+                                                                      for e in edges) +
+                  " | reproject | their depth error (cm) |", "|" + "---|" * (len(edges) + 5)]
         for e in [*query["scenes"], {"scene": "Avg.", "cells": None, **query["average"]}]:
+            depth_cm = e["within_px_depth_error_m"] * 100 if e["within_px_depth_error_m"] is not None else None
             lines.append(f"| {e['scene']} | {_number(e['cells'], 'd')} | {e['median_m'] * 100:.1f} | " +
-                         " | ".join(f"{e['within'][k] * 100:.1f} %" for k in edges) + " |")
+                         " | ".join(f"{e['within'][k] * 100:.1f} %" for k in edges) +
+                         f" | {e['within_px'] * 100:.1f} % | {_number(depth_cm, '.1f')} |")
     data = report.get("training_data")
     if data:
         lines += ["", f"Training samples' scene coordinates under their true pose: median {data['median'] * 100:.1f} % "

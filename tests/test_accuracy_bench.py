@@ -178,6 +178,20 @@ def test_query_coordinate_error_is_zero_on_the_truth_and_the_shift_of_a_shifted_
     off = accuracy.query_coordinate_error(cfg, shifted, frames, torch.device("cpu"))
     assert off["cells"] == exact["cells"] and off["median_m"] == pytest.approx(0.3, abs=1e-5)
     assert off["within"] == {"0.1": 0.0, "0.5": 1.0}
+    assert exact["within_px"] == 1.0 and exact["within_px_depth_error_m"] == pytest.approx(0.0, abs=1e-5)
+
+    centres_b311 = torch.tensor(np.stack([f.pose_c2w_44[:3, 3] for f in frames]), dtype=torch.float32)[..., None, None]
+
+    def deeper(frames):  # every point half as far again along its own ray: reprojects exactly, depth 1.5x
+        sc_b3hw, K_b33, mask_b1hw = truth(frames)
+        return centres_b311 + 1.5 * (sc_b3hw - centres_b311), K_b33, mask_b1hw
+
+    along = accuracy.query_coordinate_error(cfg, deeper, frames, torch.device("cpu"))
+    assert along["within_px"] == 1.0 and along["within"]["0.1"] < 0.05
+    true_sc, _, valid = truth(frames)
+    z_true = np.stack([(np.linalg.inv(f.pose_c2w_44) @ np.vstack([x.reshape(3, -1), np.ones((1, x[0].size))]))[2]
+                       for f, x in zip(frames, true_sc.double().numpy())])[valid[:, 0].reshape(len(frames), -1).numpy()]
+    assert along["within_px_depth_error_m"] == pytest.approx(0.5 * float(np.median(z_true)), rel=1e-3)
 
 
 def test_binned_medians_puts_each_value_in_its_half_open_bin():
@@ -197,9 +211,14 @@ def test_rerun_reproduces_every_error_and_reuses_the_per_scene_model(bench):
     def errors(r):
         rows = [(m, s["median_t_m"], s["median_r_deg"], s["pct"]) for m, v in r["methods"].items() for s in v["scenes"]]
         return rows + [(row["fraction"], row["average"]["median_t_m"], row["average"]["median_r_deg"])
-                       for row in _noise_rows(r)] + [r["query_coordinates"]]
+                       for row in _noise_rows(r)]
 
     assert errors(again) == errors(report)
+    # The heads' coordinates are recomputed: equal up to float32 rounding of the forward pass.
+    first, second = report["query_coordinates"]["scenes"][0], again["query_coordinates"]["scenes"][0]
+    for key in ("median_m", "within_px", "within_px_depth_error_m"):
+        assert second[key] == pytest.approx(first[key], rel=1e-6)
+    assert second["within"] == pytest.approx(first["within"], abs=1e-6) and second["cells"] == first["cells"]
 
 
 def test_noise_widths_option_parses_metres_and_names_bad_input():
