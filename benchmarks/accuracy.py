@@ -73,11 +73,11 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from marepo.ace.mapping import camera_centre_mean, camera_centres_n3  # noqa: E402
-from marepo.ace.quality import reprojection_inlier_ratio  # noqa: E402
+from marepo.ace.quality import reprojection_inlier_ratio, reprojection_inliers  # noqa: E402
 from marepo.checkpoints import load_ace_encoder, load_ace_head  # noqa: E402
 from marepo.datasets import read_scene  # noqa: E402
 from marepo.device import pick_device  # noqa: E402
-from marepo.geometry import cell_centres_uv, invert_pose, make_pose, project_points  # noqa: E402
+from marepo.geometry import make_pose  # noqa: E402
 from marepo.metrics import THRESHOLDS, SceneMetrics, average_over_scenes, pose_errors, scene_metrics  # noqa: E402
 from marepo.regressor.checkpoint import load_marepo_regressor, save_marepo_regressor  # noqa: E402
 from pipelines import evaluate, finetune  # noqa: E402
@@ -294,17 +294,14 @@ def query_coordinate_error(cfg, source, frames, device: torch.device) -> dict:
     true_b3hw, _, valid_b1hw = evaluate.depth_coordinates(cfg, device)(frames)
     if sc_b3hw.shape != true_b3hw.shape:
         raise ValueError(f"coordinate maps: head {tuple(sc_b3hw.shape)} vs depth {tuple(true_b3hw.shape)}")
-    _, _, h, w = sc_b3hw.shape
-    centres_n2 = cell_centres_uv(h, w, cfg.ransac.subsample).reshape(-1, 2)
+    threshold_px, subsample = cfg.ransac.threshold_px, cfg.ransac.subsample
     errors, reprojected, depth_errors = [], [], []
-    for sc_3hw, true_3hw, valid_1hw, K_33, frame in zip(sc_b3hw.double().cpu().numpy(), true_b3hw.double().cpu().numpy(),
-                                                        valid_b1hw.cpu().numpy(), K_b33, frames):
+    for sc_3hw, true_3hw, valid_1hw, K_33, frame in zip(sc_b3hw.cpu(), true_b3hw.cpu(), valid_b1hw.cpu().numpy(),
+                                                        K_b33, frames):
         valid_n = valid_1hw.reshape(-1)
-        w2c_44 = invert_pose(frame.pose_c2w_44)
-        uv_n2, z_n = project_points(sc_3hw.reshape(3, -1).T, w2c_44, K_33)
-        _, z_true_n = project_points(true_3hw.reshape(3, -1).T, w2c_44, K_33)
-        inside_n = (z_n > 0) & (np.linalg.norm(uv_n2 - centres_n2, axis=1) < cfg.ransac.threshold_px)
-        errors.append(np.linalg.norm(sc_3hw - true_3hw, axis=0).reshape(-1)[valid_n])
+        inside_n, z_n = reprojection_inliers(sc_3hw, K_33, frame.pose_c2w_44, threshold_px, subsample)
+        _, z_true_n = reprojection_inliers(true_3hw, K_33, frame.pose_c2w_44, threshold_px, subsample)
+        errors.append(torch.linalg.vector_norm(sc_3hw.double() - true_3hw.double(), dim=0).reshape(-1).numpy()[valid_n])
         reprojected.append(inside_n[valid_n])
         depth_errors.append(np.abs(z_n - z_true_n)[valid_n & inside_n])
     error_n, reprojected_n, depth_error_n = (np.concatenate(x) for x in (errors, reprojected, depth_errors))

@@ -50,14 +50,22 @@ def _evenly_spaced(frames, k: int) -> list:
     return [frames[int(i)] for i in np.linspace(0, len(frames) - 1, k).round()]
 
 
+def reprojection_inliers(sc_3hw: torch.Tensor, K_33: np.ndarray, pose_c2w_44: np.ndarray, threshold_px: float,
+                         subsample: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per cell, row-major ``(h * w,)``: whether its scene coordinate projects within ``threshold_px`` of
+    its cell centre under the camera-to-world ``pose_c2w_44`` (in front of the camera), and its depth
+    (camera-frame z) there."""
+    _, h, w = sc_3hw.shape
+    uv_pred, z = project_points(sc_3hw.reshape(3, -1).T.double().numpy(), invert_pose(pose_c2w_44), K_33)
+    err = np.linalg.norm(uv_pred - cell_centres_uv(h, w, subsample).reshape(-1, 2), axis=1)
+    return (z > 0) & (err < threshold_px), z
+
+
 def reprojection_inlier_ratio(sc_3hw: torch.Tensor, K_33: np.ndarray, pose_c2w_44: np.ndarray, threshold_px: float,
                               subsample: int, valid_hw: np.ndarray | None = None) -> float:
     """Fraction of cells whose scene coordinate projects within ``threshold_px`` of its cell centre
     under the camera-to-world ``pose_c2w_44``; over the ``valid_hw`` cells only where given (NaN if none)."""
-    _, h, w = sc_3hw.shape
-    uv_pred, z = project_points(sc_3hw.reshape(3, -1).T.double().numpy(), invert_pose(pose_c2w_44), K_33)
-    err = np.linalg.norm(uv_pred - cell_centres_uv(h, w, subsample).reshape(-1, 2), axis=1)
-    inlier_n = (z > 0) & (err < threshold_px)
+    inlier_n, _ = reprojection_inliers(sc_3hw, K_33, pose_c2w_44, threshold_px, subsample)
     if valid_hw is None:
         return float(np.mean(inlier_n))
     valid_n = np.asarray(valid_hw, dtype=bool).reshape(-1)

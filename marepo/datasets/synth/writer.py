@@ -73,8 +73,7 @@ def generate_scene(cfg: SynthConfig, layout: str, out_root: Path | str, index: i
     world = build_world(world_rng, cfg.extent_m, cfg.objects)
     scans_c2w = scan_poses(path_rng, world, cfg.frames_per_scan)
     light0 = Lighting.random(light_rng)
-    relit = Lighting.random(light_rng, like=light0)
-    lights = [light0, relit if cfg.relight_query else light0]
+    lights = [light0, Lighting.random(light_rng, like=light0) if cfg.relight_query else light0]
     width, height = cfg.image_size(layout)
     focal = min(width, height) * float(cam_rng.uniform(1.0, 1.25))
     K_33 = make_K(focal, focal, width / 2.0, height / 2.0)
