@@ -6,14 +6,14 @@
 First runs the pipeline for the config (``orchestration.pipeline.run_pipeline``: idempotent, finished
 stages are skipped; ``--no-pipeline`` uses the run folder as it is). Then, on every evaluation scene
 (``run.eval_scenes``, never mapped for training), each method localises the query scan (scan 1) from
-the same scene coordinates of the scene's ``orig`` head (:func:`pipelines.evaluate.evaluate_scene`):
+the same scene coordinates of the scene's ``orig`` head (:func:`pipelines.stages.evaluate.evaluate_scene`):
 
 * ``ace``: ACE + RANSAC;  ``marepo``: the trained regressor, no fine-tuning;
 * ``marepo_s``: the regressor fine-tuned on the scene's mapping scan (the ``finetune`` stage);
 * ``per_scene``: the paper's "per-scene M" ablation: the same architecture trained **from random
   initialisation** on the scene's mapping data only (the finetune stage's data path,
-  :func:`pipelines.finetune.mapping_correspondences`, and the training loop
-  :func:`pipelines.train.train_worker`), with the main training's schedule (``regressor.optim``:
+  :func:`pipelines.stages.finetune.mapping_correspondences`, and the training loop
+  :func:`pipelines.stages.train.train_worker`), with the main training's schedule (``regressor.optim``:
   one-cycle, batch, jitter) for ``--per-scene-epochs`` epochs (default ``regressor.optim.epochs``);
 * ``marepo_true`` (with ``--true-regressor RUN``): the regressor of the upper-bound run below, trained
   on true coordinates, given the heads' coordinates: do they carry the pose for a regressor that has
@@ -81,14 +81,14 @@ from marepo.device import pick_device  # noqa: E402
 from marepo.geometry import make_pose  # noqa: E402
 from marepo.metrics import THRESHOLDS, SceneMetrics, average_over_scenes, pose_errors, scene_metrics  # noqa: E402
 from marepo.regressor.checkpoint import load_marepo_regressor, save_marepo_regressor  # noqa: E402
-from pipelines import evaluate, finetune  # noqa: E402
-from pipelines.dataset_source import RunDatasets  # noqa: E402
-from pipelines.generate import ENCODER_KEY, head_key, nearest_camera_distance_m, run_depth_unit  # noqa: E402
-from pipelines.manifest import manifest_key, read_manifest  # noqa: E402
-from pipelines.map_stage import report_key  # noqa: E402
-from pipelines.shards import decode_batch  # noqa: E402
-from pipelines.train import TrainConfig, WorkerEnv, train_worker  # noqa: E402
-from pipelines.units import (DIRECTIONS, Fingerprint, Unit, map_scan_index, query_scan_index,  # noqa: E402
+from pipelines.stages import evaluate, finetune  # noqa: E402
+from pipelines.store.dataset_source import RunDatasets  # noqa: E402
+from pipelines.stages.generate import ENCODER_KEY, head_key, nearest_camera_distance_m, run_depth_unit  # noqa: E402
+from pipelines.store.manifest import manifest_key, read_manifest  # noqa: E402
+from pipelines.stages.map_stage import report_key  # noqa: E402
+from pipelines.store.shards import decode_batch  # noqa: E402
+from pipelines.stages.train import TrainConfig, WorkerEnv, train_worker  # noqa: E402
+from pipelines.store.units import (DIRECTIONS, Fingerprint, Unit, map_scan_index, query_scan_index,  # noqa: E402
                              resolve_scenes)
 
 log = logging.getLogger("accuracy")
@@ -134,7 +134,7 @@ class UniformNoise:
 
 
 def with_noise(coordinates, noise: UniformNoise):
-    """A ``coordinates(frames)`` source (:func:`pipelines.evaluate.head_coordinates`) with ``noise``."""
+    """A ``coordinates(frames)`` source (:func:`pipelines.stages.evaluate.head_coordinates`) with ``noise``."""
     def noisy(frames):
         sc_b3hw, K_b33, mask_b1hw = coordinates(frames)
         return noise(sc_b3hw), K_b33, mask_b1hw
@@ -169,8 +169,8 @@ def per_scene_key(scene: str, epochs: int) -> str:
 
 
 def depth_mapping_correspondences(cfg, run_storage, scene: str):
-    """:func:`pipelines.finetune.mapping_correspondences` with true coordinates from depth
-    (:func:`pipelines.generate.run_depth_unit` on the mapping scan); returns the data storage and index."""
+    """:func:`pipelines.stages.finetune.mapping_correspondences` with true coordinates from depth
+    (:func:`pipelines.stages.generate.run_depth_unit` on the mapping scan); returns the data storage and index."""
     data = run_storage.child(f"{finetune.scene_prefix(scene)}/data")
     payload = {**RunDatasets(cfg.run).unit_payload(cfg.run, scene), "seed": cfg.run.seed, "query_scan": 0}
     unit = Unit(finetune.STAGE, scene, "orig", Fingerprint({"coordinates": "depth"}), payload)
@@ -287,7 +287,7 @@ def _summarise(per_scene: list[SceneMetrics], mapping_s: list[float | None]) -> 
 
 def query_coordinate_error(cfg, source, frames, device: torch.device) -> dict:
     """How far ``source``'s scene coordinates (a head's, world frame) lie from the true ones of the same
-    cells (rendered depth, :func:`pipelines.evaluate.depth_coordinates`) on ``frames``, over the cells
+    cells (rendered depth, :func:`pipelines.stages.evaluate.depth_coordinates`) on ``frames``, over the cells
     with depth: the median 3D error and the share within each of ``COORDINATE_ERROR_EDGES_M`` (the noise
     magnitudes of the paper's robustness table); and the share that reprojects within
     ``ransac.threshold_px`` under the true pose (what RANSAC can use) with the median depth error of
@@ -499,7 +499,7 @@ def main(argv: list[str] | None = None) -> int:
     from marepo.logs import setup_logging
     from orchestration.pipeline import run_pipeline
     from pipelines.config import load_config
-    from pipelines.storage import Storage
+    from pipelines.store.storage import Storage
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("config", help="preset name (configs/<name>.yaml) or YAML path")

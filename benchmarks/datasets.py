@@ -32,13 +32,13 @@ from orchestration import executor  # noqa: E402
 from orchestration.runtime import init_ray  # noqa: E402
 from orchestration.services import SeaweedS3Server  # noqa: E402
 from pipeline_helpers import TINY  # noqa: E402
-from pipelines import map_stage  # noqa: E402
+from pipelines.stages import map_stage  # noqa: E402
 from pipelines.config import load_config  # noqa: E402
-from pipelines.dataset_cache import ObjectInfo  # noqa: E402
-from pipelines.dataset_source import RunDatasets  # noqa: E402
-from pipelines.dataset_upload import upload_dataset  # noqa: E402
-from pipelines.storage import Storage  # noqa: E402
-from pipelines.units import resolve_scenes  # noqa: E402
+from pipelines.store.dataset_cache import ObjectInfo  # noqa: E402
+from pipelines.store.dataset_source import RunDatasets  # noqa: E402
+from pipelines.stages.dataset_upload import upload_dataset  # noqa: E402
+from pipelines.store.storage import Storage  # noqa: E402
+from pipelines.store.units import resolve_scenes  # noqa: E402
 
 
 def map_timings(cfg) -> dict:

@@ -5,7 +5,7 @@ no Ray) and reports samples/s, the compute share (encoder + head forwards) again
 (decode/augment and encode/write threads overlap with it; the overhead is wall minus compute), bytes
 per sample on disk, and the time for the paper's 900 heads x ~500 query frames x 17 samples on K
 workers at the measured rate. Also measures the shard encoding on synthetic SC maps with known noise
-(bytes/sample and max error), the evidence for the encoding in ``pipelines/shards.py``.
+(bytes/sample and max error), the evidence for the encoding in ``pipelines/store/shards.py``.
 
     .venv/bin/python benchmarks/generate.py                       # paper size: 480x640, 16 variants
     .venv/bin/python benchmarks/generate.py --short-side 96 --head-width 128 --frames 6
@@ -34,9 +34,10 @@ from marepo.datasets import read_scene
 from marepo.datasets.synth import SynthConfig, generate_dataset
 from marepo.device import pick_device
 from marepo.image import PreprocessConfig
-from pipelines import generate, markers, shards
-from pipelines.storage import Storage
-from pipelines.units import Fingerprint, Unit
+from pipelines.stages import generate
+from pipelines.store import markers, shards
+from pipelines.store.storage import Storage
+from pipelines.store.units import Fingerprint, Unit
 
 PAPER_HEADS = 900
 PAPER_QUERY_FRAMES = 500  # ~500 query frames per scan (spec §3)

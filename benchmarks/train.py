@@ -4,9 +4,9 @@
                                          [--epochs 2] [--skip-ray] [--poll-s 0.2,1.0]
 
 In one run, on synthetic correspondences (:mod:`marepo.regressor.synthetic`) encoded into real shards
-(:mod:`pipelines.shards`) on a local folder, with the demo preset's regressor and batch:
+(:mod:`pipelines.store.shards`) on a local folder, with the demo preset's regressor and batch:
 
-* loader samples/s: :func:`pipelines.train_data.iterate_batches` over one epoch plan (one rank of 1
+* loader samples/s: :func:`pipelines.stages.train_data.iterate_batches` over one epoch plan (one rank of 1
   and of 2), decoding included, no model;
 * training samples/s on 1 and 2 Ray Train workers (DDP, gloo): the ``samples_per_s`` the job logs to
   MLflow (median of its points, the first point of each attempt left out as warm-up), for each Ray
@@ -36,10 +36,11 @@ from marepo.config import to_dict
 from marepo.regressor import MarepoRegressor
 from marepo.regressor.synthetic import random_correspondences
 from orchestration.train_runner import HEALTH_CHECK_ENV
-from pipelines import manifest as manifest_lib
-from pipelines import shards, train_data
+from pipelines.store import manifest as manifest_lib
+from pipelines.store import shards
+from pipelines.stages import train_data
 from pipelines.config import load_config
-from pipelines.storage import Storage
+from pipelines.store.storage import Storage
 
 
 def write_shards(storage, heads: int, frames: int, variants: int, h: int, w: int, seed: int) -> pa.Table:

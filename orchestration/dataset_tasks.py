@@ -1,5 +1,5 @@
 """``marepo datasets validate`` of a dataset on object storage, as Ray tasks: one scene per task, each
-fetched into the cache of the node it runs on (:mod:`pipelines.dataset_validation`)."""
+fetched into the cache of the node it runs on (:mod:`pipelines.stages.dataset_validation`)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import logging
 
 from marepo.datasets import Problem
 from marepo.logs import Progress
-from pipelines import dataset_validation
+from pipelines.stages import dataset_validation
 from pipelines.config import RayConfig
 
 log = logging.getLogger(__name__)

@@ -1,6 +1,6 @@
 """Stages ``finetune`` and ``evaluate`` with their MLflow runs (children of the pipeline's run).
 
-The science is in :mod:`pipelines.finetune` and :mod:`pipelines.evaluate` (plain functions over the
+The science is in :mod:`pipelines.stages.finetune` and :mod:`pipelines.stages.evaluate` (plain functions over the
 run's storage); this module records each stage as an MLflow run: the resolved config, the metrics
 (explicit steps; evaluation numbers at step 0 as ``<method>/<metric>`` and per scene as
 ``<method>/<scene>/<metric>``) and the report artifacts. Both run in the driver process: one
@@ -14,8 +14,8 @@ from __future__ import annotations
 import logging
 
 from orchestration import registry, tracking
-from pipelines import evaluate, finetune
-from pipelines.storage import Storage
+from pipelines.stages import evaluate, finetune
+from pipelines.store.storage import Storage
 
 log = logging.getLogger(__name__)
 

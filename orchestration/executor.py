@@ -1,8 +1,8 @@
 """Runs the units of a stage on Ray: skip what is done, submit the rest, retry, quarantine, report.
 
-The executor knows nothing of the data (it sees :class:`pipelines.units.StageDef` and units); the
+The executor knows nothing of the data (it sees :class:`pipelines.store.units.StageDef` and units); the
 stage functions know nothing of Ray (datatrove style). One Ray task per unit runs
-:func:`pipelines.markers.run_unit` with the stage's resources. Ray retries a task whose worker died
+:func:`pipelines.store.markers.run_unit` with the stage's resources. Ray retries a task whose worker died
 (SIGKILL, OOM, node loss) and, with ``retry_exceptions=True``, one that raised, up to
 ``max_retries`` times; exceptions meaning "bad input" are quarantined by ``run_unit`` without retry.
 
@@ -19,9 +19,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from marepo.logs import Progress
-from pipelines import markers
-from pipelines.dataset_source import RunDatasets
-from pipelines.units import StageDef, Unit
+from pipelines.store import markers
+from pipelines.store.dataset_source import RunDatasets
+from pipelines.store.units import StageDef, Unit
 
 log = logging.getLogger(__name__)
 
@@ -95,7 +95,7 @@ def run_stage(stage: StageDef, units: list[Unit], storage, force: bool = False, 
               runtime_env: dict | None = None) -> StageReport:
     """Run ``units`` of ``stage`` on the connected Ray cluster; returns what happened.
 
-    Raises :class:`pipelines.markers.FingerprintMismatch` (before running anything) when finished
+    Raises :class:`pipelines.store.markers.FingerprintMismatch` (before running anything) when finished
     units were made from different inputs, unless ``force``.
     """
     import ray
@@ -118,7 +118,7 @@ def run_stage(stage: StageDef, units: list[Unit], storage, force: bool = False, 
     if mismatches:
         raise markers.FingerprintMismatch(mismatches)
     log.info("[%s] %d units: %d done, %d to run", stage.name, len(units), len(report.skipped), len(pending))
-    if pending:  # the stage's completion summary no longer holds (pipelines.manifest writes it again)
+    if pending:  # the stage's completion summary no longer holds (pipelines.store.manifest writes it again)
         storage.delete(f"{stage.name}/_SUCCESS")
 
     options = dict(num_cpus=stage.num_cpus, num_gpus=stage.num_gpus, max_retries=stage.max_retries,
@@ -175,7 +175,7 @@ OnReport = Callable[[StageReport], None] | None
 
 
 def _finish(storage, stage: str, units: list[Unit], report: StageReport, on_report: OnReport = None) -> None:
-    from pipelines.manifest import write_manifest
+    from pipelines.store.manifest import write_manifest
     if on_report is not None:
         on_report(report)
     if report.failed:
@@ -198,9 +198,9 @@ def _with_ray(cfg, fn):
 def run_map(cfg, force: bool = False, on_report: OnReport = None) -> str:
     """Stage ``map`` of ``cfg``'s run: every head on Ray, resumable. Returns the heads' location.
     ``on_report(report)`` sees the :class:`StageReport` before the stage's outcome is decided."""
-    from pipelines import map_stage
-    from pipelines.storage import Storage
-    from pipelines.units import resolve_scenes
+    from pipelines.stages import map_stage
+    from pipelines.store.storage import Storage
+    from pipelines.store.units import resolve_scenes
 
     storage = Storage.from_uri(cfg.run.storage).child(cfg.run.name)
 
@@ -219,8 +219,8 @@ def run_map(cfg, force: bool = False, on_report: OnReport = None) -> str:
 
 def finished_map_markers(cfg, storage, source=None) -> dict[str, dict]:
     """Map markers of the training scenes' heads that are done for the current config."""
-    from pipelines import map_stage
-    from pipelines.units import resolve_scenes
+    from pipelines.stages import map_stage
+    from pipelines.store.units import resolve_scenes
     source = source or RunDatasets(cfg.run)
     train, _ = resolve_scenes(cfg.run, source)
     encoder_sha = map_stage.ensure_run_encoder(cfg, storage, force=False)
@@ -236,9 +236,9 @@ def finished_map_markers(cfg, storage, source=None) -> dict[str, dict]:
 def run_generate(cfg, force: bool = False, on_report: OnReport = None) -> str:
     """Stage ``generate`` of ``cfg``'s run: shards of every finished head. Returns the shards' location
     (``on_report`` as in :func:`run_map`)."""
-    from pipelines import generate
-    from pipelines.storage import Storage
-    from pipelines.units import resolve_scenes
+    from pipelines.stages import generate
+    from pipelines.store.storage import Storage
+    from pipelines.store.units import resolve_scenes
 
     storage = Storage.from_uri(cfg.run.storage).child(cfg.run.name)
 
@@ -256,12 +256,12 @@ def run_generate(cfg, force: bool = False, on_report: OnReport = None) -> str:
 
 def run_generate_from_depth(cfg, force: bool = False) -> str:
     """Stage ``generate`` with true scene coordinates from the rendered depth instead of heads
-    (:func:`pipelines.generate.run_depth_unit`; no map stage needed): the same units, shards and
+    (:func:`pipelines.stages.generate.run_depth_unit`; no map stage needed): the same units, shards and
     manifest, so ``train`` runs on them unchanged. The upper-bound ablation of ``benchmarks/accuracy.py
     --coordinates depth``. Returns the shards' location."""
-    from pipelines import generate
-    from pipelines.storage import Storage
-    from pipelines.units import resolve_scenes
+    from pipelines.stages import generate
+    from pipelines.store.storage import Storage
+    from pipelines.store.units import resolve_scenes
 
     storage = Storage.from_uri(cfg.run.storage).child(cfg.run.name)
 

@@ -2,7 +2,7 @@
 
 :func:`run_pipeline` is what ``marepo run`` (and a submitted Ray Job) executes:
 
-0. the run's driver lease is taken (:mod:`pipelines.driver_lease`): a second driver on the same
+0. the run's driver lease is taken (:mod:`pipelines.store.driver_lease`): a second driver on the same
    run folder is refused, naming the one at work;
 1. the resolved config is compared with ``<storage>/<run>/config.yaml`` if the run exists: a change in
    an output-determining setting stops the run with the changed keys listed (``--force`` continues;
@@ -10,7 +10,7 @@
 2. Ray is started or joined (:func:`orchestration.runtime.init_ray`);
 3. the pipeline's MLflow parent run is created, or reopened from the record in the run folder;
 4. the stages run in order. A stage whose ``_SUCCESS`` is on storage, that has no open failure and
-   whose manifest still matches storage (:mod:`pipelines.verify`: every listed object present with its
+   whose manifest still matches storage (:mod:`pipelines.store.verify`: every listed object present with its
    size, every unit marker present) is skipped; any other stage is called (each stage is idempotent,
    skips its finished units itself and redoes the damaged ones, in the same MLflow runs);
 5. the summary says what ran, what was skipped, what failed, where the outputs are, the evaluation
@@ -32,7 +32,7 @@ import yaml
 
 from marepo.config import ConfigError, to_dict
 from marepo.logs import Progress
-from pipelines import driver_lease, placement, verify
+from pipelines.store import driver_lease, placement, verify
 from pipelines.config import PipelineConfig
 
 log = logging.getLogger(__name__)
@@ -52,7 +52,7 @@ class PipelineError(RuntimeError):
 # --- config identity ---------------------------------------------------------------------------------
 
 def output_config(cfg: PipelineConfig | dict) -> dict:
-    """The resolved config without its placement settings (:mod:`pipelines.placement`): what determines
+    """The resolved config without its placement settings (:mod:`pipelines.store.placement`): what determines
     the run's outputs."""
     return placement.without_placement(to_dict(cfg) if not isinstance(cfg, dict) else json.loads(json.dumps(cfg)))
 
@@ -114,7 +114,7 @@ def check_and_write_config(run_storage, cfg: PipelineConfig, force: bool) -> lis
 class StageContext:
     """What every stage call gets besides the config."""
 
-    run_storage: Any  # pipelines.storage.Storage rooted at <storage>/<run>
+    run_storage: Any  # pipelines.store.storage.Storage rooted at <storage>/<run>
     tracking_uri: str
     parent_run_id: str
     force: bool
@@ -260,7 +260,7 @@ def next_steps(outcomes: list[StageOutcome], run_name: str) -> list[str]:
     damaged objects), "fix, then rerun" where it repeats the failure (bad input, changed settings)."""
     quarantined = [f for o in outcomes for f in o.failures if "(quarantined," in f]
     needs_fix = [o for o in outcomes if o.status == "failed" and o.error.startswith(_NEEDS_A_FIX)]
-    # A damaged shard (pipelines.train_data.ShardUnreadable, possibly wrapped by Ray Train): only a run
+    # A damaged shard (pipelines.stages.train_data.ShardUnreadable, possibly wrapped by Ray Train): only a run
     # that includes generate repairs it; with generate among the stages, the plain rerun does.
     damaged = [o for o in outcomes if o.status == "failed" and "ShardUnreadable" in o.error]
     if damaged and not any(o.stage == "generate" for o in outcomes):
@@ -345,7 +345,7 @@ def _run_one(stage: str, cfg: PipelineConfig, ctx: StageContext) -> StageOutcome
 def run_pipeline(cfg: PipelineConfig, stages: list[str] | tuple[str, ...] = STAGES,
                  force: bool = False) -> PipelineResult:
     """Run ``stages`` (in pipeline order) for ``cfg``'s run folder; see the module docstring."""
-    from pipelines.storage import Storage
+    from pipelines.store.storage import Storage
 
     unknown = [s for s in stages if s not in STAGES]
     if unknown:
@@ -436,10 +436,10 @@ def _dashboard_url(ray_handle) -> str:
 # --- status across all stages ------------------------------------------------------------------------
 
 def pipeline_status(cfg: PipelineConfig, run_storage) -> dict:
-    """:func:`pipelines.status.run_status` (the unit-based stages) completed with an entry for every
+    """:func:`pipelines.store.status.run_status` (the unit-based stages) completed with an entry for every
     stage of the pipeline that has no unit records, e.g. ``train``: done from its ``_SUCCESS``, progress
     and ETA from its checkpoints. Read-only: safe while a run or job is in progress."""
-    from pipelines.status import run_status
+    from pipelines.store.status import run_status
     report = run_status(cfg, run_storage)
     present = {st["stage"] for st in report["stages"]}
     report["stages"] += [_whole_stage_status(cfg, run_storage, s, report["driver"]) for s in STAGES
@@ -450,10 +450,10 @@ def pipeline_status(cfg: PipelineConfig, run_storage) -> dict:
 
 
 def _whole_stage_status(cfg: PipelineConfig, run_storage, stage: str, driver: dict | None) -> dict:
-    """The schema of :func:`pipelines.status.stage_status` for a stage that is one unit of work: done
+    """The schema of :func:`pipelines.store.status.stage_status` for a stage that is one unit of work: done
     (``_SUCCESS``), pending (nothing written yet), else running while the run's driver lives and
     interrupted once it is gone (no ETA then)."""
-    from pipelines.status import STATES, driver_gone
+    from pipelines.store.status import STATES, driver_gone
     success_key = f"{STAGE_FOLDER[stage]}/_SUCCESS"
     done = run_storage.exists(success_key)
     detail, eta_s, rate = "", (0.0 if done else None), 0.0

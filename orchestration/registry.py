@@ -42,7 +42,7 @@ def signature() -> ModelSignature:
 
 
 def input_example(batch: dict) -> dict[str, np.ndarray]:
-    """The first sample of a :func:`pipelines.shards.decode_batch` batch in the signature's terms
+    """The first sample of a :func:`pipelines.store.shards.decode_batch` batch in the signature's terms
     (its coordinates back in the world frame: the shards store them minus the head mean)."""
     mask = batch["mask_b1hw"][:1].astype(bool)
     mean = batch["mean_b3"][:1].astype(np.float32)

@@ -21,7 +21,7 @@ log = logging.getLogger(__name__)
 
 DEFAULT_TOKEN_PATH = Path("~/.cache/marepo/ray_auth_token").expanduser()
 
-# Variables that configure S3 access (pipelines.storage reads them in each process); their values are
+# Variables that configure S3 access (pipelines.store.storage reads them in each process); their values are
 # never written into files, configs or MLflow.
 S3_ENV_VARS = ("AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY", "AWS_SESSION_TOKEN", "AWS_DEFAULT_REGION",
                "AWS_REGION", "AWS_ENDPOINT_URL", "AWS_ENDPOINT_URL_S3", "AWS_PROFILE",
@@ -169,7 +169,7 @@ def resolve_mlflow_uri(tracking_cfg: TrackingConfig, storage_root_local_dir: str
 
 def tracking_uri_for(cfg, run_storage) -> str:
     """The tracking URI of ``cfg``'s run (``run_storage``: its folder), by :func:`resolve_mlflow_uri`."""
-    from pipelines.storage import Storage
+    from pipelines.store.storage import Storage
     root = Storage.from_uri(cfg.run.storage)
     return resolve_mlflow_uri(cfg.mlflow, getattr(root, "root", None), getattr(run_storage, "root", None))
 

@@ -27,7 +27,8 @@ import numpy as np
 
 from orchestration import tracking
 from orchestration.executor import StageReport
-from pipelines import markers, plots
+from pipelines.store import markers
+from pipelines.stages import plots
 
 log = logging.getLogger(__name__)
 

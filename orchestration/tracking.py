@@ -37,7 +37,7 @@ from mlflow.utils.mlflow_tags import (MLFLOW_GIT_BRANCH, MLFLOW_GIT_COMMIT, MLFL
                                       MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME)
 
 from marepo.config import to_dict
-from pipelines import placement
+from pipelines.store import placement
 
 log = logging.getLogger(__name__)
 

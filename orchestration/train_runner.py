@@ -1,4 +1,4 @@
-"""Stage ``train`` on Ray Train: a ``TorchTrainer`` running :func:`pipelines.train.train_worker` on
+"""Stage ``train`` on Ray Train: a ``TorchTrainer`` running :func:`pipelines.stages.train.train_worker` on
 every DDP rank (gloo on CPU, NCCL on GPU), tracked in MLflow, resumable at two levels.
 
 * A failed worker: Ray Train replaces the worker group (``FailureConfig(max_failures)``) and every rank
@@ -31,12 +31,12 @@ import numpy as np
 
 from marepo.config import to_dict
 from orchestration import registry, tracking
-from pipelines import manifest as manifest_lib
-from pipelines import plots
+from pipelines.store import manifest as manifest_lib
+from pipelines.stages import plots
 from pipelines.config import PipelineConfig, config_from_dict
-from pipelines.storage import Storage
-from pipelines.train import TrainConfig, load_state, per_worker_batch, train_worker
-from pipelines.train_data import index_from_manifest, steps_per_epoch, subset
+from pipelines.store.storage import Storage
+from pipelines.stages.train import TrainConfig, load_state, per_worker_batch, train_worker
+from pipelines.stages.train_data import index_from_manifest, steps_per_epoch, subset
 
 log = logging.getLogger(__name__)
 
@@ -89,7 +89,7 @@ def _train_loop(config: dict) -> None:
     import torch
     import torch.distributed as dist
 
-    from pipelines.train import WorkerEnv
+    from pipelines.stages.train import WorkerEnv
 
     cfg = config_from_dict(config["cfg"])
     storage: Storage = config["storage"]
@@ -292,7 +292,7 @@ def _finish(cfg: PipelineConfig, run_storage: Storage, tracking_uri: str, run_id
 
 def _register(cfg: PipelineConfig, run_storage: Storage, tracking_uri: str, run_id: str, checkpoint: bytes) -> str:
     """Register the final checkpoint (alias ``candidate``), its input example one sample of the dataset."""
-    from pipelines.shards import decode_batch
+    from pipelines.store.shards import decode_batch
     first_shard = manifest_lib.read_manifest(run_storage, "generate").column("key")[0].as_py()
     example = registry.input_example(decode_batch(run_storage.read_parquet(first_shard).slice(0, 1)))
     tags = {"marepo.run": cfg.run.name, "marepo.train": cfg.train.name,

@@ -22,11 +22,11 @@ from marepo.ace.ransac import RansacConfig
 from marepo.datasets.synth import SynthConfig
 from marepo.image import PreprocessConfig
 from marepo.regressor.model import RegressorConfig
-from pipelines.generate import GenerateConfig
-from pipelines.map_stage import MapStageConfig
-from pipelines.evaluate import EvaluateConfig
-from pipelines.finetune import FinetuneConfig
-from pipelines.train import TrainConfig
+from pipelines.stages.generate import GenerateConfig
+from pipelines.stages.map_stage import MapStageConfig
+from pipelines.stages.evaluate import EvaluateConfig
+from pipelines.stages.finetune import FinetuneConfig
+from pipelines.stages.train import TrainConfig
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 PRESET_DIR = Path(__file__).resolve().parent / "presets"

@@ -94,7 +94,7 @@ def storage_uri(request) -> str:
 @pytest.fixture
 def storage(storage_uri):
     """``Storage.from_uri(storage_uri)``: parametrised over both backends like ``storage_uri``."""
-    from pipelines.storage import Storage
+    from pipelines.store.storage import Storage
     return Storage.from_uri(storage_uri)
 
 

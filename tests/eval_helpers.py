@@ -20,10 +20,10 @@ from marepo.datasets.synth import SynthConfig, generate_dataset
 from marepo.image import orient_scene
 from marepo.regressor import MarepoRegressor
 from marepo.regressor.checkpoint import save_marepo_regressor
-from pipelines import evaluate
+from pipelines.stages import evaluate
 from pipelines.config import PipelineConfig
-from pipelines.generate import ENCODER_KEY, head_key
-from pipelines.storage import Storage
+from pipelines.stages.generate import ENCODER_KEY, head_key
+from pipelines.store.storage import Storage
 
 SCENE = "s00000"
 

@@ -15,8 +15,8 @@ import torch
 
 from eval_helpers import SCENE, tiny_eval_run
 from marepo.geometry import rotation_angle_deg
-from pipelines.map_stage import report_key
-from pipelines.storage import Storage
+from pipelines.stages.map_stage import report_key
+from pipelines.store.storage import Storage
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 import accuracy  # noqa: E402

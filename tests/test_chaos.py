@@ -12,7 +12,7 @@
   unit left running and no unfinished multipart upload.
 
 Kills are triggered by observable progress (markers, checkpoints, shards on storage), never by sleeps;
-worker kills use the one test-only seam, ``pipelines.markers.FAULT_ENV`` (``fault_point``).
+worker kills use the one test-only seam, ``pipelines.store.markers.FAULT_ENV`` (``fault_point``).
 """
 
 from __future__ import annotations
@@ -32,9 +32,9 @@ from orchestration.cli import main
 from orchestration.pipeline import MLFLOW_RECORD_KEY, open_failures
 from orchestration.services import SeaweedS3Server
 from pipeline_helpers import TINY, set_args, tiny_world, wait_for
-from pipelines import markers, verify
-from pipelines.manifest import read_manifest
-from pipelines.storage import Storage
+from pipelines.store import markers, verify
+from pipelines.store.manifest import read_manifest
+from pipelines.store.storage import Storage
 
 pytestmark = pytest.mark.slow
 

@@ -35,8 +35,8 @@ from orchestration.pipeline import MLFLOW_RECORD_KEY, STAGES
 from orchestration.services import RayHead, RayWorkerNode, venv_bin
 from pipeline_helpers import TINY, assert_pipeline_outputs, tiny_world
 from pipelines.config import REPO_ROOT, load_config
-from pipelines.markers import FAULT_ENV
-from pipelines.storage import Storage
+from pipelines.store.markers import FAULT_ENV
+from pipelines.store.storage import Storage
 from test_generate_pipeline import assert_same_rows, copy_map_outputs, dataset_rows
 
 pytestmark = pytest.mark.slow

@@ -10,7 +10,7 @@ from orchestration.cli import build_parser
 from orchestration.commands.run_cmd import apply_service_args
 from orchestration.commands.submit_cmd import DEFAULT_JOBS_ADDRESS, jobs_address
 from pipelines.config import PRESET_DIR, REPO_ROOT, load_config, preset_path
-from pipelines.storage import boto_config
+from pipelines.store.storage import boto_config
 
 
 def _run_address(argv: list[str], preset: list[str] = ()) -> str:

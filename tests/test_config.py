@@ -11,7 +11,7 @@ import yaml
 
 from marepo.config import ConfigError, apply_overrides, dump_yaml, from_dict, to_dict
 from pipelines.config import PRESET_DIR, config_from_dict, load_config
-from pipelines.dataset_source import RunDatasets
+from pipelines.store.dataset_source import RunDatasets
 
 
 @dataclass
@@ -138,8 +138,8 @@ def test_mapfree_paper_names_the_papers_split_evaluation_and_released_encoder(tm
     assert set(cfg.evaluate.methods) == {"ace", "marepo", "marepo_s"}
     # The released encoder, never the synthetic one; missing, it is an error naming the file.
     assert Path(cfg.encoder.path).name == "ace_encoder_pretrained.pt"
-    from pipelines.map_stage import ensure_run_encoder
-    from pipelines.storage import Storage
+    from pipelines.stages.map_stage import ensure_run_encoder
+    from pipelines.store.storage import Storage
     missing = load_config("mapfree-paper", [f"encoder.path={tmp_path / 'ace_encoder_pretrained.pt'}"])
     with pytest.raises(FileNotFoundError, match=r"encoder.path: .*ace_encoder_pretrained\.pt does not exist"):
         ensure_run_encoder(missing, Storage.from_uri(str(tmp_path / "run")), force=False)

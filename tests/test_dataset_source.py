@@ -15,10 +15,10 @@ from marepo.datasets.discovery import DiscoveryError, discover, is_ignored, scan
 from marepo.datasets.synth import SynthConfig, generate_dataset
 from marepo.datasets.validate import validate_dataset
 from orchestration.cli import main
-from pipelines import dataset_source
-from pipelines.dataset_source import RunDatasets, open_scene
-from pipelines.dataset_upload import upload_dataset
-from pipelines.storage import Storage
+from pipelines.store import dataset_source
+from pipelines.store.dataset_source import RunDatasets, open_scene
+from pipelines.stages.dataset_upload import upload_dataset
+from pipelines.store.storage import Storage
 
 TINY = SynthConfig(scenes=2, frames_per_scan=4, width=48, height=64, objects=4)
 
@@ -100,9 +100,9 @@ def test_local_extraction_root_lists_detects_and_validates(tmp_path):
 
 def test_the_planner_works_from_a_listing_alone(tmp_path):
     """No scene file is opened: a source whose listing is given plans a dataset that does not exist."""
-    from pipelines import map_stage
+    from pipelines.stages import map_stage
     from pipelines.config import PipelineConfig
-    from pipelines.units import resolve_scenes
+    from pipelines.store.units import resolve_scenes
 
     cfg = PipelineConfig()
     cfg.run.dataset, cfg.run.split = str(tmp_path / "nowhere"), "train"
@@ -241,7 +241,7 @@ def test_upload_is_resumable_and_says_what_it_skipped_and_sent(world, s3_uri, tm
     (data / "s00001" / "poses.txt").write_text((data / "s00001" / "poses.txt").read_text() + "# edited\n")
     # A multipart object (no MD5 ETag) is compared by the sha256 stored in its metadata.
     (data / "big.bin").write_bytes(os.urandom(6 * 2**20))
-    monkeypatch.setattr("pipelines.dataset_upload.MULTIPART_BYTES", 5 * 2**20)
+    monkeypatch.setattr("pipelines.stages.dataset_upload.MULTIPART_BYTES", 5 * 2**20)
     report = upload_dataset(data, s3_uri, workers=4)
     assert sorted(report.sent) == ["big.bin", "s00001/poses.txt"] and len(report.skipped) > 10
     assert "-" in dataset_source.list_objects(Storage.from_uri(s3_uri))["big.bin"].version

@@ -1,4 +1,4 @@
-"""One driver per run folder (pipelines.driver_lease): refusal, heartbeat, takeover of dead or stale
+"""One driver per run folder (pipelines.store.driver_lease): refusal, heartbeat, takeover of dead or stale
 holders, loss detection, release, and the refusal through ``marepo run`` and ``marepo status``."""
 
 from __future__ import annotations
@@ -11,9 +11,9 @@ import time
 
 import pytest
 
-from pipelines import driver_lease
-from pipelines.driver_lease import LEASE_KEY, RunLocked
-from pipelines.storage import Storage
+from pipelines.store import driver_lease
+from pipelines.store.driver_lease import LEASE_KEY, RunLocked
+from pipelines.store.storage import Storage
 
 
 @pytest.fixture
@@ -91,7 +91,7 @@ def test_a_lease_taken_over_is_detected_and_not_deleted(storage):
 def test_marepo_run_is_refused_while_another_driver_holds_the_run(tmp_path, capsys):
     from orchestration.cli import main
     from pipelines.config import load_config
-    from pipelines.status import format_status, run_status
+    from pipelines.store.status import format_status, run_status
 
     root, data = tmp_path / "runs", tmp_path / "data"
     data.mkdir()

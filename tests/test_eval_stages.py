@@ -16,7 +16,8 @@ from marepo.regressor.checkpoint import load_marepo_regressor
 from orchestration import tracking
 from orchestration.cli import main as cli_main
 from orchestration.eval_runner import run_evaluate, run_finetune
-from pipelines import evaluate, finetune, shards
+from pipelines.stages import evaluate, finetune
+from pipelines.store import shards
 
 
 def _read_pose_file(text: str, n_fields: int) -> dict[str, np.ndarray]:

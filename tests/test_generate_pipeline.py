@@ -24,11 +24,11 @@ from marepo.checkpoints import save_ace_encoder
 from marepo.datasets.synth import SynthConfig, generate_dataset
 from orchestration import executor
 from pipeline_helpers import wait_for
-from pipelines import markers, shards
+from pipelines.store import markers, shards
 from pipelines.config import config_from_dict
-from pipelines.manifest import read_manifest, train_frames
-from pipelines.status import run_status
-from pipelines.storage import Storage
+from pipelines.store.manifest import read_manifest, train_frames
+from pipelines.store.status import run_status
+from pipelines.store.storage import Storage
 
 pytestmark = pytest.mark.slow
 

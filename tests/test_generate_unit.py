@@ -20,9 +20,10 @@ from marepo.datasets import DatasetError, read_scene
 from marepo.geometry import scene_coordinates_from_depth
 from marepo.datasets.synth import SynthConfig, generate_dataset
 from marepo.image import PreprocessConfig, load_frame_depth, load_frame_gray, orient_scene, preprocess
-from pipelines import generate, markers, shards
-from pipelines.storage import Storage
-from pipelines.units import Fingerprint, Unit
+from pipelines.stages import generate
+from pipelines.store import markers, shards
+from pipelines.store.storage import Storage
+from pipelines.store.units import Fingerprint, Unit
 
 PRE = PreprocessConfig(short_side=48)
 GEN = generate.GenerateConfig(variants=3, crop_height=48, crop_width=64, batch_size=5, rows_per_shard=8,

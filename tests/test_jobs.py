@@ -16,7 +16,7 @@ from orchestration.cli import main
 from orchestration.pipeline import MLFLOW_RECORD_KEY, STAGES
 from pipeline_helpers import TINY, assert_pipeline_outputs, marker_snapshot, set_args, tiny_world
 from pipelines.config import load_config
-from pipelines.storage import Storage
+from pipelines.store.storage import Storage
 
 JOB_DEADLINE_S = 540  # a tiny pipeline takes ~3 min on idle 2 cores; much longer under load
 

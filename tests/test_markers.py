@@ -6,8 +6,8 @@ from functools import partial
 import pytest
 
 from marepo.datasets import DatasetError, Problem
-from pipelines import markers
-from pipelines.units import Fingerprint, StageDef, Unit, UnitResult, parse_unit_name, unit_name
+from pipelines.store import markers
+from pipelines.store.units import Fingerprint, StageDef, Unit, UnitResult, parse_unit_name, unit_name
 
 
 def _write_parts(unit: Unit, storage, attempt: int, calls: list, fail: str = "") -> UnitResult:
@@ -97,7 +97,7 @@ def test_fingerprint_mismatch_is_reported_never_reused(storage):
 
 
 def test_failures_are_recorded_and_bad_input_quarantined(local_uri):
-    from pipelines.storage import Storage
+    from pipelines.store.storage import Storage
     storage = Storage.from_uri(local_uri)
     calls = []
     unit = _unit()

@@ -8,10 +8,10 @@ import pytest
 from marepo.datasets import DatasetError, read_scene
 from marepo.datasets.mapfree import is_depth_file
 from marepo.geometry import invert_pose, make_pose, pose_w2c_from_quat_t, quat_wxyz_to_rotmat
-from pipelines.localize import list_images, read_intrinsics
-from pipelines.pose_files import ace_pose_lines, mapfree_submission_lines, marepo_pose_lines
+from pipelines.stages.localize import list_images, read_intrinsics
+from pipelines.stages.pose_files import ace_pose_lines, mapfree_submission_lines, marepo_pose_lines
 
-# The published field lists, written out here independently of pipelines.pose_files.
+# The published field lists, written out here independently of pipelines.stages.pose_files.
 ACE_PUBLISHED = ["name", "qw", "qx", "qy", "qz", "tx", "ty", "tz", "rot_err_deg", "tr_err_m", "inlier_count"]
 MAREPO_PUBLISHED = ["name", "qw", "qx", "qy", "qz", "tx", "ty", "tz", "r_err", "t_err"]
 

@@ -14,9 +14,9 @@ from marepo.config import ConfigError
 from orchestration.cli import main
 from orchestration.pipeline import MLFLOW_RECORD_KEY, STAGES, PipelineError, check_and_write_config, run_pipeline
 from pipeline_helpers import TINY, assert_pipeline_outputs, marker_snapshot, set_args, tiny_world
-from pipelines import markers
+from pipelines.store import markers
 from pipelines.config import load_config
-from pipelines.storage import Storage
+from pipelines.store.storage import Storage
 
 
 def test_changed_output_settings_are_refused_with_the_changed_keys(local_uri):
@@ -119,5 +119,5 @@ def test_pipeline_on_s3_and_mlflow_server(s3_uri, mlflow_server, ray_cluster, ca
 
 
 def _dataset_table(run_storage):
-    from pipelines.manifest import read_manifest
+    from pipelines.store.manifest import read_manifest
     return run_storage.read_parquet(read_manifest(run_storage, "generate").column("key").to_pylist())

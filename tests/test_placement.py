@@ -1,7 +1,7 @@
 """Placement settings are one definition shared by the run-folder check, MLflow resume and fingerprints."""
 
 from orchestration.pipeline import output_config
-from pipelines import placement
+from pipelines.store import placement
 from pipelines.config import load_config
 
 

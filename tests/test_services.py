@@ -21,7 +21,7 @@ from pathlib import Path
 import pytest
 
 from orchestration.services import MlflowServer, SeaweedS3Server, http_status
-from pipelines.storage import TMP_PREFIX, LocalStorage, Storage
+from pipelines.store.storage import TMP_PREFIX, LocalStorage, Storage
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 OBJECT_BYTES = 64 * 2**20
@@ -284,7 +284,7 @@ def test_mlflow_server_with_an_s3_artifact_store(s3_server, tmp_path):
 def test_mlflow_uri_precedence_flag_env_preset_then_one_sqlite_store_per_storage_root(tmp_path, monkeypatch):
     from orchestration.runtime import apply_mlflow_env, default_artifact_location, resolve_mlflow_uri, tracking_uri_for
     from pipelines.config import TrackingConfig, load_config
-    from pipelines.storage import Storage
+    from pipelines.store.storage import Storage
 
     monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
     monkeypatch.delenv("MLFLOW_EXPERIMENT_NAME", raising=False)

@@ -7,7 +7,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from pipelines import shards
+from pipelines.store import shards
 
 
 def _room_sc(rng, b, h=60, w=80, noise_m=0.02):

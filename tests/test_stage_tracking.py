@@ -19,9 +19,9 @@ from orchestration.pipeline import MLFLOW_RECORD_KEY, STAGES, run_pipeline
 from orchestration.runtime import tracking_uri_for
 from orchestration.services import MlflowServer
 from pipeline_helpers import TINY, set_args
-from pipelines import manifest as manifest_lib
+from pipelines.store import manifest as manifest_lib
 from pipelines.config import load_config
-from pipelines.storage import Storage
+from pipelines.store.storage import Storage
 
 pytestmark = pytest.mark.slow
 

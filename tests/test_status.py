@@ -11,11 +11,11 @@ import time
 from pathlib import Path
 
 from orchestration.pipeline import pipeline_status
-from pipelines import markers
+from pipelines.store import markers
 from pipelines.config import load_config
-from pipelines.driver_lease import LEASE_KEY
-from pipelines.status import format_status
-from pipelines.storage import Storage
+from pipelines.store.driver_lease import LEASE_KEY
+from pipelines.store.status import format_status
+from pipelines.store.storage import Storage
 
 REPO = Path(__file__).resolve().parents[1]
 

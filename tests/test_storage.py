@@ -12,7 +12,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from pipelines.storage import TMP_PREFIX, LocalStorage, S3Storage, Storage
+from pipelines.store.storage import TMP_PREFIX, LocalStorage, S3Storage, Storage
 
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

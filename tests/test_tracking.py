@@ -6,7 +6,7 @@ import pyarrow as pa
 import pytest
 
 from orchestration import tracking
-from pipelines.storage import Storage
+from pipelines.store.storage import Storage
 
 
 @pytest.fixture(scope="module")

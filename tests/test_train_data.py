@@ -7,8 +7,8 @@ import numpy as np
 import pyarrow as pa
 import pytest
 
-from pipelines import train_data
-from pipelines.storage import Storage
+from pipelines.stages import train_data
+from pipelines.store.storage import Storage
 from tests.train_helpers import write_dataset
 
 SCENES = ["s00000", "s00001", "s00002"]

@@ -27,10 +27,10 @@ from marepo.regressor import MarepoRegressor
 from marepo.regressor.checkpoint import load_marepo_regressor
 from orchestration import tracking
 from orchestration.train_runner import latest_checkpoint, mlflow_record_key, run_train
-from pipelines import train_data
+from pipelines.stages import train_data
 from pipelines.config import PipelineConfig
-from pipelines.storage import Storage
-from pipelines.train import WorkerEnv, validate
+from pipelines.store.storage import Storage
+from pipelines.stages.train import WorkerEnv, validate
 from tests.train_helpers import write_dataset
 
 pytestmark = pytest.mark.slow
@@ -117,7 +117,7 @@ def test_ddp_replicas_stay_identical(crashed_fit):
     digests = state["replica_digests"]
     assert len(digests) == 2 and digests[0] == digests[1]
     # ... and they are digests of the trained weights, not of some constant.
-    from pipelines.train import parameter_digest
+    from pipelines.stages.train import parameter_digest
     model = MarepoRegressor(crashed_fit["cfg"].regressor)
     model.load_state_dict(state["model"])
     assert parameter_digest(model) == digests[0]

@@ -1,4 +1,4 @@
-"""Damage after a stage finished is found: ``pipelines.verify`` (and ``marepo verify``) compares the
+"""Damage after a stage finished is found: ``pipelines.store.verify`` (and ``marepo verify``) compares the
 manifest with storage, on a local folder and on the real S3 server; training names a broken shard's
 unit and the repair instead of a bare Arrow error."""
 
@@ -7,8 +7,9 @@ from __future__ import annotations
 import pytest
 
 from orchestration.cli import main
-from pipelines import markers, train_data, verify
-from pipelines.manifest import success_key
+from pipelines.store import markers, verify
+from pipelines.stages import train_data
+from pipelines.store.manifest import success_key
 from tests.train_helpers import write_dataset
 
 SCENES = ["s00000", "s00001"]
@@ -54,7 +55,7 @@ def test_deep_check_finds_same_size_corruption(storage):
 
 
 def test_verify_command_prints_units_and_exit_code(local_uri, capsys):
-    from pipelines.storage import Storage
+    from pipelines.store.storage import Storage
     storage = Storage.from_uri(local_uri).child("run")
     finished_generate(storage)
     assert main(["verify", storage.uri_of("")]) == 0
@@ -71,7 +72,7 @@ def test_verify_command_prints_units_and_exit_code(local_uri, capsys):
 
 
 def test_training_names_the_broken_shard_its_unit_and_the_repair(local_uri):
-    from pipelines.storage import Storage
+    from pipelines.store.storage import Storage
     storage = Storage.from_uri(local_uri)
     table = finished_generate(storage)
     shard = "shards/s00001/orig/part-00000.parquet"

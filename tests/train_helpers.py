@@ -14,7 +14,7 @@ import hashlib
 import numpy as np
 
 from marepo.geometry import cell_centres_uv, make_K, make_pose, rotation_z_33
-from pipelines import manifest, shards
+from pipelines.store import manifest, shards
 
 MAP_H, MAP_W = 6, 8
 K_33 = make_K(40.0, 40.0, 32.0, 24.0)  # an image of 64 x 48 pixels -> 8 x 6 ACE cells

@@ -86,7 +86,7 @@ BATCH_KEYS = ("sc_b3hw", "mask_b1hw", "K_b33", "pose_c2w_b44")
 
 
 def batch_to_tensors(batch: dict, device: torch.device) -> dict[str, torch.Tensor]:
-    """The training fields of a shard batch (``pipelines.shards.decode_batch``: mean-subtracted
+    """The training fields of a shard batch (``pipelines.store.shards.decode_batch``: mean-subtracted
     coordinates and poses) as tensors on ``device``; numpy arrays or tensors accepted."""
     missing = [k for k in BATCH_KEYS if k not in batch]
     if missing:

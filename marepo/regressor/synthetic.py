@@ -1,6 +1,6 @@
 """Synthetic training samples for the regressor: random cameras looking at random depth, lifted to world
 coordinates with :mod:`marepo.geometry`. Same fields as a correspondence shard batch
-(``pipelines.shards.decode_batch``), already mean-subtracted. Used by tests, benchmarks and sizing
+(``pipelines.store.shards.decode_batch``), already mean-subtracted. Used by tests, benchmarks and sizing
 experiments; the real samples come from ACE heads (``generate`` stage).
 """
 

@@ -41,7 +41,7 @@ def _validate(args) -> int:
         problems = validate_on_ray(args.path, args.layout, args.split, RayConfig(address=args.ray_address))
     else:
         from marepo.datasets.validate import validate_dataset
-        from pipelines.storage import Storage
+        from pipelines.store.storage import Storage
         problems = validate_dataset(Storage.from_uri(args.path).uri, args.layout, args.split)  # path or file://
     if args.json:
         print(json.dumps({"path": args.path, "ok": not problems, "problems": [p.to_dict() for p in problems]},
@@ -54,7 +54,7 @@ def _validate(args) -> int:
 
 
 def _upload(args) -> int:
-    from pipelines.dataset_upload import upload_dataset
+    from pipelines.stages.dataset_upload import upload_dataset
 
     def show(action: str, key: str, size: int) -> None:
         if not args.quiet:

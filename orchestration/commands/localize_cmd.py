@@ -51,7 +51,7 @@ def _localize(args) -> int:
     from marepo.config import ConfigError, from_dict
     from marepo.datasets import DatasetError
     from marepo.image import PreprocessConfig
-    from pipelines.localize import localize_folder
+    from pipelines.stages.localize import localize_folder
     try:
         with tempfile.TemporaryDirectory() as tmp:
             regressor = _regressor_file(args, Path(tmp)) if args.regressor else None

@@ -63,7 +63,7 @@ def parse_stages(text: str) -> list[str]:
 
 
 def _run(args) -> int:
-    from pipelines.driver_lease import RunLocked
+    from pipelines.store.driver_lease import RunLocked
     from orchestration.pipeline import PipelineError, run_pipeline
     from pipelines.config import load_config
     try:

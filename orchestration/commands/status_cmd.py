@@ -25,8 +25,8 @@ def register(subparsers) -> None:
 def _status(args) -> int:
     from pipelines.config import load_config
     from orchestration.pipeline import pipeline_status
-    from pipelines.status import format_status
-    from pipelines.storage import Storage
+    from pipelines.store.status import format_status
+    from pipelines.store.storage import Storage
     cfg = load_config(args.config, args.overrides)
     if args.storage:
         cfg.run.storage = args.storage

@@ -26,7 +26,7 @@ def register(subparsers) -> None:
 def run_storage_of(text: str, overrides: list[str]):
     """The Storage of a run folder named by its URI, or by a config (preset name or YAML file)."""
     from pipelines.config import PRESET_DIR, load_config
-    from pipelines.storage import Storage
+    from pipelines.store.storage import Storage
     is_config = text.endswith((".yaml", ".yml")) or (not Path(text).is_dir() and (PRESET_DIR / f"{text}.yaml").is_file())
     if not is_config:
         return Storage.from_uri(text)
@@ -35,7 +35,7 @@ def run_storage_of(text: str, overrides: list[str]):
 
 
 def _verify(args) -> int:
-    from pipelines.verify import check_run, format_checks
+    from pipelines.store.verify import check_run, format_checks
     storage = run_storage_of(args.run, args.overrides)
     if not storage.exists("config.yaml"):
         print(f"error: {storage.uri_of('')}: not a run folder (no config.yaml)", file=sys.stderr)

@@ -1,6 +1,6 @@
 """Progress of a run's stages from storage alone: works during a run and after a crash.
 
-Per stage, each unit is in exactly one state, decided from its records (see :mod:`pipelines.markers`):
+Per stage, each unit is in exactly one state, decided from its records (see :mod:`pipelines.store.markers`):
 
 * ``done``: a completion marker exists (a corrupt one counts as pending: the next run redoes it);
 * ``running``: a heartbeat record younger than three heartbeat intervals, whose process is not known
@@ -9,10 +9,10 @@ Per stage, each unit is in exactly one state, decided from its records (see :mod
 * ``interrupted``: a stale heartbeat, or a fresh one of a dead worker or of a dead driver's run, no marker;
 * ``pending``: expected but without any record.
 
-The moment the run's driver is known dead (:func:`pipelines.driver_lease.holder_state`: its process
+The moment the run's driver is known dead (:func:`pipelines.store.driver_lease.holder_state`: its process
 is gone on this host, or its lease heartbeat is stale), nothing of the run is shown as running and no
 ETA is given. A stage is ``complete`` when its ``_SUCCESS`` exists, no unit is left to do and its
-manifest still matches storage (:func:`pipelines.verify.check_stage`, sizes from listings: cheap);
+manifest still matches storage (:func:`pipelines.store.verify.check_stage`, sizes from listings: cheap);
 damaged units show as pending, the damage is listed.
 
 Expected units come from :data:`EXPECTED_UNITS` (stage -> function of config, storage and the run's datasets); a stage without
@@ -27,9 +27,9 @@ import time
 from collections.abc import Callable
 
 from marepo.datasets import DatasetError
-from pipelines import driver_lease, markers, verify
-from pipelines.dataset_source import RunDatasets
-from pipelines.units import DIRECTIONS, resolve_scenes, unit_name
+from pipelines.store import driver_lease, markers, verify
+from pipelines.store.dataset_source import RunDatasets
+from pipelines.store.units import DIRECTIONS, resolve_scenes, unit_name
 
 STATES = ("done", "running", "failed", "quarantined", "interrupted", "pending")
 _RATE_WINDOW = 50
@@ -62,7 +62,7 @@ def _read(storage, key: str) -> dict | None:
 
 
 def driver_gone(driver: dict | None) -> bool:
-    """Whether the run's driver (a :func:`pipelines.driver_lease.lease_status` entry) is known dead."""
+    """Whether the run's driver (a :func:`pipelines.store.driver_lease.lease_status` entry) is known dead."""
     return driver is not None and driver.get("state") in ("dead", "stale", "unreadable")
 
 

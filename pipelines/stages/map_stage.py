@@ -19,14 +19,14 @@ from functools import partial
 from typing import Literal
 
 from marepo.datasets import DatasetError
-from pipelines import markers
-from pipelines.dataset_source import RunDatasets, open_unit_scene
-from pipelines.generate import ENCODER_KEY, set_threads
-from pipelines.units import (DIRECTIONS, Fingerprint, StageDef, Unit, UnitResult, code_version,
+from pipelines.store import markers
+from pipelines.store.dataset_source import RunDatasets, open_unit_scene
+from pipelines.stages.generate import ENCODER_KEY, set_threads
+from pipelines.store.units import (DIRECTIONS, Fingerprint, StageDef, Unit, UnitResult, code_version,
                              config_digest, map_scan_index)
 
 STAGE = "map"
-CODE_MODULES = ["pipelines.map_stage", "marepo.ace.mapping", "marepo.ace.buffer", "marepo.ace.head",
+CODE_MODULES = ["pipelines.stages.map_stage", "marepo.ace.mapping", "marepo.ace.buffer", "marepo.ace.head",
                 "marepo.ace.encoder", "marepo.ace.quality", "marepo.ace.ransac", "marepo.image",
                 "marepo.checkpoints"]
 

@@ -3,9 +3,9 @@
 The driver plans from a listing (object names, sizes, versions: S3 ETags, local mtimes) through
 :func:`marepo.datasets.discovery.discover`; it never opens a scene file. A unit opens the one scene it
 works on with :func:`open_scene`: a local dataset is read in place, an S3 one is fetched into the node's
-:class:`pipelines.dataset_cache.SceneCache` first. Problems found by the readers in a cached copy name
+:class:`pipelines.store.dataset_cache.SceneCache` first. Problems found by the readers in a cached copy name
 the object on storage, not the cache path. S3 credentials and the endpoint come from the ``AWS_*``
-environment, as for the run's outputs (:mod:`pipelines.storage`).
+environment, as for the run's outputs (:mod:`pipelines.store.storage`).
 """
 
 from __future__ import annotations
@@ -18,9 +18,9 @@ from pathlib import Path
 from marepo.datasets import DatasetError, Problem, read_scene
 from marepo.datasets import discovery
 from marepo.image import orient_scene
-from pipelines.dataset_cache import MissingObject, ObjectInfo, SceneCache, default_root
-from pipelines.storage import TMP_PREFIX, LocalStorage, S3Storage, Storage, _error_code
-from pipelines.units import digest
+from pipelines.store.dataset_cache import MissingObject, ObjectInfo, SceneCache, default_root
+from pipelines.store.storage import TMP_PREFIX, LocalStorage, S3Storage, Storage, _error_code
+from pipelines.store.units import digest
 
 
 def list_objects(storage: Storage, prefix: str = "") -> dict[str, ObjectInfo]:

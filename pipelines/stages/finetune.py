@@ -2,7 +2,7 @@
 
 Per evaluation scene (spec §2.10): the scene's ``orig`` head (mapped on scan 0) gives correspondences
 for its own mapping frames, the original plus the generate section's augmented variants, produced by
-the generate stage's unit function (:func:`pipelines.generate.run_generate_unit`, asked for scan 0) so
+the generate stage's unit function (:func:`pipelines.stages.generate.run_generate_unit`, asked for scan 0) so
 the data are made exactly as the training data are; they go to ``finetune/<scene>/data/``.
 
 Training starts from ``train/<name>/regressor.pt`` with marepo_S's schedule (``regressor.optim``:
@@ -24,12 +24,12 @@ import pyarrow as pa
 from marepo.device import pick_device
 from marepo.regressor.checkpoint import load_marepo_regressor, save_marepo_regressor
 from marepo.regressor.optim import for_finetuning
-from pipelines import manifest as manifest_lib
-from pipelines.dataset_source import RunDatasets
-from pipelines.generate import ENCODER_KEY, head_key, run_generate_unit
-from pipelines.train import TrainConfig, WorkerEnv, train_worker
-from pipelines.train_data import DatasetIndex, index_from_manifest
-from pipelines.units import Fingerprint, Unit, resolve_scenes
+from pipelines.store import manifest as manifest_lib
+from pipelines.store.dataset_source import RunDatasets
+from pipelines.stages.generate import ENCODER_KEY, head_key, run_generate_unit
+from pipelines.stages.train import TrainConfig, WorkerEnv, train_worker
+from pipelines.stages.train_data import DatasetIndex, index_from_manifest
+from pipelines.store.units import Fingerprint, Unit, resolve_scenes
 
 log = logging.getLogger(__name__)
 
@@ -76,7 +76,7 @@ def mapping_correspondences(cfg, run_storage, scene: str, source: RunDatasets | 
 
 
 def write_unit_manifest(data, unit: Unit, result) -> DatasetIndex:
-    """``manifest.parquet`` in ``data`` for one unit's shards (a :class:`pipelines.units.UnitResult`)
+    """``manifest.parquet`` in ``data`` for one unit's shards (a :class:`pipelines.store.units.UnitResult`)
     and the trainer's index of them."""
     rows = {name: [] for name in manifest_lib.MANIFEST_SCHEMA.names}
     manifest_lib.add_object_rows(rows, unit, unit.fingerprint.value, result.objects)

@@ -16,9 +16,9 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from pipelines.dataset_cache import ObjectInfo
-from pipelines.dataset_source import list_objects
-from pipelines.storage import LocalStorage, S3Storage, Storage
+from pipelines.store.dataset_cache import ObjectInfo
+from pipelines.store.dataset_source import list_objects
+from pipelines.store.storage import LocalStorage, S3Storage, Storage
 
 SHA_METADATA = "sha256"
 MULTIPART_BYTES = 64 * 2**20

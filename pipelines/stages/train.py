@@ -9,7 +9,7 @@ Hyper-parameters of the method (epochs, global batch, one-cycle max lr, weight d
 regressor's ``regressor.optim`` section; this section holds how the training job runs.
 
 Resume is exact: the epoch's data order is a pure function of (seed, epoch, world size) (see
-:mod:`pipelines.train_data`) and the jitter generator is re-seeded from (seed, rank, global step) at
+:mod:`pipelines.stages.train_data`) and the jitter generator is re-seeded from (seed, rank, global step) at
 every step, so a checkpoint only needs the model, optimizer and scheduler states and the position
 ``(epoch, step_in_epoch)`` to continue bit for bit as if never stopped.
 """
@@ -31,7 +31,7 @@ from marepo.device import uses_grad_scaler
 from marepo.metrics import average_over_scenes, pose_errors, scene_metrics
 from marepo.regressor import MarepoRegressor, RegressorConfig, build_optimizer, build_scheduler, train_step
 from marepo.regressor.optim import batch_to_tensors
-from pipelines import train_data
+from pipelines.stages import train_data
 
 log = logging.getLogger(__name__)
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 from marepo.datasets import DatasetError, Problem
 from marepo.datasets import discovery
 from marepo.datasets.validate import validate_scene
-from pipelines.dataset_source import DatasetSource, open_scene
+from pipelines.store.dataset_source import DatasetSource, open_scene
 
 
 def plan(uri: str, layout: str | None = None, split: str = "", cache: str = "",

@@ -18,6 +18,7 @@ import hashlib
 import json
 from collections.abc import Callable
 from dataclasses import dataclass, field
+import importlib.util
 from importlib import metadata
 from pathlib import Path
 from typing import Any
@@ -25,7 +26,6 @@ from typing import Any
 from marepo.config import to_dict
 
 DIRECTIONS = ("orig", "flip")
-REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
 def map_scan_index(direction: str) -> int:
@@ -86,12 +86,10 @@ def _code_version(modules: tuple[str, ...]) -> str:
         version = "unknown"
     hashes = {}
     for module in modules:
-        path = REPO_ROOT / (module.replace(".", "/") + ".py")
-        if not path.is_file():
-            path = REPO_ROOT / module.replace(".", "/") / "__init__.py"
-        if not path.is_file():
-            raise FileNotFoundError(f"code_version: no source file for module {module!r} under {REPO_ROOT}")
-        hashes[module] = file_sha256(path)
+        spec = importlib.util.find_spec(module)
+        if spec is None or spec.origin is None or not Path(spec.origin).is_file():
+            raise FileNotFoundError(f"code_version: no source file for module {module!r}")
+        hashes[module] = file_sha256(spec.origin)
     return f"{version}+{digest(hashes)[:16]}"
 
 
@@ -131,7 +129,7 @@ class Unit:
 
 @dataclass
 class UnitResult:
-    """What a stage function wrote: object records from :func:`pipelines.markers.put` (key, bytes,
+    """What a stage function wrote: object records from :func:`pipelines.store.markers.put` (key, bytes,
     sha256), the number of rows, and extra facts for the marker."""
 
     objects: list[dict]
@@ -160,9 +158,9 @@ def resolve_scenes(run_cfg, source=None) -> tuple[list[str], list[str]]:
     """``(train scenes, eval scenes)`` of a RunConfig: an empty train list means every scene of the
     dataset that is not an eval scene; eval scenes are ``run.eval_scenes`` then those of
     ``run.eval_datasets`` (read from their own roots). Unknown scene ids are an error naming them and
-    their dataset. ``source``: the run's :class:`pipelines.dataset_source.RunDatasets` (listed once per
+    their dataset. ``source``: the run's :class:`pipelines.store.dataset_source.RunDatasets` (listed once per
     planner; default: a new one)."""
-    from pipelines.dataset_source import RunDatasets
+    from pipelines.store.dataset_source import RunDatasets
     source = source or RunDatasets(run_cfg)
     available = source.main.scene_ids()
     missing = sorted(set(run_cfg.train_scenes + run_cfg.eval_scenes) - set(available))

@@ -13,7 +13,7 @@ to the others, and a resumed run replays an epoch from any step exactly:
    shards, so batches mix scenes while only the window's samples are held in memory.
 
 Reading is by Parquet row group through :meth:`Storage.open_input_file` (random access, works on S3),
-selecting the planned rows before decoding them (:func:`pipelines.shards.decode_batch`), with the next
+selecting the planned rows before decoding them (:func:`pipelines.store.shards.decode_batch`), with the next
 window read by a background thread while the trainer computes on the current one.
 """
 
@@ -28,7 +28,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from pipelines.shards import decode_batch
+from pipelines.store.shards import decode_batch
 
 
 class ShardUnreadable(RuntimeError):
@@ -64,7 +64,7 @@ class DatasetIndex:
 
 
 def index_from_manifest(manifest: pa.Table, where: str = "manifest") -> DatasetIndex:
-    """The index of a ``generate`` manifest (:mod:`pipelines.manifest`): shards hold whole frames, a
+    """The index of a ``generate`` manifest (:mod:`pipelines.store.manifest`): shards hold whole frames, a
     frame's rows consecutive from ``frame_row_start`` in variant order -1, 0, ..., N-1. No shard is
     opened, so start-up does not grow with the number of shards."""
     missing = [c for c in ("scene", "direction", "key", "rows", "frame_row_start", "variants_per_frame")

@@ -2,8 +2,8 @@
 
 For unit ``generate/<scene>.<direction>`` the frames of the scan the head did *not* map (spec §3,
 "What training reads": only query frames are ever read) go through encoder + head, as the original
-(variant -1) and ``variants`` Scheme3 variants (:mod:`pipelines.variants`), and are written to
-``shards/<scene>/<direction>/part-<k>.parquet`` (:mod:`pipelines.shards`). Each shard holds whole
+(variant -1) and ``variants`` Scheme3 variants (:mod:`pipelines.stages.variants`), and are written to
+``shards/<scene>/<direction>/part-<k>.parquet`` (:mod:`pipelines.store.shards`). Each shard holds whole
 frames, their rows consecutive in variant order -1, 0, ..., N-1. No images are written unless
 ``store_images``.
 
@@ -36,11 +36,11 @@ from marepo.config import to_dict
 from marepo.datasets import DatasetError
 from marepo.device import Precision
 from marepo.image import load_frame_depth, load_frame_gray
-from pipelines import markers, placement, shards
-from pipelines.dataset_source import RunDatasets, open_unit_scene
-from pipelines.units import (DIRECTIONS, Fingerprint, StageDef, Unit, UnitResult, code_version,
+from pipelines.store import markers, placement, shards
+from pipelines.store.dataset_source import RunDatasets, open_unit_scene
+from pipelines.store.units import (DIRECTIONS, Fingerprint, StageDef, Unit, UnitResult, code_version,
                              config_digest, map_scan_index, query_scan_index, unit_name)
-from pipelines.variants import Variant, VariantSpec, augmented, original, to_uint8, variant_rng
+from pipelines.stages.variants import Variant, VariantSpec, augmented, original, to_uint8, variant_rng
 
 log = logging.getLogger(__name__)
 
@@ -48,7 +48,7 @@ STAGE = "generate"
 ENCODER_KEY = "encoder/encoder.pt"
 ROW_GROUP_TARGET_ROWS = 128
 # Source files whose edits change generated rows (part of every unit's fingerprint).
-CODE_MODULES = ["pipelines.generate", "pipelines.variants", "pipelines.shards", "marepo.image", "marepo.ace.buffer",
+CODE_MODULES = ["pipelines.stages.generate", "pipelines.stages.variants", "pipelines.store.shards", "marepo.image", "marepo.ace.buffer",
                 "marepo.ace.encoder", "marepo.ace.head", "marepo.checkpoints"]
 
 

@@ -13,7 +13,7 @@ Portrait images are turned to landscape before the networks see them (``orientat
 :class:`marepo.image.PreprocessConfig`); every pose written is that of the stored image's camera.
 
 Writes ``poses.txt`` in the official format of the method (``method="marepo"``: marepo's 10 fields,
-``"ace"``: ACE's 11 fields with the inlier count; :mod:`pipelines.pose_files`; errors ``nan``, no
+``"ace"``: ACE's 11 fields with the inlier count; :mod:`pipelines.stages.pose_files`; errors ``nan``, no
 ground truth here) and ``submission.txt`` (Map-free: ``frame_path qw qx qy qz tx ty tz confidence``,
 world-to-camera). ``mapfree_submission`` adds the scene's ``pose_sXXXXX.txt`` to a Map-free
 leaderboard zip (created, or updated in place: one run per scene fills it). Confidence: ACE's inlier
@@ -40,7 +40,7 @@ from marepo.geometry import make_K
 from marepo.image import PreprocessConfig, load_gray
 from marepo.inference import estimate_poses
 from marepo.regressor.checkpoint import load_marepo_regressor
-from pipelines.pose_files import ace_pose_lines, mapfree_submission_lines, marepo_pose_lines
+from pipelines.stages.pose_files import ace_pose_lines, mapfree_submission_lines, marepo_pose_lines
 
 log = logging.getLogger(__name__)
 

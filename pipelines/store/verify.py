@@ -1,7 +1,7 @@
 """Is a finished stage still what its manifest says? A ``_SUCCESS`` is a claim, this is the check.
 
 A stage with units (``map``, ``generate``) lists every object its done units wrote in
-``<stage>/manifest.parquet`` (:mod:`pipelines.manifest`), each with its size and sha256. Objects can be
+``<stage>/manifest.parquet`` (:mod:`pipelines.store.manifest`), each with its size and sha256. Objects can be
 damaged after the stage finished (a truncated upload, a deleted file, a wiped marker), and a skipped
 stage would hand the damage to the next one. :func:`check_stage` compares the manifest with storage:
 
@@ -11,7 +11,7 @@ stage would hand the damage to the next one. :func:`check_stage` compares the ma
 * with ``deep=True`` also every object's sha256 (reads every byte).
 
 The damaged units are what a rerun redoes: the stage's own resume check
-(:func:`pipelines.markers.inspect_unit`) finds the same objects missing or short, or the marker gone,
+(:func:`pipelines.store.markers.inspect_unit`) finds the same objects missing or short, or the marker gone,
 and runs exactly those units again. The pipeline calls this before skipping a stage; ``marepo verify``
 prints it.
 """
@@ -23,8 +23,8 @@ import logging
 from collections import defaultdict
 from dataclasses import dataclass, field
 
-from pipelines import markers
-from pipelines.manifest import manifest_key, read_manifest, success_key
+from pipelines.store import markers
+from pipelines.store.manifest import manifest_key, read_manifest, success_key
 
 log = logging.getLogger(__name__)
 

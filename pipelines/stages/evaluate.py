@@ -14,7 +14,7 @@ consistent with the regressed pose), ``table.md`` (the paper's layout: median cm
 then the threshold percentages and frames per second), pose files per method and scene in the
 official formats (``poses/<method>/<scene>.txt``: ACE's 11 fields with the inlier count for ``ace``,
 marepo's 10 for the regressors, image file names, the poses of the stored, un-turned cameras; see
-:mod:`pipelines.pose_files`), error CDFs and trajectory plots, and ``_SUCCESS``.
+:mod:`pipelines.stages.pose_files`), error CDFs and trajectory plots, and ``_SUCCESS``.
 Frames per second count the whole method on this device: encoder + head + the method's pose solver.
 """
 
@@ -39,12 +39,12 @@ from marepo.logs import progress
 from marepo.ace.quality import reprojection_inliers
 from marepo.metrics import THRESHOLDS, SceneMetrics, average_over_scenes, mapfree_metrics, pose_errors, scene_metrics
 from marepo.regressor.checkpoint import load_marepo_regressor
-from pipelines import plots
-from pipelines.generate import ENCODER_KEY, head_key, require_depth
-from pipelines.dataset_source import RunDatasets, open_scene
-from pipelines.pose_files import ace_pose_lines, marepo_pose_lines
-from pipelines.units import query_scan_index, resolve_scenes
-from pipelines.variants import original
+from pipelines.stages import plots
+from pipelines.stages.generate import ENCODER_KEY, head_key, require_depth
+from pipelines.store.dataset_source import RunDatasets, open_scene
+from pipelines.stages.pose_files import ace_pose_lines, marepo_pose_lines
+from pipelines.store.units import query_scan_index, resolve_scenes
+from pipelines.stages.variants import original
 
 log = logging.getLogger(__name__)
 

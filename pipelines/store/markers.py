@@ -35,7 +35,7 @@ import traceback
 from collections.abc import Callable, Iterable
 from typing import Literal
 
-from pipelines.units import Fingerprint, StageDef, Unit, UnitResult
+from pipelines.store.units import Fingerprint, StageDef, Unit, UnitResult
 
 log = logging.getLogger(__name__)
 

@@ -24,7 +24,7 @@ import time
 import uuid
 from dataclasses import dataclass, field
 
-from pipelines import markers
+from pipelines.store import markers
 
 log = logging.getLogger(__name__)
 
@@ -85,7 +85,7 @@ def describe(record: dict, now: float) -> str:
 
 @dataclass
 class DriverLease:
-    storage: object  # pipelines.storage.Storage of the run
+    storage: object  # pipelines.store.storage.Storage of the run
     record: dict
     interval_s: float
     lost: threading.Event = field(default_factory=threading.Event)

@@ -14,8 +14,8 @@ import time
 
 import pyarrow as pa
 
-from pipelines import markers
-from pipelines.units import Unit, digest
+from pipelines.store import markers
+from pipelines.store.units import Unit, digest
 
 MANIFEST_SCHEMA = pa.schema([
     ("unit", pa.string()),
