@@ -1,37 +1,24 @@
 """The ``marepo`` command: one sub-command per module in :data:`COMMAND_MODULES`.
 
 Each module exposes ``register(subparsers)``, which adds its parser and sets ``func`` (called with the
-parsed namespace; its return value is the exit code). Modules are imported lazily per command so that
-``marepo --help`` stays fast and a broken optional dependency only affects its own command.
+parsed namespace; its return value is the exit code). Building the parser imports every command module,
+so they import their heavy dependencies (torch, Ray, MLflow) only when their command runs.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
 import sys
 
 from marepo.config import ConfigError
 from marepo.logs import setup_logging
+from orchestration.cli_args import HelpFormatter, UserError
+from orchestration.commands import (config_cmd, datasets_cmd, jobs_cmd, localize_cmd, pretrain_cmd, run_cmd,
+                                    serve_cmd, status_cmd, submit_cmd, synth_cmd, verify_cmd)
 
 # Order is the order shown by `marepo --help`.
-COMMAND_MODULES: list[str] = [
-    "orchestration.commands.config_cmd",
-    "orchestration.commands.synth_cmd",
-    "orchestration.commands.datasets_cmd",
-    "orchestration.commands.pretrain_cmd",
-    "orchestration.commands.run_cmd",
-    "orchestration.commands.submit_cmd",
-    "orchestration.commands.jobs_cmd",
-    "orchestration.commands.status_cmd",
-    "orchestration.commands.verify_cmd",
-    "orchestration.commands.serve_cmd",
-    "orchestration.commands.localize_cmd",
-]
-
-
-class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
-    """Shows defaults and keeps hand-formatted descriptions."""
+COMMAND_MODULES = (config_cmd, synth_cmd, datasets_cmd, pretrain_cmd, run_cmd, submit_cmd, jobs_cmd, status_cmd,
+                   verify_cmd, serve_cmd, localize_cmd)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -40,8 +27,8 @@ def build_parser() -> argparse.ArgumentParser:
         description="marepo-scale: ACE mapping, correspondence generation and marepo training on Ray.")
     parser.add_argument("--log-level", default="INFO", help="logging level (DEBUG, INFO, WARNING, ...)")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name in COMMAND_MODULES:
-        importlib.import_module(name).register(subparsers)
+    for module in COMMAND_MODULES:
+        module.register(subparsers)
     return parser
 
 
@@ -54,7 +41,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         return int(args.func(args) or 0)
-    except ConfigError as exc:  # one place turns a bad config into a clear message and exit code 2
+    except (UserError, ConfigError) as exc:  # one place turns a user's mistake into a clear message and exit code 2
         print(f"error: {exc}", file=sys.stderr)
         return 2
 

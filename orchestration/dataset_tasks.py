@@ -5,10 +5,13 @@ from __future__ import annotations
 
 import logging
 
+import ray
+
 from marepo.datasets import Problem
 from marepo.logs import Progress
-from pipelines.stages import dataset_validation
+from orchestration.runtime import init_ray
 from pipelines.config import RayConfig
+from pipelines.stages import dataset_validation
 
 log = logging.getLogger(__name__)
 
@@ -16,10 +19,6 @@ log = logging.getLogger(__name__)
 def validate_on_ray(uri: str, layout: str | None = None, split: str = "", ray_cfg: RayConfig | None = None,
                     cache: str = "", cache_gb: float = 50.0) -> list[Problem]:
     """Problems of every scene of the dataset at ``uri`` (root problems first, then scene by scene)."""
-    import ray
-
-    from orchestration.runtime import init_ray
-
     payloads, problems = dataset_validation.plan(uri, layout, split, cache, cache_gb)
     if not payloads:
         return problems

@@ -14,6 +14,7 @@ from __future__ import annotations
 import logging
 
 from orchestration import registry, tracking
+from orchestration.runtime import tracking_uri_for
 from pipelines.stages import evaluate, finetune
 from pipelines.store.storage import Storage
 
@@ -21,7 +22,6 @@ log = logging.getLogger(__name__)
 
 
 def _context(cfg, run_storage, tracking_uri):
-    from orchestration.runtime import tracking_uri_for
     run_storage = run_storage or Storage.from_uri(cfg.run.storage).child(cfg.run.name)
     tracking_uri = tracking_uri or tracking_uri_for(cfg, run_storage)
     return run_storage, tracking_uri
@@ -31,19 +31,14 @@ def run_finetune(cfg, parent_run_id: str | None = None, run_storage: Storage | N
                  tracking_uri: str | None = None) -> str:
     """marepo_S for every evaluation scene; returns the location of ``finetune/``."""
     run_storage, tracking_uri = _context(cfg, run_storage, tracking_uri)
-    run_id, _ = tracking.resume_or_start(run_storage, "finetune/mlflow_run.json", tracking_uri, cfg.mlflow.experiment,
-                                         parent_run_id, "finetune", cfg, run_name="finetune")
-    try:
+    with tracking.stage_run(run_storage, "finetune/mlflow_run.json", tracking_uri, cfg.mlflow.experiment,
+                            parent_run_id, "finetune", cfg, run_name="finetune") as (run_id, _):
         summary = finetune.run(cfg, run_storage, evaluate.regressor_key(cfg.train.name))
-    except Exception:
-        tracking.finish_run(tracking_uri, run_id, "FAILED")
-        raise
-    logger = tracking.MetricLogger(tracking_uri, run_id)
-    for entry in summary["scenes"]:
-        if not entry.get("skipped"):
-            logger.log({f"{entry['scene']}/frames": entry["frames"], f"{entry['scene']}/data_s": entry["data_s"],
-                        f"{entry['scene']}/train_s": entry["train_s"]}, step=0)
-    tracking.finish_run(tracking_uri, run_id)
+        logger = tracking.MetricLogger(tracking_uri, run_id)
+        for entry in summary["scenes"]:
+            if not entry.get("skipped"):
+                logger.log({f"{entry['scene']}/frames": entry["frames"], f"{entry['scene']}/data_s": entry["data_s"],
+                            f"{entry['scene']}/train_s": entry["train_s"]}, step=0)
     return run_storage.uri_of("finetune")
 
 
@@ -51,22 +46,17 @@ def run_evaluate(cfg, parent_run_id: str | None = None, run_storage: Storage | N
                  tracking_uri: str | None = None) -> str:
     """ACE + RANSAC, marepo and marepo_S on the evaluation scenes; returns the location of ``eval/``."""
     run_storage, tracking_uri = _context(cfg, run_storage, tracking_uri)
-    run_id, _ = tracking.resume_or_start(run_storage, "eval/mlflow_run.json", tracking_uri, cfg.mlflow.experiment,
-                                         parent_run_id, "evaluate", cfg, run_name="evaluate")
-    try:
+    with tracking.stage_run(run_storage, "eval/mlflow_run.json", tracking_uri, cfg.mlflow.experiment,
+                            parent_run_id, "evaluate", cfg, run_name="evaluate") as (run_id, _):
         report = evaluate.run(cfg, run_storage)
-    except Exception:
-        tracking.finish_run(tracking_uri, run_id, "FAILED")
-        raise
-    logger = tracking.MetricLogger(tracking_uri, run_id)
-    for method, result in report["methods"].items():
-        logger.log(_flat(f"{method}/", result["average"]), step=0)
-        for scene in result["scenes"]:
-            logger.log(_flat(f"{method}/{scene['scene']}/", scene), step=0)
-    for key in ("eval/report.json", "eval/table.md", *run_storage.list("eval/plots/")):
-        tracking.log_artifact_bytes(tracking_uri, run_id, run_storage.read_bytes(key), key.removeprefix("eval/"))
-    _crown(cfg, run_storage, tracking_uri, run_id, report)
-    tracking.finish_run(tracking_uri, run_id)
+        logger = tracking.MetricLogger(tracking_uri, run_id)
+        for method, result in report["methods"].items():
+            logger.log(_flat(f"{method}/", result["average"]), step=0)
+            for scene in result["scenes"]:
+                logger.log(_flat(f"{method}/{scene['scene']}/", scene), step=0)
+        for key in ("eval/report.json", "eval/table.md", *run_storage.list("eval/plots/")):
+            tracking.log_artifact_bytes(tracking_uri, run_id, run_storage.read_bytes(key), key.removeprefix("eval/"))
+        _crown(cfg, run_storage, tracking_uri, run_id, report)
     return run_storage.uri_of("eval")
 
 

@@ -14,14 +14,21 @@ worker.
 from __future__ import annotations
 
 import logging
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+import ray
+
 from marepo.logs import Progress
+from orchestration.runtime import forward_s3_env, init_ray
+from pipelines.stages import generate, map_stage
 from pipelines.store import markers
 from pipelines.store.dataset_source import RunDatasets
-from pipelines.store.units import StageDef, Unit
+from pipelines.store.manifest import write_manifest
+from pipelines.store.storage import Storage
+from pipelines.store.units import StageDef, Unit, resolve_scenes
 
 log = logging.getLogger(__name__)
 
@@ -63,7 +70,6 @@ class StageReport:
 
 
 def _run_unit_task(stage: StageDef, unit: Unit, storage) -> dict:
-    import ray
     # The Ray node goes into the unit's marker: which node did which unit, for audits and the cluster test.
     return markers.run_unit(stage, unit, storage, where={"ray_node_id": ray.get_runtime_context().get_node_id()})
 
@@ -98,8 +104,6 @@ def run_stage(stage: StageDef, units: list[Unit], storage, force: bool = False, 
     Raises :class:`pipelines.store.markers.FingerprintMismatch` (before running anything) when finished
     units were made from different inputs, unless ``force``.
     """
-    import ray
-
     report = StageReport(stage.name)
     pending: list[Unit] = []
     mismatches: list[tuple[str, list[str]]] = []
@@ -163,9 +167,6 @@ def run_stage(stage: StageDef, units: list[Unit], storage, force: bool = False, 
 
 def _task_runtime_env() -> dict | None:
     """Per-task env: the fault-injection switch of the tests, when the driver has it set."""
-    import os
-
-    from orchestration.runtime import forward_s3_env
     value = os.environ.get(markers.FAULT_ENV)
     return forward_s3_env({"env_vars": {markers.FAULT_ENV: value}}) if value else None
 
@@ -175,7 +176,6 @@ OnReport = Callable[[StageReport], None] | None
 
 
 def _finish(storage, stage: str, units: list[Unit], report: StageReport, on_report: OnReport = None) -> None:
-    from pipelines.store.manifest import write_manifest
     if on_report is not None:
         on_report(report)
     if report.failed:
@@ -187,7 +187,6 @@ def _finish(storage, stage: str, units: list[Unit], report: StageReport, on_repo
 
 
 def _with_ray(cfg, fn):
-    from orchestration.runtime import init_ray
     handle = init_ray(cfg.ray)
     try:
         return fn()
@@ -198,10 +197,6 @@ def _with_ray(cfg, fn):
 def run_map(cfg, force: bool = False, on_report: OnReport = None) -> str:
     """Stage ``map`` of ``cfg``'s run: every head on Ray, resumable. Returns the heads' location.
     ``on_report(report)`` sees the :class:`StageReport` before the stage's outcome is decided."""
-    from pipelines.stages import map_stage
-    from pipelines.store.storage import Storage
-    from pipelines.store.units import resolve_scenes
-
     storage = Storage.from_uri(cfg.run.storage).child(cfg.run.name)
 
     def go() -> str:
@@ -219,8 +214,6 @@ def run_map(cfg, force: bool = False, on_report: OnReport = None) -> str:
 
 def finished_map_markers(cfg, storage, source=None) -> dict[str, dict]:
     """Map markers of the training scenes' heads that are done for the current config."""
-    from pipelines.stages import map_stage
-    from pipelines.store.units import resolve_scenes
     source = source or RunDatasets(cfg.run)
     train, _ = resolve_scenes(cfg.run, source)
     encoder_sha = map_stage.ensure_run_encoder(cfg, storage, force=False)
@@ -236,10 +229,6 @@ def finished_map_markers(cfg, storage, source=None) -> dict[str, dict]:
 def run_generate(cfg, force: bool = False, on_report: OnReport = None) -> str:
     """Stage ``generate`` of ``cfg``'s run: shards of every finished head. Returns the shards' location
     (``on_report`` as in :func:`run_map`)."""
-    from pipelines.stages import generate
-    from pipelines.store.storage import Storage
-    from pipelines.store.units import resolve_scenes
-
     storage = Storage.from_uri(cfg.run.storage).child(cfg.run.name)
 
     def go() -> str:
@@ -259,10 +248,6 @@ def run_generate_from_depth(cfg, force: bool = False) -> str:
     (:func:`pipelines.stages.generate.run_depth_unit`; no map stage needed): the same units, shards and
     manifest, so ``train`` runs on them unchanged. The upper-bound ablation of ``benchmarks/accuracy.py
     --coordinates depth``. Returns the shards' location."""
-    from pipelines.stages import generate
-    from pipelines.store.storage import Storage
-    from pipelines.store.units import resolve_scenes
-
     storage = Storage.from_uri(cfg.run.storage).child(cfg.run.name)
 
     def go() -> str:

@@ -23,8 +23,11 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ray.job_submission import JobSubmissionClient
+
 from marepo.ace.encoder import EncoderConfig
 from pipelines.config import LEGACY_PRESET_FOLDER, PRESET_DIR, REPO_ROOT, PipelineConfig, preset_path
+from pipelines.store.run_config import config_fingerprint
 
 log = logging.getLogger(__name__)
 
@@ -100,7 +103,6 @@ def _retrying(call, what: str, timeout_s: float = CONNECT_TIMEOUT_S):
 
 def client(address: str):
     """A JobSubmissionClient for ``http://HOST:8265`` with the auth token checked first."""
-    from ray.job_submission import JobSubmissionClient
     check_auth_token()
     try:
         return _retrying(lambda: JobSubmissionClient(address), f"cannot reach the Ray Jobs API at {address}")
@@ -111,7 +113,6 @@ def client(address: str):
 
 
 def submission_base_id(cfg: PipelineConfig) -> str:
-    from orchestration.pipeline import config_fingerprint
     name = re.sub(r"[^a-z0-9]+", "-", cfg.run.name.lower()).strip("-") or "run"
     return f"marepo-{name}-{config_fingerprint(cfg)}"
 

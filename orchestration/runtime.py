@@ -14,8 +14,12 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
+import ray
+from ray._private import ray_constants
+
 from orchestration.services import write_ray_token
 from pipelines.config import RayConfig, TrackingConfig
+from pipelines.store.storage import Storage
 
 log = logging.getLogger(__name__)
 
@@ -79,7 +83,6 @@ class RayHandle:
 
     def shutdown(self) -> None:
         if self.started:
-            import ray
             ray.shutdown()
             self.started = False
 
@@ -104,14 +107,11 @@ def init_ray(ray_cfg: RayConfig, runtime_env: dict | None = None,
     local = not ray_cfg.address
     for name, value in ray_env(local=local).items():
         os.environ.setdefault(name, value)
-    import ray
-    from ray._private import ray_constants
-
     if ray.is_initialized():
         log.debug("Ray already initialised; reusing it")
         return RayHandle(dashboard_url="", started=False)
     if local and os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] == "0":
-        # Ray reads this variable once, at import; if ray was imported before it was set, the driver would
+        # Ray reads this variable once, at import, which came before it was set here: the driver would
         # still advertise the routable address while its child processes (which read the variable) use
         # loopback. Apply the same setting to the already-imported constant.
         ray_constants.ENABLE_RAY_CLUSTER = False
@@ -169,7 +169,6 @@ def resolve_mlflow_uri(tracking_cfg: TrackingConfig, storage_root_local_dir: str
 
 def tracking_uri_for(cfg, run_storage) -> str:
     """The tracking URI of ``cfg``'s run (``run_storage``: its folder), by :func:`resolve_mlflow_uri`."""
-    from pipelines.store.storage import Storage
     root = Storage.from_uri(cfg.run.storage)
     return resolve_mlflow_uri(cfg.mlflow, getattr(root, "root", None), getattr(run_storage, "root", None))
 

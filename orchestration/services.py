@@ -11,6 +11,7 @@ All are context managers::
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import secrets
@@ -24,6 +25,10 @@ import urllib.error
 import urllib.request
 from collections.abc import Callable
 from pathlib import Path
+
+import boto3
+from botocore.config import Config
+from botocore.exceptions import BotoCoreError, ClientError
 
 log = logging.getLogger(__name__)
 
@@ -242,8 +247,6 @@ class SeaweedS3Server(_Service):
                 "AWS_DEFAULT_REGION": self.region, "AWS_ENDPOINT_URL": self.endpoint_url}
 
     def client(self):
-        import boto3
-        from botocore.config import Config
         return boto3.session.Session().client(
             "s3", endpoint_url=self.endpoint_url, region_name=self.region, aws_access_key_id=self.access_key,
             aws_secret_access_key=self.secret_key, config=Config(s3={"addressing_style": "path"}))
@@ -279,7 +282,6 @@ class SeaweedS3Server(_Service):
         return self
 
     def _ensure_bucket(self, client) -> bool:
-        from botocore.exceptions import BotoCoreError, ClientError
         try:
             client.create_bucket(Bucket=self.bucket)
             return True
@@ -490,8 +492,6 @@ class RayWorkerNode(_Service):
 
     def _alive_nodes(self) -> set[str]:
         """Ids of the head's live nodes at this node's address (from the dashboard's node list)."""
-        import json
-        import urllib.request
         request = urllib.request.Request(self.head.dashboard_url + "/api/v0/nodes?limit=1000",
                                          headers=self.head._auth_headers())
         try:

@@ -45,20 +45,14 @@ def run_tracked(cfg, ctx, stage: str, run: Callable[[Callable[[StageReport], Non
     The run ends FINISHED if ``run`` returns, FAILED if it raises."""
     if ctx.force:
         ctx.run_storage.delete(record_key(stage))
-    run_id, resumed = tracking.resume_or_start(ctx.run_storage, record_key(stage), ctx.tracking_uri,
-                                               cfg.mlflow.experiment, ctx.parent_run_id, stage, cfg, run_name=stage)
-    log.info("%s: %s MLflow run %s", stage, "resumed" if resumed else "new", run_id)
+    with tracking.stage_run(ctx.run_storage, record_key(stage), ctx.tracking_uri, cfg.mlflow.experiment,
+                            ctx.parent_run_id, stage, cfg, run_name=stage) as (run_id, resumed):
+        log.info("%s: %s MLflow run %s", stage, "resumed" if resumed else "new", run_id)
 
-    def on_report(report: StageReport) -> None:
-        SUMMARIES[stage](cfg, ctx.run_storage, ctx.tracking_uri, run_id, report)
+        def on_report(report: StageReport) -> None:
+            SUMMARIES[stage](cfg, ctx.run_storage, ctx.tracking_uri, run_id, report)
 
-    status = "FAILED"
-    try:
-        output = run(on_report)
-        status = "FINISHED"
-        return output
-    finally:
-        tracking.finish_run(ctx.tracking_uri, run_id, status)
+        return run(on_report)
 
 
 def spread(prefix: str, values: list[float]) -> dict[str, float]:

@@ -16,7 +16,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import importlib.metadata
+import json
 import logging
 import math
 import os
@@ -24,20 +27,27 @@ import re
 import subprocess
 import tempfile
 import time
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 from urllib.parse import parse_qsl, urlencode, urlsplit, urlunsplit
 
 import mlflow
-from mlflow.entities import Metric, Param, RunStatus
+import numpy
+import torch
+import yaml
+from mlflow.entities import DatasetInput, InputTag, Metric, Param, RunStatus
+from mlflow.system_metrics.system_metrics_monitor import SystemMetricsMonitor
 from mlflow.tracking import MlflowClient
+from mlflow.tracking._tracking_service import utils as tracking_utils
 from mlflow.tracking.context.registry import resolve_tags
-from mlflow.utils.mlflow_tags import (MLFLOW_GIT_BRANCH, MLFLOW_GIT_COMMIT, MLFLOW_GIT_DIRTY, MLFLOW_GIT_REPO_URL,
-                                      MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME)
+from mlflow.utils.mlflow_tags import (MLFLOW_DATASET_CONTEXT, MLFLOW_GIT_BRANCH, MLFLOW_GIT_COMMIT, MLFLOW_GIT_DIRTY,
+                                      MLFLOW_GIT_REPO_URL, MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME)
 
 from marepo.config import to_dict
+from orchestration.runtime import default_artifact_location, tracking_uri_for
 from pipelines.store import placement
+from pipelines.store.run_config import output_config
 
 log = logging.getLogger(__name__)
 
@@ -46,6 +56,7 @@ TRACKING_URI_ENV = "MLFLOW_TRACKING_URI"
 EXPERIMENT_KIND_TAG, TRAINING_KIND = "mlflow.experimentKind", "custom_model_development"
 REPO_ROOT = Path(__file__).resolve().parents[1]
 RUN_TAG = "marepo.run"
+PIPELINE_RECORD_KEY = "_pipeline/mlflow_run.json"  # the pipeline's parent run, in the run folder
 _BATCH = 100  # MLflow's per-request cap on params (and a sensible one for metrics)
 _SECRET_KEY = re.compile(r"(secret|password|passwd|token|credential|api_?key|access_?key|session_?key|private)",
                          re.IGNORECASE)
@@ -116,7 +127,6 @@ def client(tracking_uri: str) -> MlflowClient:
 def experiment_id(tracking_uri: str, name: str) -> str:
     """The experiment's id, created (artifacts beside a local SQLite store) if it does not exist. It is
     marked as a model-training experiment: MLflow 3's UI then opens on its runs, not on GenAI traces."""
-    from orchestration.runtime import default_artifact_location
     mlc = client(tracking_uri)
     exp = mlc.get_experiment_by_name(name)
     if exp is None:
@@ -172,7 +182,6 @@ def start_stage_run(tracking_uri: str, experiment: str, parent_run_id: str | Non
 
 def log_config(mlc: MlflowClient, run_id: str, cfg: Any) -> None:
     """The resolved config as ``config.yaml`` (its flattened, redacted form: the params, as YAML)."""
-    import yaml
     text = yaml.safe_dump(_unflatten(flatten_params(cfg)), sort_keys=False)
     mlc.log_text(run_id, text, "config.yaml")
 
@@ -221,13 +230,49 @@ def resume_or_start(storage, key: str, tracking_uri: str, experiment: str, paren
 
 
 def _record(run_id: str, stage: str, parent_run_id: str | None, tracking_uri: str) -> bytes:
-    import json
     return json.dumps({"mlflow_run_id": run_id, "stage": stage, "parent_run_id": parent_run_id,
                        "tracking_uri": redact_value(tracking_uri), "created": time.time()}).encode()
 
 
 def finish_run(tracking_uri: str, run_id: str, status: str = "FINISHED") -> None:
     client(tracking_uri).set_terminated(run_id, status=status)
+
+
+@contextlib.contextmanager
+def stage_run(storage, key: str, tracking_uri: str, experiment: str, parent_run_id: str | None, stage: str,
+              cfg: Any, run_name: str | None = None) -> Iterator[tuple[str, bool]]:
+    """The stage's run from :func:`resume_or_start` for the duration of a ``with`` block, which gets
+    ``(run_id, resumed)``: the run ends FINISHED when the block completes, FAILED when it raises."""
+    run_id, resumed = resume_or_start(storage, key, tracking_uri, experiment, parent_run_id, stage, cfg, run_name)
+    status = "FAILED"
+    try:
+        yield run_id, resumed
+        status = "FINISHED"
+    finally:
+        finish_run(tracking_uri, run_id, status)
+
+
+def shown_uri(uri: str) -> str:
+    """A tracking URI fit for logs: a server's user-info removed (a local SQLite path has none)."""
+    return redact_value(uri) if uri.startswith(("http://", "https://")) else uri
+
+
+def open_pipeline_run(cfg, run_storage, fingerprint: str, force: bool) -> tuple[str, str]:
+    """The pipeline's MLflow parent run for ``cfg``'s run folder: the one recorded at
+    :data:`PIPELINE_RECORD_KEY` (reopened), else a new one; ``force`` (new output-determining settings)
+    always starts a new one. Returns ``(tracking_uri, run_id)``."""
+    tracking_uri = tracking_uri_for(cfg, run_storage)
+    experiment_id(tracking_uri, cfg.mlflow.experiment)  # created beside a local store
+    if force and run_storage.exists(PIPELINE_RECORD_KEY):
+        # The parent run's params describe the old settings; forcing new ones starts a new parent run.
+        run_storage.delete(PIPELINE_RECORD_KEY)
+    run_id, resumed = resume_or_start(run_storage, PIPELINE_RECORD_KEY, tracking_uri, cfg.mlflow.experiment, None,
+                                      "pipeline", output_config(cfg), run_name=f"pipeline:{cfg.run.name}")
+    mlc = client(tracking_uri)
+    mlc.set_tag(run_id, RUN_TAG, cfg.run.name)
+    mlc.set_tag(run_id, "marepo.config_fingerprint", fingerprint)
+    log.info("%s MLflow pipeline run %s (%s)", "resumed" if resumed else "started", run_id, shown_uri(tracking_uri))
+    return tracking_uri, run_id
 
 
 class MetricLogger:
@@ -280,7 +325,6 @@ def system_metrics_monitor(tracking_uri: str, run_id: str, interval_s: float):
     """MLflow's system metrics (``system/cpu_utilization_percentage``, memory, disk, network and, with
     ``nvidia-ml-py``, every visible GPU) sampled every ``interval_s`` into ``run_id``, continuing the
     steps of an earlier attempt; started. Call ``.finish()`` at the end (it logs the last sample)."""
-    from mlflow.system_metrics.system_metrics_monitor import SystemMetricsMonitor
     monitor = SystemMetricsMonitor(run_id, sampling_interval=interval_s, resume_logging=True,
                                    tracking_uri=tracking_uri)
     monitor.start()
@@ -300,8 +344,6 @@ def log_manifest_input(tracking_uri: str, run_id: str, manifest_table, source_ur
                        context: str = "training") -> str:
     """Log a dataset manifest (a pyarrow table) as the run's input; returns the dataset digest MLflow
     computed from its content."""
-    from mlflow.entities import DatasetInput, InputTag
-    from mlflow.utils.mlflow_tags import MLFLOW_DATASET_CONTEXT
     dataset = mlflow.data.from_pandas(manifest_table.to_pandas(), source=redact_value(source_uri), name=name)
     entry = DatasetInput(dataset._to_mlflow_entity(), tags=[InputTag(MLFLOW_DATASET_CONTEXT, context)])
     client(tracking_uri).log_inputs(run_id, datasets=[entry])
@@ -311,10 +353,6 @@ def log_manifest_input(tracking_uri: str, run_id: str, manifest_table, source_ur
 def model_requirements() -> list[str]:
     """What loading the logged model needs: torch, numpy and this project (the model's code imports
     ``marepo``). Stated, not inferred: MLflow's inference takes ~10 s and keeps torch's ``+cpu`` label."""
-    import importlib.metadata
-
-    import numpy
-    import torch
     reqs = [f"torch=={torch.__version__.split('+')[0]}", f"numpy=={numpy.__version__}"]
     try:
         reqs.append(f"marepo-scale=={importlib.metadata.version('marepo-scale')}")
@@ -336,14 +374,12 @@ class _active:
         self.tracking_uri, self.run_id = tracking_uri, run_id
 
     def __enter__(self):
-        from mlflow.tracking._tracking_service import utils as tracking_utils
         self._previous = (tracking_utils._tracking_uri, os.environ.get(TRACKING_URI_ENV))
         mlflow.set_tracking_uri(self.tracking_uri)
         mlflow.start_run(run_id=self.run_id)
         return self
 
     def __exit__(self, *exc):
-        from mlflow.tracking._tracking_service import utils as tracking_utils
         try:
             mlflow.end_run()
             client(self.tracking_uri).update_run(self.run_id, status="RUNNING")

@@ -28,15 +28,25 @@ import time
 from pathlib import Path
 
 import numpy as np
+import ray.train
+import ray.train.torch
+import torch
+import torch.distributed as dist
+from ray.train import CheckpointConfig, FailureConfig, RunConfig, ScalingConfig
+from ray.train.torch import TorchConfig, TorchTrainer
 
 from marepo.config import to_dict
+from marepo.regressor import MarepoRegressor
+from marepo.regressor.checkpoint import save_marepo_regressor
 from orchestration import registry, tracking
-from pipelines.store import manifest as manifest_lib
-from pipelines.stages import plots
+from orchestration.runtime import init_ray, tracking_uri_for
 from pipelines.config import PipelineConfig, config_from_dict
-from pipelines.store.storage import Storage
-from pipelines.stages.train import TrainConfig, load_state, per_worker_batch, train_worker
+from pipelines.stages import plots
+from pipelines.stages.train import TrainConfig, WorkerEnv, load_state, per_worker_batch, train_worker
 from pipelines.stages.train_data import index_from_manifest, steps_per_epoch, subset
+from pipelines.store import manifest as manifest_lib
+from pipelines.store.shards import decode_batch
+from pipelines.store.storage import Storage
 
 log = logging.getLogger(__name__)
 
@@ -84,13 +94,6 @@ def latest_checkpoint(run_storage: Storage, train_cfg: TrainConfig, verify: bool
 # --- what runs on every Ray Train worker -------------------------------------------------------------
 
 def _train_loop(config: dict) -> None:
-    import ray.train
-    import ray.train.torch
-    import torch
-    import torch.distributed as dist
-
-    from pipelines.stages.train import WorkerEnv
-
     cfg = config_from_dict(config["cfg"])
     storage: Storage = config["storage"]
     ctx = ray.train.get_context()
@@ -167,9 +170,6 @@ def _train_loop(config: dict) -> None:
 # --- the driver ----------------------------------------------------------------------------------------
 
 def _trainer(cfg: PipelineConfig, run_storage: Storage, loop_config: dict):
-    from ray.train import CheckpointConfig, FailureConfig, RunConfig, ScalingConfig
-    from ray.train.torch import TorchConfig, TorchTrainer
-
     tcfg = cfg.train
     resources = {"CPU": tcfg.cpus_per_worker, **({"GPU": 1} if tcfg.use_gpu else {})}
     return TorchTrainer(
@@ -191,8 +191,6 @@ def run_train(cfg: PipelineConfig, parent_run_id: str | None = None, run_storage
     ``fault_injection`` (tests only): ``{"rank", "step", "flag"}`` makes that rank exit at that step
     once (while the ``flag`` file does not exist).
     """
-    from orchestration.runtime import init_ray, tracking_uri_for
-
     run_storage = run_storage or Storage.from_uri(cfg.run.storage).child(cfg.run.name)
     tcfg = cfg.train
     if run_storage.exists(f"{STAGE}/_SUCCESS"):
@@ -242,9 +240,6 @@ def run_train(cfg: PipelineConfig, parent_run_id: str | None = None, run_storage
 
 def _finish(cfg: PipelineConfig, run_storage: Storage, tracking_uri: str, run_id: str, state: dict) -> None:
     """Final model, report artifacts, registry entry, then ``train/_SUCCESS``."""
-    from marepo.regressor import MarepoRegressor
-    from marepo.regressor.checkpoint import save_marepo_regressor
-
     tcfg = cfg.train
     model = MarepoRegressor(cfg.regressor)
     model.load_state_dict(state["model"])
@@ -292,7 +287,6 @@ def _finish(cfg: PipelineConfig, run_storage: Storage, tracking_uri: str, run_id
 
 def _register(cfg: PipelineConfig, run_storage: Storage, tracking_uri: str, run_id: str, checkpoint: bytes) -> str:
     """Register the final checkpoint (alias ``candidate``), its input example one sample of the dataset."""
-    from pipelines.store.shards import decode_batch
     first_shard = manifest_lib.read_manifest(run_storage, "generate").column("key")[0].as_py()
     example = registry.input_example(decode_batch(run_storage.read_parquet(first_shard).slice(0, 1)))
     tags = {"marepo.run": cfg.run.name, "marepo.train": cfg.train.name,

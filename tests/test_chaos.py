@@ -29,7 +29,8 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from orchestration.cli import main
-from orchestration.pipeline import MLFLOW_RECORD_KEY, open_failures
+from orchestration.pipeline import open_failures
+from orchestration.tracking import PIPELINE_RECORD_KEY
 from orchestration.services import SeaweedS3Server
 from pipeline_helpers import TINY, set_args, tiny_world, wait_for
 from pipelines.store import markers, verify
@@ -106,7 +107,7 @@ def test_three_crash_cycles_end_row_identical_with_one_history_per_stage(referen
     heads_done = rng.randint(1, 2)
     proc = driver.start(fault=f"map/{rng.choice(map_units)}@1:after_training")
     driver.kill_when(proc, lambda: len(run.list("_markers/map/")) >= heads_done, f"{heads_done} map markers")
-    parent_id = run.read_json(MLFLOW_RECORD_KEY)["mlflow_run_id"]
+    parent_id = run.read_json(PIPELINE_RECORD_KEY)["mlflow_run_id"]
 
     # 2. generate: a worker dies after its first shard; the driver dies at the first finished unit.
     proc = driver.start(fault=f"generate/{rng.choice(gen_units)}@1:after_shard_0")
@@ -138,7 +139,7 @@ def test_three_crash_cycles_end_row_identical_with_one_history_per_stage(referen
     assert not open_failures(run, "map") and not open_failures(run, "generate")  # retried ones ended in markers
     assert all(c.ok for c in verify.check_run(run, deep=True))
     # One MLflow history per stage: the pipeline run and train's run were reopened, never duplicated.
-    assert run.read_json(MLFLOW_RECORD_KEY)["mlflow_run_id"] == parent_id
+    assert run.read_json(PIPELINE_RECORD_KEY)["mlflow_run_id"] == parent_id
     assert run.read_json("train/regressor/mlflow_run.json")["mlflow_run_id"] == train_id
     mlc = MlflowClient(mlflow_uri)
     runs = mlc.search_runs([mlc.get_run(parent_id).info.experiment_id])

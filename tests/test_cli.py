@@ -1,4 +1,4 @@
-"""`marepo --help` lists every registered command, and every (sub)command's help shows defaults."""
+"""`marepo --help` lists every registered command, and every option with a default shows it."""
 
 from __future__ import annotations
 
@@ -27,12 +27,23 @@ def test_help_lists_every_registered_command():
         assert f"    {name}" in out, f"`marepo --help` does not list {name}"
 
 
+def _entry(parser: argparse.ArgumentParser, action: argparse.Action) -> str:
+    """The help entry of one option, as `--help` prints it, on one line."""
+    formatter = parser._get_formatter()
+    formatter.add_argument(action)
+    return " ".join(formatter.format_help().split())
+
+
 def test_every_option_with_a_default_shows_it():
+    checked = 0
     for path, sub in _subcommand_parsers(build_parser()):
-        help_text = sub.format_help()
         for action in sub._actions:
             if action.help in (None, argparse.SUPPRESS) or action.default in (None, argparse.SUPPRESS, False, []):
                 continue
             if isinstance(action, (argparse._HelpAction, argparse._SubParsersAction)):
                 continue
-            assert "(default:" in help_text, f"`marepo {' '.join(path)} --help` shows no defaults"
+            entry = _entry(sub, action)
+            assert f"(default: {action.default})" in entry, \
+                f"`marepo {' '.join(path)} --help`: {action.option_strings or action.dest} shows no default: {entry}"
+            checked += 1
+    assert checked >= 10  # the walk reached the sub-commands' options

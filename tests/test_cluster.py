@@ -31,7 +31,8 @@ from mlflow.tracking import MlflowClient
 
 from conftest import SESSION_DIR
 from orchestration import jobs
-from orchestration.pipeline import MLFLOW_RECORD_KEY, STAGES
+from orchestration.tracking import PIPELINE_RECORD_KEY
+from pipelines.store.run_config import STAGES
 from orchestration.services import RayHead, RayWorkerNode, venv_bin
 from pipeline_helpers import TINY, assert_pipeline_outputs, tiny_world
 from pipelines.config import REPO_ROOT, load_config
@@ -206,7 +207,7 @@ def test_pipeline_on_a_multi_node_cluster_survives_a_node_loss(cluster, mlflow_s
     exp = mlc.get_experiment_by_name(experiment)
     parents = [r for r in mlc.search_runs([exp.experiment_id]) if "mlflow.parentRunId" not in r.data.tags]
     assert len(parents) == 1 and parents[0].info.status == "FINISHED"
-    assert parents[0].info.run_id == run_storage.read_json(MLFLOW_RECORD_KEY)["mlflow_run_id"]
+    assert parents[0].info.run_id == run_storage.read_json(PIPELINE_RECORD_KEY)["mlflow_run_id"]
     info = client.get_job_info(submission)
     shown = json.dumps(info.runtime_env or {}) + json.dumps([j.runtime_env for j in client.list_jobs()])
     assert s3_server.env()["AWS_SECRET_ACCESS_KEY"] not in shown

@@ -7,8 +7,7 @@ import pytest
 
 from orchestration import jobs
 from orchestration.cli import build_parser
-from orchestration.commands.run_cmd import apply_service_args
-from orchestration.commands.submit_cmd import DEFAULT_JOBS_ADDRESS, jobs_address
+from orchestration.cli_args import DEFAULT_JOBS_ADDRESS, apply_service_args, jobs_address
 from pipelines.config import PRESET_DIR, REPO_ROOT, load_config, preset_path
 from pipelines.store.storage import boto_config
 

@@ -13,7 +13,8 @@ from mlflow.tracking import MlflowClient
 
 from orchestration import jobs
 from orchestration.cli import main
-from orchestration.pipeline import MLFLOW_RECORD_KEY, STAGES
+from orchestration.tracking import PIPELINE_RECORD_KEY
+from pipelines.store.run_config import STAGES
 from pipeline_helpers import TINY, assert_pipeline_outputs, marker_snapshot, set_args, tiny_world
 from pipelines.config import load_config
 from pipelines.store.storage import Storage
@@ -57,7 +58,7 @@ def test_submit_runs_the_pipeline_and_resubmitting_resumes_it(ray_head, tmp_path
     run_storage = Storage.from_uri(storage).child("demo")
     assert_pipeline_outputs(run_storage, logs)
     # The default MLflow store is SQLite at the (shared) storage root; the job's parent run finished.
-    parent_id = run_storage.read_json(MLFLOW_RECORD_KEY)["mlflow_run_id"]
+    parent_id = run_storage.read_json(PIPELINE_RECORD_KEY)["mlflow_run_id"]
     mlc = MlflowClient(f"sqlite:///{storage / 'mlflow.db'}")
     assert mlc.get_run(parent_id).info.status == "FINISHED"
     children = mlc.search_runs([mlc.get_run(parent_id).info.experiment_id],
@@ -72,7 +73,7 @@ def test_submit_runs_the_pipeline_and_resubmitting_resumes_it(ray_head, tmp_path
     assert status == "SUCCEEDED", logs[-3000:]
     assert f"ran: nothing; skipped as already done: {', '.join(STAGES)}" in logs
     assert marker_snapshot(run_storage) == before
-    assert run_storage.read_json(MLFLOW_RECORD_KEY)["mlflow_run_id"] == parent_id
+    assert run_storage.read_json(PIPELINE_RECORD_KEY)["mlflow_run_id"] == parent_id
 
     assert main(["jobs", "list", "--address", address, "--run", "demo"]) == 0
     listing = capsys.readouterr().out

@@ -12,10 +12,12 @@ from mlflow.tracking import MlflowClient
 
 from marepo.config import ConfigError
 from orchestration.cli import main
-from orchestration.pipeline import MLFLOW_RECORD_KEY, STAGES, PipelineError, check_and_write_config, run_pipeline
+from orchestration.pipeline import run_pipeline
+from orchestration.tracking import PIPELINE_RECORD_KEY
 from pipeline_helpers import TINY, assert_pipeline_outputs, marker_snapshot, set_args, tiny_world
 from pipelines.store import markers
 from pipelines.config import load_config
+from pipelines.store.run_config import STAGES, RunConfigMismatch, check_and_write_config
 from pipelines.store.storage import Storage
 
 
@@ -29,7 +31,7 @@ def test_changed_output_settings_are_refused_with_the_changed_keys(local_uri):
     changed = load_config("demo", ["run.seed=7", "generate.variants=3"])
     try:
         check_and_write_config(run_storage, changed, force=False)
-    except PipelineError as exc:
+    except RunConfigMismatch as exc:
         message = str(exc)
     else:
         raise AssertionError("a changed seed and variant count must be refused")
@@ -61,7 +63,7 @@ def test_pipeline_on_s3_and_mlflow_server(s3_uri, mlflow_server, ray_cluster, ca
     assert yaml.safe_load(run_storage.read_bytes("config.yaml"))["run"]["dataset"] == str(dataset)
 
     mlc = MlflowClient(mlflow_server.tracking_uri)
-    parent_id = run_storage.read_json(MLFLOW_RECORD_KEY)["mlflow_run_id"]
+    parent_id = run_storage.read_json(PIPELINE_RECORD_KEY)["mlflow_run_id"]
     parent = mlc.get_run(parent_id)
     assert parent.info.status == "FINISHED"
     assert all(parent.data.tags[f"marepo.stage.{s}"] == "ran" for s in STAGES)
@@ -82,7 +84,7 @@ def test_pipeline_on_s3_and_mlflow_server(s3_uri, mlflow_server, ray_cluster, ca
     second = capsys.readouterr().out
     assert f"ran: nothing; skipped as already done: {', '.join(STAGES)}" in second
     assert marker_snapshot(run_storage) == before  # nothing rewritten
-    assert run_storage.read_json(MLFLOW_RECORD_KEY)["mlflow_run_id"] == parent_id  # same parent run
+    assert run_storage.read_json(PIPELINE_RECORD_KEY)["mlflow_run_id"] == parent_id  # same parent run
     assert mlc.get_run(parent_id).info.status == "FINISHED"
 
     # A changed output-determining setting is refused before anything runs, with the key named.
@@ -114,7 +116,7 @@ def test_pipeline_on_s3_and_mlflow_server(s3_uri, mlflow_server, ray_cluster, ca
     assert changed == {"_markers/generate/s00000.orig.json", "_markers/generate/s00000.flip.json",
                        "generate/_SUCCESS"}
     assert _dataset_table(run_storage).equals(rows_before)
-    assert run_storage.read_json(MLFLOW_RECORD_KEY)["mlflow_run_id"] == parent_id
+    assert run_storage.read_json(PIPELINE_RECORD_KEY)["mlflow_run_id"] == parent_id
     assert main(["verify", run_arg, "--deep"]) == 0
 
 

@@ -3,7 +3,7 @@ a rerun helps; Ray's retries shown per stage."""
 
 from __future__ import annotations
 
-from orchestration.pipeline import PipelineResult, StageOutcome
+from orchestration.run_summary import PipelineResult, StageOutcome
 
 
 def _summary(outcomes: list[StageOutcome]) -> str:

@@ -1,6 +1,6 @@
 """Placement settings are one definition shared by the run-folder check, MLflow resume and fingerprints."""
 
-from orchestration.pipeline import output_config
+from pipelines.store.run_config import output_config
 from pipelines.store import placement
 from pipelines.config import load_config
 

@@ -15,7 +15,9 @@ from mlflow.tracking import MlflowClient
 from browser import Browser
 from conftest import SESSION_DIR
 from orchestration.cli import main
-from orchestration.pipeline import MLFLOW_RECORD_KEY, STAGES, run_pipeline
+from orchestration.pipeline import run_pipeline
+from orchestration.tracking import PIPELINE_RECORD_KEY
+from pipelines.store.run_config import STAGES
 from orchestration.runtime import tracking_uri_for
 from orchestration.services import MlflowServer
 from pipeline_helpers import TINY, set_args
@@ -72,7 +74,7 @@ def test_one_sqlite_store_per_storage_root_and_one_run_per_stage_after_a_resume(
     first, second, mlc = tracked.first, tracked.second, tracked.mlc
     assert first.tracking_uri == f"sqlite:///{tracked.root / 'mlflow.db'}" == tracking_uri_for(tracked.cfg, tracked.storage)
     assert [o.status for o in second.outcomes] == ["skipped", "ran", "ran", "ran", "ran"], second.summary()
-    assert second.mlflow_run_id == first.mlflow_run_id == tracked.storage.read_json(MLFLOW_RECORD_KEY)["mlflow_run_id"]
+    assert second.mlflow_run_id == first.mlflow_run_id == tracked.storage.read_json(PIPELINE_RECORD_KEY)["mlflow_run_id"]
     runs = _stage_runs(mlc, first.mlflow_run_id)
     assert sorted(runs) == sorted(STAGES) and all(len(r) == 1 for r in runs.values())
     assert {s: r.info.run_id for s, r in tracked.before.items()} == {s: runs[s][0].info.run_id for s in ("map", "generate")}

@@ -10,7 +10,7 @@ import sys
 import time
 from pathlib import Path
 
-from orchestration.pipeline import pipeline_status
+from orchestration.run_status import pipeline_status
 from pipelines.store import markers
 from pipelines.config import load_config
 from pipelines.store.driver_lease import LEASE_KEY

@@ -8,9 +8,10 @@ import json
 import os
 import sys
 
+from orchestration.cli_args import HelpFormatter
+
 
 def register(subparsers) -> None:
-    from orchestration.cli import HelpFormatter
     parser = subparsers.add_parser("datasets", help="dataset tools (validation, upload to S3)",
                                    formatter_class=HelpFormatter)
     sub = parser.add_subparsers(dest="datasets_command", metavar="ACTION", required=True)
@@ -35,6 +36,7 @@ def register(subparsers) -> None:
 
 
 def _validate(args) -> int:
+    # Imported when the command runs, not for --help: Ray, pyarrow and the stages' configs are heavy.
     if args.path.startswith("s3://"):
         from orchestration.dataset_tasks import validate_on_ray
         from pipelines.config import RayConfig
@@ -54,6 +56,7 @@ def _validate(args) -> int:
 
 
 def _upload(args) -> int:
+    # Imported when the command runs, not for --help: it loads pyarrow and boto3.
     from pipelines.stages.dataset_upload import upload_dataset
 
     def show(action: str, key: str, size: int) -> None:

@@ -5,11 +5,10 @@ from __future__ import annotations
 import sys
 import time
 
-from orchestration.commands.submit_cmd import add_address_arg, jobs_address
+from orchestration.cli_args import HelpFormatter, add_address_arg, jobs_address, user_errors
 
 
 def register(subparsers) -> None:
-    from orchestration.cli import HelpFormatter
     parser = subparsers.add_parser("jobs", help="list, follow or stop submitted pipeline jobs",
                                    formatter_class=HelpFormatter)
     sub = parser.add_subparsers(dest="jobs_command", metavar="ACTION", required=True)
@@ -33,13 +32,11 @@ def _when(ts_ms: int | None) -> str:
 
 
 def _list(args) -> int:
+    # Imported when the command runs, not for --help: orchestration.jobs loads Ray and every stage's config.
     from orchestration import jobs
     args.address = jobs_address(args.address)
-    try:
+    with user_errors(jobs.JobsError):
         rows = jobs.list_jobs(args.address, args.run)
-    except jobs.JobsError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
     if not rows:
         print("no submitted jobs" + (f" for run '{args.run}'" if args.run else ""))
         return 0
@@ -53,28 +50,22 @@ def _list(args) -> int:
 
 
 def _logs(args) -> int:
-    from orchestration import jobs
+    from orchestration import jobs  # as in _list
     args.address = jobs_address(args.address)
-    try:
+    with user_errors(jobs.JobsError):
         if args.follow:
             status = jobs.follow_logs(args.address, args.id, sys.stdout.write)
             print(f"{args.id}: {status}")
             return 0 if status == "SUCCEEDED" else 1
         sys.stdout.write(jobs.job_logs(args.address, args.id))
-    except jobs.JobsError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
     return 0
 
 
 def _stop(args) -> int:
-    from orchestration import jobs
+    from orchestration import jobs  # as in _list
     args.address = jobs_address(args.address)
-    try:
+    with user_errors(jobs.JobsError):
         stopped = jobs.stop_job(args.address, args.id)
         status = jobs.job_status(args.address, args.id)
-    except jobs.JobsError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
     print(f"{args.id}: {'stop requested' if stopped else 'already ended'} (status {status})")
     return 0

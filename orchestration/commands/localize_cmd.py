@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
-import sys
 import tempfile
 from pathlib import Path
 
+from marepo.config import from_dict
+from orchestration.cli_args import HelpFormatter, user_errors
+
 
 def register(subparsers) -> None:
-    from orchestration.cli import HelpFormatter
     parser = subparsers.add_parser(
         "localize", help="poses for a folder of images from an ACE head and a marepo regressor",
         formatter_class=HelpFormatter,
@@ -47,21 +48,17 @@ def register(subparsers) -> None:
 
 
 def _localize(args) -> int:
-    from marepo.checkpoints import CheckpointError
-    from marepo.config import ConfigError, from_dict
-    from marepo.datasets import DatasetError
+    # Imported when the command runs, not for --help: the networks load torch.
     from marepo.image import PreprocessConfig
     from pipelines.stages.localize import localize_folder
-    try:
-        with tempfile.TemporaryDirectory() as tmp:
-            regressor = _regressor_file(args, Path(tmp)) if args.regressor else None
-            written = localize_folder(args.images, args.head, regressor, args.out, args.intrinsics, args.focal,
-                                      args.encoder, from_dict(PreprocessConfig, {"short_side": args.short_side,
-                                                                                 "orientation": args.orientation}),
-                                      args.batch_size, args.device, args.method, args.mapfree_submission)
-    except (ValueError, FileNotFoundError, CheckpointError, ConfigError, DatasetError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    # A bad image folder, head, regressor or calibration (ConfigError, DatasetError and CheckpointError
+    # are ValueErrors).
+    with user_errors(ValueError, FileNotFoundError), tempfile.TemporaryDirectory() as tmp:
+        regressor = _regressor_file(args, Path(tmp)) if args.regressor else None
+        written = localize_folder(args.images, args.head, regressor, args.out, args.intrinsics, args.focal,
+                                  args.encoder, from_dict(PreprocessConfig, {"short_side": args.short_side,
+                                                                             "orientation": args.orientation}),
+                                  args.batch_size, args.device, args.method, args.mapfree_submission)
     for what, path in written.items():
         print(f"{what}: {path}")
     return 0
@@ -71,6 +68,7 @@ def _regressor_file(args, tmp: Path) -> Path:
     """``--regressor`` as a local file: a ``models:/`` URI is downloaded from the registry."""
     if not args.regressor.startswith("models:/"):
         return Path(args.regressor)
+    # Imported only for a models:/ URI: the registry loads MLflow.
     from orchestration.registry import resolve_regressor
     from orchestration.runtime import apply_mlflow_env, resolve_mlflow_uri
     from pipelines.config import RunConfig, TrackingConfig

@@ -7,14 +7,10 @@ in the official key format to ``--out`` (default ``pretrain.out``). Point ``enco
 
 from __future__ import annotations
 
-import sys
-
-from marepo.config import ConfigError
+from orchestration.cli_args import HelpFormatter, add_config_args, user_errors
 
 
 def register(subparsers) -> None:
-    from orchestration.cli import HelpFormatter
-    from orchestration.commands.config_cmd import add_config_args
     parser = subparsers.add_parser("pretrain-encoder", help="pretrain the ACE encoder on synthetic scenes",
                                    formatter_class=HelpFormatter, description=__doc__)
     add_config_args(parser)
@@ -24,14 +20,12 @@ def register(subparsers) -> None:
 
 
 def _run(args) -> int:
+    # Imported when the command runs, not for --help: pretraining and the configs load torch.
     from marepo.ace.pretrain import run
     from marepo.device import pick_device
     from pipelines.config import load_config
-    try:
+    with user_errors(ValueError):  # a bad config (ConfigError) or --device
         cfg = load_config(args.config, args.overrides)
         device = pick_device(args.device)
-    except (ConfigError, ValueError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
     print(run(cfg.pretrain, args.out, device))
     return 0

@@ -2,36 +2,14 @@
 
 from __future__ import annotations
 
-import argparse
 import sys
 
 from marepo.config import ConfigError
-from orchestration.commands.config_cmd import add_config_args
-
-
-def add_service_args(parser: argparse.ArgumentParser) -> None:
-    """Flags that switch the embedded defaults to real services (shared with ``marepo submit``)."""
-    parser.add_argument("--storage", metavar="URI", default=None,
-                        help="root of all runs (overrides run.storage): a folder, file://... or s3://bucket/prefix")
-    parser.add_argument("--mlflow-uri", metavar="URI", default=None,
-                        help="MLflow tracking URI, e.g. http://127.0.0.1:5000; beats $MLFLOW_TRACKING_URI, "
-                             "which beats mlflow.tracking_uri; default: <storage>/mlflow.db (SQLite)")
-    parser.add_argument("--mlflow-experiment", metavar="NAME", default=None,
-                        help="MLflow experiment; beats $MLFLOW_EXPERIMENT_NAME, which beats mlflow.experiment")
-
-
-def apply_service_args(cfg, args) -> None:
-    from orchestration.runtime import apply_mlflow_env, resolve_ray_address
-    if args.storage:
-        cfg.run.storage = args.storage
-    apply_mlflow_env(cfg.mlflow, args.mlflow_uri, args.mlflow_experiment)
-    if hasattr(args, "ray_address"):  # `marepo run`: the driver joins a cluster whenever there is one
-        cfg.ray.address = resolve_ray_address(args.ray_address, cfg.ray.address)
+from orchestration.cli_args import HelpFormatter, add_config_args, add_service_args, apply_service_args, user_errors
+from pipelines.store.run_config import STAGES
 
 
 def register(subparsers) -> None:
-    from orchestration.cli import HelpFormatter
-    from orchestration.pipeline import STAGES
     parser = subparsers.add_parser(
         "run", help="run the pipeline stages in order (idempotent: a rerun continues where it stopped)",
         formatter_class=HelpFormatter,
@@ -54,7 +32,6 @@ def register(subparsers) -> None:
 
 
 def parse_stages(text: str) -> list[str]:
-    from orchestration.pipeline import STAGES
     names = [s.strip() for s in text.split(",") if s.strip()]
     unknown = [s for s in names if s not in STAGES]
     if unknown or not names:
@@ -63,20 +40,15 @@ def parse_stages(text: str) -> list[str]:
 
 
 def _run(args) -> int:
-    from pipelines.store.driver_lease import RunLocked
-    from orchestration.pipeline import PipelineError, run_pipeline
+    # Imported when the command runs, not for --help: the pipeline loads Ray, MLflow and torch.
+    from orchestration.pipeline import run_pipeline
     from pipelines.config import load_config
-    try:
-        cfg = load_config(args.config, args.overrides)
-        apply_service_args(cfg, args)
-        stages = parse_stages(args.stages)
-    except ConfigError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    try:
+    from pipelines.store.driver_lease import RunLocked
+    cfg = load_config(args.config, args.overrides)
+    apply_service_args(cfg, args)
+    stages = parse_stages(args.stages)
+    # A changed config in the run folder is a ConfigError (pipelines.store.run_config.RunConfigMismatch).
+    with user_errors(RunLocked):
         result = run_pipeline(cfg, stages, force=args.force)
-    except (PipelineError, ConfigError, RunLocked) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
     sys.stdout.write(result.summary())
     return result.exit_code

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import os
 import signal
 import sys
 import threading
 from pathlib import Path
+
+from orchestration.cli_args import HelpFormatter, UserError
 
 _SECRET_NOTE = ("The S3 secret key is printed once, to this terminal only, because you asked for the server; "
                 "it is not written to any file or log. Keep it out of shell history and shared logs.")
@@ -14,7 +17,6 @@ _S3_DESCRIPTION = (_SECRET_NOTE[:-1] + " (unless --keep-credentials). Data persi
 
 
 def register(subparsers) -> None:
-    from orchestration.cli import HelpFormatter
     parser = subparsers.add_parser(
         "serve", help="run a local S3 or MLflow server until Ctrl-C", formatter_class=HelpFormatter,
         description="Start a service on 127.0.0.1, print the `export` lines that point marepo at it, and "
@@ -57,15 +59,13 @@ def _wait_for_interrupt(service) -> int:
 
 
 def _serve_s3(args) -> int:
-    import os
-
+    # Imported when the command runs, not for --help: it loads boto3.
     from orchestration.services import SeaweedS3Server
     keys = {}
     if args.keep_credentials:
         keys = {"access_key": os.environ.get("AWS_ACCESS_KEY_ID"), "secret_key": os.environ.get("AWS_SECRET_ACCESS_KEY")}
         if not all(keys.values()):
-            print("error: --keep-credentials needs AWS_ACCESS_KEY_ID and AWS_SECRET_ACCESS_KEY set", file=sys.stderr)
-            return 2
+            raise UserError("--keep-credentials needs AWS_ACCESS_KEY_ID and AWS_SECRET_ACCESS_KEY set")
     with SeaweedS3Server(Path(args.data), bucket=args.bucket, **keys) as server:
         print(f"SeaweedFS S3 at {server.endpoint_url}, bucket {server.bucket!r}. In another shell:\n")
         for name, value in server.env().items():
@@ -81,7 +81,7 @@ def _serve_s3(args) -> int:
 
 
 def _serve_mlflow(args) -> int:
-    from orchestration.services import MlflowServer
+    from orchestration.services import MlflowServer  # as in _serve_s3
     folder = Path(args.dir).resolve()
     with MlflowServer(f"sqlite:///{folder / 'mlflow.db'}", str(folder / "artifacts"), port=args.port or None,
                       log_dir=folder) as server:

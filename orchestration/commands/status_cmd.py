@@ -6,11 +6,10 @@ import json
 import os
 import sys
 
-from orchestration.commands.config_cmd import add_config_args
+from orchestration.cli_args import HelpFormatter, add_config_args, user_errors
 
 
 def register(subparsers) -> None:
-    from orchestration.cli import HelpFormatter
     parser = subparsers.add_parser(
         "status", help="progress of a run's stages (works during a run and after a crash)",
         formatter_class=HelpFormatter,
@@ -23,19 +22,17 @@ def register(subparsers) -> None:
 
 
 def _status(args) -> int:
+    # Imported when the command runs, not for --help: they load pyarrow, Ray and every stage's config (torch).
+    from orchestration.run_status import pipeline_status
     from pipelines.config import load_config
-    from orchestration.pipeline import pipeline_status
     from pipelines.store.status import format_status
     from pipelines.store.storage import Storage
     cfg = load_config(args.config, args.overrides)
     if args.storage:
         cfg.run.storage = args.storage
     storage = Storage.from_uri(cfg.run.storage).child(cfg.run.name)
-    try:
+    with user_errors(ValueError):  # e.g. unknown scenes, a missing dataset folder
         report = pipeline_status(cfg, storage)
-    except ValueError as exc:  # e.g. unknown scenes, a missing dataset folder
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
     text = json.dumps(report, indent=2, sort_keys=True) + "\n" if args.json else format_status(report)
     try:
         sys.stdout.write(text)

@@ -5,32 +5,11 @@ from __future__ import annotations
 import os
 import sys
 
-from marepo.config import ConfigError
-from orchestration.commands.config_cmd import add_config_args
-from orchestration.commands.run_cmd import add_service_args, apply_service_args
-from orchestration.runtime import EXPERIMENT_ENV
-
-
-DEFAULT_JOBS_ADDRESS = "http://127.0.0.1:8265"
-
-
-def add_address_arg(parser) -> None:
-    parser.add_argument("--address", default=None,
-                        help="the cluster's Jobs API (dashboard) address, e.g. http://HOST:8265 (default: "
-                             f"$RAY_API_SERVER_ADDRESS, else $RAY_ADDRESS, else {DEFAULT_JOBS_ADDRESS})")
-
-
-def jobs_address(flag: str | None, preset: str = "") -> str:
-    """The Jobs API address, as Ray's own job CLI picks it: ``--address`` > ``RAY_API_SERVER_ADDRESS`` >
-    ``RAY_ADDRESS`` > the preset's ``ray.address`` (``submit`` only) > the local default."""
-    for value in (flag, os.environ.get("RAY_API_SERVER_ADDRESS"), os.environ.get("RAY_ADDRESS"), preset):
-        if value and value.strip():
-            return value.strip()
-    return DEFAULT_JOBS_ADDRESS
+from orchestration.cli_args import (HelpFormatter, add_address_arg, add_config_args, add_service_args,
+                                    apply_service_args, jobs_address, user_errors)
 
 
 def register(subparsers) -> None:
-    from orchestration.cli import HelpFormatter
     parser = subparsers.add_parser(
         "submit", help="submit the pipeline to a Ray cluster as a Ray Job (resubmitting resumes it)",
         formatter_class=HelpFormatter,
@@ -52,9 +31,11 @@ def register(subparsers) -> None:
 
 
 def _submit(args) -> int:
+    # Imported when the command runs, not for --help: they load Ray and every stage's config (torch).
     from orchestration import jobs
+    from orchestration.runtime import EXPERIMENT_ENV
     from pipelines.config import load_config
-    try:
+    with user_errors(jobs.JobsError):
         cfg = load_config(args.config, args.overrides)
         apply_service_args(cfg, args)
         args.address = jobs_address(args.address, cfg.ray.address)
@@ -66,9 +47,6 @@ def _submit(args) -> int:
         result = jobs.submit(args.address, cfg, args.config, overrides, storage=args.storage,
                              mlflow_uri=cfg.mlflow.tracking_uri or None, env_names=args.env_names,
                              python=args.python)
-    except (ConfigError, jobs.JobsError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
     if result.action == "running":
         print(f"{result.submission_id}: attempt {result.attempt} of run '{cfg.run.name}' is already "
               f"{result.status}; not submitting a duplicate")

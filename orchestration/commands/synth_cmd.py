@@ -9,13 +9,12 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 
-from marepo.config import ConfigError
+from marepo.config import ConfigError, from_dict
+from orchestration.cli_args import HelpFormatter
 
 
 def register(subparsers) -> None:
-    from orchestration.cli import HelpFormatter
     parser = subparsers.add_parser("synth", help="render a synthetic dataset (Map-free or DSAC* layout)",
                                    formatter_class=HelpFormatter, description=__doc__)
     parser.add_argument("config", nargs="?", help="preset name or YAML file (renders its synth section)")
@@ -41,7 +40,7 @@ def _parse_size(text: str) -> tuple[int, int]:
 
 def resolve(args: argparse.Namespace):
     """``(SynthConfig, layout, out_dir)`` from either form of the command line."""
-    from marepo.config import from_dict
+    # Imported when the command runs, not for --help: the renderer, and pipelines.config's stages (torch).
     from marepo.datasets.synth import SynthConfig
     flags = {"--layout": args.layout, "--scenes": args.scenes, "--frames": args.frames, "--out": args.out,
              "--seed": args.seed, "--size": args.size}
@@ -71,12 +70,8 @@ def resolve(args: argparse.Namespace):
 
 
 def _run(args) -> int:
-    from marepo.datasets.synth import generate_dataset
-    try:
-        synth, layout, out = resolve(args)
-    except ConfigError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    from marepo.datasets.synth import generate_dataset  # as in resolve
+    synth, layout, out = resolve(args)
     workers = args.workers or os.cpu_count() or 1
     generate_dataset(synth, layout, out, workers=min(workers, synth.scenes))
     print(f"{out}: {synth.scenes} {layout} scenes, {synth.frames_per_scan} frames per scan")

@@ -5,9 +5,11 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+from orchestration.cli_args import HelpFormatter, UserError
+from pipelines.store.run_config import CONFIG_KEY
+
 
 def register(subparsers) -> None:
-    from orchestration.cli import HelpFormatter
     parser = subparsers.add_parser(
         "verify", help="check a run's stored objects against the stages' manifests (sizes; --deep: sha256)",
         formatter_class=HelpFormatter,
@@ -25,6 +27,7 @@ def register(subparsers) -> None:
 
 def run_storage_of(text: str, overrides: list[str]):
     """The Storage of a run folder named by its URI, or by a config (preset name or YAML file)."""
+    # Imported when the command runs, not for --help: pyarrow, and pipelines.config's stages (torch).
     from pipelines.config import PRESET_DIR, load_config
     from pipelines.store.storage import Storage
     is_config = text.endswith((".yaml", ".yml")) or (not Path(text).is_dir() and (PRESET_DIR / f"{text}.yaml").is_file())
@@ -35,11 +38,10 @@ def run_storage_of(text: str, overrides: list[str]):
 
 
 def _verify(args) -> int:
-    from pipelines.store.verify import check_run, format_checks
+    from pipelines.store.verify import check_run, format_checks  # as in run_storage_of
     storage = run_storage_of(args.run, args.overrides)
-    if not storage.exists("config.yaml"):
-        print(f"error: {storage.uri_of('')}: not a run folder (no config.yaml)", file=sys.stderr)
-        return 2
+    if not storage.exists(CONFIG_KEY):
+        raise UserError(f"{storage.uri_of('')}: not a run folder (no config.yaml)")
     checks = check_run(storage, deep=args.deep)
     sys.stdout.write(format_checks(checks, storage.uri_of(""), args.deep))
     return 0 if all(c.ok for c in checks) else 1

@@ -15,6 +15,8 @@ from contextlib import contextmanager
 from functools import cached_property
 from pathlib import Path
 
+from botocore.exceptions import ClientError
+
 from marepo.datasets import DatasetError, Problem, read_scene
 from marepo.datasets import discovery
 from marepo.image import orient_scene
@@ -177,7 +179,6 @@ def _on_storage(problem: Problem, folder: Path, scene_uri: str) -> Problem:
 
 
 def _downloader(storage: S3Storage):
-    from botocore.exceptions import ClientError
     root = f"{storage.prefix}/" if storage.prefix else ""
 
     def download(key: str, path: Path) -> None:

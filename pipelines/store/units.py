@@ -160,6 +160,7 @@ def resolve_scenes(run_cfg, source=None) -> tuple[list[str], list[str]]:
     ``run.eval_datasets`` (read from their own roots). Unknown scene ids are an error naming them and
     their dataset. ``source``: the run's :class:`pipelines.store.dataset_source.RunDatasets` (listed once per
     planner; default: a new one)."""
+    # Imported here: pipelines.store.dataset_source imports this module (digest).
     from pipelines.store.dataset_source import RunDatasets
     source = source or RunDatasets(run_cfg)
     available = source.main.scene_ids()

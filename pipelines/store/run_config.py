@@ -1,0 +1,86 @@
+"""What identifies a run folder: the pipeline's stages and their folders, and the run's ``config.yaml``
+(the fingerprint of its output-determining settings and the diff against the saved one)."""
+
+from __future__ import annotations
+
+import json
+import logging
+from hashlib import sha256
+from typing import TYPE_CHECKING, Any
+
+import yaml
+
+from marepo.config import ConfigError, to_dict
+from pipelines.store import placement
+
+if TYPE_CHECKING:  # annotations only: pipelines.config imports every stage (torch), `marepo --help` imports this
+    from pipelines.config import PipelineConfig
+
+log = logging.getLogger(__name__)
+
+STAGES: tuple[str, ...] = ("map", "generate", "train", "finetune", "evaluate")
+# Folder of each stage in the run layout (docs/architecture.md); its ``_SUCCESS`` marks completion.
+STAGE_FOLDER: dict[str, str] = {"map": "map", "generate": "generate", "train": "train",
+                                "finetune": "finetune", "evaluate": "eval"}
+CONFIG_KEY = "config.yaml"
+
+
+class RunConfigMismatch(ConfigError):
+    """The run folder's ``config.yaml`` is unreadable or holds other output-determining settings."""
+
+
+def output_config(cfg: PipelineConfig | dict) -> dict:
+    """The resolved config without its placement settings (:mod:`pipelines.store.placement`): what determines
+    the run's outputs."""
+    return placement.without_placement(to_dict(cfg) if not isinstance(cfg, dict) else json.loads(json.dumps(cfg)))
+
+
+def config_fingerprint(cfg: PipelineConfig | dict) -> str:
+    """12 hex digits identifying the output-determining config (stable across key order)."""
+    canonical = json.dumps(output_config(cfg), sort_keys=True, separators=(",", ":"))
+    return sha256(canonical.encode()).hexdigest()[:12]
+
+
+def _flatten(data: Any, prefix: str = "") -> dict[str, Any]:
+    if isinstance(data, dict):
+        out: dict[str, Any] = {}
+        for key, value in data.items():
+            out.update(_flatten(value, f"{prefix}{key}."))
+        return out
+    return {prefix[:-1]: data}
+
+
+def config_diff(saved: dict, current: dict) -> list[str]:
+    """``key: saved -> current`` lines for every output-determining leaf that differs."""
+    old, new = _flatten(output_config(saved)), _flatten(output_config(current))
+    lines = []
+    for key in sorted(set(old) | set(new)):
+        if old.get(key, "<absent>") != new.get(key, "<absent>"):
+            lines.append(f"{key}: {old.get(key, '<absent>')!r} -> {new.get(key, '<absent>')!r}")
+    return lines
+
+
+def check_and_write_config(run_storage, cfg: PipelineConfig, force: bool) -> list[str]:
+    """Write the resolved config as the run's ``config.yaml``; refuse (:class:`RunConfigMismatch`) if the
+    run was made with different output-determining settings, unless ``force``. Returns the differing keys."""
+    current = to_dict(cfg)
+    changed: list[str] = []
+    if run_storage.exists(CONFIG_KEY):
+        where = run_storage.uri_of(CONFIG_KEY)
+        try:
+            saved = yaml.safe_load(run_storage.read_bytes(CONFIG_KEY))
+        except yaml.YAMLError as exc:
+            raise RunConfigMismatch(f"{where}: not valid YAML ({exc}); fix or remove it") from None
+        if not isinstance(saved, dict):
+            raise RunConfigMismatch(f"{where}: expected a mapping of config sections")
+        changed = config_diff(saved, current)
+        if changed and not force:
+            raise RunConfigMismatch(
+                f"run '{cfg.run.name}' at {run_storage.uri_of('')} was made with a different config "
+                f"({where}); changed output-determining settings:\n  " + "\n  ".join(changed) +
+                "\nUse a new run name (--set run.name=...) or pass --force to continue this run with the "
+                "new settings (stale units are then detected by their fingerprints).")
+        if changed:
+            log.warning("--force: continuing run '%s' with changed settings: %s", cfg.run.name, "; ".join(changed))
+    run_storage.write_bytes(CONFIG_KEY, yaml.safe_dump(current, sort_keys=False).encode())
+    return changed
