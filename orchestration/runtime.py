@@ -14,9 +14,6 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
-import ray
-from ray._private import ray_constants
-
 from orchestration.services import write_ray_token
 from pipelines.config import RayConfig, TrackingConfig
 from pipelines.store.storage import Storage
@@ -83,6 +80,7 @@ class RayHandle:
 
     def shutdown(self) -> None:
         if self.started:
+            import ray  # imported by init_ray already (see there)
             ray.shutdown()
             self.started = False
 
@@ -107,11 +105,16 @@ def init_ray(ray_cfg: RayConfig, runtime_env: dict | None = None,
     local = not ray_cfg.address
     for name, value in ray_env(local=local).items():
         os.environ.setdefault(name, value)
+    # Imported here, after ray_env() is applied: Ray reads RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER once, at
+    # import (a process that imported it earlier is handled below).
+    import ray
+    from ray._private import ray_constants
+
     if ray.is_initialized():
         log.debug("Ray already initialised; reusing it")
         return RayHandle(dashboard_url="", started=False)
     if local and os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] == "0":
-        # Ray reads this variable once, at import, which came before it was set here: the driver would
+        # Ray reads this variable once, at import; if ray was imported before it was set, the driver would
         # still advertise the routable address while its child processes (which read the variable) use
         # loopback. Apply the same setting to the already-imported constant.
         ray_constants.ENABLE_RAY_CLUSTER = False

@@ -3,10 +3,7 @@
 Each service binds to 127.0.0.1 on ports chosen free at start, runs in its own process group, is
 ready once a poll against its real endpoint answers (with a deadline, no fixed sleeps) and is stopped
 through its own process handle (SIGTERM to its own group, SIGKILL if it does not exit in time).
-All are context managers::
-
-    with SeaweedS3Server(tmp / "s3", bucket="data") as s3:
-        os.environ.update(s3.env())
+All are context managers whose ``env()`` gives the variables that point a client at them.
 """
 
 from __future__ import annotations

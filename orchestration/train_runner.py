@@ -11,9 +11,7 @@ every DDP rank (gloo on CPU, NCCL on GPU), tracked in MLflow, resumable at two l
   between an upload and the list update) and the same MLflow run (its id is recorded under
   ``train/<name>/mlflow_run.json`` before training starts and carried in every checkpoint).
 
-Layout under ``<run>/train/``: ``<name>/checkpoint_<global step>/{state.pt, meta.json}`` (Ray Train,
-``num_to_keep`` newest kept), ``<name>/regressor.pt`` (the final model, project checkpoint format),
-``<name>/validation.json``, ``_SUCCESS``.
+The layout under ``<run>/train/`` is in docs/architecture.md ("Run layout on storage").
 """
 
 from __future__ import annotations

@@ -31,6 +31,7 @@ import pytest
 
 from orchestration.runtime import S3_ENV_VARS
 from orchestration.services import MlflowServer, RayHead, SeaweedS3Server, write_ray_token
+from pipelines.store.storage import Storage
 
 # Short on purpose: Ray puts unix sockets under its temp dir, and AF_UNIX paths are limited to 107 bytes.
 SESSION_DIR = Path(tempfile.mkdtemp(prefix="marepo-tests-"))
@@ -94,7 +95,6 @@ def storage_uri(request) -> str:
 @pytest.fixture
 def storage(storage_uri):
     """``Storage.from_uri(storage_uri)``: parametrised over both backends like ``storage_uri``."""
-    from pipelines.store.storage import Storage
     return Storage.from_uri(storage_uri)
 
 
@@ -112,7 +112,7 @@ def ray_cluster(s3_server):
     """A local Ray for the session: ``ray.init(num_cpus=2, include_dashboard=False)`` in this process,
     loopback only, with ``RAY_TRAIN_HEALTH_CHECK_INTERVAL_S=0.2``. Workers inherit the S3 variables.
     Yields the ``ray`` module; code under test that calls ``orchestration.runtime.init_ray`` reuses it."""
-    import ray
+    import ray  # after the environment above is set: Ray reads RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER at import
     os.environ["RAY_TRAIN_HEALTH_CHECK_INTERVAL_S"] = "0.2"
     temp_dir = SESSION_DIR / "ray"
     temp_dir.mkdir(exist_ok=True)

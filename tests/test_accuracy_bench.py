@@ -6,6 +6,7 @@ is far closer in rotation than an untrained regressor. (ACE + RANSAC vs the cons
 converged head: minutes of mapping with the pretrained encoder, beyond this test's budget; the
 benchmark run itself reports it.)"""
 
+import argparse
 import sys
 from pathlib import Path
 
@@ -222,7 +223,6 @@ def test_rerun_reproduces_every_error_and_reuses_the_per_scene_model(bench):
 
 
 def test_noise_widths_option_parses_metres_and_names_bad_input():
-    import argparse
     assert accuracy._half_widths("0.1,0.5,2") == (0.1, 0.5, 2.0)
     for bad in ("0.1,x", "", "-0.1"):
         with pytest.raises(argparse.ArgumentTypeError, match="half-widths >= 0 in metres"):

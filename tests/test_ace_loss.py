@@ -1,4 +1,4 @@
-"""ACE loss pieces, schedule and augmentation geometry (spec §1.4, §1.6), without a dataset."""
+"""ACE loss pieces, schedule and augmentation geometry (as in the upstream ACE code), without a dataset."""
 
 from __future__ import annotations
 

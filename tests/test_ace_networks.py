@@ -1,4 +1,4 @@
-"""ACE encoder/head: reference layer tables, key layout, official-format round trips (spec §1.1-1.3)."""
+"""ACE encoder/head: reference layer tables, key layout, official-format round trips (upstream ACE layout)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""DSAC*-style RANSAC on scene-coordinate maps built from known geometry (spec §1.8)."""
+"""DSAC*-style RANSAC on scene-coordinate maps built from known geometry (as in the upstream ACE code)."""
 
 from __future__ import annotations
 

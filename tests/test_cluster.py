@@ -30,6 +30,7 @@ import yaml
 from mlflow.tracking import MlflowClient
 
 from conftest import SESSION_DIR
+from ray.util.state import list_actors
 from orchestration import jobs
 from orchestration.tracking import PIPELINE_RECORD_KEY
 from pipelines.store.run_config import STAGES
@@ -154,7 +155,6 @@ def cluster(s3_server):
 
 
 def _train_worker_nodes(head) -> set[str]:
-    from ray.util.state import list_actors
     actors = list_actors(address=head.dashboard_url, filters=[("class_name", "=", "RayTrainWorker")],
                          limit=1000, raise_on_missing_output=False)
     return {actor.node_id for actor in actors}

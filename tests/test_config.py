@@ -10,8 +10,12 @@ import pytest
 import yaml
 
 from marepo.config import ConfigError, apply_overrides, dump_yaml, from_dict, to_dict
+from marepo.image import landscape_turns, resized_size
+from orchestration.cli import main
 from pipelines.config import PRESET_DIR, config_from_dict, load_config
+from pipelines.stages.map_stage import ensure_run_encoder
 from pipelines.store.dataset_source import RunDatasets
+from pipelines.store.storage import Storage
 
 
 @dataclass
@@ -96,7 +100,6 @@ def test_unknown_preset_lists_known_ones():
 
 
 def test_cli_config_show_and_error_exit_code(capsys):
-    from orchestration.cli import main  # in process: test_cli.py runs the real entry point once
     assert main(["config", "show", "demo", "--set", "run.seed=3"]) == 0
     assert yaml.safe_load(capsys.readouterr().out)["run"]["seed"] == 3
     assert main(["config", "show", "demo", "--set", "run.sed=3"]) == 2
@@ -108,7 +111,6 @@ PRESETS = sorted(p.stem for p in PRESET_DIR.glob("*.yaml"))
 
 @pytest.mark.parametrize("preset", PRESETS)
 def test_no_preset_lacks_what_its_stages_need(preset):
-    from marepo.image import landscape_turns, resized_size
     cfg = load_config(preset)
     # finetune and evaluate (part of every default run) need held-out scenes, disjoint from training.
     evals = cfg.run.all_eval_scenes()
@@ -138,8 +140,6 @@ def test_mapfree_paper_names_the_papers_split_evaluation_and_released_encoder(tm
     assert set(cfg.evaluate.methods) == {"ace", "marepo", "marepo_s"}
     # The released encoder, never the synthetic one; missing, it is an error naming the file.
     assert Path(cfg.encoder.path).name == "ace_encoder_pretrained.pt"
-    from pipelines.stages.map_stage import ensure_run_encoder
-    from pipelines.store.storage import Storage
     missing = load_config("mapfree-paper", [f"encoder.path={tmp_path / 'ace_encoder_pretrained.pt'}"])
     with pytest.raises(FileNotFoundError, match=r"encoder.path: .*ace_encoder_pretrained\.pt does not exist"):
         ensure_run_encoder(missing, Storage.from_uri(str(tmp_path / "run")), force=False)

@@ -9,16 +9,24 @@ import shutil
 from pathlib import Path
 
 import pytest
+import torch
 
+from marepo.ace.encoder import Encoder
+from marepo.checkpoints import save_ace_encoder
 from marepo.datasets import DatasetError, detect_layout, list_scenes, read_scene
 from marepo.datasets.discovery import DiscoveryError, discover, is_ignored, scan_names
 from marepo.datasets.synth import SynthConfig, generate_dataset
 from marepo.datasets.validate import validate_dataset
+from orchestration import executor
 from orchestration.cli import main
+from pipelines.config import PipelineConfig, config_from_dict
+from pipelines.stages import map_stage
 from pipelines.store import dataset_source
 from pipelines.store.dataset_source import RunDatasets, open_scene
 from pipelines.stages.dataset_upload import upload_dataset
 from pipelines.store.storage import Storage
+from pipelines.store.units import resolve_scenes
+from test_generate_pipeline import assert_same_rows, config_dict, dataset_rows
 
 TINY = SynthConfig(scenes=2, frames_per_scan=4, width=48, height=64, objects=4)
 
@@ -100,10 +108,6 @@ def test_local_extraction_root_lists_detects_and_validates(tmp_path):
 
 def test_the_planner_works_from_a_listing_alone(tmp_path):
     """No scene file is opened: a source whose listing is given plans a dataset that does not exist."""
-    from pipelines.stages import map_stage
-    from pipelines.config import PipelineConfig
-    from pipelines.store.units import resolve_scenes
-
     cfg = PipelineConfig()
     cfg.run.dataset, cfg.run.split = str(tmp_path / "nowhere"), "train"
     source = RunDatasets(cfg.run)
@@ -266,14 +270,6 @@ def test_validation_of_an_s3_dataset_runs_as_ray_tasks(s3_dataset, ray_cluster, 
 
 @pytest.mark.slow
 def test_map_and_generate_with_the_dataset_on_s3_equal_the_local_run(world, s3_dataset, ray_cluster, tmp_path):
-    import torch
-
-    from marepo.ace.encoder import Encoder
-    from marepo.checkpoints import save_ace_encoder
-    from orchestration import executor
-    from pipelines.config import config_from_dict
-    from test_generate_pipeline import assert_same_rows, config_dict, dataset_rows
-
     torch.manual_seed(0)
     with open(world / "encoder.pt", "wb") as f:
         save_ace_encoder(Encoder(), f)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+import pickle
 import shutil
 from pathlib import Path
 
@@ -11,7 +13,7 @@ import pytest
 from marepo.datasets import DatasetError, Problem, list_scenes, read_scene
 from marepo.datasets.synth import SynthConfig, generate_dataset
 from marepo.datasets.validate import validate_dataset
-from marepo.geometry import invert_pose, quat_t_from_pose_w2c
+from marepo.geometry import invert_pose, quat_t_from_pose_w2c, quat_wxyz_to_rotmat
 from orchestration.cli import main
 
 TINY = SynthConfig(scenes=1, frames_per_scan=3, width=24, height=32, objects=4)
@@ -87,7 +89,6 @@ def test_mapfree_poses_are_world_to_camera_quaternions(pristine):
     q, t = quat_t_from_pose_w2c(invert_pose(frame.pose_c2w_44))
     assert np.allclose(values[:4], q, atol=1e-12) and np.allclose(values[4:], t, atol=1e-12)
     # Camera centre c = -R^T t, as the Map-free documentation states.
-    from marepo.geometry import quat_wxyz_to_rotmat
     centre = -quat_wxyz_to_rotmat(values[:4]).T @ values[4:]
     assert np.allclose(centre, frame.pose_c2w_44[:3, 3], atol=1e-9)
 
@@ -223,7 +224,6 @@ def test_validation_reports_folders_that_are_not_scenes(mapfree_scene):
 
 
 def test_dataset_error_survives_pickling(mapfree_scene):
-    import pickle
     (mapfree_scene / "intrinsics.txt").unlink()
     with pytest.raises(DatasetError) as info:
         read_scene(mapfree_scene)
@@ -305,6 +305,5 @@ def test_validate_cli_exit_codes_and_output(mapfree_scene, capsys):
     out = capsys.readouterr().out.strip().splitlines()
     assert len(out) == 1 and out[0].startswith(f"{mapfree_scene / 'poses.txt'}:2: quaternion (qw qx qy qz) is not")
     assert main(["datasets", "validate", str(mapfree_scene), "--json"]) == 1
-    import json
     report = json.loads(capsys.readouterr().out)
     assert report["ok"] is False and report["problems"][0]["line"] == 2

@@ -11,8 +11,11 @@ import time
 
 import pytest
 
+from orchestration.cli import main
+from pipelines.config import load_config
 from pipelines.store import driver_lease
 from pipelines.store.driver_lease import LEASE_KEY, RunLocked
+from pipelines.store.status import format_status, run_status
 from pipelines.store.storage import Storage
 
 
@@ -89,10 +92,6 @@ def test_a_lease_taken_over_is_detected_and_not_deleted(storage):
 
 
 def test_marepo_run_is_refused_while_another_driver_holds_the_run(tmp_path, capsys):
-    from orchestration.cli import main
-    from pipelines.config import load_config
-    from pipelines.store.status import format_status, run_status
-
     root, data = tmp_path / "runs", tmp_path / "data"
     data.mkdir()
     storage = Storage.from_uri(root).child("demo")

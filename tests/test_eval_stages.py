@@ -2,8 +2,11 @@
 a random-weight encoder, a briefly trained ``orig`` head and a small regressor stand in for a run."""
 
 import io
+import zipfile
+from pathlib import Path
 from types import SimpleNamespace
 
+import mlflow
 import numpy as np
 import pytest
 import torch
@@ -11,9 +14,9 @@ import torch
 from eval_helpers import SCENE, tiny_eval_run
 from marepo.datasets import read_scene
 from marepo.geometry import invert_pose, pose_w2c_from_quat_t
-from marepo.metrics import pose_errors
+from marepo.metrics import THRESHOLDS, pose_errors
 from marepo.regressor.checkpoint import load_marepo_regressor
-from orchestration import tracking
+from orchestration import registry, tracking
 from orchestration.cli import main as cli_main
 from orchestration.eval_runner import run_evaluate, run_finetune
 from pipelines.stages import evaluate, finetune
@@ -132,9 +135,6 @@ def test_localize_names_a_bad_intrinsics_line(world, tmp_path):
 
 
 def test_table_explains_each_row_and_names_the_doc_that_interprets_it():
-    from pathlib import Path
-
-    from marepo.metrics import THRESHOLDS
     pct = {name: 50.0 for name, _, _ in THRESHOLDS}
     one = {"scene": "s00001", "median_t_m": 0.5, "median_r_deg": 3.0}
     average = {"median_t_m": 0.5, "median_r_deg": 3.0, "pct": pct, "fps": 2.0}
@@ -148,7 +148,6 @@ def test_table_explains_each_row_and_names_the_doc_that_interprets_it():
 
 
 def test_localize_ace_writes_ace_poses_and_a_mapfree_submission_zip(world, tmp_path):
-    import zipfile
     scene_dir = world.root / "data" / SCENE
     run_dir = world.root / "runs" / "e"
     out, archive = tmp_path / "out", tmp_path / "submission.zip"
@@ -186,9 +185,6 @@ def test_evaluate_reports_mapfree_metrics_and_per_dataset_means(world):
 
 
 def test_registered_regressor_has_a_signature_aliases_and_localizes_by_alias(world, tmp_path, monkeypatch):
-    import mlflow
-
-    from orchestration import registry
     mlc = tracking.client(world.tracking_uri)
     data = world.storage.child(f"finetune/{SCENE}/data")
     batch = shards.decode_batch(data.read_parquet(data.read_parquet("manifest.parquet").column("key")[0].as_py()))

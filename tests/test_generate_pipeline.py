@@ -18,11 +18,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+import yaml
 
 from marepo.ace.encoder import Encoder
 from marepo.checkpoints import save_ace_encoder
 from marepo.datasets.synth import SynthConfig, generate_dataset
 from orchestration import executor
+from orchestration.cli import main
 from pipeline_helpers import wait_for
 from pipelines.store import markers, shards
 from pipelines.config import config_from_dict
@@ -220,9 +222,6 @@ def test_config_change_is_detected_and_reported(world, reference):
 
 
 def test_status_command_reports_stages_and_failures(world, reference, tmp_path, capsys):
-    import yaml
-
-    from orchestration.cli import main
     storage = reference["storage"]
     data = config_dict(world, reference["root"], "reference")
     path = tmp_path / "run.yaml"

@@ -5,14 +5,19 @@ from __future__ import annotations
 import json
 import re
 import shlex
+import tomllib
 from dataclasses import dataclass
 from importlib.metadata import version
 from pathlib import Path
 
+import jsonschema
 import pytest
+import ray
 import torch
 import yaml
+from mlflow.cli import server
 
+from marepo.ace.encoder import EncoderConfig
 from marepo.device import autocast_dtype
 from orchestration.cli import build_parser
 from pipelines.config import REPO_ROOT, load_config
@@ -96,7 +101,6 @@ def test_rayjob_entrypoint_is_one_plain_marepo_command(tmp_path, monkeypatch):
 
 
 def test_mlflow_server_commands_parse_with_the_installed_mlflow(monkeypatch):
-    from mlflow.cli import server
     monkeypatch.setenv("MLFLOW_BACKEND_STORE_URI", "postgresql://u@db:5432/mlflow")
     deployment = _k8s()[("Deployment", "marepo-mlflow")]["spec"]["template"]["spec"]["containers"][0]
     compose = _compose()["services"]["mlflow"]
@@ -142,14 +146,12 @@ def test_dockerfile_pins_match_the_clusters_and_the_bootstrap():
 
 
 def _pyproject() -> dict:
-    import tomllib
     return tomllib.loads((REPO_ROOT / "pyproject.toml").read_text())
 
 
 def test_image_installs_the_wheel_with_everything_it_needs():
     """The image installs the package from its wheel (presets and weights are package data), so the
     wheel stage copies exactly the packages pyproject ships plus the weights' folder."""
-    from marepo.ace.encoder import EncoderConfig
     text = DOCKERFILE.read_text()
     copied = set(re.findall(r"^COPY --chown=\S+ (\S+) /home/ray/src/\1$", text, flags=re.MULTILINE))
     packages = {p.rstrip("*") for p in _pyproject()["tool"]["setuptools"]["packages"]["find"]["include"]}
@@ -341,8 +343,6 @@ def test_a_request_that_does_not_fit_is_caught():
 
 
 def test_launcher_matches_rays_cluster_schema():
-    import jsonschema
-    import ray
     schema = json.loads((Path(ray.__file__).parent / "autoscaler" / "ray-schema.json").read_text())
     jsonschema.validate(_launcher(), schema)
 

@@ -12,7 +12,7 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from orchestration import jobs
-from orchestration.cli import main
+from orchestration.cli import build_parser, main
 from orchestration.tracking import PIPELINE_RECORD_KEY
 from pipelines.store.run_config import STAGES
 from pipeline_helpers import TINY, assert_pipeline_outputs, marker_snapshot, set_args, tiny_world
@@ -108,7 +108,6 @@ def test_entrypoint_is_the_run_command_joining_the_cluster():
     entrypoint = jobs.build_entrypoint("configs/demo.yaml", ["train.epochs=1"], "s3://b/runs", None, "python")
     argv = entrypoint.split()
     assert argv[:4] == ["python", "-m", "orchestration.cli", "run"]
-    from orchestration.cli import build_parser
     args = build_parser().parse_args(argv[3:])
     assert (args.config, args.overrides, args.storage, args.ray_address) == (
         "configs/demo.yaml", ["train.epochs=1"], "s3://b/runs", "auto")

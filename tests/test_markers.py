@@ -7,6 +7,7 @@ import pytest
 
 from marepo.datasets import DatasetError, Problem
 from pipelines.store import markers
+from pipelines.store.storage import Storage
 from pipelines.store.units import Fingerprint, StageDef, Unit, UnitResult, parse_unit_name, unit_name
 
 
@@ -97,7 +98,6 @@ def test_fingerprint_mismatch_is_reported_never_reused(storage):
 
 
 def test_failures_are_recorded_and_bad_input_quarantined(local_uri):
-    from pipelines.store.storage import Storage
     storage = Storage.from_uri(local_uri)
     calls = []
     unit = _unit()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
@@ -17,7 +18,6 @@ MAREPO_PUBLISHED = ["name", "qw", "qx", "qy", "qz", "tx", "ty", "tz", "r_err", "
 
 
 def _jpeg(path, width=8, height=12):
-    import cv2
     path.parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(path), np.full((height, width, 3), 100, np.uint8))
 

@@ -19,6 +19,7 @@ from marepo.datasets.synth import SynthConfig
 from marepo.datasets.synth.official import write_7scenes, write_mapfree_extraction
 from orchestration.cli import main
 from pipelines.store.manifest import read_manifest
+from pipelines.store.shards import decode_batch
 from pipelines.store.storage import Storage
 
 pytestmark = pytest.mark.slow
@@ -77,7 +78,6 @@ def test_map_and_generate_on_the_extraction_and_localize_a_test_scene(trees, ray
     manifest = read_manifest(run, "generate")
     assert sorted(set(manifest.column("scene").to_pylist())) == ["s00000", "s00001"]
     table = run.read_parquet(manifest.column("key").to_pylist()[0])
-    from pipelines.store.shards import decode_batch
     rows = decode_batch(table)
     assert rows["sc_b3hw"].shape[2:] == (6, 8)  # landscape 48 x 64 maps from portrait frames
 

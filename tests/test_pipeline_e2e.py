@@ -17,6 +17,7 @@ from orchestration.tracking import PIPELINE_RECORD_KEY
 from pipeline_helpers import TINY, assert_pipeline_outputs, marker_snapshot, set_args, tiny_world
 from pipelines.store import markers
 from pipelines.config import load_config
+from pipelines.store.manifest import read_manifest
 from pipelines.store.run_config import STAGES, RunConfigMismatch, check_and_write_config
 from pipelines.store.storage import Storage
 
@@ -121,5 +122,4 @@ def test_pipeline_on_s3_and_mlflow_server(s3_uri, mlflow_server, ray_cluster, ca
 
 
 def _dataset_table(run_storage):
-    from pipelines.store.manifest import read_manifest
     return run_storage.read_parquet(read_manifest(run_storage, "generate").column("key").to_pylist())

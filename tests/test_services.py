@@ -18,9 +18,18 @@ import time
 import uuid
 from pathlib import Path
 
+import boto3
 import pytest
+from botocore.config import Config
+from botocore.exceptions import ClientError
+from mlflow import MlflowClient
+from ray.job_submission import JobSubmissionClient
 
+from orchestration import tracking
+from orchestration.runtime import (apply_mlflow_env, default_artifact_location, forward_s3_env, resolve_mlflow_uri,
+                                   tracking_uri_for)
 from orchestration.services import MlflowServer, SeaweedS3Server, http_status
+from pipelines.config import TrackingConfig, load_config
 from pipelines.store.storage import TMP_PREFIX, LocalStorage, Storage
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -175,9 +184,8 @@ def _listening_addresses(leader_pid: int) -> set[str]:
     return addresses
 
 
+@pytest.mark.slow
 def test_seaweed_is_loopback_only_with_real_auth_and_stops_by_its_own_handle(tmp_path):
-    from botocore.exceptions import ClientError
-
     with SeaweedS3Server(tmp_path / "s3", bucket="launcher-test") as server:
         pid = server.pid
         addresses = _listening_addresses(pid)
@@ -185,8 +193,6 @@ def test_seaweed_is_loopback_only_with_real_auth_and_stops_by_its_own_handle(tmp
         client = server.client()
         client.put_object(Bucket="launcher-test", Key="k", Body=b"v")
         assert client.get_object(Bucket="launcher-test", Key="k")["Body"].read() == b"v"
-        import boto3
-        from botocore.config import Config
         wrong = boto3.session.Session().client(
             "s3", endpoint_url=server.endpoint_url, region_name="us-east-1", aws_access_key_id=server.access_key,
             aws_secret_access_key="wrong-secret", config=Config(s3={"addressing_style": "path"}))
@@ -201,9 +207,8 @@ def test_seaweed_is_loopback_only_with_real_auth_and_stops_by_its_own_handle(tmp
     assert not list(Path("/tmp").glob(f"seaweedfs-*-{endpoint.rsplit(':', 1)[1]}.sock"))
 
 
+@pytest.mark.slow
 def test_mlflow_server_tracks_and_proxies_artifacts(mlflow_server, tmp_path):
-    from mlflow import MlflowClient
-
     assert http_status(mlflow_server.tracking_uri + "/health") == 200
     addresses = _listening_addresses(mlflow_server.pid)
     assert addresses and addresses <= {"127.0.0.1"}, addresses
@@ -220,9 +225,8 @@ def test_mlflow_server_tracks_and_proxies_artifacts(mlflow_server, tmp_path):
     assert client.get_run(run.info.run_id).data.params == {"lr": "0.0003"}
 
 
+@pytest.mark.slow
 def test_ray_head_serves_jobs_on_loopback_with_auth(ray_head):
-    from ray.job_submission import JobSubmissionClient
-
     addresses = _listening_addresses(ray_head.pid)
     assert addresses and addresses <= {"127.0.0.1"}, addresses
     assert http_status(ray_head.dashboard_url + "/api/jobs/") == 401  # no token, no access
@@ -267,7 +271,6 @@ def test_serve_s3_prints_working_exports_and_stops_on_ctrl_c(tmp_path):
 def test_mlflow_server_with_an_s3_artifact_store(s3_server, tmp_path):
     """A tracking server whose artifacts live in S3 (SeaweedFS), as on a cluster: a stage run's
     artifact goes through the server into the bucket and back."""
-    from orchestration import tracking
     prefix = f"mlflow-artifacts-{uuid.uuid4().hex[:8]}"
     with MlflowServer(f"sqlite:///{tmp_path / 'mlflow.db'}", f"s3://{s3_server.bucket}/{prefix}",
                       log_dir=tmp_path) as server:
@@ -282,10 +285,6 @@ def test_mlflow_server_with_an_s3_artifact_store(s3_server, tmp_path):
 
 
 def test_mlflow_uri_precedence_flag_env_preset_then_one_sqlite_store_per_storage_root(tmp_path, monkeypatch):
-    from orchestration.runtime import apply_mlflow_env, default_artifact_location, resolve_mlflow_uri, tracking_uri_for
-    from pipelines.config import TrackingConfig, load_config
-    from pipelines.store.storage import Storage
-
     monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
     monkeypatch.delenv("MLFLOW_EXPERIMENT_NAME", raising=False)
     # Nothing set: one store at the storage root for every run, its artifacts beside it.
@@ -314,8 +313,6 @@ def test_mlflow_uri_precedence_flag_env_preset_then_one_sqlite_store_per_storage
 
 
 def test_forward_s3_env_copies_the_endpoint_never_credentials(monkeypatch):
-    from orchestration.runtime import forward_s3_env
-
     monkeypatch.setenv("AWS_ENDPOINT_URL", "http://127.0.0.1:1234")
     monkeypatch.setenv("AWS_ACCESS_KEY_ID", "from-driver")
     monkeypatch.setenv("AWS_SECRET_ACCESS_KEY", "driver-secret")

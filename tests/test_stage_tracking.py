@@ -6,6 +6,7 @@ that store, shows every stage run, the training curves and the plots in a real (
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -49,7 +50,6 @@ def _stage_runs(mlc: MlflowClient, parent_id: str) -> dict[str, list]:
 def tracked(tmp_path_factory, ray_cluster):
     """``map, generate``; then what a killed driver leaves (one generate unit interrupted); then the
     whole pipeline again: map skipped, the unit redone, train, finetune and evaluate run."""
-    import os
     os.environ.pop("MLFLOW_TRACKING_URI", None)
     world = SESSION_DIR / "tiny-world-3"
     assert main(["synth", "demo", *set_args([*OVERRIDES, f"run.dataset={world}"])]) == 0

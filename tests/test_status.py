@@ -16,6 +16,7 @@ from pipelines.config import load_config
 from pipelines.store.driver_lease import LEASE_KEY
 from pipelines.store.status import format_status
 from pipelines.store.storage import Storage
+from tests.train_helpers import write_dataset
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -102,7 +103,6 @@ def test_status_json_survives_a_closed_pipe(tmp_path):
 
 
 def test_damage_after_a_stage_finished_shows_as_pending_and_not_complete(tmp_path):
-    from tests.train_helpers import write_dataset
     cfg, storage, _ = _setup(tmp_path)
     storage.delete(markers.running_key("generate", "s00000.flip"))
     write_dataset(storage, ["s00000"], n_frames=2, n_variants=1, seed=0)

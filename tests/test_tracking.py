@@ -69,6 +69,7 @@ def test_async_metric_logger_stores_everything_once_flushed(sqlite_uri):
     assert again.next_step("loss") == 41 and again.log({"loss": 0.0}, 40) == 0
 
 
+@pytest.mark.slow
 def test_metric_logger_continues_curves_after_a_restart(mlflow_server):
     uri = mlflow_server.tracking_uri
     run_id = tracking.start_stage_run(uri, "exp-metrics", None, "train", {})

@@ -10,6 +10,7 @@ Two fits in all (Ray Train start-up costs ~10 s each):
   same call again finishes the same MLflow run from that checkpoint.
 """
 
+import io
 import os
 import signal
 import subprocess
@@ -21,16 +22,17 @@ from pathlib import Path
 import mlflow.artifacts
 import pytest
 import torch
+import yaml
 
 from marepo.config import from_dict, to_dict
 from marepo.regressor import MarepoRegressor
 from marepo.regressor.checkpoint import load_marepo_regressor
-from orchestration import tracking
+from orchestration import registry, tracking
 from orchestration.train_runner import latest_checkpoint, mlflow_record_key, run_train
 from pipelines.stages import train_data
 from pipelines.config import PipelineConfig
 from pipelines.store.storage import Storage
-from pipelines.stages.train import WorkerEnv, validate
+from pipelines.stages.train import WorkerEnv, parameter_digest, validate
 from tests.train_helpers import write_dataset
 
 pytestmark = pytest.mark.slow
@@ -107,7 +109,6 @@ def test_training_converges_below_an_untrained_model(crashed_fit):
 
 
 def io_bytes(data: bytes):
-    import io
     return io.BytesIO(data)
 
 
@@ -117,7 +118,6 @@ def test_ddp_replicas_stay_identical(crashed_fit):
     digests = state["replica_digests"]
     assert len(digests) == 2 and digests[0] == digests[1]
     # ... and they are digests of the trained weights, not of some constant.
-    from pipelines.stages.train import parameter_digest
     model = MarepoRegressor(crashed_fit["cfg"].regressor)
     model.load_state_dict(state["model"])
     assert parameter_digest(model) == digests[0]
@@ -173,7 +173,6 @@ def test_artifacts_registry_and_no_credentials(crashed_fit, s3_server):
     assert f"torch=={torch.__version__.split('+')[0]}" in requirements
     assert any(r.startswith("marepo-scale==") for r in requirements)
     # The registry holds a signature and an input example; every training points `candidate` at its model.
-    from orchestration import registry
     assert str(mlc.get_model_version_by_alias(name, registry.CANDIDATE).version) == str(versions[0].version)
     info = mlflow.models.Model.load(mlflow.artifacts.download_artifacts(
         artifact_uri=f"{model_uri}/MLmodel", dst_path=str(crashed_fit["flag"].parent),
@@ -196,7 +195,6 @@ def test_artifacts_registry_and_no_credentials(crashed_fit, s3_server):
 
 
 def _driver_script(cfg: PipelineConfig, parent: str, tracking_uri: str, tmp: Path) -> Path:
-    import yaml
     (tmp / "cfg.yaml").write_text(yaml.safe_dump(to_dict(cfg)))
     script = tmp / "driver.py"
     script.write_text(

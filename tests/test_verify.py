@@ -10,6 +10,7 @@ from orchestration.cli import main
 from pipelines.store import markers, verify
 from pipelines.stages import train_data
 from pipelines.store.manifest import success_key
+from pipelines.store.storage import Storage
 from tests.train_helpers import write_dataset
 
 SCENES = ["s00000", "s00001"]
@@ -55,7 +56,6 @@ def test_deep_check_finds_same_size_corruption(storage):
 
 
 def test_verify_command_prints_units_and_exit_code(local_uri, capsys):
-    from pipelines.store.storage import Storage
     storage = Storage.from_uri(local_uri).child("run")
     finished_generate(storage)
     assert main(["verify", storage.uri_of("")]) == 0
@@ -72,7 +72,6 @@ def test_verify_command_prints_units_and_exit_code(local_uri, capsys):
 
 
 def test_training_names_the_broken_shard_its_unit_and_the_repair(local_uri):
-    from pipelines.store.storage import Storage
     storage = Storage.from_uri(local_uri)
     table = finished_generate(storage)
     shard = "shards/s00001/orig/part-00000.parquet"

@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 
 import numpy as np
+import pyarrow as pa
 
 from marepo.geometry import cell_centres_uv, make_K, make_pose, rotation_z_33
 from pipelines.store import manifest, shards
@@ -69,8 +70,6 @@ def write_dataset(storage, scenes: list[str], n_frames: int, n_variants: int, se
     """Shards of ``scenes`` (direction ``orig``) under ``shards/<scene>/orig/part-<k>.parquet``, each
     holding ``frames_per_part`` whole frames (0 = all), and their manifest at
     ``generate/manifest.parquet`` as the generate stage writes it. Returns the manifest table."""
-    import pyarrow as pa
-
     rows: dict[str, list] = {name: [] for name in manifest.MANIFEST_SCHEMA.names}
     versions = 1 + n_variants
     for k, scene in enumerate(scenes):

@@ -1,7 +1,8 @@
 """Correspondence shards: the row schema written by ``generate`` and read by ``train``.
 
 One row per (scene, direction, frame, variant); variant -1 is the un-augmented original, 0..N-1 the
-stored augmented variants (spec §3). Consumers never parse columns: they call :func:`decode_batch`.
+stored augmented variants (the official marepo code's Scheme3 augmentation, :mod:`pipelines.stages.variants`).
+Consumers never parse columns: they call :func:`decode_batch`.
 
 Encodings, chosen by measurement (``benchmarks/generate.py`` and ``docs/benchmarks/generate.md``;
 60x80 maps, synthetic SC maps with 5 mm / 2 cm / 10 cm per-cell noise, 64 rows per file):
@@ -98,7 +99,8 @@ def encode_rows(scene: str, direction: str, frames: list[str], variants: np.ndar
     Inputs are in the head's world frame: ``sc_world_b3hw`` (head output, mean included),
     ``pose_c2w_world_b44`` camera-to-world. The mean (the head's fp16-rounded ``mean`` buffer) is
     subtracted here from both, and masked cells are set to 0, so every writer follows the same
-    convention (spec §2.2, §3 Scheme3).
+    convention (the regressor's map-relative input as in the official marepo code; docs/architecture.md,
+    "Correspondence shards").
     """
     sc = np.asarray(sc_world_b3hw, np.float64)
     if sc.ndim != 4 or sc.shape[1] != 3:

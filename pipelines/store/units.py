@@ -4,8 +4,9 @@ A unit is one (stage, scene, direction). Its key ``<stage>/<scene>.<direction>``
 failure and heartbeat records; its outputs have deterministic names too (no random ids), so a rerun
 writes exactly the same objects.
 
-Directions (spec §3): ``orig`` maps with scan 0 and serves scan 1; ``flip`` maps with scan 1 and
-serves scan 0 — every frame is used once as an unseen query of a head trained on the other scan.
+Directions (the marepo paper's training data, two scans per Map-free scene): ``orig`` maps with scan 0
+and serves scan 1; ``flip`` maps with scan 1 and serves scan 0 — every frame is used once as an unseen
+query of a head trained on the other scan.
 
 A fingerprint is the hash of everything that determines a unit's output. It is kept as named parts
 (config sections, code, encoder, head, seed, inputs) so that a mismatch can say *which* changed.
