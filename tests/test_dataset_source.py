@@ -26,6 +26,7 @@ from pipelines.store.dataset_source import RunDatasets, open_scene
 from pipelines.stages.dataset_upload import upload_dataset
 from pipelines.store.storage import Storage
 from pipelines.store.units import resolve_scenes
+from spawn_workers import fetch_scene
 from test_generate_pipeline import assert_same_rows, config_dict, dataset_rows
 
 TINY = SynthConfig(scenes=2, frames_per_scan=4, width=48, height=64, objects=4)
@@ -152,17 +153,11 @@ def payload_of(uri: str, cache: Path, scene: str = "s00000") -> dict:
             "dataset_cache_gb": 1.0}
 
 
-def _fetch_in_process(payload: dict, barrier, results) -> None:
-    barrier.wait(timeout=60)
-    with open_scene(payload) as (folder, record):
-        results.put({**record, "frames": len(read_scene(folder, "mapfree").scans[0].frames)})
-
-
 def test_two_workers_asking_for_one_scene_download_it_once(world, s3_dataset, tmp_path):
     ctx = multiprocessing.get_context("spawn")
     barrier, results = ctx.Barrier(2), ctx.Queue()
     payload = payload_of(s3_dataset, tmp_path / "cache")
-    workers = [ctx.Process(target=_fetch_in_process, args=(payload, barrier, results)) for _ in range(2)]
+    workers = [ctx.Process(target=fetch_scene, args=(payload, barrier, results)) for _ in range(2)]
     for w in workers:
         w.start()
     records = [results.get(timeout=120) for _ in workers]

@@ -31,6 +31,7 @@ from orchestration.runtime import (apply_mlflow_env, default_artifact_location, 
 from orchestration.services import MlflowServer, SeaweedS3Server, http_status
 from pipelines.config import TrackingConfig, load_config
 from pipelines.store.storage import TMP_PREFIX, LocalStorage, Storage
+from spawn_workers import race_create_only
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 OBJECT_BYTES = 64 * 2**20
@@ -120,18 +121,11 @@ def test_sigkill_mid_write_leaves_old_object_or_none(storage, completed_versions
     assert len(ended) >= completed_versions
 
 
-def _race(storage: Storage, me: int, rounds: int, barrier, results) -> None:
-    storage.create_only(f"warm-up/{me}", b"")  # clients (and the S3 capability probe) ready before racing
-    for r in range(rounds):
-        barrier.wait(timeout=60)
-        results.put((r, me, storage.create_only(f"_markers/round-{r}.json", f"writer {me} round {r}".encode())))
-
-
 def test_concurrent_create_only_exactly_one_wins(storage):
     rounds = 8
     ctx = multiprocessing.get_context("spawn")
     barrier, results = ctx.Barrier(2), ctx.Queue()
-    procs = [ctx.Process(target=_race, args=(storage, me, rounds, barrier, results)) for me in (0, 1)]
+    procs = [ctx.Process(target=race_create_only, args=(storage, me, rounds, barrier, results)) for me in (0, 1)]
     for p in procs:
         p.start()
     try:
