@@ -5,9 +5,8 @@ from __future__ import annotations
 
 import time
 
-from orchestration.train_runner import train_prefix
 from pipelines.config import PipelineConfig
-from pipelines.store.run_config import STAGE_FOLDER, STAGES
+from pipelines.store.run_config import STAGE_FOLDER, STAGES, train_prefix
 from pipelines.store.status import STATES, driver_gone, run_status
 
 

@@ -43,6 +43,7 @@ from pipelines.stages import plots
 from pipelines.stages.train import TrainConfig, WorkerEnv, load_state, per_worker_batch, train_worker
 from pipelines.stages.train_data import index_from_manifest, steps_per_epoch, subset
 from pipelines.store import manifest as manifest_lib
+from pipelines.store.run_config import train_prefix
 from pipelines.store.shards import decode_batch
 from pipelines.store.storage import Storage
 
@@ -50,10 +51,6 @@ log = logging.getLogger(__name__)
 
 STAGE = "train"
 HEALTH_CHECK_ENV = "RAY_TRAIN_HEALTH_CHECK_INTERVAL_S"
-
-
-def train_prefix(train_cfg: TrainConfig) -> str:
-    return f"{STAGE}/{train_cfg.name}"
 
 
 def mlflow_record_key(train_cfg: TrainConfig) -> str:

@@ -25,6 +25,11 @@ STAGE_FOLDER: dict[str, str] = {"map": "map", "generate": "generate", "train": "
 CONFIG_KEY = "config.yaml"
 
 
+def train_prefix(train_cfg) -> str:
+    """Folder of one training (``train.name``) in the train stage's folder: checkpoints, model, MLflow record."""
+    return f"{STAGE_FOLDER['train']}/{train_cfg.name}"
+
+
 class RunConfigMismatch(ConfigError):
     """The run folder's ``config.yaml`` is unreadable or holds other output-determining settings."""
 
