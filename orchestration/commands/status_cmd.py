@@ -22,7 +22,7 @@ def register(subparsers) -> None:
 
 
 def _status(args) -> int:
-    # Imported when the command runs, not for --help: they load pyarrow, Ray and every stage's config (torch).
+    # Imported when the command runs, not for --help: they load pyarrow and every stage's config (torch).
     from orchestration.run_status import pipeline_status
     from pipelines.config import load_config
     from pipelines.store.status import format_status
