@@ -31,6 +31,7 @@ import numpy as np
 
 from marepo.config import to_dict
 from orchestration import registry, tracking
+from pipelines.store import faults
 from pipelines.store import manifest as manifest_lib
 from pipelines.stages import plots
 from pipelines.config import PipelineConfig, config_from_dict
@@ -138,18 +139,11 @@ def _train_loop(config: dict) -> None:
         dist.all_gather_object(out, obj)
         return out
 
-    crash = config.get("fault_injection") or {}
-
-    def after_step(global_step: int) -> None:
-        # Test hook: die like a lost machine once, on the first attempt that reaches the step.
-        if crash and rank == crash["rank"] and global_step == crash["step"] and not Path(crash["flag"]).exists():
-            Path(crash["flag"]).write_text(f"rank {rank} exited at step {global_step}\n")
-            os._exit(1)
-
     env = WorkerEnv(rank=rank, world_size=world, device=ray.train.torch.get_device(), resume=resume,
                     wrap_model=lambda m: ray.train.torch.prepare_model(m, move_to_device=False),
                     report=report, log_metrics=logger.log if logger is not None else None,
-                    all_gather=all_gather, after_step=after_step)
+                    all_gather=all_gather,
+                    after_step=lambda step: faults.train_step_point(config.get("fault_injection"), rank, step))
     index = index_from_manifest(manifest_lib.read_manifest(storage, "generate"), where=config["manifest_uri"])
     monitor = (tracking.system_metrics_monitor(config["tracking_uri"], config["mlflow_run_id"],
                                                cfg.train.system_metrics_interval_s)

@@ -12,7 +12,7 @@
   unit left running and no unfinished multipart upload.
 
 Kills are triggered by observable progress (markers, checkpoints, shards on storage), never by sleeps;
-worker kills use the one test-only seam, ``pipelines.store.markers.FAULT_ENV`` (``fault_point``).
+worker kills use the one test-only seam, ``pipelines.store.faults.FAULT_ENV`` (``unit_point``).
 """
 
 from __future__ import annotations

@@ -22,21 +22,25 @@ import dataclasses
 import hashlib
 import io
 import logging
-import queue
-import threading
 import time
+from contextlib import closing
 from dataclasses import dataclass
 from functools import partial
 from typing import Literal
 
+import cv2
 import numpy as np
 import torch
 
+from marepo.ace.mapping import camera_centre_mean, camera_centres_n3
+from marepo.checkpoints import load_ace_encoder, load_ace_head
 from marepo.config import to_dict
-from marepo.datasets import DatasetError
-from marepo.device import Precision
+from marepo.datasets import DatasetError, Problem
+from marepo.device import Precision, autocast, pick_device
+from marepo.geometry import scene_coordinates_from_depth
 from marepo.image import load_frame_depth, load_frame_gray
-from pipelines.store import markers, placement, shards
+from pipelines.stages.prefetch import prefetch, write_behind
+from pipelines.store import faults, markers, placement, shards
 from pipelines.store.dataset_source import RunDatasets, open_unit_scene
 from pipelines.store.units import (DIRECTIONS, Fingerprint, StageDef, Unit, UnitResult, code_version,
                              config_digest, map_scan_index, query_scan_index, unit_name)
@@ -123,7 +127,6 @@ _ENCODERS: dict[tuple[str, str], torch.nn.Module] = {}
 
 def cached_encoder(storage, sha256: str, device: torch.device) -> torch.nn.Module:
     """The run's encoder, loaded once per process and device; checked against its fingerprint hash."""
-    from marepo.checkpoints import load_ace_encoder
     key = (sha256, str(device))
     if key not in _ENCODERS:
         data = storage.read_bytes(ENCODER_KEY)
@@ -176,49 +179,6 @@ def _batches(items, batch_size: int):
         yield batch
 
 
-class _Worker(threading.Thread):
-    """A thread that runs ``fn`` and keeps its exception for the main thread."""
-
-    def __init__(self, fn, name: str, stop: threading.Event):
-        super().__init__(daemon=True, name=name)
-        self.fn, self.stop, self.error, self.busy_s = fn, stop, None, 0.0
-
-    def run(self) -> None:
-        try:
-            self.fn(self)
-        except _Stopped:
-            pass
-        except BaseException as exc:  # re-raised by the unit in the main thread
-            self.error = exc
-            self.stop.set()
-
-
-_END = object()
-
-
-class _Stopped(Exception):
-    """The other side of a queue gave up; this thread ends quietly (the real error is raised elsewhere)."""
-
-
-def _put(q: queue.Queue, item, stop: threading.Event) -> None:
-    while not stop.is_set():
-        try:
-            q.put(item, timeout=0.2)
-            return
-        except queue.Full:
-            continue
-    raise _Stopped()
-
-
-def _get(q: queue.Queue, stop: threading.Event):
-    while not stop.is_set():
-        try:
-            return q.get(timeout=0.2)
-        except queue.Empty:
-            continue
-    raise _Stopped()
-
-
 def nearest_camera_distance_m(centres_m3: np.ndarray, scan_centres_n3: np.ndarray) -> np.ndarray:
     """Distance (m) from each camera centre ``(M, 3)`` to the nearest of a scan's ``(N, 3)``: ``(M,)``."""
     return np.linalg.norm(centres_m3[:, None, :] - scan_centres_n3[None, :, :], axis=2).min(axis=1)
@@ -227,7 +187,6 @@ def nearest_camera_distance_m(centres_m3: np.ndarray, scan_centres_n3: np.ndarra
 def unit_frames(gen_cfg: GenerateConfig, scene, unit: Unit) -> list:
     """The frames unit ``unit`` turns into samples: its query scan (the payload's ``query_scan``, else
     the scan the head did not map), within ``gen_cfg.max_view_distance_m`` of the mapping scan's cameras."""
-    from marepo.ace.mapping import camera_centres_n3
     frames = scene.scans[unit.payload.get("query_scan", query_scan_index(unit.direction))].frames
     if gen_cfg.max_view_distance_m <= 0:
         return list(frames)
@@ -235,7 +194,6 @@ def unit_frames(gen_cfg: GenerateConfig, scene, unit: Unit) -> list:
                                            camera_centres_n3(scene.scans[map_scan_index(unit.direction)].frames))
     near = [f for f, d in zip(frames, distance_n) if d <= gen_cfg.max_view_distance_m]
     if not near:  # a scene whose scans never meet: recorded and skipped (DatasetError quarantines)
-        from marepo.datasets import Problem
         raise DatasetError([Problem(str(scene.root), None, f"{unit.name}: no query frame within "
                                     f"generate.max_view_distance_m={gen_cfg.max_view_distance_m} m of the mapping scan")])
     return near
@@ -257,9 +215,6 @@ def run_generate_unit(gen_cfg: GenerateConfig, preprocess_cfg, unit: Unit, stora
 
 
 def _head_unit(gen_cfg: GenerateConfig, preprocess_cfg, unit: Unit, storage, attempt: int, out, scene) -> UnitResult:
-    from marepo.checkpoints import load_ace_head
-    from marepo.device import autocast, pick_device
-
     payload = unit.payload
     frames = unit_frames(gen_cfg, scene, unit)
     set_threads(gen_cfg.num_cpus)
@@ -298,9 +253,6 @@ def run_depth_unit(gen_cfg: GenerateConfig, preprocess_cfg, unit: Unit, storage,
 
 
 def _depth_unit(gen_cfg: GenerateConfig, preprocess_cfg, unit: Unit, storage, attempt: int, scene) -> UnitResult:
-    from marepo.ace.mapping import camera_centre_mean
-    from marepo.geometry import scene_coordinates_from_depth
-
     frames = unit_frames(gen_cfg, scene, unit)
     require_depth(frames)
     mean_3 = np.asarray(camera_centre_mean(scene.scans[map_scan_index(unit.direction)].frames), np.float64)
@@ -323,7 +275,6 @@ def _depth_unit(gen_cfg: GenerateConfig, preprocess_cfg, unit: Unit, storage, at
 
 def require_depth(frames) -> None:
     """:class:`marepo.datasets.DatasetError` naming every frame without a depth map."""
-    from marepo.datasets import Problem
     missing = [Problem(str(f.image_path), None, "no depth map for this frame") for f in frames if f.depth_path is None]
     if missing:
         raise DatasetError(missing)
@@ -333,105 +284,108 @@ def write_unit(gen_cfg: GenerateConfig, preprocess_cfg, unit: Unit, frames, coor
                source_fingerprint: str, out, attempt: int, device: str) -> UnitResult:
     """The original + variants of ``frames``, their scene coordinates from ``coordinates(batch) ->
     (sc_b3hw world frame, valid_bhw or None)`` (cells not valid are masked), written to ``out`` as
-    the unit's shards. Decoding/augmentation and writing run in threads beside ``coordinates``."""
-    frames_per_shard = max(1, gen_cfg.rows_per_shard // (1 + gen_cfg.variants))
-    # Row groups of whole frames, ~128 rows (~1.5 MB at 60x80): a reader's unit of random access.
-    rows_per_group = (1 + gen_cfg.variants) * max(1, ROW_GROUP_TARGET_ROWS // (1 + gen_cfg.variants))
-
-    batches_q: queue.Queue = queue.Queue(maxsize=gen_cfg.prefetch_batches)
-    results_q: queue.Queue = queue.Queue(maxsize=gen_cfg.prefetch_batches + 1)
-    objects: list[dict] = []
+    the unit's shards. Decoding/augmentation (read ahead) and writing (behind) run in threads beside
+    ``coordinates``, which runs in this thread."""
     timings = {"decode_augment_s": 0.0, "compute_s": 0.0, "encode_write_s": 0.0, "compute_wait_s": 0.0}
-
-    def produce(me: _Worker) -> None:
-        items = _items(frames, gen_cfg, preprocess_cfg, unit.payload["seed"], unit.scene, unit.direction)
+    writer = _ShardWriter(gen_cfg, unit, mean_3, source_fingerprint, out, attempt)
+    items = _items(frames, gen_cfg, preprocess_cfg, unit.payload["seed"], unit.scene, unit.direction)
+    batches = _timed(_batches(items, gen_cfg.batch_size), timings, "decode_augment_s")
+    t_unit = time.perf_counter()
+    n_samples = 0
+    with (closing(prefetch(batches, gen_cfg.prefetch_batches, f"generate-decode-{unit.name}")) as ready,
+          write_behind(writer.write_all, gen_cfg.prefetch_batches + 1, f"generate-write-{unit.name}") as write):
         t = time.perf_counter()
-        for batch in _batches(items, gen_cfg.batch_size):
-            me.busy_s += time.perf_counter() - t
-            _put(batches_q, batch, stop)
+        for batch in ready:
+            timings["compute_wait_s"] += time.perf_counter() - t
             t = time.perf_counter()
-        _put(batches_q, _END, stop)
+            sc_b3hw = _masked_coordinates(coordinates, batch)
+            timings["compute_s"] += time.perf_counter() - t
+            n_samples += len(batch)
+            write(list(zip(batch, sc_b3hw)))
+            t = time.perf_counter()
+        timings["compute_wait_s"] += time.perf_counter() - t
+    timings["encode_write_s"] = writer.busy_s
+    timings["wall_s"] = time.perf_counter() - t_unit
+    info = {"frames": len(frames), "samples": n_samples, "shards": len(writer.objects), "device": device,
+            "timings": timings}
+    return UnitResult(objects=writer.objects, rows=n_samples, info=info)
 
-    def write(me: _Worker) -> None:
+
+_END = object()
+
+
+def _timed(items, timings: dict[str, float], key: str):
+    """``items``, with the time spent producing them added to ``timings[key]``."""
+    it = iter(items)
+    while True:
+        t = time.perf_counter()
+        item = next(it, _END)
+        timings[key] += time.perf_counter() - t
+        if item is _END:
+            return
+        yield item
+
+
+def _masked_coordinates(coordinates, batch: list[_Item]) -> np.ndarray:
+    """``coordinates(batch)``'s scene coordinates; its invalid cells are taken out of the samples' masks."""
+    sc_b3hw, valid_bhw = coordinates(batch)
+    if valid_bhw is not None:
+        for it, valid_hw in zip(batch, valid_bhw):
+            it.sample.mask_hw = it.sample.mask_hw & valid_hw
+    return sc_b3hw
+
+
+class _ShardWriter:
+    """Cuts the stream of (item, coordinates) rows into shards of whole frames and writes them."""
+
+    def __init__(self, gen_cfg: GenerateConfig, unit: Unit, mean_3: np.ndarray, source_fingerprint: str,
+                 out, attempt: int):
+        self.gen_cfg, self.unit, self.mean_3, self.source_fingerprint = gen_cfg, unit, mean_3, source_fingerprint
+        self.out, self.attempt = out, attempt
+        self.frames_per_shard = max(1, gen_cfg.rows_per_shard // (1 + gen_cfg.variants))
+        # Row groups of whole frames, ~128 rows (~1.5 MB at 60x80): a reader's unit of random access.
+        self.rows_per_group = (1 + gen_cfg.variants) * max(1, ROW_GROUP_TARGET_ROWS // (1 + gen_cfg.variants))
+        self.objects: list[dict] = []
+        self.busy_s = 0.0
+
+    def write_all(self, results) -> None:
+        """Write every shard of ``results`` (lists of (item, sc_3hw) in frame order)."""
         pending: list[tuple[_Item, np.ndarray]] = []
-        shard_index = 0
-
-        def flush(rows: list[tuple[_Item, np.ndarray]]) -> None:
-            nonlocal shard_index
-            key = shard_key(unit.scene, unit.direction, shard_index)
-            table = shards.encode_rows(
-                unit.scene, unit.direction, [it.frame_id for it, _ in rows], [it.variant for it, _ in rows],
-                np.stack([sc for _, sc in rows]), np.stack([it.sample.mask_hw[None] for it, _ in rows]),
-                np.stack([it.sample.K_33 for it, _ in rows]), np.stack([it.sample.pose_c2w_44 for it, _ in rows]),
-                mean_3, source_fingerprint, _pngs([it for it, _ in rows]) if gen_cfg.store_images else None)
-            record = markers.put(out, key, shards.table_to_parquet_bytes(table, rows_per_group))
-            starts = [i for i, (it, _) in enumerate(rows) if i == 0 or rows[i - 1][0].frame_index != it.frame_index]
-            record.update(rows=len(rows), variants_per_frame=1 + gen_cfg.variants,
-                          frames=[[rows[i][0].frame_id, i] for i in starts])
-            objects.append(record)
-            markers.fault_point(unit, attempt, f"after_shard_{shard_index}")
-            shard_index += 1
-
-        while (got := _get(results_q, stop)) is not _END:
+        for got in results:
             t = time.perf_counter()
             pending.extend(got)
             done_frames = sorted({it.frame_index for it, _ in pending})
             # Whole frames only: a frame is complete when a later frame has started.
-            while len(done_frames) > frames_per_shard:
-                cut = done_frames[frames_per_shard]
+            while len(done_frames) > self.frames_per_shard:
+                cut = done_frames[self.frames_per_shard]
                 rows = [r for r in pending if r[0].frame_index < cut]
                 pending = [r for r in pending if r[0].frame_index >= cut]
-                flush(rows)
-                done_frames = done_frames[frames_per_shard:]
-            me.busy_s += time.perf_counter() - t
+                self._flush(rows)
+                done_frames = done_frames[self.frames_per_shard:]
+            self.busy_s += time.perf_counter() - t
         t = time.perf_counter()
         if pending:
-            flush(pending)
-        me.busy_s += time.perf_counter() - t
+            self._flush(pending)
+        self.busy_s += time.perf_counter() - t
 
-    stop = threading.Event()
-    producer = _Worker(produce, f"generate-decode-{unit.name}", stop)
-    writer = _Worker(write, f"generate-write-{unit.name}", stop)
-    t_unit = time.perf_counter()
-    producer.start()
-    writer.start()
-    n_samples = 0
-    try:
-        while True:
-            t = time.perf_counter()
-            batch = _get(batches_q, stop)
-            timings["compute_wait_s"] += time.perf_counter() - t
-            if batch is _END:
-                break
-            t = time.perf_counter()
-            sc_b3hw, valid_bhw = coordinates(batch)
-            if valid_bhw is not None:
-                for it, valid_hw in zip(batch, valid_bhw):
-                    it.sample.mask_hw = it.sample.mask_hw & valid_hw
-            timings["compute_s"] += time.perf_counter() - t
-            n_samples += len(batch)
-            _put(results_q, list(zip(batch, sc_b3hw)), stop)
-        _put(results_q, _END, stop)
-        writer.join()
-    except _Stopped:
-        pass  # a thread failed; its error is raised below
-    finally:
-        stop.set()
-        producer.join()
-        writer.join()
-    for worker in (producer, writer):
-        if worker.error is not None:
-            raise worker.error
-    timings["decode_augment_s"] = producer.busy_s
-    timings["encode_write_s"] = writer.busy_s
-    timings["wall_s"] = time.perf_counter() - t_unit
-    info = {"frames": len(frames), "samples": n_samples, "shards": len(objects), "device": device,
-            "timings": timings}
-    return UnitResult(objects=objects, rows=n_samples, info=info)
+    def _flush(self, rows: list[tuple[_Item, np.ndarray]]) -> None:
+        unit, shard_index = self.unit, len(self.objects)
+        items = [it for it, _ in rows]
+        table = shards.encode_rows(
+            unit.scene, unit.direction, [it.frame_id for it in items], [it.variant for it in items],
+            np.stack([sc for _, sc in rows]), np.stack([it.sample.mask_hw[None] for it in items]),
+            np.stack([it.sample.K_33 for it in items]), np.stack([it.sample.pose_c2w_44 for it in items]),
+            self.mean_3, self.source_fingerprint, _pngs(items) if self.gen_cfg.store_images else None)
+        record = markers.put(self.out, shard_key(unit.scene, unit.direction, shard_index),
+                             shards.table_to_parquet_bytes(table, self.rows_per_group))
+        starts = [i for i, it in enumerate(items) if i == 0 or items[i - 1].frame_index != it.frame_index]
+        record.update(rows=len(rows), variants_per_frame=1 + self.gen_cfg.variants,
+                      frames=[[items[i].frame_id, i] for i in starts])
+        self.objects.append(record)
+        faults.unit_point(unit, self.attempt, f"after_shard_{shard_index}")
 
 
 def _pngs(items: list[_Item]) -> list[bytes]:
-    import cv2
     out = []
     for item in items:
         ok, data = cv2.imencode(".png", to_uint8(item.sample.image_hw))

@@ -18,8 +18,14 @@ from dataclasses import dataclass
 from functools import partial
 from typing import Literal
 
+import torch
+
+from marepo.ace.mapping import train_head
+from marepo.ace.quality import QualityThresholds, head_quality
+from marepo.checkpoints import load_ace_encoder, save_ace_head
 from marepo.datasets import DatasetError
-from pipelines.store import markers
+from marepo.device import pick_device
+from pipelines.store import faults, markers
 from pipelines.store.dataset_source import RunDatasets, open_unit_scene
 from pipelines.stages.generate import ENCODER_KEY, set_threads
 from pipelines.store.units import (DIRECTIONS, Fingerprint, StageDef, Unit, UnitResult, code_version,
@@ -92,13 +98,6 @@ def run_map_unit(cfg, unit: Unit, storage, attempt: int) -> UnitResult:
 
 
 def _map_scene(cfg, unit: Unit, storage, attempt: int, scene, fetch: dict) -> UnitResult:
-    import torch
-
-    from marepo.ace.mapping import train_head
-    from marepo.ace.quality import QualityThresholds, head_quality
-    from marepo.checkpoints import load_ace_encoder, save_ace_head
-    from marepo.device import pick_device
-
     frames = scene.scans[map_scan_index(unit.direction)].frames
     train_frames, held_out = split_mapping_frames(frames, cfg.map.holdout_every)
     set_threads(cfg.map.num_cpus)
@@ -108,7 +107,7 @@ def _map_scene(cfg, unit: Unit, storage, attempt: int, scene, fetch: dict) -> Un
     head, stats = train_head(train_frames, encoder, cfg.head, cfg.mapping, cfg.preprocess,
                              unit_seed(unit.payload["seed"], unit.scene, unit.direction), device)
     train_s = time.perf_counter() - t0
-    markers.fault_point(unit, attempt, "after_training")
+    faults.unit_point(unit, attempt, "after_training")
     gates = QualityThresholds(cfg.map.max_median_t_m, cfg.map.max_median_r_deg, cfg.map.min_inlier_ratio)
     quality = head_quality(head, encoder, train_frames, held_out, cfg.preprocess, cfg.ransac, device, gates)
     if not quality["passed"]:

@@ -29,7 +29,8 @@ from torch import nn
 
 from marepo.device import uses_grad_scaler
 from marepo.metrics import average_over_scenes, pose_errors, scene_metrics
-from marepo.regressor import MarepoRegressor, RegressorConfig, build_optimizer, build_scheduler, train_step
+from marepo.regressor import (MarepoRegressor, RegressorConfig, RegressorOptimConfig, build_optimizer,
+                              build_scheduler, train_step)
 from marepo.regressor.optim import batch_to_tensors
 from pipelines.stages import train_data
 
@@ -204,19 +205,59 @@ def train_worker(regressor_cfg: RegressorConfig, train_cfg: TrainConfig, storage
     ``env``); ``extra_state`` is stored in every checkpoint; ``init_weights`` (a state dict) starts from
     trained weights instead of a fresh initialisation (fine-tuning). Returns the trained model
     (unwrapped) and the last validation result (``{}`` without validation scenes)."""
-    optim_cfg = regressor_cfg.optim
-    batch_size = per_worker_batch(optim_cfg.batch_size, env.world_size)
-    held_out = set(train_cfg.val_scenes)
+    batch_size = per_worker_batch(regressor_cfg.optim.batch_size, env.world_size)
+    train_index, val_index = _split_held_out(index, train_cfg.val_scenes)
+    steps = train_data.steps_per_epoch(train_index, env.world_size, batch_size)
+    if steps == 0:
+        raise ValueError(f"{train_index.n_frames} training frames are fewer than the {env.world_size} workers")
+    run = _start(regressor_cfg, train_cfg, env, steps, extra_state, init_weights)
+    for epoch in range(run.start_epoch, regressor_cfg.optim.epochs):
+        _train_epoch(run, storage, train_index, batch_size, epoch, run.start_step if epoch == run.start_epoch else 0)
+        _end_epoch(run, storage, val_index, epoch)
+    return _unwrap(run.net), run.last_val
+
+
+def _split_held_out(index: train_data.DatasetIndex, val_scenes: list[str]
+                    ) -> tuple[train_data.DatasetIndex, train_data.DatasetIndex]:
+    """The training and the held-out (validation) part of ``index``."""
+    held_out = set(val_scenes)
     unknown = held_out - set(index.scenes())
     if unknown:
         raise ValueError(f"train.val_scenes: {sorted(unknown)} have no shards in the dataset "
                          f"(scenes: {index.scenes()})")
-    train_index = train_data.subset(index, held_out, keep=False)
-    val_index = train_data.subset(index, held_out, keep=True)
-    steps = train_data.steps_per_epoch(train_index, env.world_size, batch_size)
-    if steps == 0:
-        raise ValueError(f"{train_index.n_frames} training frames are fewer than the {env.world_size} workers")
+    return train_data.subset(index, held_out, keep=False), train_data.subset(index, held_out, keep=True)
 
+
+@dataclass
+class _Run:
+    """One rank's training: its configs, model (wrapped), optimisation state and where it starts."""
+
+    cfg: TrainConfig
+    optim_cfg: RegressorOptimConfig
+    env: WorkerEnv
+    steps: int  # per epoch
+    net: nn.Module
+    optimizer: Any
+    scheduler: Any
+    scaler: torch.amp.GradScaler | None
+    generator: torch.Generator
+    extra: dict  # stored in every checkpoint (validation and replica digests are added as they come)
+    last_val: dict
+    start_epoch: int = 0
+    start_step: int = 0
+
+    def state(self, epoch: int, step_in_epoch: int) -> dict | None:
+        """The checkpoint at this position (rank 0 only; None elsewhere)."""
+        if self.env.rank != 0:
+            return None
+        return build_state(_unwrap(self.net), self.optimizer, self.scheduler, epoch, step_in_epoch,
+                           epoch * self.steps + step_in_epoch, self.env.world_size, self.extra)
+
+
+def _start(regressor_cfg: RegressorConfig, train_cfg: TrainConfig, env: WorkerEnv, steps: int,
+           extra_state: dict | None, init_weights: dict | None) -> _Run:
+    """The model and its optimiser, fresh (or from ``init_weights``) or resumed from ``env.resume``."""
+    optim_cfg = regressor_cfg.optim
     torch.manual_seed(train_cfg.seed)  # identical initial weights on every rank
     model = MarepoRegressor(regressor_cfg).to(env.device)
     if init_weights is not None:
@@ -237,55 +278,56 @@ def train_worker(regressor_cfg: RegressorConfig, train_cfg: TrainConfig, storage
         log.info("rank %d resumes at epoch %d step %d", env.rank, start_epoch, start_step)
     net = env.wrap_model(model)
     scaler = torch.amp.GradScaler("cuda") if uses_grad_scaler(env.device, regressor_cfg.precision) else None
-    generator = torch.Generator()
     extra = dict(extra_state or {})
     last_val: dict = dict(env.resume.get("validation", {})) if env.resume is not None else {}
     if last_val:
         extra["validation"] = last_val
+    return _Run(train_cfg, optim_cfg, env, steps, net, optimizer, scheduler, scaler, torch.Generator(), extra,
+                last_val, start_epoch, start_step)
 
-    def state(epoch: int, step_in_epoch: int) -> dict | None:
-        if env.rank != 0:
-            return None
-        return build_state(_unwrap(net), optimizer, scheduler, epoch, step_in_epoch,
-                           epoch * steps + step_in_epoch, env.world_size, extra)
 
-    for epoch in range(start_epoch, optim_cfg.epochs):
-        plan = train_data.epoch_plan(train_index, train_cfg.seed, epoch, env.world_size, env.rank,
-                                     train_cfg.shuffle_window)
-        t_log, n_log, k_log = time.perf_counter(), 0, 0
-        sums: dict[str, float] = {}
-        batches = train_data.iterate_batches(storage, train_index, plan, batch_size, start_step,
-                                             train_cfg.prefetch_batches)
-        for step_in_epoch, batch in enumerate(batches, start=start_step):
-            global_step = epoch * steps + step_in_epoch
-            generator.manual_seed(step_seed(train_cfg.seed, env.rank, global_step))
-            terms = train_step(net, batch, optimizer, scheduler, generator, optim_cfg, scaler)
-            env.after_step(global_step)
-            n_log, k_log = n_log + len(batch["frame"]), k_log + 1
-            for k, v in terms.items():
-                sums[k] = sums.get(k, 0.0) + v
-            done = step_in_epoch + 1
-            if env.log_metrics is not None and ((global_step + 1) % train_cfg.log_every_steps == 0 or done == steps):
-                # Rank 0's losses averaged over the steps since the last point; lr of the last step.
-                metrics = {f"train_{k}": v / k_log for k, v in sums.items() if k != "lr"}
-                metrics["lr"] = terms["lr"]
-                metrics["samples_per_s"] = n_log * env.world_size / max(time.perf_counter() - t_log, 1e-9)
-                env.log_metrics(metrics, global_step + 1)
-                t_log, n_log, k_log, sums = time.perf_counter(), 0, 0, {}
-            if (train_cfg.checkpoint_every_steps and (global_step + 1) % train_cfg.checkpoint_every_steps == 0
-                    and done < steps):
-                env.report({"epoch": epoch, "global_step": global_step + 1}, state(epoch, done))
-        start_step = 0
-        epoch_metrics: dict[str, float] = {"epoch": epoch + 1, "global_step": (epoch + 1) * steps}
-        last_epoch = epoch + 1 == optim_cfg.epochs
-        if val_index.n_frames and ((epoch + 1) % train_cfg.val_every_epochs == 0 or last_epoch):
-            last_val = validate(net, storage, val_index, env, train_cfg.val_batch_size)
-            extra["validation"] = last_val  # the latest checkpoint carries it to the driver's report
-            epoch_metrics.update(validation_metrics(last_val))
-            if env.log_metrics is not None:
-                env.log_metrics(validation_metrics(last_val), (epoch + 1) * steps)
-        checkpoint = (epoch + 1) % train_cfg.checkpoint_every_epochs == 0 or last_epoch
-        if checkpoint:
-            extra["replica_digests"] = check_replicas(_unwrap(net), env)
-        env.report(epoch_metrics, state(epoch + 1, 0) if checkpoint else None)
-    return _unwrap(net), last_val
+def _train_epoch(run: _Run, storage, train_index: train_data.DatasetIndex, batch_size: int, epoch: int,
+                 start_step: int) -> None:
+    """The steps of ``epoch`` from ``start_step`` on: one optimiser step per batch of this rank's plan,
+    rank 0's losses logged every ``log_every_steps``, checkpoints every ``checkpoint_every_steps``."""
+    cfg, env, steps = run.cfg, run.env, run.steps
+    plan = train_data.epoch_plan(train_index, cfg.seed, epoch, env.world_size, env.rank, cfg.shuffle_window)
+    t_log, n_log, k_log = time.perf_counter(), 0, 0
+    sums: dict[str, float] = {}
+    batches = train_data.iterate_batches(storage, train_index, plan, batch_size, start_step, cfg.prefetch_batches)
+    for step_in_epoch, batch in enumerate(batches, start=start_step):
+        global_step = epoch * steps + step_in_epoch
+        run.generator.manual_seed(step_seed(cfg.seed, env.rank, global_step))
+        terms = train_step(run.net, batch, run.optimizer, run.scheduler, run.generator, run.optim_cfg, run.scaler)
+        env.after_step(global_step)
+        n_log, k_log = n_log + len(batch["frame"]), k_log + 1
+        for k, v in terms.items():
+            sums[k] = sums.get(k, 0.0) + v
+        done = step_in_epoch + 1
+        if env.log_metrics is not None and ((global_step + 1) % cfg.log_every_steps == 0 or done == steps):
+            # Rank 0's losses averaged over the steps since the last point; lr of the last step.
+            metrics = {f"train_{k}": v / k_log for k, v in sums.items() if k != "lr"}
+            metrics["lr"] = terms["lr"]
+            metrics["samples_per_s"] = n_log * env.world_size / max(time.perf_counter() - t_log, 1e-9)
+            env.log_metrics(metrics, global_step + 1)
+            t_log, n_log, k_log, sums = time.perf_counter(), 0, 0, {}
+        if cfg.checkpoint_every_steps and (global_step + 1) % cfg.checkpoint_every_steps == 0 and done < steps:
+            env.report({"epoch": epoch, "global_step": global_step + 1}, run.state(epoch, done))
+
+
+def _end_epoch(run: _Run, storage, val_index: train_data.DatasetIndex, epoch: int) -> None:
+    """After ``epoch``: validation every ``val_every_epochs`` (and after the last), the replica check and
+    a checkpoint every ``checkpoint_every_epochs`` (and after the last), the epoch's report."""
+    cfg, env, steps = run.cfg, run.env, run.steps
+    epoch_metrics: dict[str, float] = {"epoch": epoch + 1, "global_step": (epoch + 1) * steps}
+    last_epoch = epoch + 1 == run.optim_cfg.epochs
+    if val_index.n_frames and ((epoch + 1) % cfg.val_every_epochs == 0 or last_epoch):
+        run.last_val = validate(run.net, storage, val_index, env, cfg.val_batch_size)
+        run.extra["validation"] = run.last_val  # the latest checkpoint carries it to the driver's report
+        epoch_metrics.update(validation_metrics(run.last_val))
+        if env.log_metrics is not None:
+            env.log_metrics(validation_metrics(run.last_val), (epoch + 1) * steps)
+    checkpoint = (epoch + 1) % cfg.checkpoint_every_epochs == 0 or last_epoch
+    if checkpoint:
+        run.extra["replica_digests"] = check_replicas(_unwrap(run.net), env)
+    env.report(epoch_metrics, run.state(epoch + 1, 0) if checkpoint else None)

@@ -19,8 +19,6 @@ window read by a background thread while the trainer computes on the current one
 
 from __future__ import annotations
 
-import queue
-import threading
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 
@@ -28,6 +26,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from pipelines.stages.prefetch import prefetch
 from pipelines.store.shards import decode_batch
 
 
@@ -204,36 +203,10 @@ def iterate_batches(storage, index: DatasetIndex, plan: list[tuple[int, int]], b
     resumed epoch are never read.
     """
     todo = plan[start_step * batch_size:]
-    out: queue.Queue = queue.Queue(maxsize=max(1, prefetch_batches))
-    stop = threading.Event()
 
-    def produce() -> None:
-        try:
-            reader = _ShardReader(storage, index, todo)
-            for start in range(0, len(todo), batch_size):
-                chunk = [reader.sample(s, row, start + i) for i, (s, row) in enumerate(todo[start:start + batch_size])]
-                while not stop.is_set():
-                    try:
-                        out.put(_collate(chunk), timeout=0.5)
-                        break
-                    except queue.Full:
-                        continue
-                if stop.is_set():
-                    return
-            out.put(None)
-        except BaseException as exc:  # surfaced in the consumer, with the reader's traceback
-            out.put(exc)
+    def read() -> Iterator[dict]:
+        reader = _ShardReader(storage, index, todo)
+        for start in range(0, len(todo), batch_size):
+            yield _collate([reader.sample(s, row, start + i) for i, (s, row) in enumerate(todo[start:start + batch_size])])
 
-    thread = threading.Thread(target=produce, name="shard-reader", daemon=True)
-    thread.start()
-    try:
-        while True:
-            item = out.get()
-            if item is None:
-                return
-            if isinstance(item, BaseException):
-                raise item
-            yield item
-    finally:
-        stop.set()
-        thread.join(timeout=10)
+    yield from prefetch(read(), max(1, prefetch_batches), "shard-reader")

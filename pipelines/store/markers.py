@@ -27,7 +27,6 @@ import hashlib
 import json
 import logging
 import os
-import signal
 import socket
 import threading
 import time
@@ -35,6 +34,7 @@ import traceback
 from collections.abc import Callable, Iterable
 from typing import Literal
 
+from pipelines.store.faults import FAULT_ENV  # noqa: F401 (read here by orchestration.executor)
 from pipelines.store.units import Fingerprint, StageDef, Unit, UnitResult
 
 log = logging.getLogger(__name__)
@@ -43,10 +43,6 @@ MARKERS = "_markers"
 FAILURES = "_failures"
 RUNNING = "_running"
 HEARTBEAT_S = 10.0
-# Test-only fault injection: comma-separated "<unit key>@<attempt>:<point>[:stop]" entries make those
-# attempts SIGKILL (or, with ":stop", SIGSTOP: a hung worker) their own process at fault_point(<point>):
-# real process faults, not exceptions.
-FAULT_ENV = "MAREPO_FAULT_INJECT"
 _MAX_TRACEBACKS = 5
 
 
@@ -193,16 +189,6 @@ def record_failure(storage, unit: Unit, attempt: int, error: str, quarantined: b
         reason = error.strip().splitlines()[-1] if error.strip() else "unknown error"
     storage.write_json(key, {"unit": unit.key, "attempts": attempt, "quarantined": quarantined,
                              "error": reason, "tracebacks": history, "time": time.time()})
-
-
-def fault_point(unit: Unit, attempt: int, point: str) -> None:
-    """SIGKILL (or SIGSTOP) this process if :data:`FAULT_ENV` names this unit, attempt and point."""
-    specs = os.environ.get(FAULT_ENV, "").split(",")
-    here = f"{unit.key}@{attempt}:{point}"
-    for sig, spec in ((signal.SIGKILL, here), (signal.SIGSTOP, here + ":stop")):
-        if spec in specs:
-            log.warning("fault injection: %s at %s of %s attempt %d", sig.name, point, unit.key, attempt)
-            os.kill(os.getpid(), sig)
 
 
 class Heartbeat:
