@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 import torch
 
+from marepo.ace.head import decode_homogeneous
 from marepo.config import ConfigError, from_dict
 from marepo.regressor import MarepoRegressor, RegressorConfig
-from marepo.regressor.pose_head import (decode_translation_homogeneous, homogeneous_buffers,
+from marepo.regressor.pose_head import (homogeneous_buffers,
                                         rotation_6d_to_matrix_rows, rotation_9d_to_matrix_svd)
 from marepo.regressor.synthetic import random_correspondences
 
@@ -73,7 +74,7 @@ def test_rotation_9d_svd():
 def test_homogeneous_translation_decode():
     buffers = homogeneous_buffers()
     t4 = torch.tensor([[1.0, -2.0, 3.0, 0.0], [1.0, 1.0, 1.0, -1e4], [1.0, 1.0, 1.0, 1e4]])
-    t = decode_translation_homogeneous(t4, buffers)
+    t = decode_homogeneous(t4, buffers["h_beta"], buffers["max_inv_scale"], buffers["min_inv_scale"])
     assert torch.allclose(t[0], torch.tensor([1.0, -2.0, 3.0]))  # softplus(0; beta) + 0.25 = 1
     assert torch.allclose(t[1], torch.full((3,), 4.0))  # scale capped at max_scale 4
     assert torch.allclose(t[2], torch.full((3,), 0.01))  # ... and at min_scale 0.01

@@ -17,6 +17,21 @@ from torch import nn
 
 from marepo.ace.encoder import FEATURE_DIM
 
+# Homogeneous output: the depth scale is kept within [min_scale, max_scale] = [0.01, 4] (ACE's head; the
+# marepo regressor's translation uses the same decoding).
+HOMOGENEOUS_MAX_SCALE = 4.0
+HOMOGENEOUS_MIN_SCALE = 0.01
+
+
+def decode_homogeneous(x_n4: torch.Tensor, h_beta: torch.Tensor, max_inv_scale: torch.Tensor,
+                       min_inv_scale: torch.Tensor) -> torch.Tensor:
+    """``[N, 4]`` -> ``[N, 3]``: ``x[:3] / min(softplus(x[3]; beta) + 1/max_scale, 1/min_scale)``, from the
+    one-element scale buffers (any shape) of an ACE head or a marepo regressor."""
+    h = F.softplus(x_n4[:, 3:4], beta=float(h_beta))
+    h = h + max_inv_scale.reshape(1, 1)
+    h = torch.clamp(h, max=float(min_inv_scale))
+    return x_n4[:, :3] / h
+
 
 @dataclass
 class HeadConfig:
@@ -42,7 +57,7 @@ class Head(nn.Module):
         cfg = cfg or HeadConfig()
         self.cfg = cfg
         self.in_channels = in_channels
-        max_scale, min_scale = 4.0, 0.01
+        max_scale, min_scale = HOMOGENEOUS_MAX_SCALE, HOMOGENEOUS_MIN_SCALE
         # Buffers first, in the reference order: state_dict lists a module's own buffers before children.
         # As in the reference, the scale buffers exist only for homogeneous output; `mean` always does.
         if cfg.homogeneous:
@@ -86,9 +101,7 @@ class Head(nn.Module):
         sc = F.relu(lin(self.fc2, sc))
         sc = lin(self.fc3, sc)
         if self.cfg.homogeneous:
-            h = F.softplus(sc[:, 3:4], beta=float(self.h_beta)) + self.max_inv_scale
-            h = torch.clamp(h, max=self.min_inv_scale)
-            sc = sc[:, :3] / h
+            sc = decode_homogeneous(sc, self.h_beta, self.max_inv_scale, self.min_inv_scale)
         return sc + self.mean.reshape(1, 3)
 
     def forward(self, features_bchw: torch.Tensor) -> torch.Tensor:

@@ -15,12 +15,13 @@ from typing import Literal
 import torch
 from torch import nn
 
+from marepo.ace.head import decode_homogeneous
 from marepo.device import Precision, autocast
 from marepo.regressor.embeddings import NERF_BANDS, SceneCoordEmbedding, ray_embedding_map
 from marepo.regressor.optim import RegressorOptimConfig
-from marepo.regressor.pose_head import (ResConvBlock, decode_translation_homogeneous, homogeneous_buffers,
-                                        pose_from_rt, pose_mlp, rotation_6d_to_matrix_rows,
-                                        rotation_9d_to_matrix_svd, rotation_output_dim)
+from marepo.regressor.pose_head import (ResConvBlock, homogeneous_buffers, pose_from_rt, pose_mlp,
+                                        rotation_6d_to_matrix_rows, rotation_9d_to_matrix_svd,
+                                        rotation_output_dim)
 from marepo.regressor.transformer import ReAttentionTransformer
 
 # CPU inference runs a batch in chunks of about this many activations (frames x tokens x d_model): past
@@ -133,8 +134,7 @@ class MarepoRegressor(nn.Module):
         return self.fc_t(x), self.fc_rot(x)
 
     def _decode(self, t4_b4: torch.Tensor, rot_bk: torch.Tensor, mean_b3: torch.Tensor) -> torch.Tensor:
-        buffers = {"h_beta": self.h_beta, "max_inv_scale": self.max_inv_scale, "min_inv_scale": self.min_inv_scale}
-        t_b3 = decode_translation_homogeneous(t4_b4, buffers) + mean_b3
+        t_b3 = decode_homogeneous(t4_b4, self.h_beta, self.max_inv_scale, self.min_inv_scale) + mean_b3
         R_b33 = rotation_6d_to_matrix_rows(rot_bk) if self.cfg.rotation == "6d" else rotation_9d_to_matrix_svd(rot_bk)
         return pose_from_rt(R_b33, t_b3)
 

@@ -11,13 +11,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-# Homogeneous translation, as ACE's head: depth scale in [min_scale, max_scale] = [0.01, 4].
-HOMOGENEOUS_MAX_SCALE = 4.0
-HOMOGENEOUS_MIN_SCALE = 0.01
+from marepo.ace.head import HOMOGENEOUS_MAX_SCALE, HOMOGENEOUS_MIN_SCALE
 
 
 def homogeneous_buffers() -> dict[str, torch.Tensor]:
-    """The five scale buffers, shape (1, 1) as in the released file (a tuple quirk of the reference)."""
+    """The five scale buffers of the homogeneous translation (decoded by
+    :func:`marepo.ace.head.decode_homogeneous`), shape (1, 1) as in the released file (a tuple quirk of
+    the official code)."""
     max_inv_scale = 1.0 / HOMOGENEOUS_MAX_SCALE
     return {
         "max_scale": torch.tensor([[HOMOGENEOUS_MAX_SCALE]]),
@@ -82,14 +82,6 @@ def rotation_9d_to_matrix_svd(d9_b9: torch.Tensor) -> torch.Tensor:
     D = torch.ones_like(M[..., 0])
     D = torch.cat([D[..., :2], det.unsqueeze(-1)], dim=-1)
     return U @ torch.diag_embed(D) @ Vh
-
-
-def decode_translation_homogeneous(t4_b4: torch.Tensor, buffers: dict[str, torch.Tensor]) -> torch.Tensor:
-    """``t[:3] / min(softplus(t[3]; beta) + 1/max_scale, 1/min_scale)``, ``[B, 3]``."""
-    h = F.softplus(t4_b4[:, 3:4], beta=float(buffers["h_beta"].reshape(())))
-    h = h + buffers["max_inv_scale"].reshape(1, 1)
-    h = torch.clamp(h, max=float(buffers["min_inv_scale"].reshape(())))
-    return t4_b4[:, :3] / h
 
 
 def pose_from_rt(R_b33: torch.Tensor, t_b3: torch.Tensor) -> torch.Tensor:
