@@ -19,7 +19,6 @@ Functions accept numpy arrays and batch over leading dimensions where the shape 
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 ACE_SUBSAMPLE = 8  # encoder output stride
 
@@ -60,27 +59,55 @@ def make_pose(R_33: np.ndarray, t_3: np.ndarray) -> np.ndarray:
 def quat_wxyz_to_rotmat(q_4: np.ndarray) -> np.ndarray:
     """Rotation matrix ``(..., 3, 3)`` of unit quaternion(s) ``(..., 4)`` in ``(w, x, y, z)`` order.
 
-    The quaternion is normalised first (scipy's ``Rotation`` does it); callers that must reject
-    non-unit input (dataset validation) check the norm themselves.
+    The quaternion is normalised first; callers that must reject non-unit input (dataset
+    validation) check the norm themselves.
     """
     q = np.asarray(q_4, dtype=np.float64)
     _check_shape("q_4", q, (4,))
-    return Rotation.from_quat(q.reshape(-1, 4), scalar_first=True).as_matrix().reshape(q.shape[:-1] + (3, 3))
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    R = np.empty(q.shape[:-1] + (3, 3))
+    R[..., 0, 0] = 1 - 2 * (y * y + z * z)
+    R[..., 0, 1] = 2 * (x * y - z * w)
+    R[..., 0, 2] = 2 * (x * z + y * w)
+    R[..., 1, 0] = 2 * (x * y + z * w)
+    R[..., 1, 1] = 1 - 2 * (x * x + z * z)
+    R[..., 1, 2] = 2 * (y * z - x * w)
+    R[..., 2, 0] = 2 * (x * z - y * w)
+    R[..., 2, 1] = 2 * (y * z + x * w)
+    R[..., 2, 2] = 1 - 2 * (x * x + y * y)
+    return R
 
 
 def rotmat_to_quat_wxyz(R_33: np.ndarray) -> np.ndarray:
     """Unit quaternion ``(..., 4)`` (w, x, y, z) with ``w >= 0`` of rotation matrices ``(..., 3, 3)``.
 
-    Markley's method (scipy's ``Rotation``): the largest of the four candidate denominators. The
-    matrices are taken as they are (``assume_valid``): one a few ulps off orthonormal, as a float32
-    network output, is not first projected onto the nearest rotation.
+    Shepperd's method: picks the numerically largest of the four candidate denominators.
     """
     R = np.asarray(R_33, dtype=np.float64)
     _check_shape("R_33", R, (3, 3))
-    q_xyzw = Rotation.from_matrix(R.reshape(-1, 3, 3), assume_valid=True).as_quat()
-    q = q_xyzw[:, [3, 0, 1, 2]]
-    q = np.where(q[:, :1] >= 0, q, -q)
-    return q.reshape(R.shape[:-2] + (4,))
+    flat = R.reshape(-1, 3, 3)
+    out = np.empty((flat.shape[0], 4))
+    for n, m in enumerate(flat):
+        tr = m[0, 0] + m[1, 1] + m[2, 2]
+        cands = [tr, m[0, 0], m[1, 1], m[2, 2]]
+        k = int(np.argmax(cands))
+        if k == 0:
+            s = np.sqrt(1.0 + tr) * 2
+            q = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
+        elif k == 1:
+            s = np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2]) * 2
+            q = [(m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
+        elif k == 2:
+            s = np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2]) * 2
+            q = [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s]
+        else:
+            s = np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1]) * 2
+            q = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
+        q = np.asarray(q)
+        q /= np.linalg.norm(q)
+        out[n] = q if q[0] >= 0 else -q
+    return out.reshape(R.shape[:-2] + (4,))
 
 
 def pose_w2c_from_quat_t(q_wxyz_4: np.ndarray, t_3: np.ndarray) -> np.ndarray:
