@@ -1,53 +1,8 @@
-"""The paper's accuracy comparisons on a run's held-out scenes, plus the noise-robustness table.
-
-    .venv/bin/python benchmarks/accuracy.py synth-bench                        # the full benchmark
-    .venv/bin/python benchmarks/accuracy.py demo --set run.eval_scenes=[s00005] --out bench_out/accuracy.json
-
-First runs the pipeline for the config (``orchestration.pipeline.run_pipeline``: idempotent, finished
-stages are skipped; ``--no-pipeline`` uses the run folder as it is). Then, on every evaluation scene
-(``run.eval_scenes``, never mapped for training), each method localises the query scan (scan 1) from
-the same scene coordinates of the scene's ``orig`` head (:func:`pipelines.stages.evaluate.evaluate_scene`):
-
-* ``ace``: ACE + RANSAC;  ``marepo``: the trained regressor, no fine-tuning;
-* ``marepo_s``: the regressor fine-tuned on the scene's mapping scan (the ``finetune`` stage);
-* ``per_scene``: the paper's "per-scene M" ablation: the same architecture trained **from random
-  initialisation** on the scene's mapping data only (the finetune stage's data path,
-  :func:`pipelines.stages.finetune.mapping_correspondences`, and the training loop
-  :func:`pipelines.stages.train.train_worker`), with the main training's schedule (``regressor.optim``:
-  one-cycle, batch, jitter) for ``--per-scene-epochs`` epochs (default ``regressor.optim.epochs``);
-* ``marepo_true`` (with ``--true-regressor RUN``): the regressor of the upper-bound run below, trained
-  on true coordinates, given the heads' coordinates: do they carry the pose for a regressor that has
-  learned map-relative pose?
-* ``constant``: every query gets the mean mapping pose (mean camera centre, chordal mean rotation).
-
-Metrics (:mod:`marepo.metrics`): per-scene median cm / deg, % within 5cm/5deg, 10cm/5deg, 50cm/5deg,
-fps (encoder + head + the method's solver on this device) and mapping time (ACE head training, plus
-the fine-tuning / from-scratch training where the method needs it), averaged as the mean over scenes.
-
-Noise robustness (paper supplement): uniform noise in [-h, h] metres per axis added to a random
-fraction of each image's scene coordinates, for fractions 0..100 %, then marepo (no fine-tuning);
-one table per h of ``--noise-m`` (0.10 and 0.50 m by default, the paper's two rows: our world is
-metric at Map-free scale). Seeds derive from ``run.seed``: a rerun reproduces every number except
-the timings. Beside it, :func:`query_coordinate_error` measures the heads' own coordinates on the
-query scans in the same units (3D error against the rendered depth; share within 10 and 50 cm), so
-the two read together: how much error marepo tolerates, and how much the heads hand it.
-
-Training data: :func:`coordinate_quality` measures how well the generate stage's samples fit their
-own true pose (share of valid cells reprojecting within ``ransac.threshold_px``; 100 % for true
-coordinates), which tells a regressor that learned nothing apart from one that had nothing to learn,
-also binned by the distance from the sample's camera to the nearest camera of its head's mapping scan.
-
-Upper bound (``--coordinates depth``): the same comparisons with every method given the *true*
-scene coordinates (from the rendered depth, :func:`marepo.geometry.scene_coordinates_from_depth`)
-instead of a head's, in the run folder ``<run.name>-depth``: the generate stage writes the same
-samples from depth (:func:`orchestration.executor.run_generate_from_depth`, no map stage), the train
-stage trains on them unchanged, the per-scene regressor learns from its mapping scan's true
-coordinates, and evaluation feeds the query frames' true coordinates (sky cells masked). No head
-exists there, so marepo_S is left out. It separates what the regressor can learn on this world from
-what the heads (the encoder) give it.
-
-Prints markdown tables; writes JSON (``--out``, default ``bench_out/accuracy.json``) and the tables
-next to it (``.md``). The per-scene models are kept under ``<run>/bench/`` so a rerun skips training.
+"""The paper's accuracy comparisons on a run's held-out scenes (ACE + RANSAC, marepo, marepo_S, a
+per-scene regressor from scratch, a constant pose; optionally a regressor trained on true coordinates),
+marepo under coordinate noise (the paper supplement's robustness table), and the same on true
+coordinates as an upper bound (``--coordinates depth``). How to run it, what each row is and what it
+writes: docs/benchmarks/accuracy.md.
 """
 
 from __future__ import annotations
@@ -73,20 +28,25 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from marepo.ace.mapping import camera_centre_mean, camera_centres_n3  # noqa: E402
-from marepo.ace.quality import reprojection_inlier_ratio, reprojection_inliers  # noqa: E402
 from marepo.checkpoints import load_ace_encoder, load_ace_head  # noqa: E402
 from marepo.datasets import read_scene  # noqa: E402
 from marepo.image import orient_scene  # noqa: E402
 from marepo.device import pick_device  # noqa: E402
 from marepo.geometry import make_pose  # noqa: E402
+from marepo.logs import setup_logging  # noqa: E402
 from marepo.metrics import THRESHOLDS, SceneMetrics, average_over_scenes, pose_errors, scene_metrics  # noqa: E402
 from marepo.regressor.checkpoint import load_marepo_regressor, save_marepo_regressor  # noqa: E402
+from orchestration.executor import run_generate_from_depth  # noqa: E402
+from orchestration.pipeline import run_pipeline  # noqa: E402
+from orchestration.train_runner import run_train  # noqa: E402
+from pipelines.config import load_config  # noqa: E402
 from pipelines.stages import evaluate, finetune  # noqa: E402
 from pipelines.store.dataset_source import RunDatasets  # noqa: E402
-from pipelines.stages.generate import ENCODER_KEY, head_key, nearest_camera_distance_m, run_depth_unit  # noqa: E402
+from pipelines.stages.analysis import coordinate_quality, query_coordinate_error  # noqa: E402
+from pipelines.stages.generate import ENCODER_KEY, head_key, run_depth_unit  # noqa: E402
 from pipelines.store.manifest import manifest_key, read_manifest  # noqa: E402
+from pipelines.store.storage import Storage  # noqa: E402
 from pipelines.stages.map_stage import report_key  # noqa: E402
-from pipelines.store.shards import decode_batch  # noqa: E402
 from pipelines.stages.train import TrainConfig, WorkerEnv, train_worker  # noqa: E402
 from pipelines.store.units import (DIRECTIONS, Fingerprint, Unit, map_scan_index, query_scan_index,  # noqa: E402
                              resolve_scenes)
@@ -110,9 +70,7 @@ DEPTH_METHODS: dict[str, str] = {
 }
 NOISE_FRACTIONS: tuple[float, ...] = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
 NOISE_HALF_WIDTHS_M: tuple[float, ...] = (0.10, 0.50)  # the paper supplement's two rows
-COORDINATE_ERROR_EDGES_M = (0.10, 0.50)  # heads' 3D errors on the query scans, at the same magnitudes
 TABLE_THRESHOLDS = tuple(name for name, _, _ in THRESHOLDS[:3])
-VIEW_DISTANCE_EDGES_M = (0.5, 1.0, 2.0)  # training data's coordinate quality by distance to the mapping scan
 
 
 class UniformNoise:
@@ -200,57 +158,6 @@ def per_scene_regressor(cfg, run_storage, scene: str, epochs: int,
     return model.eval(), seconds
 
 
-def coordinate_quality(storage, manifest, threshold_px: float, subsample: int, mapping_centres=None,
-                       max_objects: int = 64) -> dict | None:
-    """How well training samples' scene coordinates fit their own true pose: per sample, the fraction
-    of its valid cells that reproject within ``threshold_px`` of their cell centre (the map stage's
-    inlier ratio, here on the scan the regressor learns from). Reads up to ``max_objects`` shard
-    objects of ``manifest`` (rows: ``key`` under ``storage``), evenly spaced; None for no manifest.
-
-    ``mapping_centres(scene, direction) -> (N, 3)`` (the camera centres of the head's mapping scan,
-    world frame) adds ``by_view_distance``: the same measure binned by the distance from the sample's
-    camera centre to the nearest mapping camera, which separates what the encoder does not carry
-    across scans (lighting, small viewpoint changes) from views the mapping scan never came near."""
-    if manifest is None or manifest.num_rows == 0:
-        return None
-    keys = manifest.column("key").to_pylist()
-    keys = [keys[int(i)] for i in np.unique(np.linspace(0, len(keys) - 1, min(max_objects, len(keys))).round())]
-    ratios, originals, distances = [], [], []
-    for key in keys:
-        rows = decode_batch(storage.read_parquet(key))
-        for i, (sc_3hw, valid_1hw, K_33, pose_c2w_44) in enumerate(zip(rows["sc_b3hw"], rows["mask_b1hw"],
-                                                                       rows["K_b33"], rows["pose_c2w_b44"])):
-            ratio = reprojection_inlier_ratio(torch.from_numpy(sc_3hw), K_33.astype(np.float64),
-                                              pose_c2w_44.astype(np.float64), threshold_px, subsample, valid_1hw[0])
-            ratios.append(ratio)
-            if rows["variant"][i] < 0:
-                originals.append(ratio)
-            if mapping_centres is not None:
-                # Shard poses are relative to the head's mean; the dataset's centres are in the world frame.
-                centre_3 = pose_c2w_44[:3, 3].astype(np.float64) + rows["mean_b3"][i]
-                scan_n3 = mapping_centres(rows["scene"][i], rows["direction"][i])
-                distances.append(float(nearest_camera_distance_m(centre_3[None], scan_n3)[0]))
-    p10, median, p90 = np.nanquantile(ratios, [0.1, 0.5, 0.9])
-    out = {"threshold_px": threshold_px, "objects": len(keys), "samples": len(ratios), "median": float(median),
-           "p10": float(p10), "p90": float(p90), "originals_median": float(np.nanmedian(originals))}
-    if mapping_centres is not None:
-        out["by_view_distance"] = _binned_medians(np.asarray(distances), np.asarray(ratios), VIEW_DISTANCE_EDGES_M)
-    return out
-
-
-def _binned_medians(x_n: np.ndarray, y_n: np.ndarray, edges: tuple[float, ...]) -> list[dict]:
-    """Median of ``y`` in the bins ``[0, e0), [e0, e1), ..., [e_last, inf)`` of ``x``; empty bins left out.
-    The open bin's ``to_m`` is None (JSON has no infinity)."""
-    bounds = (0.0, *edges, float("inf"))
-    bins = []
-    for lo, hi in zip(bounds[:-1], bounds[1:]):
-        inside = (x_n >= lo) & (x_n < hi)
-        if inside.any():
-            bins.append({"from_m": lo, "to_m": None if hi == float("inf") else hi, "samples": int(inside.sum()),
-                         "median": float(np.nanmedian(y_n[inside]))})
-    return bins
-
-
 def scan_centres(cfg):
     """``(scene, direction) -> (N, 3)`` camera centres of the direction's mapping scan, from the dataset
     (each scene read once)."""
@@ -285,39 +192,11 @@ def _summarise(per_scene: list[SceneMetrics], mapping_s: list[float | None]) -> 
     return {"scenes": [_metrics_dict(m, s) for m, s in zip(per_scene, mapping_s)], "average": avg}
 
 
-def query_coordinate_error(cfg, source, frames, device: torch.device) -> dict:
-    """How far ``source``'s scene coordinates (a head's, world frame) lie from the true ones of the same
-    cells (rendered depth, :func:`pipelines.stages.evaluate.depth_coordinates`) on ``frames``, over the cells
-    with depth: the median 3D error and the share within each of ``COORDINATE_ERROR_EDGES_M`` (the noise
-    magnitudes of the paper's robustness table); and the share that reprojects within
-    ``ransac.threshold_px`` under the true pose (what RANSAC can use) with the median depth error of
-    those cells (error along the ray, which reprojection does not see)."""
-    sc_b3hw, K_b33, _ = source(frames)
-    true_b3hw, _, valid_b1hw = evaluate.depth_coordinates(cfg, device)(frames)
-    if sc_b3hw.shape != true_b3hw.shape:
-        raise ValueError(f"coordinate maps: head {tuple(sc_b3hw.shape)} vs depth {tuple(true_b3hw.shape)}")
-    threshold_px, subsample = cfg.ransac.threshold_px, cfg.ransac.subsample
-    errors, reprojected, depth_errors = [], [], []
-    for sc_3hw, true_3hw, valid_1hw, K_33, frame in zip(sc_b3hw.cpu(), true_b3hw.cpu(), valid_b1hw.cpu().numpy(),
-                                                        K_b33, frames):
-        valid_n = valid_1hw.reshape(-1)
-        inside_n, z_n = reprojection_inliers(sc_3hw, K_33, frame.pose_c2w_44, threshold_px, subsample)
-        _, z_true_n = reprojection_inliers(true_3hw, K_33, frame.pose_c2w_44, threshold_px, subsample)
-        errors.append(torch.linalg.vector_norm(sc_3hw.double() - true_3hw.double(), dim=0).reshape(-1).numpy()[valid_n])
-        reprojected.append(inside_n[valid_n])
-        depth_errors.append(np.abs(z_n - z_true_n)[valid_n & inside_n])
-    error_n, reprojected_n, depth_error_n = (np.concatenate(x) for x in (errors, reprojected, depth_errors))
-    return {"cells": int(error_n.size), "median_m": float(np.median(error_n)),
-            "within": {f"{edge:g}": float((error_n < edge).mean()) for edge in COORDINATE_ERROR_EDGES_M},
-            "within_px": float(reprojected_n.mean()),
-            "within_px_depth_error_m": float(np.median(depth_error_n)) if depth_error_n.size else None}
-
-
 def run_accuracy(cfg, run_storage, per_scene_epochs: int | None = None,
                  noise_half_widths_m: tuple[float, ...] = NOISE_HALF_WIDTHS_M,
                  noise_fractions: tuple[float, ...] = NOISE_FRACTIONS, coordinates: str = "head",
                  true_regressor: nn.Module | None = None) -> dict:
-    """Every comparison of the module docstring on a finished run folder; returns the report.
+    """Every comparison of docs/benchmarks/accuracy.md on a finished run folder; returns the report.
 
     ``coordinates="depth"``: the run folder holds a regressor trained on true coordinates
     (:func:`orchestration.executor.run_generate_from_depth`) and every method gets the query frames'
@@ -334,76 +213,109 @@ def run_accuracy(cfg, run_storage, per_scene_epochs: int | None = None,
     _, eval_scenes = resolve_scenes(cfg.run)
     if not eval_scenes:
         raise ValueError("run.eval_scenes: the accuracy benchmark needs held-out evaluation scenes")
-    epochs = per_scene_epochs or cfg.regressor.optim.epochs
-    device = pick_device(cfg.evaluate.device)
-    from_depth = coordinates == "depth"
-    encoder = None if from_depth else load_ace_encoder(_load(run_storage, ENCODER_KEY)).to(device).eval()
-    marepo = load_marepo_regressor(_load(run_storage, evaluate.regressor_key(cfg.train.name))).to(device).eval()
-    finetune_s = _finetune_seconds(run_storage)
-    metrics: dict[str, list[SceneMetrics]] = {m: [] for m in METHODS}
-    mapping: dict[str, list[float | None]] = {m: [] for m in METHODS}
-    noise: dict[tuple[float, float], list[SceneMetrics]] = {(h, f): [] for h in noise_half_widths_m
-                                                             for f in noise_fractions}
-    query_errors: list[dict] = []
+    bench = _Bench(cfg, run_storage, per_scene_epochs or cfg.regressor.optim.epochs, coordinates == "depth",
+                   noise_half_widths_m, noise_fractions, true_regressor)
     for scene_id in eval_scenes:
-        scene = orient_scene(read_scene(Path(cfg.run.dataset) / scene_id, cfg.run.layout), cfg.preprocess)
-        map_frames = scene.scans[map_scan_index("orig")].frames
-        if from_depth:
-            source = evaluate.depth_coordinates(cfg, device)
-            mean_13 = torch.as_tensor(camera_centre_mean(map_frames), dtype=torch.float32).reshape(1, 3)
-            head_s = None
-        else:
-            head = load_ace_head(_load(run_storage, head_key(scene_id, "orig"))).to(device).eval()
-            source, mean_13 = evaluate.head_coordinates(head, encoder, cfg, device), head.mean.reshape(1, 3).float()
-            head_s = float(run_storage.read_json(report_key(scene_id, "orig"))["train_s"])
-            query_errors.append({"scene": scene_id, **query_coordinate_error(
-                cfg, source, scene.scans[query_scan_index("orig")].frames, device)})
-        regressors = {"marepo": marepo}
-        if run_storage.exists(evaluate.finetuned_key(scene_id)):
-            regressors["marepo_s"] = load_marepo_regressor(_load(run_storage, evaluate.finetuned_key(scene_id))).to(device).eval()
-        scratch, scratch_s = per_scene_regressor(cfg, run_storage, scene_id, epochs,
-                                                 depth_mapping_correspondences if from_depth
-                                                 else finetune.mapping_correspondences)
-        regressors["per_scene"] = scratch.to(device).eval()
-        if true_regressor is not None:
-            regressors["marepo_true"] = true_regressor.to(device).eval()
-        ecfg = _with_methods(cfg, ["ace", "marepo"])
-        result = evaluate.evaluate_frames(scene, source, mean_13, regressors, ecfg, device)
-        extra_s = {"ace": 0.0, "marepo": 0.0, "marepo_s": finetune_s.get(scene_id), "per_scene": scratch_s,
-                   "marepo_true": 0.0}
-        for method in ("ace", *regressors):
-            metrics[method].append(result.metrics(method)[0])
-            # From depth there is no head: only the per-scene regressor's training counts as mapping.
-            known = extra_s[method] is not None and (head_s is not None or method == "per_scene")
-            mapping[method].append((head_s or 0.0) + extra_s[method] if known else None)
-
-        constant_c2w_44 = mean_pose_c2w(np.stack([f.pose_c2w_44 for f in map_frames]))
-        truth = result.poses_gt_c2w_n44
-        t_err, r_err = pose_errors(np.broadcast_to(constant_c2w_44, truth.shape), truth)
-        metrics["constant"].append(scene_metrics(scene_id, t_err, r_err))
-        mapping["constant"].append(None)
-
-        for half_width in noise_half_widths_m:
-            for i, fraction in enumerate(noise_fractions):
-                seed = _seed(cfg.run.seed, scene_id, half_width, i)
-                noisy = with_noise(source, UniformNoise(fraction, half_width, seed))
-                noisy_result = evaluate.evaluate_frames(scene, noisy, mean_13, {"marepo": marepo},
-                                                        _with_methods(cfg, ["marepo"]), device)
-                noise[half_width, fraction].append(noisy_result.metrics("marepo")[0])
-        log.info("accuracy: scene %s done (query frames: %d)", scene_id, len(result.frame_names))
-
-    methods = {m: _summarise(metrics[m], mapping[m]) for m in METHODS if metrics[m]}
+        bench.scene(scene_id)
+    methods = {m: _summarise(bench.metrics[m], bench.mapping[m]) for m in METHODS if bench.metrics[m]}
     manifest = read_manifest(run_storage, "generate") if run_storage.exists(manifest_key("generate")) else None
     training_data = coordinate_quality(run_storage, manifest, cfg.ransac.threshold_px, cfg.ransac.subsample,
                                        scan_centres(cfg))
     return {
         "run": cfg.run.name, "scenes": eval_scenes, "query_scan": query_scan_index("orig"),
-        "coordinates": coordinates, "per_scene_epochs": epochs, "methods": methods, "training_data": training_data,
+        "coordinates": coordinates, "per_scene_epochs": bench.epochs, "methods": methods,
+        "training_data": training_data,
         "noise": [{"half_width_m": h, "model": "marepo",
-                   "rows": [{"fraction": f, **_summarise(noise[h, f], [None] * len(noise[h, f]))}
+                   "rows": [{"fraction": f, **_summarise(bench.noise[h, f], [None] * len(bench.noise[h, f]))}
                             for f in noise_fractions]} for h in noise_half_widths_m],
-        "query_coordinates": _mean_errors(query_errors) if query_errors else None,
+        "query_coordinates": _mean_errors(bench.query_errors) if bench.query_errors else None,
     }
+
+
+class _Bench:
+    """The per-scene steps of :func:`run_accuracy` and the tables they fill, one scene at a time."""
+
+    def __init__(self, cfg, run_storage, epochs: int, from_depth: bool, noise_half_widths_m: tuple[float, ...],
+                 noise_fractions: tuple[float, ...], true_regressor: nn.Module | None):
+        self.cfg, self.run_storage, self.epochs, self.from_depth = cfg, run_storage, epochs, from_depth
+        self.noise_half_widths_m, self.noise_fractions, self.true_regressor = (noise_half_widths_m, noise_fractions,
+                                                                               true_regressor)
+        self.device = pick_device(cfg.evaluate.device)
+        self.encoder = None if from_depth else load_ace_encoder(_load(run_storage, ENCODER_KEY)).to(self.device).eval()
+        self.marepo = load_marepo_regressor(_load(run_storage, evaluate.regressor_key(cfg.train.name))
+                                            ).to(self.device).eval()
+        self.finetune_s = _finetune_seconds(run_storage)
+        self.metrics: dict[str, list[SceneMetrics]] = {m: [] for m in METHODS}
+        self.mapping: dict[str, list[float | None]] = {m: [] for m in METHODS}
+        self.noise: dict[tuple[float, float], list[SceneMetrics]] = {(h, f): [] for h in noise_half_widths_m
+                                                                      for f in noise_fractions}
+        self.query_errors: list[dict] = []
+
+    def scene(self, scene_id: str) -> None:
+        """Every method on one held-out scene: the comparison, the constant pose, the noise rows."""
+        cfg = self.cfg
+        scene = orient_scene(read_scene(Path(cfg.run.dataset) / scene_id, cfg.run.layout), cfg.preprocess)
+        map_frames = scene.scans[map_scan_index("orig")].frames
+        source, mean_13, head_s = self._coordinates(scene_id, scene, map_frames)
+        regressors, scratch_s = self._regressors(scene_id)
+        result = evaluate.evaluate_frames(scene, source, mean_13, regressors, _with_methods(cfg, ["ace", "marepo"]),
+                                          self.device)
+        extra_s = {"ace": 0.0, "marepo": 0.0, "marepo_s": self.finetune_s.get(scene_id), "per_scene": scratch_s,
+                   "marepo_true": 0.0}
+        for method in ("ace", *regressors):
+            self.metrics[method].append(result.metrics(method)[0])
+            # From depth there is no head: only the per-scene regressor's training counts as mapping.
+            known = extra_s[method] is not None and (head_s is not None or method == "per_scene")
+            self.mapping[method].append((head_s or 0.0) + extra_s[method] if known else None)
+        self._constant_pose(scene_id, map_frames, result.poses_gt_c2w_n44)
+        self._under_noise(scene_id, scene, source, mean_13)
+        log.info("accuracy: scene %s done (query frames: %d)", scene_id, len(result.frame_names))
+
+    def _coordinates(self, scene_id: str, scene, map_frames):
+        """The scene coordinates every method localises from (the ``orig`` head's, or the true ones from
+        depth), the map mean, and the head's mapping seconds (None from depth); measures the head's
+        coordinates on the query scan against the truth on the way."""
+        cfg, device = self.cfg, self.device
+        if self.from_depth:
+            mean_13 = torch.as_tensor(camera_centre_mean(map_frames), dtype=torch.float32).reshape(1, 3)
+            return evaluate.depth_coordinates(cfg, device), mean_13, None
+        head = load_ace_head(_load(self.run_storage, head_key(scene_id, "orig"))).to(device).eval()
+        source, mean_13 = evaluate.head_coordinates(head, self.encoder, cfg, device), head.mean.reshape(1, 3).float()
+        head_s = float(self.run_storage.read_json(report_key(scene_id, "orig"))["train_s"])
+        self.query_errors.append({"scene": scene_id, **query_coordinate_error(
+            cfg, source, scene.scans[query_scan_index("orig")].frames, device)})
+        return source, mean_13, head_s
+
+    def _regressors(self, scene_id: str) -> tuple[dict[str, nn.Module], float]:
+        """The regressors compared on the scene, and the from-scratch one's data + training seconds."""
+        device = self.device
+        regressors = {"marepo": self.marepo}
+        if self.run_storage.exists(evaluate.finetuned_key(scene_id)):
+            regressors["marepo_s"] = load_marepo_regressor(_load(self.run_storage, evaluate.finetuned_key(scene_id))
+                                                           ).to(device).eval()
+        scratch, scratch_s = per_scene_regressor(self.cfg, self.run_storage, scene_id, self.epochs,
+                                                 depth_mapping_correspondences if self.from_depth
+                                                 else finetune.mapping_correspondences)
+        regressors["per_scene"] = scratch.to(device).eval()
+        if self.true_regressor is not None:
+            regressors["marepo_true"] = self.true_regressor.to(device).eval()
+        return regressors, scratch_s
+
+    def _constant_pose(self, scene_id: str, map_frames, truth_c2w_n44: np.ndarray) -> None:
+        constant_c2w_44 = mean_pose_c2w(np.stack([f.pose_c2w_44 for f in map_frames]))
+        t_err, r_err = pose_errors(np.broadcast_to(constant_c2w_44, truth_c2w_n44.shape), truth_c2w_n44)
+        self.metrics["constant"].append(scene_metrics(scene_id, t_err, r_err))
+        self.mapping["constant"].append(None)
+
+    def _under_noise(self, scene_id: str, scene, source, mean_13: torch.Tensor) -> None:
+        """marepo (no fine-tuning) on the scene's coordinates with each noise level added."""
+        for half_width in self.noise_half_widths_m:
+            for i, fraction in enumerate(self.noise_fractions):
+                seed = _seed(self.cfg.run.seed, scene_id, half_width, i)
+                noisy = with_noise(source, UniformNoise(fraction, half_width, seed))
+                noisy_result = evaluate.evaluate_frames(scene, noisy, mean_13, {"marepo": self.marepo},
+                                                        _with_methods(self.cfg, ["marepo"]), self.device)
+                self.noise[half_width, fraction].append(noisy_result.metrics("marepo")[0])
 
 
 def _mean_errors(per_scene: list[dict]) -> dict:
@@ -496,11 +408,6 @@ def _half_widths(text: str) -> tuple[float, ...]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from marepo.logs import setup_logging
-    from orchestration.pipeline import run_pipeline
-    from pipelines.config import load_config
-    from pipelines.store.storage import Storage
-
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("config", help="preset name (configs/<name>.yaml) or YAML path")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
@@ -528,8 +435,6 @@ def main(argv: list[str] | None = None) -> int:
     if args.no_pipeline:
         pass
     elif args.coordinates == "depth":
-        from orchestration.executor import run_generate_from_depth
-        from orchestration.train_runner import run_train
         print(run_generate_from_depth(cfg))
         print(run_train(cfg))
     else:

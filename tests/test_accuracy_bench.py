@@ -15,6 +15,7 @@ import torch
 
 from eval_helpers import SCENE, tiny_eval_run
 from marepo.geometry import rotation_angle_deg
+from pipelines.stages import analysis
 from pipelines.stages.map_stage import report_key
 from pipelines.store.storage import Storage
 
@@ -128,17 +129,17 @@ def test_coordinate_quality_is_one_on_true_coordinates_and_low_on_a_weak_head(be
     assert report["training_data"] is None  # this folder has no generate manifest
     threshold, subsample = cfg.ransac.threshold_px, cfg.ransac.subsample
     depth_data, depth_manifest = accuracy.depth_mapping_correspondences(cfg, run_storage.child("quality"), SCENE)
-    truth = accuracy.coordinate_quality(depth_data, depth_data.read_parquet("manifest.parquet"), threshold, subsample,
+    truth = analysis.coordinate_quality(depth_data, depth_data.read_parquet("manifest.parquet"), threshold, subsample,
                                         accuracy.scan_centres(cfg))
     # True coordinates lie on their cells' rays: every valid cell of every sample, variants included.
     assert truth["p10"] == 1.0 and truth["originals_median"] == 1.0
     assert truth["samples"] == depth_manifest.n_frames * (1 + cfg.generate.variants)
     # These samples are the mapping scan's own frames: each is 0 m from a mapping camera (the shard
     # poses are mean-relative, so a centre not moved back to the world frame would land metres away).
-    assert truth["by_view_distance"] == [{"from_m": 0.0, "to_m": accuracy.VIEW_DISTANCE_EDGES_M[0],
+    assert truth["by_view_distance"] == [{"from_m": 0.0, "to_m": analysis.VIEW_DISTANCE_EDGES_M[0],
                                           "samples": truth["samples"], "median": 1.0}]
     head_data = run_storage.child(f"finetune/{SCENE}/data")  # the per-scene model's data: the head's coordinates
-    head = accuracy.coordinate_quality(head_data, head_data.read_parquet("manifest.parquet"), threshold, subsample)
+    head = analysis.coordinate_quality(head_data, head_data.read_parquet("manifest.parquet"), threshold, subsample)
     assert head["samples"] == truth["samples"] and head["median"] < 0.5
     assert "by_view_distance" not in head
     text = accuracy.markdown({**report, "training_data": head})
@@ -168,14 +169,14 @@ def test_query_coordinate_error_is_zero_on_the_truth_and_the_shift_of_a_shifted_
     cfg, scene, _, _ = bench
     frames = scene.scans[1].frames[:3]
     truth = accuracy.evaluate.depth_coordinates(cfg, torch.device("cpu"))
-    exact = accuracy.query_coordinate_error(cfg, truth, frames, torch.device("cpu"))
+    exact = analysis.query_coordinate_error(cfg, truth, frames, torch.device("cpu"))
     assert exact["cells"] > 0 and exact["median_m"] == 0.0 and exact["within"] == {"0.1": 1.0, "0.5": 1.0}
 
     def shifted(frames):  # every cell 0.3 m off along x: outside 10 cm, inside 50 cm
         sc_b3hw, K_b33, mask_b1hw = truth(frames)
         return sc_b3hw + torch.tensor([0.3, 0.0, 0.0]).reshape(1, 3, 1, 1), K_b33, mask_b1hw
 
-    off = accuracy.query_coordinate_error(cfg, shifted, frames, torch.device("cpu"))
+    off = analysis.query_coordinate_error(cfg, shifted, frames, torch.device("cpu"))
     assert off["cells"] == exact["cells"] and off["median_m"] == pytest.approx(0.3, abs=1e-5)
     assert off["within"] == {"0.1": 0.0, "0.5": 1.0}
     assert exact["within_px"] == 1.0 and exact["within_px_depth_error_m"] == pytest.approx(0.0, abs=1e-5)
@@ -186,7 +187,7 @@ def test_query_coordinate_error_is_zero_on_the_truth_and_the_shift_of_a_shifted_
         sc_b3hw, K_b33, mask_b1hw = truth(frames)
         return centres_b311 + 1.5 * (sc_b3hw - centres_b311), K_b33, mask_b1hw
 
-    along = accuracy.query_coordinate_error(cfg, deeper, frames, torch.device("cpu"))
+    along = analysis.query_coordinate_error(cfg, deeper, frames, torch.device("cpu"))
     assert along["within_px"] == 1.0 and along["within"]["0.1"] < 0.05
     true_sc, _, valid = truth(frames)
     z_true = np.stack([(np.linalg.inv(f.pose_c2w_44) @ np.vstack([x.reshape(3, -1), np.ones((1, x[0].size))]))[2]
@@ -197,7 +198,7 @@ def test_query_coordinate_error_is_zero_on_the_truth_and_the_shift_of_a_shifted_
 def test_binned_medians_puts_each_value_in_its_half_open_bin():
     x_n = np.array([0.0, 0.49, 0.5, 1.5, 7.0, 2.0])
     y_n = np.array([1.0, 0.0, 0.3, 0.5, 0.2, 0.4])
-    bins = accuracy._binned_medians(x_n, y_n, (0.5, 1.0, 2.0))
+    bins = analysis._binned_medians(x_n, y_n, (0.5, 1.0, 2.0))
     assert [(b["from_m"], b["to_m"], b["samples"], b["median"]) for b in bins] == [
         (0.0, 0.5, 2, 0.5), (0.5, 1.0, 1, 0.3), (1.0, 2.0, 1, 0.5), (2.0, None, 2, pytest.approx(0.3))]
 
