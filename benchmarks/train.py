@@ -35,11 +35,13 @@ from marepo.ace.ransac import relocalize
 from marepo.config import to_dict
 from marepo.regressor import MarepoRegressor
 from marepo.regressor.synthetic import random_correspondences
-from orchestration.train_runner import HEALTH_CHECK_ENV
+from orchestration import tracking
+from orchestration.runtime import init_ray
+from orchestration.train_runner import HEALTH_CHECK_ENV, run_train
 from pipelines.store import manifest as manifest_lib
 from pipelines.store import shards
 from pipelines.stages import train_data
-from pipelines.config import load_config
+from pipelines.config import config_from_dict, load_config
 from pipelines.store.storage import Storage
 
 
@@ -79,10 +81,6 @@ def loader_rate(storage, index, world: int, batch: int, window: int) -> float:
 def trainer_rate(cfg, run_dir: Path, workers: int, epochs: int, poll_s: float) -> tuple[float, float]:
     """(median samples/s the job logged, wall seconds of the fit incl. Ray Train start-up); ``poll_s``:
     Ray Train's health-check interval."""
-    from orchestration import tracking
-    from orchestration.train_runner import run_train
-    from pipelines.config import config_from_dict
-
     data = to_dict(cfg)
     data["run"].update(name=f"w{workers}-poll{poll_s:g}", storage=str(run_dir))
     data["train"].update(num_workers=workers, val_scenes=[], log_every_steps=2, checkpoint_every_epochs=epochs,
@@ -147,7 +145,6 @@ def main() -> None:
         out["loader_samples_per_s_rank_of_2"] = loader_rate(data, index, 2, batch, cfg.train.shuffle_window)
         out.update(eval_fps(cfg, h, w))
         if not args.skip_ray:
-            from orchestration.runtime import init_ray
             init_ray(cfg.ray)
             polls = [float(v) for v in args.poll_s.split(",")] if args.poll_s else [cfg.train.health_check_interval_s]
             for poll_s in polls:

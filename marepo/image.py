@@ -30,6 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
+import cv2
 import numpy as np
 import torch
 
@@ -57,8 +58,6 @@ class PreprocessConfig:
 
 def load_gray(path: Path | str) -> np.ndarray:
     """uint8 ``(H, W)`` ITU-R 601 luma of an image file; raises DatasetError naming the file."""
-    import cv2
-
     bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if bgr is None:
         raise DatasetError([Problem(str(path), None, "unreadable or corrupt image")])
@@ -130,8 +129,6 @@ def preprocess(gray_hw: np.ndarray, K_33: np.ndarray, cfg: PreprocessConfig,
 
     ``short_side`` overrides ``cfg.short_side`` for one call (ACE's scale augmentation).
     """
-    import cv2
-
     gray_hw = np.asarray(gray_hw)
     if gray_hw.ndim != 2 or gray_hw.dtype != np.uint8:
         raise ValueError(f"gray_hw: expected a uint8 (H, W) image, got {gray_hw.dtype} {gray_hw.shape}")

@@ -14,6 +14,8 @@ import time
 from collections.abc import Iterable, Iterator
 from typing import TypeVar
 
+from tqdm import tqdm
+
 T = TypeVar("T")
 _FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
 
@@ -40,7 +42,6 @@ class Progress:
         self._start_n = initial
         self._bar = None
         if _is_tty():
-            from tqdm import tqdm
             self._bar = tqdm(total=total, initial=initial, desc=label, dynamic_ncols=True, leave=True)
 
     def update(self, k: int = 1) -> None:

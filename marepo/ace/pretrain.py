@@ -27,6 +27,7 @@ from marepo.ace.mapping import camera_centre_mean
 from marepo.checkpoints import load_ace_encoder, save_ace_encoder
 from marepo.datasets import list_scenes, read_scene
 from marepo.datasets.synth.config import SynthConfig
+from marepo.datasets.synth.writer import generate_dataset
 from marepo.device import Precision, autocast, uses_grad_scaler
 from marepo.geometry import scene_coordinates_from_depth
 from marepo.image import PreprocessConfig, load_frame_depth, load_frame_gray, orient_scene
@@ -169,8 +170,6 @@ def pretrain_encoder(scenes, cfg: PretrainConfig, device: torch.device) -> tuple
 
 def run(cfg: PretrainConfig, out: str | Path | None = None, device: torch.device | str = "cpu") -> Path:
     """Render the pretraining scenes (idempotent), pretrain, save the encoder; returns the weights path."""
-    from marepo.datasets.synth.writer import generate_dataset
-
     root = Path(cfg.dataset)
     generate_dataset(cfg.synth, "mapfree", root, workers=cfg.synth_workers)
     scenes = [read_scene(root / sid, "mapfree") for sid in list_scenes(root, "mapfree")[:cfg.synth.scenes]]

@@ -11,6 +11,7 @@ import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 # Tolerances for "this is a rotation / unit quaternion". Text files with 6+ significant digits pass
@@ -187,8 +188,6 @@ def load_depth(path: Path | str) -> np.ndarray:
 
     ``.png``: 16-bit millimetres (the 7-Scenes convention); ``.npy``: float metres.
     """
-    import cv2
-
     path = Path(path)
     if path.suffix == ".npy":
         return np.load(path, allow_pickle=False).astype(np.float32)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from marepo.datasets import LAYOUTS, discovery, local_names, parse_scene
@@ -16,8 +17,6 @@ from marepo.datasets.scene import Problem, Scene
 
 
 def _decode_problems(scene: Scene) -> list[Problem]:
-    import cv2
-
     problems = []
     for scan in scene.scans:
         for frame in scan.frames:

@@ -7,6 +7,7 @@ experiments; the real samples come from ACE heads (``generate`` stage).
 from __future__ import annotations
 
 import numpy as np
+import torch
 
 from marepo.geometry import ACE_SUBSAMPLE, backproject_depth, cell_centres_uv, make_K, make_pose
 from marepo.regressor.augment import euler_zyx_extrinsic_to_matrix
@@ -24,8 +25,6 @@ def random_correspondences(rng: np.random.Generator, batch: int, h: int, w: int,
     """
     if surface not in ("plane", "iid"):
         raise ValueError(f"surface: expected 'plane' or 'iid', got {surface!r}")
-    import torch
-
     angles = rng.uniform(-1, 1, (batch, 3)) * np.radians(rot_deg)
     R = euler_zyx_extrinsic_to_matrix(torch.from_numpy(angles)).numpy()
     pose = make_pose(R, rng.uniform(-trans_m, trans_m, (batch, 3)))

@@ -16,6 +16,8 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from boto3.s3.transfer import TransferConfig
+
 from pipelines.store.dataset_cache import ObjectInfo
 from pipelines.store.dataset_source import list_objects
 from pipelines.store.storage import LocalStorage, S3Storage, Storage
@@ -64,8 +66,6 @@ def upload_dataset(local_dir: str | Path, uri: str, workers: int = 16,
                    on_object: Callable[[str, str, int], None] | None = None) -> UploadReport:
     """Upload every file under ``local_dir`` to ``uri`` (keys relative to the folder); ``on_object(action,
     key, bytes)`` is called per object with ``action`` ``"sent"`` or ``"skipped"``."""
-    from boto3.s3.transfer import TransferConfig
-
     root = Path(local_dir)
     if not root.is_dir():
         raise FileNotFoundError(f"{root}: no such dataset folder")
