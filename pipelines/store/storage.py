@@ -22,7 +22,9 @@ import io
 import json
 import logging
 import os
+import random
 import threading
+import time
 import uuid
 from abc import ABC, abstractmethod
 from pathlib import Path
@@ -38,9 +40,13 @@ log = logging.getLogger(__name__)
 
 # In-flight local writes are staged under this name prefix next to their destination; list() hides them.
 TMP_PREFIX = ".marepo-tmp-"
-# S3 objects above this size are uploaded in parts: a multipart upload becomes visible only when it is
-# completed, so a writer killed half way leaves nothing behind that a reader could see.
+# S3 objects above this size are uploaded in parts of this size: a multipart upload becomes visible only
+# when it is completed, so a writer killed half way leaves nothing behind that a reader could see.
 MULTIPART_PART_BYTES = 16 * 2**20
+# A conditional write that meets another one in flight (409) is retried with exponential backoff and
+# jitter: 0.05 s doubling, ~6 s over all tries.
+CONFLICT_RETRIES = 8
+CONFLICT_BACKOFF_S = 0.05
 
 
 class StorageError(RuntimeError):
@@ -353,6 +359,9 @@ def _error_code(exc: Exception) -> tuple[str, int]:
     return code, status
 
 
+# boto3 and botocore are imported on first S3 use (here and in S3Storage's methods): local runs and
+# ``marepo --help`` never pay their ~0.3 s import.
+
 # Per-process S3 clients, built from the environment on first use and shared by every S3Storage of this
 # process. Keyed by PID (a forked child must not reuse its parent's sockets) and by the settings, so a
 # changed environment gets a new client. Module state: never pickled with a Storage.
@@ -383,6 +392,12 @@ def boto_config():
     return Config(s3={"addressing_style": "path"} if s3_endpoint_url() else {},
                   request_checksum_calculation="when_required", response_checksum_validation="when_required",
                   retries={"max_attempts": 5, "mode": "standard"})
+
+
+def _multipart_config():
+    """boto3's transfer settings for :meth:`S3Storage.write_bytes` above ``MULTIPART_PART_BYTES``."""
+    from boto3.s3.transfer import TransferConfig
+    return TransferConfig(multipart_threshold=MULTIPART_PART_BYTES + 1, multipart_chunksize=MULTIPART_PART_BYTES)
 
 
 def _build_boto_client():
@@ -451,31 +466,12 @@ class S3Storage(Storage):
         if len(data) <= MULTIPART_PART_BYTES:
             self.client.put_object(Bucket=self.bucket, Key=self._key(key), Body=data)
         else:
-            self._multipart_put(self._key(key), data)
-
-    def _multipart_put(self, object_key: str, data: bytes) -> None:
-        client = self.client
-        upload_id = client.create_multipart_upload(Bucket=self.bucket, Key=object_key)["UploadId"]
-        try:
-            parts = []
-            view = memoryview(data)
-            for number, start in enumerate(range(0, len(data), MULTIPART_PART_BYTES), start=1):
-                chunk = view[start:start + MULTIPART_PART_BYTES]
-                etag = client.upload_part(Bucket=self.bucket, Key=object_key, UploadId=upload_id,
-                                          PartNumber=number, Body=bytes(chunk))["ETag"]
-                parts.append({"PartNumber": number, "ETag": etag})
-            client.complete_multipart_upload(Bucket=self.bucket, Key=object_key, UploadId=upload_id,
-                                             MultipartUpload={"Parts": parts})
-        except BaseException:
-            try:
-                client.abort_multipart_upload(Bucket=self.bucket, Key=object_key, UploadId=upload_id)
-            except Exception:  # the original error matters more; S3 lifecycle rules reap stray uploads
-                log.warning("could not abort multipart upload of s3://%s/%s", self.bucket, object_key)
-            raise
+            # boto3's managed transfer: parts in parallel, the upload aborted if a part fails.
+            self.client.upload_fileobj(io.BytesIO(data), self.bucket, self._key(key), Config=_multipart_config())
 
     def _put_if_absent(self, object_key: str, data: bytes) -> bool:
         from botocore.exceptions import ClientError
-        for _ in range(20):
+        for attempt in range(CONFLICT_RETRIES):
             try:
                 self.client.put_object(Bucket=self.bucket, Key=object_key, Body=data, IfNoneMatch="*")
                 return True
@@ -484,13 +480,16 @@ class S3Storage(Storage):
                 if code == "PreconditionFailed" or status == 412:
                     return False
                 if code == "ConditionalRequestConflict" or status == 409:
-                    continue  # a concurrent conditional write is in flight; retrying resolves it
+                    # A concurrent conditional write is in flight; once it lands, ours gets its 412.
+                    time.sleep(CONFLICT_BACKOFF_S * 2**attempt * random.uniform(0.5, 1.0))
+                    continue
                 if code in ("NotImplemented", "InvalidArgument") or status == 501:
                     raise StorageError(f"{self.uri}: the S3 endpoint rejected a conditional write "
                                        f"(If-None-Match: *): {code}; create-only markers need a server "
                                        "that supports conditional writes") from None
                 raise
-        raise StorageError(f"{self.uri_of(object_key)}: conditional write kept conflicting")
+        raise StorageError(f"s3://{self.bucket}/{object_key}: conditional write kept conflicting "
+                           f"({CONFLICT_RETRIES} tries with exponential backoff)")
 
     def _require_conditional_writes(self) -> None:
         """Fail loudly on servers that silently ignore If-None-Match (they would let two writers win).
