@@ -3,7 +3,8 @@
 Every component declares one ``@dataclass`` of its settings next to its code. This module turns nested
 dicts into those dataclasses with strict validation: unknown keys are rejected with the nearest valid
 name, values are type-checked (``int`` where an int is expected, ``float`` accepts ints, ``Literal``
-choices are enforced), and the error names the full dotted path of the offending field.
+choices are enforced; also lists, tuples, optional values and nested sections), and the error names
+the full dotted path of the offending field.
 """
 
 from __future__ import annotations
@@ -41,6 +42,15 @@ class ConfigError(ValueError):
     """A config value or key is invalid; the message names the dotted path and what was expected."""
 
 
+# Scalar types: (does the value fit, what the error says was expected).
+_SCALARS: dict[type, tuple[typing.Callable[[Any], bool], str]] = {
+    bool: (lambda v: isinstance(v, bool), "true/false"),
+    int: (lambda v: isinstance(v, int) and not isinstance(v, bool), "an integer"),
+    float: (lambda v: isinstance(v, (int, float)) and not isinstance(v, bool), "a number"),
+    str: (lambda v: isinstance(v, str), "a string"),
+}
+
+
 def _type_name(tp: Any) -> str:
     if get_origin(tp) is Literal:
         return "one of " + ", ".join(repr(a) for a in get_args(tp))
@@ -48,24 +58,26 @@ def _type_name(tp: Any) -> str:
 
 
 def _convert(value: Any, tp: Any, path: str) -> Any:
-    origin = get_origin(tp)
+    """``value`` checked against (and, for floats and sequences, converted to) type ``tp``."""
+    origin, args = get_origin(tp), get_args(tp)
     if tp is Any:
         return value
+    if tp in _SCALARS:
+        fits, expected = _SCALARS[tp]
+        if not fits(value):
+            raise ConfigError(f"{path}: expected {expected}, got {value!r}")
+        return float(value) if tp is float else value
     if origin in (Union, types.UnionType):
-        args = get_args(tp)
         if value is None and type(None) in args:
             return None
-        errors = []
-        for arg in args:
-            if arg is type(None):
-                continue
+        for arg in (a for a in args if a is not type(None)):
             try:
                 return _convert(value, arg, path)
-            except ConfigError as exc:
-                errors.append(str(exc))
+            except ConfigError:
+                continue
         raise ConfigError(f"{path}: expected {' or '.join(_type_name(a) for a in args)}, got {value!r}")
     if origin is Literal:
-        if value not in get_args(tp):
+        if value not in args:
             raise ConfigError(f"{path}: expected {_type_name(tp)}, got {value!r}")
         return value
     if dataclasses.is_dataclass(tp):
@@ -77,35 +89,13 @@ def _convert(value: Any, tp: Any, path: str) -> Any:
     if origin in (list, tuple):
         if not isinstance(value, (list, tuple)):
             raise ConfigError(f"{path}: expected a list, got {value!r}")
-        args = get_args(tp)
-        if origin is tuple and args and args[-1] is not Ellipsis:
+        if origin is tuple and args and args[-1] is not Ellipsis:  # fixed length, one type per item
             if len(args) != len(value):
                 raise ConfigError(f"{path}: expected {len(args)} items, got {len(value)}")
-            return tuple(_convert(v, a, f"{path}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
-        item_tp = args[0] if args else Any
-        items = [_convert(v, item_tp, f"{path}[{i}]") for i, v in enumerate(value)]
+        else:
+            args = (args[0] if args else Any,) * len(value)
+        items = [_convert(v, a, f"{path}[{i}]") for i, (v, a) in enumerate(zip(value, args))]
         return tuple(items) if origin is tuple else items
-    if origin is dict:
-        if not isinstance(value, dict):
-            raise ConfigError(f"{path}: expected a mapping, got {value!r}")
-        key_tp, val_tp = get_args(tp) or (Any, Any)
-        return {_convert(k, key_tp, f"{path}.{k}"): _convert(v, val_tp, f"{path}.{k}") for k, v in value.items()}
-    if tp is bool:
-        if not isinstance(value, bool):
-            raise ConfigError(f"{path}: expected true/false, got {value!r}")
-        return value
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{path}: expected an integer, got {value!r}")
-        return value
-    if tp is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{path}: expected a number, got {value!r}")
-        return float(value)
-    if tp is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{path}: expected a string, got {value!r}")
-        return value
     raise ConfigError(f"{path}: unsupported config type {tp!r}")
 
 
