@@ -1,4 +1,5 @@
-"""ACE component speed on this machine, as ratios to the reference's CPU figures (spec §1.7, §5).
+"""ACE component speed on this machine, as ratios to the reference CPU figures
+(docs/reference.md, 4).
 
     .venv/bin/python benchmarks/ace.py [--repeats 5] [--buffer-images 6] [--only ransac,head]
 
@@ -7,8 +8,8 @@ matrix products; reference-style: the fake (b/512, 512, 16, 32) image through 1x
 optimiser built over encoder + head as the reference does; ours also in bf16, as
 ``mapping.precision: bf16`` runs it); buffer fill (augmented 480-px frames:
 images/s and entries/s, ours vs reference-style per-entry K/K^-1/pose storage); RANSAC per frame on a
-60x80 map with 40% outliers (ours vs OpenCV's solvePnPRansac + LM refinement, the spec's pure-Python
-alternative). Prints a table and writes bench_out/ace.json. Medians over ``--repeats``.
+60x80 map with 40% outliers (ours vs OpenCV's solvePnPRansac + LM refinement, the pure-Python
+alternative to a compiled DSAC*). Prints a table and writes bench_out/ace.json. Medians over ``--repeats``.
 """
 
 from __future__ import annotations
@@ -43,7 +44,7 @@ from marepo.image import PreprocessConfig, load_gray  # noqa: E402
 
 CPU = torch.device("cpu")
 
-REFERENCE = {  # spec §1.7 / §5, measured on a 2-core x86 CPU with torch 2.13 CPU, fp32
+REFERENCE = {  # docs/reference.md, 4: a 2-core x86 CPU, torch 2.13 CPU, fp32, 2 threads
     "encoder_fwd_480x640_s": (0.255, 0.255),
     "head_train_step_b5120_s": (0.30, 0.39),
     "buffer_fill_s_per_image": (0.307, 0.307),  # "~40 min" for ~7,813 augmented passes

@@ -40,8 +40,8 @@ from pipelines.store.storage import Storage
 from pipelines.store.units import Fingerprint, Unit
 
 PAPER_HEADS = 900
-PAPER_QUERY_FRAMES = 500  # ~500 query frames per scan (spec §3)
-REFERENCE_BYTES_PER_VARIANT = 125_000  # spec §3 estimate of the reference's .npy/.txt/.jpg files
+PAPER_QUERY_FRAMES = 500  # ~500 query frames per scan (docs/reference.md, 2.3)
+REFERENCE_BYTES_PER_VARIANT = 125_000  # the official .npy/.txt/.jpg files (docs/reference.md, 2.3)
 
 
 def encoding_table(rng: np.random.Generator, h: int = 60, w: int = 80, n: int = 64) -> list[dict]:

@@ -1,4 +1,4 @@
-"""Loading and saving network weights in the reference file formats (spec §1.3).
+"""Loading and saving network weights in the official file formats (docs/reference.md, 1.1-1.2).
 
 * Encoder file: ``torch.save`` of the encoder ``state_dict`` (no prefix, fp32, 22 tensors).
 * Head file: ``torch.save`` of the head ``state_dict`` with **every entry fp16, buffers included**,

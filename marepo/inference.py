@@ -1,4 +1,4 @@
-"""End-to-end marepo inference: image -> ACE encoder -> scene head -> regressor -> c2w pose (spec §2.1).
+"""End-to-end marepo inference: image -> ACE encoder -> scene head -> regressor -> c2w pose (docs/reference.md, 2.1).
 
 Encoder and head may run under fp16 autocast on CUDA (as the reference does); their scene coordinates
 are cast to fp32 and the regressor always runs in fp32. The regressor is given the head's (stored,

@@ -1,4 +1,4 @@
-"""ACE's training buffer (spec §1.4-1.5): encoder features of augmented mapping frames.
+"""ACE's training buffer (docs/reference.md, 1.3): encoder features of augmented mapping frames.
 
 Each visit of a frame draws a scale ``s ~ U[2/3, 3/2]`` (short side ``int(short_side * s)``),
 brightness/contrast jitter (factors ``U[0.9, 1.1]``, random order, as torchvision's ColorJitter), and

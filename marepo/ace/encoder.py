@@ -1,4 +1,4 @@
-"""ACE's scene-agnostic feature encoder (spec §1.1), with the reference layer names.
+"""ACE's scene-agnostic feature encoder (docs/reference.md, 1.1), with the official layer names.
 
 Grayscale ``[B, 1, H, W]`` normalised ``(I/255 - 0.4) / 0.25`` -> 512-d features
 ``[B, 512, ceil(H/8), ceil(W/8)]``; feature cell ``(i, j)`` belongs to pixel ``(8j+4, 8i+4)``.
@@ -48,7 +48,7 @@ class EncoderConfig:
 
 
 class Encoder(nn.Module):
-    """Layer table of spec §1.1; ReLU after every conv except the final skip-sum."""
+    """The layer table of docs/reference.md, 1.1; ReLU after every conv except the final skip-sum."""
 
     def __init__(self) -> None:
         super().__init__()

@@ -1,6 +1,6 @@
-"""ACE's scene-specific head (spec §1.2): an MLP of 1x1 convs with homogeneous output and map mean.
+"""ACE's scene-specific head (docs/reference.md, 1.2): an MLP of 1x1 convs with homogeneous output and map mean.
 
-Key names, buffer names and their order are the reference's (spec §1.3), so released head files load
+Key names, buffer names and their order are the official ACE code's, so released head files load
 unchanged. The weights are stored as 1x1 convs but applied as matrix products on flat features
 (``forward_flat``): mathematically the same map, and faster on CPU than the reference's fake
 ``(b/512, C, 16, 32)`` image; it also frees the batch size from being a multiple of 512.

@@ -1,4 +1,4 @@
-"""ACE mapping: train one scene head on a training buffer of the mapping scan (spec §1.5-1.6).
+"""ACE mapping: train one scene head on a training buffer of the mapping scan (ACE paper, Section 3; docs/reference.md, 1.3).
 
 Loss per entry (camera point ``c = [R|t]_w2c y``, projection ``p = K c`` with ``p_z`` clamped at
 ``depth_min`` before dividing, L1 pixel error ``e``):
@@ -9,7 +9,7 @@ Loss per entry (camera point ``c = [R|t]_w2c y``, projection ``p = K c`` with ``
 * total = (sum valid + sum invalid) / batch size.
 
 Optimiser: AdamW(lr=lr_min, weight_decay 0.01) driven by OneCycleLR(max_lr=lr_max), which overwrites
-the optimiser's lr with ``max_lr/25`` (so the real schedule is 2e-4 -> 5e-3 -> 2e-8, spec §1.6).
+the optimiser's lr with ``max_lr/25`` (so the real schedule is 2e-4 -> 5e-3 -> 2e-8, as the official ACE code runs it).
 ``precision`` (``marepo.device``): ``auto`` is the reference's fp16 autocast with a GradScaler on CUDA
 (the scheduler only steps when the scaler really stepped) and exact fp32 on a CPU; ``bf16`` runs the
 buffer's encoder pass and the head under bf16 autocast with fp32 master weights, on CPU or CUDA.

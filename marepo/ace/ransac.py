@@ -1,4 +1,4 @@
-"""Pose from a scene-coordinate map with DSAC*'s RANSAC semantics (spec §1.8), in NumPy + OpenCV.
+"""Pose from a scene-coordinate map with DSAC*'s RANSAC semantics (docs/reference.md, 1.4), in NumPy + OpenCV.
 
 1. Hypotheses: 4 random cells (uniform, repeats possible) -> P3P on three of them, the solution that
    best reprojects the fourth; a hypothesis is kept only if all 4 points reproject within the inlier

@@ -1,4 +1,4 @@
-"""LoFTR-style linear attention (Katharopoulos et al.): ``phi(z) = elu(z) + 1`` (spec §2.4).
+"""LoFTR-style linear attention (Katharopoulos et al.): ``phi(z) = elu(z) + 1`` (docs/reference.md, 2.2).
 
 ``out_l = phi(Q_l) . sum_s phi(K_s) V_s^T / (phi(Q_l) . sum_s phi(K_s) + eps)``, with ``V`` divided by
 the token count S before the sums and the result multiplied by S again (keeps fp16 sums in range).

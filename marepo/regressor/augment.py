@@ -1,4 +1,4 @@
-"""Online jitter of mean-subtracted training samples (spec §2.8): one rigid transform per frame,
+"""Online jitter of mean-subtracted training samples (docs/reference.md, 2.3): one rigid transform per frame,
 applied to the scene coordinates and the c2w pose together, so camera-frame geometry is unchanged."""
 
 from __future__ import annotations

@@ -1,5 +1,5 @@
 """marepo's fused positional embedding: a NeRF-style 3-D embedding of the scene coordinates plus a
-camera-aware 2-D embedding of the map cells' pixel rays (spec §2.3).
+camera-aware 2-D embedding of the map cells' pixel rays (marepo paper, Section 3; docs/reference.md, 2.2).
 
 Both are computed on the scene-coordinate grid itself. The reference builds a 480x640 table per frame
 and crops/subsamples it; evaluating the same element-wise formula at the subsampled pixels gives the

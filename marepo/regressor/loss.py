@@ -1,4 +1,4 @@
-"""Pose losses (spec §2.7): per output, L1 on the translation plus the geodesic rotation angle (the
+"""Pose losses (docs/reference.md, 2.3): per output, L1 on the translation plus the geodesic rotation angle (the
 reference code, default) or L1 on the rotation matrix (the paper's formula); summed over the
 coarse-to-fine outputs."""
 

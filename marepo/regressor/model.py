@@ -1,4 +1,4 @@
-"""The marepo map-relative pose regressor (``Transformer_Head`` of the reference, spec §2).
+"""The marepo map-relative pose regressor (``Transformer_Head`` of the official marepo code; docs/reference.md, 2.2).
 
 Input: scene coordinates in the map's world frame ``[B, 3, H, W]`` and the intrinsics of the image they
 came from; output: the camera-to-world pose in the same frame. The regressor works on coordinates

@@ -1,4 +1,4 @@
-"""Optimiser, learning-rate schedule and the training step of the regressor (spec §2.9-§2.10).
+"""Optimiser, learning-rate schedule and the training step of the regressor (docs/reference.md, 2.3).
 
 The reference trains with AdamW (weight decay 0.01) and a per-step OneCycleLR whose defaults make the
 real schedule ``max_lr/25 -> max_lr (at 30 %) -> max_lr/25/1e4``; fine-tuning (marepo_S) runs at a

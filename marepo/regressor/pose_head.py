@@ -1,5 +1,5 @@
 """The shared pose head's building blocks and the decoding of its 10-D output into a c2w pose
-(spec §2.6). The layers themselves are attributes of :class:`~marepo.regressor.model.MarepoRegressor`
+(docs/reference.md, 2.2). The layers themselves are attributes of :class:`~marepo.regressor.model.MarepoRegressor`
 (``res_conv``, ``more_mlps``, ``fc_t``, ``fc_rot``) so that the released state-dict keys load as they are.
 """
 

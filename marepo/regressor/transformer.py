@@ -1,6 +1,6 @@
 """The marepo transformer: LoFTR encoder layers (self-attention, linear attention) in groups with the
-"re-attention" residual, emitting the tokens after each group for the coarse-to-fine losses (spec
-§2.4-§2.5)."""
+"re-attention" residual, emitting the tokens after each group for the coarse-to-fine losses
+(docs/reference.md, 2.2)."""
 
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """Stage ``finetune`` (marepo_S): the trained regressor fine-tuned on one evaluation scene's mapping scan.
 
-Per evaluation scene (spec §2.10): the scene's ``orig`` head (mapped on scan 0) gives correspondences
+Per evaluation scene (docs/reference.md, 2.3): the scene's ``orig`` head (mapped on scan 0) gives correspondences
 for its own mapping frames, the original plus the generate section's augmented variants, produced by
 the generate stage's unit function (:func:`pipelines.stages.generate.run_generate_unit`, asked for scan 0) so
 the data are made exactly as the training data are; they go to ``finetune/<scene>/data/``.

@@ -1,7 +1,7 @@
 """Stage ``generate``: a head's unseen frames (original + augmented variants) -> Parquet shards.
 
-For unit ``generate/<scene>.<direction>`` the frames of the scan the head did *not* map (spec §3,
-"What training reads": only query frames are ever read) go through encoder + head, as the original
+For unit ``generate/<scene>.<direction>`` the frames of the scan the head did *not* map (only query
+frames are ever read: docs/reference.md, 2.3) go through encoder + head, as the original
 (variant -1) and ``variants`` Scheme3 variants (:mod:`pipelines.stages.variants`), and are written to
 ``shards/<scene>/<direction>/part-<k>.parquet`` (:mod:`pipelines.store.shards`). Each shard holds whole
 frames, their rows consecutive in variant order -1, 0, ..., N-1. No images are written unless

@@ -1,4 +1,4 @@
-"""Scheme3 augmented variants of a query frame (spec §3), deterministic per (seed, scene, direction,
+"""Scheme3 augmented variants of a query frame (docs/reference.md, 2.3), deterministic per (seed, scene, direction,
 frame, variant).
 
 One variant: scale ``s ~ U[scale_min, scale_max]`` (shorter side ``int(short_side * s)``, intrinsics
