@@ -24,7 +24,7 @@ import ray
 from marepo.logs import Progress
 from orchestration.runtime import forward_s3_env, init_ray
 from pipelines.stages import generate, map_stage
-from pipelines.store import markers
+from pipelines.store import faults, markers
 from pipelines.store.dataset_source import RunDatasets
 from pipelines.store.manifest import write_manifest
 from pipelines.store.storage import Storage
@@ -167,8 +167,8 @@ def run_stage(stage: StageDef, units: list[Unit], storage, force: bool = False, 
 
 def _task_runtime_env() -> dict | None:
     """Per-task env: the fault-injection switch of the tests, when the driver has it set."""
-    value = os.environ.get(markers.FAULT_ENV)
-    return forward_s3_env({"env_vars": {markers.FAULT_ENV: value}}) if value else None
+    value = os.environ.get(faults.FAULT_ENV)
+    return forward_s3_env({"env_vars": {faults.FAULT_ENV: value}}) if value else None
 
 
 # Called with the stage's report before the stage is finished or refused (the tracking of the stage).

@@ -12,7 +12,7 @@
   unit left running and no unfinished multipart upload.
 
 Kills are triggered by observable progress (markers, checkpoints, shards on storage), never by sleeps;
-worker kills use the one test-only seam, ``pipelines.store.markers.FAULT_ENV`` (``fault_point``).
+worker kills use the one test-only seam, ``pipelines.store.faults.FAULT_ENV`` (``unit_point``).
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ from orchestration.pipeline import open_failures
 from orchestration.tracking import PIPELINE_RECORD_KEY
 from orchestration.services import SeaweedS3Server
 from pipeline_helpers import TINY, set_args, tiny_world, wait_for
-from pipelines.store import markers, verify
+from pipelines.store import faults, verify
 from pipelines.store.manifest import read_manifest
 from pipelines.store.storage import Storage
 
@@ -77,7 +77,7 @@ class Driver:
 
     def start(self, fault: str = "") -> subprocess.Popen:
         self.count += 1
-        env = {**self.env, markers.FAULT_ENV: fault} if fault else self.env
+        env = {**self.env, faults.FAULT_ENV: fault} if fault else self.env
         self.log = self.log_dir / f"driver-{self.count}.log"
         with open(self.log, "wb") as out:
             return subprocess.Popen(self.argv, cwd=REPO, env=env, stdout=out, stderr=subprocess.STDOUT)

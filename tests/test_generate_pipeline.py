@@ -26,7 +26,7 @@ from marepo.datasets.synth import SynthConfig, generate_dataset
 from orchestration import executor
 from orchestration.cli import main
 from pipeline_helpers import wait_for
-from pipelines.store import markers, shards
+from pipelines.store import faults, markers, shards
 from pipelines.config import config_from_dict
 from pipelines.store.manifest import read_manifest, train_frames
 from pipelines.store.status import run_status
@@ -139,7 +139,7 @@ def test_worker_killed_mid_unit_is_retried_and_rows_are_identical(world, referen
     retries both on a new worker; the other units run once; the dataset equals the reference."""
     storage = Storage.from_uri(reference["root"]).child("sigkill")
     copy_map_outputs(reference["storage"], storage, skip=("s00001", "orig"))
-    monkeypatch.setenv(markers.FAULT_ENV, "generate/s00001.flip@1:after_shard_0,map/s00001.orig@1:after_training")
+    monkeypatch.setenv(faults.FAULT_ENV, "generate/s00001.flip@1:after_shard_0,map/s00001.orig@1:after_training")
     cfg = config_from_dict(config_dict(world, reference["root"], "sigkill"))
     run_both(cfg)
     attempts = {k: storage.read_json(k)["attempt"] for k in storage.list("_markers/")}
@@ -163,7 +163,7 @@ def test_driver_killed_mid_run_resumes_only_unfinished_units(world, reference, r
     cfg_data["ray"] = {"address": ray_cluster.get_runtime_context().gcs_address}
     script = ("import json, sys; from pipelines.config import config_from_dict; from orchestration import executor; "
               "cfg = config_from_dict(json.loads(sys.argv[1])); executor.run_map(cfg); executor.run_generate(cfg)")
-    env = {**os.environ, markers.FAULT_ENV: "generate/s00001.orig@1:after_shard_0:stop"}
+    env = {**os.environ, faults.FAULT_ENV: "generate/s00001.orig@1:after_shard_0:stop"}
     driver = subprocess.Popen([sys.executable, "-c", script, json.dumps(cfg_data)], cwd=REPO, env=env,
                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:

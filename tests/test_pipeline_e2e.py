@@ -15,7 +15,7 @@ from orchestration.cli import main
 from orchestration.pipeline import run_pipeline
 from orchestration.tracking import PIPELINE_RECORD_KEY
 from pipeline_helpers import TINY, assert_pipeline_outputs, marker_snapshot, set_args, tiny_world
-from pipelines.store import markers
+from pipelines.store import faults
 from pipelines.config import load_config
 from pipelines.store.manifest import read_manifest
 from pipelines.store.run_config import STAGES, RunConfigMismatch, check_and_write_config
@@ -105,9 +105,9 @@ def test_pipeline_on_s3_and_mlflow_server(s3_uri, mlflow_server, ray_cluster, ca
     assert "a rerun redoes generate/s00000.flip, generate/s00000.orig" in capsys.readouterr().out
     # The redo of one unit loses its worker once (SIGKILL after its first shard): Ray retries it, and
     # the retry is in the summary and on the pipeline's MLflow run.
-    monkeypatch.setenv(markers.FAULT_ENV, "generate/s00000.orig@1:after_shard_0")
+    monkeypatch.setenv(faults.FAULT_ENV, "generate/s00000.orig@1:after_shard_0")
     assert main([*argv, "--stages", "map,generate"]) == 0
-    monkeypatch.delenv(markers.FAULT_ENV)
+    monkeypatch.delenv(faults.FAULT_ENV)
     third = capsys.readouterr().out
     assert "ran: generate; skipped as already done: map" in third
     assert "1 unit(s) retried by Ray after a worker died or the unit raised: generate/s00000.orig (1x)" in third
