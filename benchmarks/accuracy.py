@@ -78,7 +78,7 @@ from marepo.checkpoints import load_ace_encoder, load_ace_head  # noqa: E402
 from marepo.datasets import read_scene  # noqa: E402
 from marepo.image import orient_scene  # noqa: E402
 from marepo.device import pick_device  # noqa: E402
-from marepo.geometry import make_pose  # noqa: E402
+from marepo.geometry import mean_pose_c2w  # noqa: E402
 from marepo.metrics import THRESHOLDS, SceneMetrics, average_over_scenes, pose_errors, scene_metrics  # noqa: E402
 from marepo.regressor.checkpoint import load_marepo_regressor, save_marepo_regressor  # noqa: E402
 from pipelines.stages import evaluate, finetune  # noqa: E402
@@ -139,17 +139,6 @@ def with_noise(coordinates, noise: UniformNoise):
         sc_b3hw, K_b33, mask_b1hw = coordinates(frames)
         return noise(sc_b3hw), K_b33, mask_b1hw
     return noisy
-
-
-def mean_pose_c2w(poses_c2w_n44: np.ndarray) -> np.ndarray:
-    """The constant-pose baseline: mean camera centre and the chordal L2 mean rotation (the rotation
-    closest in Frobenius norm to the sum of the rotations), as a c2w ``(4, 4)``."""
-    poses = np.asarray(poses_c2w_n44, dtype=np.float64)
-    if poses.ndim != 3 or poses.shape[1:] != (4, 4) or len(poses) == 0:
-        raise ValueError(f"poses_c2w_n44: expected a non-empty (N, 4, 4) array, got {poses.shape}")
-    u, _, vt = np.linalg.svd(poses[:, :3, :3].sum(axis=0))
-    fix = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))])  # a rotation, never a reflection
-    return make_pose(u @ fix @ vt, poses[:, :3, 3].mean(axis=0))
 
 
 def _seed(*parts) -> int:

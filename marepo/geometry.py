@@ -56,6 +56,17 @@ def make_pose(R_33: np.ndarray, t_3: np.ndarray) -> np.ndarray:
     return out
 
 
+def mean_pose_c2w(poses_c2w_n44: np.ndarray) -> np.ndarray:
+    """The constant-pose baseline: mean camera centre and the chordal L2 mean rotation (the rotation
+    closest in Frobenius norm to the sum of the rotations), as a c2w ``(4, 4)``."""
+    poses = np.asarray(poses_c2w_n44, dtype=np.float64)
+    if poses.ndim != 3 or poses.shape[1:] != (4, 4) or len(poses) == 0:
+        raise ValueError(f"poses_c2w_n44: expected a non-empty (N, 4, 4) array, got {poses.shape}")
+    u, _, vt = np.linalg.svd(poses[:, :3, :3].sum(axis=0))
+    fix = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))])  # a rotation, never a reflection
+    return make_pose(u @ fix @ vt, poses[:, :3, 3].mean(axis=0))
+
+
 def quat_wxyz_to_rotmat(q_4: np.ndarray) -> np.ndarray:
     """Rotation matrix ``(..., 3, 3)`` of unit quaternion(s) ``(..., 4)`` in ``(w, x, y, z)`` order.
 

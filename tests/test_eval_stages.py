@@ -10,7 +10,7 @@ import torch
 
 from eval_helpers import SCENE, tiny_eval_run
 from marepo.datasets import read_scene
-from marepo.geometry import invert_pose, pose_w2c_from_quat_t
+from marepo.geometry import invert_pose, mean_pose_c2w, pose_w2c_from_quat_t
 from marepo.metrics import pose_errors
 from marepo.regressor.checkpoint import load_marepo_regressor
 from orchestration import tracking
@@ -71,7 +71,7 @@ def test_finetune_trains_on_the_mapping_scan_only(world):
 def test_evaluate_report_table_and_pose_files_agree(world):
     storage = world.storage
     report = storage.read_json("eval/report.json")
-    assert list(report["methods"]) == ["ace", "marepo", "marepo_s"]
+    assert list(report["methods"]) == ["ace", "marepo", "marepo_s", "constant"]
     # Pose files name the image files and hold the stored (portrait) cameras' poses.
     gt = {f.image_path.name: f.pose_c2w_44 for f in read_scene(world.root / "data" / SCENE, "mapfree").scans[1].frames}
     table = storage.read_bytes("eval/table.md").decode()
@@ -88,6 +88,19 @@ def test_evaluate_report_table_and_pose_files_agree(world):
         assert f"{scene['median_t_m'] * 100:.1f} / {scene['median_r_deg']:.2f}" in table
     for name in ("error_cdf.png", "trajectories_ace.png", "trajectories_marepo.png", "trajectories_marepo_s.png"):
         assert storage.read_bytes(f"eval/plots/{name}")[:4] == b"\x89PNG"
+
+
+def test_constant_pose_is_the_mean_mapping_pose_for_every_frame(world):
+    scene = read_scene(world.root / "data" / SCENE, "mapfree")
+    expected_c2w = mean_pose_c2w(np.stack([f.pose_c2w_44 for f in scene.scans[0].frames]))
+    poses = _read_pose_file(world.storage.read_bytes(f"eval/poses/constant/{SCENE}.txt").decode(), 10)
+    assert len(poses) == len(scene.scans[1].frames)
+    for pose in poses.values():
+        np.testing.assert_allclose(pose, expected_c2w, atol=1e-5)
+    table = world.storage.read_bytes("eval/table.md").decode()
+    rows = [line for line in table.splitlines() if line.startswith("| constant pose |")]
+    assert len(rows) == 2 and rows[1].endswith("| - |")  # no throughput: it computes nothing per frame
+    assert f"- constant pose: {evaluate.METHOD_MEANINGS['constant']}" in table
 
 
 def test_evaluate_is_tracked_in_mlflow(world):

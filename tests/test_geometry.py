@@ -118,3 +118,14 @@ def test_pose_errors_and_aggregation():
     nan_est[2] = np.nan
     t_nan, r_nan = pose_errors(nan_est, gt)
     assert np.isinf(t_nan[2]) and r_nan[2] == 180.0
+
+
+def test_mean_pose_is_the_mean_centre_and_the_middle_rotation():
+    base_33 = g.quat_wxyz_to_rotmat(np.array([0.9, 0.1, -0.3, 0.2]) / np.linalg.norm([0.9, 0.1, -0.3, 0.2]))
+    poses = np.stack([g.make_pose(base_33 @ g.rotation_z_33(a), np.array([a, 2 * a, 1.0])) for a in (-0.4, 0.0, 0.4)])
+    mean_44 = g.mean_pose_c2w(poses)
+    np.testing.assert_allclose(mean_44[:3, :3], base_33, atol=1e-9)  # symmetric about the base rotation
+    np.testing.assert_allclose(mean_44[:3, 3], [0.0, 0.0, 1.0], atol=1e-12)
+    assert np.linalg.det(mean_44[:3, :3]) == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="poses_c2w_n44"):
+        g.mean_pose_c2w(np.zeros((0, 4, 4)))

@@ -4,7 +4,8 @@ run:
   dataset: ./data/demo
   layout: mapfree
   eval_scenes: [s00004]  # held out: mapped (orig head) and evaluated only, never seen by training
-synth:  # 5 scenes x 2 scans x 40 frames at 180x240: under a minute on 2 cores (docs/benchmarks/render.md)
+synth:  # 5 furnished rooms x 2 scans x 40 frames at 180x240: about a minute on 2 cores (docs/synthetic_world.md)
+  world: indoor  # the regime where ACE works (the hard courtyard family: synth-bench-courtyard)
   scenes: 5  # 4 training scenes (8 heads) + 1 held out
   frames_per_scan: 40
   width: 180
@@ -38,7 +39,9 @@ head:  # ACE head sized for the demo: ~20 s of mapping per head on one core (doc
 mapping:
   buffer_size: 65536  # 64 frame visits x 1024 cells
   batch_size: 1024
-  epochs: 16  # 1,024 iterations
+  # 2,048 iterations: on indoor scenes s00000-2 (benchmarks/ace_demo.py) 1,024 gave ACE + RANSAC
+  # 0.20 / 0.47 / 0.37 m median, 2,048 0.16 / 0.32 / 0.17 m (docs/benchmarks/ace.md)
+  epochs: 32
 ransac:
   max_tries: 1000  # per hypothesis; bounds the time spent on a hopeless map
 pretrain:  # weights/ace_encoder_synth.pt: this, then 1800 and 4000 more steps (docs/benchmarks/ace.md has the commands)

@@ -1,9 +1,9 @@
-# synth-bench: the synthetic benchmark (CPU, about an hour end to end). See BENCHMARKS.md.
+# synth-bench: the synthetic benchmark on indoor scenes (CPU, about an hour end to end). See BENCHMARKS.md.
 # Sizes only differ from the paper's; the method is the same. The estimate per stage is in
 # docs/benchmarks/accuracy.md; `benchmarks/accuracy.py synth-bench` runs it and prints the tables.
 run:
   name: synth-bench
-  dataset: ./data/synth-bench
+  dataset: ./data/synth-bench-indoor  # the courtyard scenes of the same ids live in ./data/synth-bench
   layout: mapfree
   # 28 training scenes (both directions: 56 heads; 52 feed the regressor, the 4 of train.val_scenes
   # validate it) and 4 held-out scenes that are mapped (orig head) and evaluated only, never seen by
@@ -11,7 +11,8 @@ run:
   train_scenes: []  # = every scene not in eval_scenes
   eval_scenes: [s00028, s00029, s00030, s00031]
 
-synth:  # 32 scenes x 2 scans x 40 frames at 180x240: a few minutes on 2 cores
+synth:  # 32 furnished rooms x 2 scans x 40 frames at 180x240: a few minutes on 2 cores
+  world: indoor  # docs/synthetic_world.md; the courtyard family's rows: synth-bench-courtyard
   scenes: 32
   frames_per_scan: 40
   width: 180

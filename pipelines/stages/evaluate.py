@@ -5,7 +5,9 @@ by each method from the same scene coordinates (encoder + head computed once per
 
 * ``ace``: RANSAC + refinement on the scene coordinates (:func:`marepo.ace.ransac.relocalize`);
 * ``marepo``: the trained regressor (``train/<name>/regressor.pt``), given the head's mean;
-* ``marepo_s``: the scene's fine-tuned regressor (``finetune/<scene>/regressor.pt``) where one exists.
+* ``marepo_s``: the scene's fine-tuned regressor (``finetune/<scene>/regressor.pt``) where one exists;
+* ``constant``: one pose for every frame, the mean of the mapping scan's poses (the floor a regressor
+  must beat: a network that ignores the image scores this).
 
 Outputs under ``eval/``: ``report.json`` (per method: per-scene metrics and their mean over scenes,
 :mod:`marepo.metrics`, the mean per evaluation dataset, and per scene the Map-free benchmark's numbers,
@@ -33,7 +35,7 @@ from marepo.ace.ransac import relocalize
 from marepo.checkpoints import load_ace_encoder, load_ace_head
 from marepo.datasets import read_scene
 from marepo.device import Precision, autocast, pick_device
-from marepo.geometry import scene_coordinates_from_depth
+from marepo.geometry import mean_pose_c2w, scene_coordinates_from_depth
 from marepo.image import load_frame_depth, load_frame_gray, native_pose, orient_scene, preprocess
 from marepo.logs import progress
 from marepo.ace.quality import reprojection_inliers
@@ -43,18 +45,19 @@ from pipelines.stages import plots
 from pipelines.stages.generate import ENCODER_KEY, head_key, require_depth
 from pipelines.store.dataset_source import RunDatasets, open_scene
 from pipelines.stages.pose_files import ace_pose_lines, marepo_pose_lines
-from pipelines.store.units import query_scan_index, resolve_scenes
+from pipelines.store.units import map_scan_index, query_scan_index, resolve_scenes
 from pipelines.stages.variants import original
 
 log = logging.getLogger(__name__)
 
 STAGE_FOLDER = "eval"
-METHOD_NAMES = {"ace": "ACE + RANSAC", "marepo": "marepo", "marepo_s": "marepo_S"}
+METHOD_NAMES = {"ace": "ACE + RANSAC", "marepo": "marepo", "marepo_s": "marepo_S", "constant": "constant pose"}
 # One line per table row, printed under the table so that it reads without the docs.
 METHOD_MEANINGS = {
     "ace": "the scene's own ACE head, pose by RANSAC + P3P on its coordinates: the per-scene baseline",
     "marepo": "the regressor trained on the training scenes' heads, on this unseen scene's head, no fine-tuning",
     "marepo_s": "marepo fine-tuned on this scene's mapping scan (stage finetune), then the same query scan",
+    "constant": "the mean of the mapping scan's poses (which the map knows) for every query frame: the floor",
 }
 INTERPRETING_DOC = "docs/benchmarks/accuracy.md"
 
@@ -63,7 +66,7 @@ INTERPRETING_DOC = "docs/benchmarks/accuracy.md"
 class EvaluateConfig:
     """What the evaluation runs and on what device (the paper evaluates every query frame)."""
 
-    methods: list[str] = field(default_factory=lambda: ["ace", "marepo", "marepo_s"])
+    methods: list[str] = field(default_factory=lambda: ["ace", "marepo", "marepo_s", "constant"])
     batch_size: int = 8
     device: str = "auto"
     precision: Precision = "fp32"  # encoder + head (marepo.device); the regressor has its own
@@ -183,6 +186,11 @@ def evaluate_frames(scene, coordinates, mean_13: torch.Tensor, regressors: dict[
             confidence[name][start:start + len(chunk)] = consistent_cells(sc_b3hw.cpu(), K_n33, mask_b1hw,
                                                                           poses[name][start:start + len(chunk)],
                                                                           cfg.ransac)
+    if "constant" in ecfg.methods:
+        constant_c2w_44 = mean_pose_c2w(np.stack([f.pose_c2w_44 for f in scene.scans[map_scan_index("orig")].frames]))
+        poses["constant"] = np.broadcast_to(constant_c2w_44, (len(frames), 4, 4)).copy()
+        confidence["constant"] = np.zeros(len(frames))
+        seconds["constant"] = 0.0  # no computation per frame: the table prints no fps for it
     return SceneResult(scene.scene_id, [f.frame_id for f in frames], np.stack([f.pose_c2w_44 for f in frames]),
                        poses, seconds, [f.image_path.name for f in frames], [f.quarter_turns for f in frames],
                        confidence, np.stack([f.K_33 for f in frames]))
@@ -226,8 +234,8 @@ def table_markdown(report: dict) -> str:
               "|" + "---|" * (len(names) + 2)]
     for m in methods:
         avg = report["methods"][m]["average"]
-        lines.append(f"| {METHOD_NAMES[m]} | " + " | ".join(f"{avg['pct'][n]:.1f}" for n in names) +
-                     f" | {avg['fps']:.1f} |")
+        fps = "-" if m == "constant" else f"{avg['fps']:.1f}"
+        lines.append(f"| {METHOD_NAMES[m]} | " + " | ".join(f"{avg['pct'][n]:.1f}" for n in names) + f" | {fps} |")
     lines += ["", "Rows (each method localises every query frame of the held-out scenes):"]
     lines += [f"- {METHOD_NAMES[m]}: {METHOD_MEANINGS[m]}" for m in methods]
     lines += ["- columns: median camera-position (cm) / orientation (deg) error; % of query frames within "

@@ -7,6 +7,7 @@ rays of the 16x16-pixel tiles its bounding sphere touches (no per-pixel Python),
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from dataclasses import dataclass
 
@@ -44,6 +45,24 @@ class Lighting:
         return Lighting(sun_dir=sun_dir, sun=float(rng.uniform(0.7, 1.1)), ambient=float(rng.uniform(0.3, 0.5)),
                         gain=float(rng.uniform(0.75, 1.3)), gamma=float(rng.uniform(0.85, 1.15)),
                         white_balance=rng.uniform(0.92, 1.08, 3).astype(F32), vignette=float(rng.uniform(0.0, 0.3)))
+
+    @staticmethod
+    def indoor(rng: np.random.Generator, like: "Lighting | None" = None) -> "Lighting":
+        """Room light: the ceiling lamps as one steep key light plus strong ambient (light bounced off walls).
+
+        ``like`` gives another visit under the same lamps: only the camera's auto exposure (+-10 %) and
+        white balance (+-3 % per channel) change, as between two 7-Scenes or Map-free indoor recordings.
+        """
+        if like is not None:
+            return dataclasses.replace(like, gain=like.gain * float(rng.uniform(0.9, 1.1)),
+                                       white_balance=(like.white_balance * rng.uniform(0.97, 1.03, 3)).astype(F32))
+        azimuth = rng.uniform(0, 2 * np.pi)
+        elevation = rng.uniform(np.radians(55), np.radians(80))
+        lamp_dir = np.array([np.cos(azimuth) * np.cos(elevation), np.sin(azimuth) * np.cos(elevation),
+                             np.sin(elevation)], dtype=F32)
+        return Lighting(sun_dir=lamp_dir, sun=float(rng.uniform(0.45, 0.7)), ambient=float(rng.uniform(0.5, 0.7)),
+                        gain=float(rng.uniform(0.9, 1.2)), gamma=float(rng.uniform(0.9, 1.1)),
+                        white_balance=rng.uniform(0.94, 1.06, 3).astype(F32), vignette=float(rng.uniform(0.0, 0.2)))
 
 
 TILE = 16  # pixels per tile side for the primary-ray culling
@@ -121,7 +140,7 @@ def trace_primary(world: World, o_3: np.ndarray, rays: RayBundle) -> tuple[np.nd
 
 
 def occluded(world: World, o_n3: np.ndarray, dir_3: np.ndarray) -> np.ndarray:
-    """Whether each ray from ``o_n3`` towards ``dir_3`` (shared, unit) hits something other than the ground."""
+    """Whether each ray from ``o_n3`` towards ``dir_3`` (shared, unit) hits a primitive that casts shadows."""
     # Parallel rays: a bounding sphere is a disc in the plane perpendicular to the direction.
     helper = np.array([1.0, 0.0, 0.0]) if abs(dir_3[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
     e1 = np.cross(dir_3, helper)
@@ -129,7 +148,7 @@ def occluded(world: World, o_n3: np.ndarray, dir_3: np.ndarray) -> np.ndarray:
     e2 = np.cross(dir_3, e1)
     a, b, along = o_n3 @ e1.astype(F32), o_n3 @ e2.astype(F32), o_n3 @ dir_3.astype(F32)
     blocked = np.zeros(len(o_n3), dtype=bool)
-    for prim in world.primitives[1:]:
+    for prim in world.primitives[world.shadowless:]:
         centre, radius = prim.bound()
         ca, cb, calong = centre @ e1, centre @ e2, centre @ dir_3
         cand = ((a - F32(ca)) ** 2 + (b - F32(cb)) ** 2 <= F32(radius * radius)) & (along <= F32(calong + radius))

@@ -139,11 +139,37 @@ def blobs(u, v, fp_n, seed: int, freq: float, threshold: float) -> np.ndarray:
     return _smoothstep(F32(threshold - 0.04), F32(threshold + 0.04), n)
 
 
+def sparse_marks(u, v, fp_n, seed: int, cell_m: float, density: float) -> tuple[np.ndarray, np.ndarray]:
+    """Sharp-edged ellipses (paint spots, labels, stickers) in ``density`` of the cells of a ``cell_m`` grid.
+
+    ``(coverage_n in [0, 1], tone_n in [0, 1) per mark)``. Each mark lies inside its own cell, with
+    position, size, shape and orientation hashed from the cell, so no two marks repeat; marks smaller
+    than about a pixel fade to their area mean.
+    """
+    cu, cv = np.floor(u / F32(cell_m)), np.floor(v / F32(cell_m))
+    iu, iv = cu.astype(np.int64), cv.astype(np.int64)
+    present = _hash01(iu, iv, seed) < F32(density)
+    radius = F32(0.12) + F32(0.2) * _hash01(iu, iv, seed + 1)            # major semi-axis, in cells
+    aspect = F32(0.25) + F32(0.75) * _hash01(iu, iv, seed + 2)
+    angle = F32(np.pi) * _hash01(iu, iv, seed + 3)
+    du = u / F32(cell_m) - cu - (radius + (F32(1) - F32(2) * radius) * _hash01(iu, iv, seed + 4))
+    dv = v / F32(cell_m) - cv - (radius + (F32(1) - F32(2) * radius) * _hash01(iu, iv, seed + 5))
+    c, s = np.cos(angle), np.sin(angle)
+    a, b = du * c + dv * s, (dv * c - du * s) / aspect
+    dist_m = (np.sqrt(a * a + b * b) - radius) * F32(cell_m) * aspect    # ~ metres to the edge, < 0 inside
+    blur = np.maximum(fp_n, F32(1e-4))
+    inside = F32(1) - _smoothstep(-blur, blur, dist_m)
+    fade = lod_weight(1.0 / (0.3 * cell_m), fp_n)
+    mean = F32(density * np.pi * 0.22 ** 2 * 0.62)  # expected coverage: mean area of a mark per cell
+    coverage = np.where(present, inside, F32(0)) * fade + mean * (F32(1) - fade)
+    return coverage, _hash01(iu, iv, seed + 6)
+
+
 @dataclass
 class Material:
     """A procedural surface: palette, one structured pattern and multi-scale noise."""
 
-    kind: str                 # "bricks", "tiles", "stripes", "checker", "blobs", "noise"
+    kind: str                 # "bricks", "tiles", "stripes", "checker", "blobs", "noise", "marks"
     colours: np.ndarray       # (4, 3) float32 linear RGB palette
     seed: int
     base_freq: float          # cycles/m of the coarsest noise octave
@@ -167,6 +193,15 @@ class Material:
         elif self.kind == "noise":
             spots = fbm(u, v, fp_n, self.seed + 3, self.pattern_freq, 5)
             albedo = albedo + (c[2] - albedo) * (F32(self.strength) * spots[:, None])
+        elif self.kind == "marks":  # non-repeating noise with sparse sharp marks at two scales (indoor)
+            spots = fbm(u, v, fp_n, self.seed + 3, self.pattern_freq, 5)
+            albedo = albedo + (c[2] - albedo) * (F32(self.strength) * spots[:, None])
+            for k, (cell_m, density) in enumerate(((self.cell_w, 0.35), (self.cell_w / 3.5, 0.3))):
+                marks, tone = sparse_marks(u, v, fp_n, self.seed + 17 + 7 * k, cell_m, density)
+                # Dark or light marks in the surface's accent colour: the contrast of print, stains and labels.
+                dark, light = c[3 - k] * F32(0.15), F32(0.45) + F32(0.55) * c[3 - k]
+                mark_colour = np.where(tone[:, None] < F32(0.5), dark, light)
+                albedo = albedo + (mark_colour - albedo) * marks[:, None]
         else:
             if self.kind == "stripes":
                 p = stripes(u, v, fp_n, self.pattern_freq, self.angle)
@@ -197,6 +232,15 @@ def scene_palette(rng: np.random.Generator, n: int = 10) -> np.ndarray:
 KINDS_WALL = ("bricks", "tiles", "stripes", "noise", "blobs", "checker")
 KINDS_OBJECT = ("stripes", "checker", "blobs", "noise", "tiles", "bricks")
 KINDS_GROUND = ("tiles", "noise", "blobs", "bricks")
+
+
+def indoor_material(rng: np.random.Generator, palette: np.ndarray) -> Material:
+    """A "marks" surface (indoor world): its own seed, so no two surfaces of a scene share a pattern."""
+    colours = palette[rng.choice(len(palette), size=4, replace=False)]
+    return Material(kind="marks", colours=colours.astype(F32), seed=int(rng.integers(1, 2**31 - 1)),
+                    base_freq=float(rng.uniform(0.3, 1.0)), pattern_freq=float(rng.uniform(1.5, 5.0)),
+                    angle=0.0, cell_w=float(rng.uniform(0.15, 0.35)), cell_h=0.0,
+                    strength=float(rng.uniform(0.4, 0.8)))
 
 
 def random_material(rng: np.random.Generator, palette: np.ndarray, kinds: tuple[str, ...]) -> Material:

@@ -1,7 +1,8 @@
 """Hand-held camera paths around the central object (world frame z up; poses c2w, OpenCV camera axes).
 
-Scan 0 orbits the focus along an arc; scan 1 is either another arc that overlaps it (other radius,
-height and direction) or a walk along a straight line past the object. Both look at (a wandering
+Courtyard (:func:`scan_poses`): scan 0 orbits the focus along an arc; scan 1 is either another arc that
+overlaps it (other radius, height and direction) or a walk along a straight line past the object.
+Indoor (:func:`revisit_scan_poses`): scan 1 revisits part of scan 0's arc from nearby viewpoints. Both look at (a wandering
 point near) the focus, with smooth height, distance, roll and pitch variation: different paths that see
 the same part of the scene, like Map-free's mapping and query scans.
 """
@@ -78,10 +79,39 @@ def scan_poses(rng: np.random.Generator, world: World, n_frames: int) -> tuple[n
             s, xy = _walk(rng, n_frames, world, start0 + span0 * rng.uniform(0.3, 0.7),
                           rng.uniform(r_min * 1.05, (r_min + r_max) / 2))
             height = rng.uniform(1.2, 1.8)
-        z = height + smooth_wobble(rng, s, 0.25) + smooth_wobble(rng, s, 0.01, cycles=20)
-        centre = np.concatenate([xy, z[:, None]], axis=1)
-        target = np.stack([world.focus[0] + smooth_wobble(rng, s, 0.6), world.focus[1] + smooth_wobble(rng, s, 0.6),
-                           world.focus[2] * rng.uniform(0.6, 1.2) + smooth_wobble(rng, s, 0.4)], axis=1)
-        roll = smooth_wobble(rng, s, np.radians(4)) + smooth_wobble(rng, s, np.radians(0.6), cycles=15)
-        poses.append(look_at_c2w(centre, target, roll))
+        poses.append(_hand_held(rng, world, s, xy, height))
+    return poses[0], poses[1]
+
+
+def _hand_held(rng, world: World, s: np.ndarray, xy: np.ndarray, height: float) -> np.ndarray:
+    """c2w poses along the ground path ``xy``: height bob and shake, a gaze wandering near the focus, roll."""
+    z = height + smooth_wobble(rng, s, 0.25) + smooth_wobble(rng, s, 0.01, cycles=20)
+    centre = np.concatenate([xy, z[:, None]], axis=1)
+    target = np.stack([world.focus[0] + smooth_wobble(rng, s, 0.6), world.focus[1] + smooth_wobble(rng, s, 0.6),
+                       world.focus[2] * rng.uniform(0.6, 1.2) + smooth_wobble(rng, s, 0.4)], axis=1)
+    roll = smooth_wobble(rng, s, np.radians(4)) + smooth_wobble(rng, s, np.radians(0.6), cycles=15)
+    return look_at_c2w(centre, target, roll)
+
+
+def revisit_scan_poses(rng: np.random.Generator, world: World, n_frames: int) -> tuple[np.ndarray, np.ndarray]:
+    """Indoor scans: a mapping arc and a query that revisits part of it from nearby viewpoints.
+
+    Scan 1 covers 40-60 % of scan 0's arc, in either direction, 0-0.2 m nearer or farther and 0-0.2 m
+    higher or lower, as a 7-Scenes test sequence walks the room of its training sequences again.
+    """
+    r_min, r_max = world.free_radius
+    start0 = rng.uniform(0, 2 * np.pi)
+    span0 = rng.uniform(np.radians(150), np.radians(270)) * rng.choice([-1.0, 1.0])
+    radius0, height0 = rng.uniform(r_min, r_max), rng.uniform(1.2, 1.6)
+    first = rng.uniform(0.05, 0.35)
+    last = first + rng.uniform(0.4, 0.6)
+    if rng.uniform() < 0.5:
+        first, last = last, first  # walk the revisited part the other way round
+    radius1 = float(np.clip(radius0 + rng.uniform(-0.2, 0.2), r_min, r_max))
+    height1 = height0 + rng.uniform(-0.2, 0.2)
+    poses = []
+    for start, span, radius, height in ((start0, span0, radius0, height0),
+                                        (start0 + span0 * first, span0 * (last - first), radius1, height1)):
+        s, xy, height = _orbit(rng, n_frames, world, start, span, radius, height)
+        poses.append(_hand_held(rng, world, s, xy, height))
     return poses[0], poses[1]

@@ -168,12 +168,13 @@ class Sphere:
 class World:
     """Everything needed to render one scene."""
 
-    primitives: list                       # [0] is the ground plane (it casts no shadows: the sun is above it)
+    primitives: list                       # the first `shadowless` ones cast no shadows (ground; a room's shell)
     focus: np.ndarray                      # the central object's centre (trajectories look here)
     free_radius: tuple[float, float]       # annulus (min, max) kept free of objects for the cameras
     sky_horizon: np.ndarray = field(default_factory=lambda: np.array([0.75, 0.82, 0.9], dtype=F32))
     sky_zenith: np.ndarray = field(default_factory=lambda: np.array([0.25, 0.4, 0.75], dtype=F32))
     sky_seed: int = 0
+    shadowless: int = 1                    # the ground plane: the sun is above it
 
 
 def _v(*xs) -> np.ndarray:

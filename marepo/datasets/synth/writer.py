@@ -6,7 +6,7 @@ hidden temporary folder and renamed into place with a completion marker (``.synt
 settings' fingerprint; a scene whose marker matches is skipped, any other content is replaced.
 
 The written world frame is the camera of the first mapping frame (identity pose, as Map-free's
-reference frame); the renderer's internal frame (z up, courtyard centre) is not exposed.
+reference frame); the renderer's internal frame (z up, courtyard or room centre) is not exposed.
 """
 
 from __future__ import annotations
@@ -23,8 +23,9 @@ import numpy as np
 from marepo.datasets import LAYOUTS
 from marepo.datasets.scene import Frame, Scan, Scene
 from marepo.datasets.synth.config import SynthConfig
+from marepo.datasets.synth.indoor import build_room
 from marepo.datasets.synth.raycast import Lighting, render
-from marepo.datasets.synth.trajectory import scan_poses
+from marepo.datasets.synth.trajectory import revisit_scan_poses, scan_poses
 from marepo.datasets.synth.world import build_world
 from marepo.geometry import invert_pose, make_K
 from marepo.logs import progress
@@ -70,10 +71,16 @@ def generate_scene(cfg: SynthConfig, layout: str, out_root: Path | str, index: i
 
     seeds = np.random.SeedSequence([cfg.seed, index]).spawn(4)
     world_rng, path_rng, light_rng, cam_rng = (np.random.default_rng(s) for s in seeds)
-    world = build_world(world_rng, cfg.extent_m, cfg.objects)
-    scans_c2w = scan_poses(path_rng, world, cfg.frames_per_scan)
-    light0 = Lighting.random(light_rng)
-    lights = [light0, Lighting.random(light_rng, like=light0) if cfg.relight_query else light0]
+    if cfg.world == "indoor":
+        world = build_room(world_rng, cfg.objects)
+        scans_c2w = revisit_scan_poses(path_rng, world, cfg.frames_per_scan)
+        lighting = Lighting.indoor
+    else:
+        world = build_world(world_rng, cfg.extent_m, cfg.objects)
+        scans_c2w = scan_poses(path_rng, world, cfg.frames_per_scan)
+        lighting = Lighting.random
+    light0 = lighting(light_rng)
+    lights = [light0, lighting(light_rng, like=light0) if cfg.relight_query else light0]
     width, height = cfg.image_size(layout)
     focal = min(width, height) * float(cam_rng.uniform(1.0, 1.25))
     K_33 = make_K(focal, focal, width / 2.0, height / 2.0)

@@ -1,0 +1,8 @@
+# synth-bench-courtyard: synth-bench on the hard courtyard family (repeating facades, sky, the query
+# relit and far from the mapping scan), as BENCHMARKS.md's rows before the indoor family. See BENCHMARKS.md.
+base: synth-bench
+run:
+  name: synth-bench-courtyard
+  dataset: ./data/synth-bench  # the folder synth-bench used before the indoor family: its scenes stay valid
+synth:
+  world: courtyard

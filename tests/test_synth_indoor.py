@@ -1,0 +1,103 @@
+"""The indoor world family (``synth.world: indoor``) and the courtyard family's output pinned unchanged."""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+
+import numpy as np
+import pytest
+
+from marepo.datasets import load_depth, read_scene
+from marepo.datasets.synth import SynthConfig, generate_dataset
+from marepo.datasets.synth.indoor import build_room
+from marepo.datasets.synth.raycast import Lighting
+from marepo.datasets.synth.trajectory import revisit_scan_poses
+from test_synth import reproject
+
+INDOOR = SynthConfig(world="indoor", scenes=1, frames_per_scan=8, width=90, height=120, objects=7, seed=3)
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    root = generate_dataset(INDOOR, "mapfree", tmp_path_factory.mktemp("indoor"))
+    return read_scene(root / "s00000", "mapfree")
+
+
+def _room_and_scans(seed: int):
+    """The room and scans of scene ``seed`` in the renderer's own frame (as the writer draws them)."""
+    world_seed, path_seed, _, _ = np.random.SeedSequence([0, seed]).spawn(4)
+    world = build_room(np.random.default_rng(world_seed), 7)
+    return world, revisit_scan_poses(np.random.default_rng(path_seed), world, 40)
+
+
+def test_indoor_frames_see_the_closed_room_and_agree_between_scans(scene):
+    for scan in scene.scans:
+        assert len(scan.frames) == 8
+        for frame in scan.frames[::3]:
+            depth = load_depth(frame.depth_path)
+            assert depth.shape == (120, 90)
+            # No sky in a room, no camera inside furniture, nothing beyond the room's diagonal.
+            assert depth.min() > 0.2 and depth.max() < 8.0, (depth.min(), depth.max())
+    results = [reproject(a, b) for a in scene.scans[0].frames[::2] for b in scene.scans[1].frames[::2]]
+    assert max(c for _, c, visible, *_ in results if visible > 0.2) < 0.02
+    assert max(agree * visible for agree, _, visible, *_ in results) > 0.5  # the query revisits the mapped area
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_cameras_stay_in_the_room_and_the_query_revisits_nearby(seed):
+    world, (map_c2w, query_c2w) = _room_and_scans(seed)
+    floor, ceiling = world.primitives[0], world.primitives[1]
+    centres = np.concatenate([map_c2w, query_c2w])[:, :3, 3]
+    assert (np.abs(centres[:, 0]) < floor.half_u).all() and (np.abs(centres[:, 1]) < floor.half_v).all()
+    assert (centres[:, 2] > 0.5).all() and (centres[:, 2] < ceiling.centre[2]).all()
+    r_xy = np.linalg.norm(centres[:, :2] - world.focus[:2], axis=1)
+    assert (r_xy >= world.free_radius[0] - 1e-6).all() and (r_xy <= world.free_radius[1] + 1e-6).all()
+    # Every query camera is near some mapping camera (7-Scenes test sequences revisit the mapped room).
+    gaps = np.linalg.norm(query_c2w[:, None, :3, 3] - map_c2w[None, :, :3, 3], axis=-1).min(axis=1)
+    assert gaps.max() < 0.6 and gaps.max() > 0.05, gaps.max()
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_no_texture_is_reused_within_a_room(seed):
+    world, _ = _room_and_scans(seed)
+    materials = [p.material for p in world.primitives]
+    assert len(materials) >= 6 + 5  # shell, table (slab + legs) and more
+    assert {m.kind for m in materials} == {"marks"}  # non-periodic: no bricks, tiles, stripes or checkers
+    assert len({m.seed for m in materials}) == len(materials)
+
+
+def test_indoor_revisit_changes_only_exposure_and_white_balance_mildly():
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        first = Lighting.indoor(rng)
+        second = Lighting.indoor(rng, like=first)
+        assert np.array_equal(second.sun_dir, first.sun_dir)  # the same lamps
+        assert (second.sun, second.ambient, second.gamma, second.vignette) == (
+            first.sun, first.ambient, first.gamma, first.vignette)
+        assert 0.9 <= second.gain / first.gain <= 1.1
+        assert np.all(np.abs(second.white_balance / first.white_balance - 1) <= 0.03 + 1e-6)
+
+
+def test_world_is_validated_and_fingerprinted():
+    with pytest.raises(ValueError, match="world: expected 'courtyard' or 'indoor', got 'garden'"):
+        SynthConfig(world="garden").validate()
+    courtyard = SynthConfig()
+    assert courtyard.scene_fingerprint("mapfree", 0) != dataclasses.replace(
+        courtyard, world="indoor").scene_fingerprint("mapfree", 0)
+
+
+def test_courtyard_scenes_are_unchanged_by_the_indoor_family(tmp_path):
+    """Fingerprints and bytes computed before the indoor family existed (commit 20e7516): the courtyard
+    data sets, their completion markers and every number measured on them stay valid."""
+    cfg = SynthConfig()
+    assert cfg.scene_fingerprint("mapfree", 0) == "39aaf7a07d22a979"
+    assert cfg.scene_fingerprint("dsac", 3) == "1a2cdf31a588d49b"
+    assert dataclasses.replace(cfg, relight_query=False).scene_fingerprint("mapfree", 0) == "016dc205d0cebd5d"
+    root = generate_dataset(SynthConfig(scenes=2, frames_per_scan=4, width=64, height=80, objects=7), "mapfree",
+                            tmp_path)
+    digest = hashlib.sha256()
+    for path in sorted(p for p in root.rglob("*") if p.is_file()):
+        digest.update(path.name.encode())
+        digest.update(path.read_bytes())
+    assert digest.hexdigest() == "1531204f026d5c762a0c20f3a08b794a58f3561a6b53bd1fc9f6507e023c3f05"
