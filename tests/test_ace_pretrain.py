@@ -63,3 +63,12 @@ def test_time_budget_sizes_the_schedule_from_the_measured_rate(scenes, tmp_path)
     _, stats = pretrain_encoder(scenes, cfg, torch.device("cpu"))
     assert CALIBRATION_STEPS < stats["steps"] < 100_000
     assert stats["seconds"] < 3 * cfg.time_budget_s  # the rate estimate is rough, never off by 3x
+
+
+def test_bf16_pretraining_autocasts_and_keeps_fp32_master_weights(scenes, tmp_path):
+    encoder, bf16 = pretrain_encoder(scenes, tiny(tmp_path, steps=2, precision="bf16"), torch.device("cpu"))
+    _, fp32 = pretrain_encoder(scenes, tiny(tmp_path, steps=2, precision="fp32"), torch.device("cpu"))
+    assert all(p.dtype == torch.float32 for p in encoder.parameters())
+    # Same seed, same images: only the autocast dtype differs, so the losses differ a little.
+    assert bf16["first_loss_m"] != fp32["first_loss_m"]
+    assert bf16["first_loss_m"] == pytest.approx(fp32["first_loss_m"], rel=0.05)

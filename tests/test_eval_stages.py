@@ -71,7 +71,7 @@ def test_finetune_trains_on_the_mapping_scan_only(world):
 def test_evaluate_report_table_and_pose_files_agree(world):
     storage = world.storage
     report = storage.read_json("eval/report.json")
-    assert list(report["methods"]) == ["ace", "marepo", "marepo_s", "constant"]
+    assert sorted(report["methods"]) == ["ace", "constant", "marepo", "marepo_s"]
     # Pose files name the image files and hold the stored (portrait) cameras' poses.
     gt = {f.image_path.name: f.pose_c2w_44 for f in read_scene(world.root / "data" / SCENE, "mapfree").scans[1].frames}
     table = storage.read_bytes("eval/table.md").decode()

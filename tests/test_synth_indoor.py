@@ -13,6 +13,7 @@ from marepo.datasets.synth import SynthConfig, generate_dataset
 from marepo.datasets.synth.indoor import build_room
 from marepo.datasets.synth.raycast import Lighting
 from marepo.datasets.synth.trajectory import revisit_scan_poses
+from pipelines.config import load_config
 from test_synth import reproject
 
 INDOOR = SynthConfig(world="indoor", scenes=1, frames_per_scan=8, width=90, height=120, objects=7, seed=3)
@@ -101,3 +102,14 @@ def test_courtyard_scenes_are_unchanged_by_the_indoor_family(tmp_path):
         digest.update(path.name.encode())
         digest.update(path.read_bytes())
     assert digest.hexdigest() == "1531204f026d5c762a0c20f3a08b794a58f3561a6b53bd1fc9f6507e023c3f05"
+
+
+def test_presets_pick_the_families():
+    assert load_config("demo").synth.world == "indoor"
+    bench, courtyard = load_config("synth-bench"), load_config("synth-bench-courtyard")
+    assert bench.synth.world == "indoor"
+    # The courtyard table's settings are synth-bench's in all but the world, in their own folders.
+    assert courtyard.synth == dataclasses.replace(bench.synth, world="courtyard")
+    assert courtyard.run.dataset != bench.run.dataset and courtyard.run.name != bench.run.name
+    assert (courtyard.mapping, courtyard.regressor, courtyard.pretrain) == (bench.mapping, bench.regressor,
+                                                                            bench.pretrain)
