@@ -30,12 +30,13 @@ from pipelines.config import load_config
 pytestmark = pytest.mark.slow
 
 CPU = torch.device("cpu")
-# Measured with the committed encoder (benchmarks/ace_demo.py, demo scene s00000, every 2nd query frame,
-# 2 threads; docs/benchmarks/ace.md): the demo head reaches 0.81 m / 12.5 deg median with a 0.57 mapping
-# inlier ratio; an untrained head 1.38 m / 110 deg and 0.0003. The gate sits between (~1.2x margin on
-# the errors, 1.4x on the inlier ratio). It is far from ACE's published accuracy: the encoder is the
-# project's own, pretrained for ~2 CPU-hours on 16 synthetic scenes (the official one is not available).
-THRESHOLDS = QualityThresholds(max_median_t_m=1.0, max_median_r_deg=15.0, min_inlier_ratio=0.4)
+# Measured with the committed encoder (benchmarks/ace_demo.py, demo scene s00000 of the indoor world,
+# 2,048 mapping iterations, every 2nd query frame, 2 threads; docs/benchmarks/ace.md): the demo head
+# reaches 0.16 m / 4.5 deg median with a 0.39 mapping inlier ratio (on the courtyard scene before:
+# 0.81 m / 12.5 deg); an untrained head fails by far. The gate keeps a ~1.3x margin on each. It is far
+# from ACE's published accuracy: the encoder is the project's own, pretrained for ~2 CPU-hours on 16
+# synthetic scenes (the official one is not available).
+THRESHOLDS = QualityThresholds(max_median_t_m=0.2, max_median_r_deg=6.0, min_inlier_ratio=0.3)
 
 
 @pytest.fixture(scope="module")
@@ -79,8 +80,8 @@ def test_untrained_head_fails_the_same_gate(demo, scene):
     report = query_report(head, encoder, scene, cfg, every=5)  # a hopeless map costs the full RANSAC budget
     print("untrained head:", report)
     assert not report["passed"]
-    # Measured: 1.38 m / 110 deg, inlier ratio 0.0003 (a mean-centred untrained head still places the
-    # camera near the map, so rotation and inliers are what separate it by far).
+    # On the courtyard scene: 1.38 m / 110 deg, inlier ratio 0.0003 (a mean-centred untrained head still
+    # places the camera near the map, so rotation and inliers are what separate it by far).
     assert report["median_r_deg"] > 3 * THRESHOLDS.max_median_r_deg
     assert report["inlier_ratio"] < 0.1 * THRESHOLDS.min_inlier_ratio
 
@@ -117,7 +118,7 @@ def oracle_buffer(frames, cfg, visits: int, gen: torch.Generator) -> TrainingBuf
     """A training buffer of augmented mapping views whose features are random Fourier features of each
     cell's true world point (from the rendered depth): what a perfect encoder could provide."""
     rng = np.random.default_rng(0)
-    proj_3F = torch.randn(3, 256, generator=gen) * 1.5  # wavelengths ~0.7 m in a 7.5 m world
+    proj_3F = torch.randn(3, 256, generator=gen) * 1.5  # wavelengths ~0.7 m in a 4-6 m room
     feats, uvs, views, w2c, Ks, K_invs = [], [], [], [], [], []
     for k in range(visits):
         f = frames[k % len(frames)]
