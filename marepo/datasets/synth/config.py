@@ -27,8 +27,9 @@ class SynthConfig:
     frames_per_scan: int = 500
     width: int = 540           # Map-free portrait frame; the dsac layout swaps to landscape
     height: int = 720
-    # Courtyard only (rooms draw their size from 7-Scenes' range): half-size of the courtyard (walls at about +-extent_m); cameras stay within 0.65 extent_m of its
-    # centre, so with 7.5 m every camera is within 10 m of the first one (Map-free-like scale).
+    # Courtyard only (rooms draw their size from 7-Scenes' range): half-size of the courtyard (walls at
+    # about +-extent_m); cameras stay within 0.65 extent_m of its centre, so with 7.5 m every camera is
+    # within 10 m of the first one (Map-free-like scale).
     extent_m: float = 7.5
     objects: int = 9           # courtyard: boxes, cylinders, spheres; indoor: the table + pieces of furniture
     seed: int = 0              # scene i is generated from (seed, i) alone

@@ -9,6 +9,8 @@ were chosen are in docs/synthetic_world.md.
 
 from __future__ import annotations
 
+from functools import partial
+
 import numpy as np
 
 from marepo.datasets.synth.textures import indoor_material, scene_palette
@@ -39,7 +41,7 @@ def _shell(rng, palette, hx: float, hy: float, height: float) -> list:
 
 def _table(rng, palette, centre_xy, half_x: float, half_y: float, top_z: float, yaw: float) -> list:
     """A slab on four legs (local x/y half sizes, top surface at ``top_z``)."""
-    mat = lambda: indoor_material(rng, palette)  # noqa: E731 - one fresh material per part
+    mat = partial(indoor_material, rng, palette)  # one fresh material per part
     c, s = np.cos(yaw), np.sin(yaw)
     parts = [Box(_v(centre_xy[0], centre_xy[1], top_z - 0.025), _v(half_x, half_y, 0.025), yaw, mat())]
     for sx in (-1, 1):
@@ -76,7 +78,7 @@ def _centre_group(rng, palette) -> tuple[list, np.ndarray, float]:
 
 def _piece(rng, palette, kind: str, xy, yaw: float, depth: float, width: float) -> list:
     """One piece of wall furniture with its back to the wall; ``depth`` and ``width`` are half sizes."""
-    mat = lambda: indoor_material(rng, palette)  # noqa: E731 - one fresh material per part
+    mat = partial(indoor_material, rng, palette)  # one fresh material per part
     if kind == "cabinet":
         h = rng.uniform(0.35, 0.55)
         return [Box(_v(xy[0], xy[1], h), _v(width, depth, h), yaw, mat())]
