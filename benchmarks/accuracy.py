@@ -32,9 +32,8 @@ from marepo.checkpoints import load_ace_encoder, load_ace_head  # noqa: E402
 from marepo.datasets import read_scene  # noqa: E402
 from marepo.image import orient_scene  # noqa: E402
 from marepo.device import pick_device  # noqa: E402
-from marepo.geometry import mean_pose_c2w  # noqa: E402
 from marepo.logs import setup_logging  # noqa: E402
-from marepo.metrics import THRESHOLDS, SceneMetrics, average_over_scenes, pose_errors, scene_metrics  # noqa: E402
+from marepo.metrics import THRESHOLDS, SceneMetrics, average_over_scenes  # noqa: E402
 from marepo.regressor.checkpoint import load_marepo_regressor, save_marepo_regressor  # noqa: E402
 from orchestration.executor import run_generate_from_depth  # noqa: E402
 from orchestration.pipeline import run_pipeline  # noqa: E402
@@ -241,22 +240,21 @@ class _Bench:
         self.query_errors: list[dict] = []
 
     def scene(self, scene_id: str) -> None:
-        """Every method on one held-out scene: the comparison, the constant pose, the noise rows."""
+        """Every method on one held-out scene (the constant pose among them), then the noise rows."""
         cfg = self.cfg
         scene = orient_scene(read_scene(Path(cfg.run.dataset) / scene_id, cfg.run.layout), cfg.preprocess)
         map_frames = scene.scans[map_scan_index("orig")].frames
         source, mean_13, head_s = self._coordinates(scene_id, scene, map_frames)
         regressors, scratch_s = self._regressors(scene_id)
-        result = evaluate.evaluate_frames(scene, source, mean_13, regressors, _with_methods(cfg, ["ace", "marepo"]),
-                                          self.device)
+        result = evaluate.evaluate_frames(scene, source, mean_13, regressors,
+                                          _with_methods(cfg, ["ace", "marepo", "constant"]), self.device)
         extra_s = {"ace": 0.0, "marepo": 0.0, "marepo_s": self.finetune_s.get(scene_id), "per_scene": scratch_s,
-                   "marepo_true": 0.0}
-        for method in ("ace", *regressors):
+                   "marepo_true": 0.0, "constant": None}
+        for method in ("ace", *regressors, "constant"):
             self.metrics[method].append(result.metrics(method)[0])
             # From depth there is no head: only the per-scene regressor's training counts as mapping.
             known = extra_s[method] is not None and (head_s is not None or method == "per_scene")
             self.mapping[method].append((head_s or 0.0) + extra_s[method] if known else None)
-        self._constant_pose(scene_id, map_frames, result.poses_gt_c2w_n44)
         self._under_noise(scene_id, scene, source, mean_13)
         log.info("accuracy: scene %s done (query frames: %d)", scene_id, len(result.frame_names))
 
@@ -289,12 +287,6 @@ class _Bench:
         if self.true_regressor is not None:
             regressors["marepo_true"] = self.true_regressor.to(device).eval()
         return regressors, scratch_s
-
-    def _constant_pose(self, scene_id: str, map_frames, truth_c2w_n44: np.ndarray) -> None:
-        constant_c2w_44 = mean_pose_c2w(np.stack([f.pose_c2w_44 for f in map_frames]))
-        t_err, r_err = pose_errors(np.broadcast_to(constant_c2w_44, truth_c2w_n44.shape), truth_c2w_n44)
-        self.metrics["constant"].append(scene_metrics(scene_id, t_err, r_err))
-        self.mapping["constant"].append(None)
 
     def _under_noise(self, scene_id: str, scene, source, mean_13: torch.Tensor) -> None:
         """marepo (no fine-tuning) on the scene's coordinates with each noise level added."""

@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from eval_helpers import SCENE, tiny_eval_run
-from marepo.geometry import rotation_angle_deg
+from marepo.geometry import mean_pose_c2w, rotation_angle_deg
 from pipelines.stages import analysis
 from pipelines.stages.map_stage import report_key
 from pipelines.store.storage import Storage
@@ -73,7 +73,7 @@ def test_report_and_tables_have_every_method_and_noise_level(bench):
 def test_constant_pose_matches_its_definition_and_beats_an_untrained_regressor(bench):
     _, scene, _, report = bench
     avg = {m: r["average"] for m, r in report["methods"].items()}
-    mean_c2w = accuracy.mean_pose_c2w(np.stack([f.pose_c2w_44 for f in scene.scans[0].frames]))
+    mean_c2w = mean_pose_c2w(np.stack([f.pose_c2w_44 for f in scene.scans[0].frames]))
     assert np.allclose(mean_c2w[:3, :3] @ mean_c2w[:3, :3].T, np.eye(3)) and np.linalg.det(mean_c2w[:3, :3]) > 0
     truth = np.stack([f.pose_c2w_44 for f in scene.scans[1].frames])
     t_err = np.linalg.norm(truth[:, :3, 3] - mean_c2w[:3, 3], axis=1)

@@ -87,7 +87,9 @@ def test_evaluate_report_table_and_pose_files_agree(world):
         scene = result["scenes"][0]
         assert scene["median_t_m"] == pytest.approx(float(np.median(t_err)), abs=1e-6)
         assert scene["median_r_deg"] == pytest.approx(float(np.median(r_err)), abs=1e-4)
-        assert scene["fps"] > 0 and result["average"]["median_t_m"] == scene["median_t_m"]
+        # The constant pose computes nothing per frame: no fps (the table prints "-").
+        assert (scene["fps"] is None) if method == "constant" else (scene["fps"] > 0)
+        assert result["average"]["median_t_m"] == scene["median_t_m"]
         assert f"{scene['median_t_m'] * 100:.1f} / {scene['median_r_deg']:.2f}" in table
     for name in ("error_cdf.png", "trajectories_ace.png", "trajectories_marepo.png", "trajectories_marepo_s.png"):
         assert storage.read_bytes(f"eval/plots/{name}")[:4] == b"\x89PNG"

@@ -106,8 +106,9 @@ class SceneResult:
 
     def metrics(self, method: str) -> tuple[SceneMetrics, np.ndarray, np.ndarray]:
         t_err, r_err = pose_errors(self.poses_c2w[method], self.poses_gt_c2w_n44)
-        n = len(self.frame_names)
-        return scene_metrics(self.scene, t_err, r_err, fps=n / max(self.seconds[method], 1e-9)), t_err, r_err
+        seconds = self.seconds[method]  # 0 for a method that computes nothing per frame (constant): no fps
+        fps = len(self.frame_names) / seconds if seconds > 0 else None
+        return scene_metrics(self.scene, t_err, r_err, fps=fps), t_err, r_err
 
 
 def head_coordinates(head, encoder, cfg, device: torch.device):
@@ -190,7 +191,7 @@ def evaluate_frames(scene, coordinates, mean_13: torch.Tensor, regressors: dict[
         constant_c2w_44 = mean_pose_c2w(np.stack([f.pose_c2w_44 for f in scene.scans[map_scan_index("orig")].frames]))
         poses["constant"] = np.broadcast_to(constant_c2w_44, (len(frames), 4, 4)).copy()
         confidence["constant"] = np.zeros(len(frames))
-        seconds["constant"] = 0.0  # no computation per frame: the table prints no fps for it
+        seconds["constant"] = 0.0  # no computation per frame: no fps
     return SceneResult(scene.scene_id, [f.frame_id for f in frames], np.stack([f.pose_c2w_44 for f in frames]),
                        poses, seconds, [f.image_path.name for f in frames], [f.quarter_turns for f in frames],
                        confidence, np.stack([f.K_33 for f in frames]))
@@ -234,7 +235,7 @@ def table_markdown(report: dict) -> str:
               "|" + "---|" * (len(names) + 2)]
     for m in methods:
         avg = report["methods"][m]["average"]
-        fps = "-" if m == "constant" else f"{avg['fps']:.1f}"
+        fps = "-" if avg["fps"] is None else f"{avg['fps']:.1f}"
         lines.append(f"| {METHOD_NAMES[m]} | " + " | ".join(f"{avg['pct'][n]:.1f}" for n in names) + f" | {fps} |")
     lines += ["", "Rows (each method localises every query frame of the held-out scenes):"]
     lines += [f"- {METHOD_NAMES[m]}: {METHOD_MEANINGS[m]}" for m in methods]
