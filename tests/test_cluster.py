@@ -176,10 +176,12 @@ def test_pipeline_on_a_multi_node_cluster_survives_a_node_loss(cluster, mlflow_s
     held_node_id = _wait_for(lambda: _held_unit_node(run_storage), 600, f"{HELD_UNIT} to be held")
     (victim,) = [n for n in nodes if n.node_id == held_node_id]
     held_pid = run_storage.read_json(f"_running/{HELD_UNIT}.json")["pid"]
+    # The held worker goes down with its node, and first: killed after its raylet, it finished the unit on
+    # the dying node (attempt 1) in three runs in a row on 2026-12-18 -- a stopped process does not stay
+    # stopped when the parent that orphans its process group dies (the kernel sends SIGHUP + SIGCONT).
+    os.kill(held_pid, signal.SIGKILL)
     os.kill(victim.raylet_pid(), signal.SIGKILL)
     _wait_for(lambda: not victim.running(), 60, "the killed node's ray start to exit")
-    if _process_state(held_pid) == "T":  # the stopped worker cannot notice its raylet died
-        os.kill(held_pid, signal.SIGKILL)
     replacement = add_node(victim.node_ip)  # what an autoscaler does: a new node in its place
 
     status = _wait(client, submission)
