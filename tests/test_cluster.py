@@ -177,8 +177,8 @@ def test_pipeline_on_a_multi_node_cluster_survives_a_node_loss(cluster, mlflow_s
     (victim,) = [n for n in nodes if n.node_id == held_node_id]
     held_pid = run_storage.read_json(f"_running/{HELD_UNIT}.json")["pid"]
     # The held worker goes down with its node, and first: killed after its raylet, it finished the unit on
-    # the dying node (attempt 1) in three runs in a row on 2026-12-18 -- a stopped process does not stay
-    # stopped when the parent that orphans its process group dies (the kernel sends SIGHUP + SIGCONT).
+    # the dying node (attempt 1) in three runs in a row on 2026-12-18, likely because a stopped process does
+    # not stay stopped when the death of its parent orphans its process group (the kernel sends SIGCONT).
     os.kill(held_pid, signal.SIGKILL)
     os.kill(victim.raylet_pid(), signal.SIGKILL)
     _wait_for(lambda: not victim.running(), 60, "the killed node's ray start to exit")
