@@ -67,15 +67,12 @@ def held_out(cfg, run_storage: Storage, scene_id: str) -> dict:
     frames = scene.scans[query_scan_index("orig")].frames
     encoder = load_ace_encoder(io.BytesIO(run_storage.read_bytes(ENCODER_KEY))).eval()
     head = load_ace_head(io.BytesIO(run_storage.read_bytes(head_key(scene_id, "orig")))).eval()
-    sources = {"head": evaluate.head_coordinates(head, encoder, cfg, device),
-               "true": evaluate.depth_coordinates(cfg, device)}
-    out = {"gt_n44": np.stack([f.pose_c2w_44 for f in frames]), "mean_13": head.mean.reshape(1, 3).float()}
-    for name, source in sources.items():
-        batches = [source(frames[i:i + 8]) for i in range(0, len(frames), 8)]
-        out[name] = (torch.cat([b[0] for b in batches]),
-                     torch.as_tensor(np.concatenate([b[1] for b in batches]), dtype=torch.float32),
-                     None if batches[0][2] is None else torch.cat([b[2] for b in batches]))
-    out["head_coordinate_error"] = query_coordinate_error(cfg, sources["head"], frames, device)
+    head_maps = evaluate.head_coordinates(head, encoder, cfg, device)(frames)  # the encoder + head pass, once
+    out = {"gt_n44": np.stack([f.pose_c2w_44 for f in frames]), "mean_13": head.mean.reshape(1, 3).float(),
+           "head_coordinate_error": query_coordinate_error(cfg, lambda _: head_maps, frames, device)}
+    true_maps = evaluate.depth_coordinates(cfg, device)(frames)
+    for name, (sc_b3hw, K_n33, mask_b1hw) in (("head", head_maps), ("true", true_maps)):
+        out[name] = (sc_b3hw, torch.as_tensor(K_n33, dtype=torch.float32), mask_b1hw)
     constant = mean_pose_c2w(np.stack([f.pose_c2w_44 for f in scene.scans[map_scan_index("orig")].frames]))
     out["constant"] = _medians(np.broadcast_to(constant, out["gt_n44"].shape), out["gt_n44"])
     return out
@@ -115,11 +112,11 @@ def learning_curve(cfg, optim: RegressorOptimConfig, samples: dict, held: dict, 
     originals = np.flatnonzero(samples["variant"] == -1)
     fit_rows = originals[np.linspace(0, len(originals) - 1, min(FIT_FRAMES, len(originals))).astype(int)]
     marks = {round(steps * (i + 1) / evals) for i in range(evals)}
+    final = cfg.regressor.groups - 1 if optim.aux_loss else 0  # index of the final output's loss terms
     losses, curve, t0 = [], [], time.perf_counter()
     for step in range(1, steps + 1):
         rows = rng.choice(len(samples["variant"]), optim.batch_size, replace=False)
         terms = train_step(model, {k: samples[k][rows] for k in FIELDS}, optimizer, scheduler, generator, optim)
-        final = sorted(k for k in terms if k.startswith("t_"))[-1][2:]  # the last output's terms
         losses.append((terms[f"t_{final}"], terms[f"r_{final}"]))
         if step in marks:
             t_loss, r_loss = np.mean(losses[-LOSS_WINDOW:], axis=0)

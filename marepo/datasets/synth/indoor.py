@@ -14,7 +14,7 @@ from functools import partial
 import numpy as np
 
 from marepo.datasets.synth.textures import indoor_material, scene_palette
-from marepo.datasets.synth.world import F32, Box, Cylinder, Quad, Sphere, World, vec3
+from marepo.datasets.synth.world import F32, Box, Cylinder, Quad, Sphere, World, vec
 
 ROOM_HALF_X = (2.0, 2.6)     # metres: rooms of 4-5.2 m x 4.6-6 m x 2.4-2.8 m
 ROOM_HALF_Y = (2.3, 3.0)
@@ -25,25 +25,25 @@ CAMERA_CLEARANCE = 0.3       # metres kept between the cameras' annulus and any 
 
 def _shell(rng, palette, hx: float, hy: float, height: float) -> list:
     """Floor, ceiling and four walls, each its own material (quads are two-sided, orientation is free)."""
-    x, y, z = vec3(1, 0, 0), vec3(0, 1, 0), vec3(0, 0, 1)
-    return [Quad(vec3(0, 0, 0), x, y, hx, hy, indoor_material(rng, palette)),
-            Quad(vec3(0, 0, height), x, -y, hx, hy, indoor_material(rng, palette)),
-            Quad(vec3(0, -hy, height / 2), x, z, hx, height / 2, indoor_material(rng, palette)),
-            Quad(vec3(0, hy, height / 2), -x, z, hx, height / 2, indoor_material(rng, palette)),
-            Quad(vec3(-hx, 0, height / 2), y, z, hy, height / 2, indoor_material(rng, palette)),
-            Quad(vec3(hx, 0, height / 2), -y, z, hy, height / 2, indoor_material(rng, palette))]
+    x, y, z = vec(1, 0, 0), vec(0, 1, 0), vec(0, 0, 1)
+    return [Quad(vec(0, 0, 0), x, y, hx, hy, indoor_material(rng, palette)),
+            Quad(vec(0, 0, height), x, -y, hx, hy, indoor_material(rng, palette)),
+            Quad(vec(0, -hy, height / 2), x, z, hx, height / 2, indoor_material(rng, palette)),
+            Quad(vec(0, hy, height / 2), -x, z, hx, height / 2, indoor_material(rng, palette)),
+            Quad(vec(-hx, 0, height / 2), y, z, hy, height / 2, indoor_material(rng, palette)),
+            Quad(vec(hx, 0, height / 2), -y, z, hy, height / 2, indoor_material(rng, palette))]
 
 
 def _table(rng, palette, centre_xy, half_x: float, half_y: float, top_z: float, yaw: float) -> list:
     """A slab on four legs (local x/y half sizes, top surface at ``top_z``)."""
     mat = partial(indoor_material, rng, palette)  # one fresh material per part
     c, s = np.cos(yaw), np.sin(yaw)
-    parts = [Box(vec3(centre_xy[0], centre_xy[1], top_z - 0.025), vec3(half_x, half_y, 0.025), yaw, mat())]
+    parts = [Box(vec(centre_xy[0], centre_xy[1], top_z - 0.025), vec(half_x, half_y, 0.025), yaw, mat())]
     for sx in (-1, 1):
         for sy in (-1, 1):
             lx, ly = sx * (half_x - 0.06), sy * (half_y - 0.06)
-            leg_xy = centre_xy + vec3(c * lx - s * ly, s * lx + c * ly)
-            parts.append(Box(vec3(leg_xy[0], leg_xy[1], (top_z - 0.05) / 2), vec3(0.025, 0.025, (top_z - 0.05) / 2),
+            leg_xy = centre_xy + vec(c * lx - s * ly, s * lx + c * ly)
+            parts.append(Box(vec(leg_xy[0], leg_xy[1], (top_z - 0.05) / 2), vec(0.025, 0.025, (top_z - 0.05) / 2),
                              yaw, mat()))
     return parts
 
@@ -53,22 +53,22 @@ def _centre_group(rng, palette) -> tuple[list, np.ndarray, float]:
     half_x, half_y = rng.uniform(0.3, 0.45), rng.uniform(0.22, 0.35)
     top_z = rng.uniform(0.45, 0.8)
     yaw = rng.uniform(0, np.pi)
-    parts = _table(rng, palette, vec3(0, 0), half_x, half_y, top_z, yaw)
+    parts = _table(rng, palette, vec(0, 0), half_x, half_y, top_z, yaw)
     c, s = np.cos(yaw), np.sin(yaw)
     for k in range(int(rng.integers(2, 4))):
         lx, ly = rng.uniform(-0.6, 0.6) * half_x, rng.uniform(-0.6, 0.6) * half_y
-        xy = vec3(c * lx - s * ly, s * lx + c * ly)
+        xy = vec(c * lx - s * ly, s * lx + c * ly)
         size = rng.uniform(0.06, 0.14)
         kind = ("box", "cylinder", "sphere")[k % 3]
         if kind == "box":
-            parts.append(Box(vec3(xy[0], xy[1], top_z + size), vec3(size, size * rng.uniform(0.5, 1.2), size),
+            parts.append(Box(vec(xy[0], xy[1], top_z + size), vec(size, size * rng.uniform(0.5, 1.2), size),
                              float(rng.uniform(0, np.pi)), indoor_material(rng, palette)))
         elif kind == "cylinder":
             parts.append(Cylinder(xy, size * 0.7, top_z, size * rng.uniform(1.5, 4.0), indoor_material(rng, palette)))
         else:
-            parts.append(Sphere(vec3(xy[0], xy[1], top_z + size), size, indoor_material(rng, palette)))
+            parts.append(Sphere(vec(xy[0], xy[1], top_z + size), size, indoor_material(rng, palette)))
     # The gaze passes 0.3 m above the table top: hand-held captures look across the room, not at the floor.
-    return parts, vec3(0, 0, top_z + 0.3), float(np.hypot(half_x, half_y))
+    return parts, vec(0, 0, top_z + 0.3), float(np.hypot(half_x, half_y))
 
 
 def _piece(rng, palette, kind: str, xy, yaw: float, depth: float, width: float) -> list:
@@ -76,16 +76,16 @@ def _piece(rng, palette, kind: str, xy, yaw: float, depth: float, width: float) 
     mat = partial(indoor_material, rng, palette)  # one fresh material per part
     if kind == "cabinet":
         h = rng.uniform(0.35, 0.55)
-        return [Box(vec3(xy[0], xy[1], h), vec3(width, depth, h), yaw, mat())]
+        return [Box(vec(xy[0], xy[1], h), vec(width, depth, h), yaw, mat())]
     if kind == "shelf":
         h = rng.uniform(0.7, 1.0)
-        return [Box(vec3(xy[0], xy[1], h), vec3(width, depth, h), yaw, mat())]
+        return [Box(vec(xy[0], xy[1], h), vec(width, depth, h), yaw, mat())]
     if kind == "chair":  # seat on a post, with a back: a stack of three boxes
         seat = 0.45
-        back_off = vec3(-np.sin(yaw), np.cos(yaw)) * (depth - 0.02)  # local +y points away from the wall
-        return [Box(vec3(xy[0], xy[1], seat / 2), vec3(0.03, 0.03, seat / 2), yaw, mat()),
-                Box(vec3(xy[0], xy[1], seat + 0.025), vec3(width, depth, 0.025), yaw, mat()),
-                Box(vec3(xy[0] - back_off[0], xy[1] - back_off[1], seat + 0.25), vec3(width, 0.02, 0.22), yaw, mat())]
+        back_off = vec(-np.sin(yaw), np.cos(yaw)) * (depth - 0.02)  # local +y points away from the wall
+        return [Box(vec(xy[0], xy[1], seat / 2), vec(0.03, 0.03, seat / 2), yaw, mat()),
+                Box(vec(xy[0], xy[1], seat + 0.025), vec(width, depth, 0.025), yaw, mat()),
+                Box(vec(xy[0] - back_off[0], xy[1] - back_off[1], seat + 0.25), vec(width, 0.02, 0.22), yaw, mat())]
     radius = min(depth, width)  # a bin or a standing lamp
     return [Cylinder(np.asarray(xy, F32), radius * 0.8, 0.0, rng.uniform(0.3, 1.4), mat())]
 
@@ -93,8 +93,8 @@ def _piece(rng, palette, kind: str, xy, yaw: float, depth: float, width: float) 
 def _wall_furniture(rng, palette, hx: float, hy: float, n: int) -> list:
     """``n`` pieces (fewer when the walls are full) against random walls, never overlapping in xy."""
     # Each wall: its centre, the unit direction along it and the inward normal.
-    walls = [(vec3(0, -hy), vec3(1, 0), vec3(0, 1), hx), (vec3(0, hy), vec3(-1, 0), vec3(0, -1), hx),
-             (vec3(-hx, 0), vec3(0, -1), vec3(1, 0), hy), (vec3(hx, 0), vec3(0, 1), vec3(-1, 0), hy)]
+    walls = [(vec(0, -hy), vec(1, 0), vec(0, 1), hx), (vec(0, hy), vec(-1, 0), vec(0, -1), hx),
+             (vec(-hx, 0), vec(0, -1), vec(1, 0), hy), (vec(hx, 0), vec(0, 1), vec(-1, 0), hy)]
     prims: list = []
     placed: list[tuple[np.ndarray, float]] = []
     for _ in range(n):

@@ -177,8 +177,9 @@ class World:
     shadowless: int = 1                    # the ground plane: the sun is above it
 
 
-def vec3(*xs) -> np.ndarray:
-    """A float32 vector (the primitives' dtype) from its components."""
+def vec(*xs) -> np.ndarray:
+    """A float32 vector (the primitives' dtype) from its components: a 3-D point or direction, or an
+    x/y position on the floor."""
     return np.array(xs, dtype=F32)
 
 
@@ -186,11 +187,11 @@ def _facades(rng, palette, extent_m: float) -> list:
     """Walls around a rectangle of half sizes ~extent, split into segments of different height and material."""
     hx = extent_m * rng.uniform(0.9, 1.15)
     hy = extent_m * rng.uniform(0.9, 1.15)
-    z_axis = vec3(0, 0, 1)
+    z_axis = vec(0, 0, 1)
     out = []
     # (centre of the side, direction along it, inward-facing normal follows from cross(axis_u, z)).
-    sides = [(vec3(0, -hy, 0), vec3(1, 0, 0), 2 * hx), (vec3(hx, 0, 0), vec3(0, 1, 0), 2 * hy),
-             (vec3(0, hy, 0), vec3(-1, 0, 0), 2 * hx), (vec3(-hx, 0, 0), vec3(0, -1, 0), 2 * hy)]
+    sides = [(vec(0, -hy, 0), vec(1, 0, 0), 2 * hx), (vec(hx, 0, 0), vec(0, 1, 0), 2 * hy),
+             (vec(0, hy, 0), vec(-1, 0, 0), 2 * hx), (vec(-hx, 0, 0), vec(0, -1, 0), 2 * hy)]
     for centre, along, length in sides:
         n_seg = int(rng.integers(1, 4))
         cuts = np.sort(rng.uniform(0.2, 0.8, n_seg - 1)) if n_seg > 1 else np.array([])
@@ -210,15 +211,15 @@ def _object(rng, palette, centre_xy: np.ndarray, max_radius: float, on_top_of: f
     kind = rng.choice(["box", "box", "cylinder", "sphere"])
     material = random_material(rng, palette, KINDS_OBJECT)
     if kind == "box":
-        half = vec3(*rng.uniform(0.25, 1.0, 3) * max_radius)
+        half = vec(*rng.uniform(0.25, 1.0, 3) * max_radius)
         half[2] = rng.uniform(0.2, 1.1) * max_radius
-        return Box(vec3(centre_xy[0], centre_xy[1], on_top_of + half[2]), half, float(rng.uniform(0, np.pi)), material)
+        return Box(vec(centre_xy[0], centre_xy[1], on_top_of + half[2]), half, float(rng.uniform(0, np.pi)), material)
     if kind == "cylinder":
         radius = float(rng.uniform(0.25, 0.7) * max_radius)
         return Cylinder(centre_xy.astype(F32), radius, on_top_of, float(rng.uniform(0.5, 2.2) * max_radius), material)
     radius = float(rng.uniform(0.35, 0.8) * max_radius)
     sunk = rng.uniform(0.0, 0.3) * radius
-    return Sphere(vec3(centre_xy[0], centre_xy[1], on_top_of + radius - sunk), radius, material)
+    return Sphere(vec(centre_xy[0], centre_xy[1], on_top_of + radius - sunk), radius, material)
 
 
 def build_world(rng: np.random.Generator, extent_m: float, n_objects: int) -> World:
@@ -229,13 +230,13 @@ def build_world(rng: np.random.Generator, extent_m: float, n_objects: int) -> Wo
     palette = scene_palette(rng)
     prims: list = []
     ground_half = 3.0 * extent_m
-    prims.append(Quad(vec3(0, 0, 0), vec3(1, 0, 0), vec3(0, 1, 0), ground_half, ground_half,
+    prims.append(Quad(vec(0, 0, 0), vec(1, 0, 0), vec(0, 1, 0), ground_half, ground_half,
                       random_material(rng, palette, KINDS_GROUND)))
     prims.extend(_facades(rng, palette, extent_m))
 
     cluster_r = 0.3 * extent_m
     n_centre = max(1, min(n_objects, int(round(n_objects * 0.45))))
-    main = _object(rng, palette, vec3(0, 0), 0.15 * extent_m)
+    main = _object(rng, palette, vec(0, 0), 0.15 * extent_m)
     prims.append(main)
     focus = main.bound()[0].copy()
     placed = [(np.zeros(2, dtype=F32), main.bound()[1])]
@@ -243,7 +244,7 @@ def build_world(rng: np.random.Generator, extent_m: float, n_objects: int) -> Wo
         for _attempt in range(20):
             r = rng.uniform(0.3, 1.0) * cluster_r
             a = rng.uniform(0, 2 * np.pi)
-            xy = vec3(r * np.cos(a), r * np.sin(a))
+            xy = vec(r * np.cos(a), r * np.sin(a))
             size = rng.uniform(0.04, 0.1) * extent_m
             inside = np.hypot(*xy) + size * 1.4 <= cluster_r
             if inside and all(np.hypot(*(xy - p)) > s * 0.8 + size for p, s in placed[1:]):
@@ -254,9 +255,9 @@ def build_world(rng: np.random.Generator, extent_m: float, n_objects: int) -> Wo
     for _ in range(n_objects - n_centre):
         r = rng.uniform(0.82, 0.92) * extent_m
         a = rng.uniform(0, 2 * np.pi)
-        prims.append(_object(rng, palette, vec3(r * np.cos(a), r * np.sin(a)), rng.uniform(0.04, 0.07) * extent_m))
+        prims.append(_object(rng, palette, vec(r * np.cos(a), r * np.sin(a)), rng.uniform(0.04, 0.07) * extent_m))
     sky = scene_palette(rng, 2)
     return World(primitives=prims, focus=focus.astype(F32), free_radius=(0.42 * extent_m, 0.65 * extent_m),
-                 sky_horizon=np.clip(vec3(0.7, 0.78, 0.88) * 0.8 + sky[0] * 0.2, 0, 1),
-                 sky_zenith=np.clip(vec3(0.2, 0.35, 0.7) * 0.85 + sky[1] * 0.15, 0, 1),
+                 sky_horizon=np.clip(vec(0.7, 0.78, 0.88) * 0.8 + sky[0] * 0.2, 0, 1),
+                 sky_zenith=np.clip(vec(0.2, 0.35, 0.7) * 0.85 + sky[1] * 0.15, 0, 1),
                  sky_seed=int(rng.integers(1, 2**31 - 1)))
