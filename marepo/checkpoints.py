@@ -46,7 +46,8 @@ def _load_tensor_dict(src: PathOrFile, what: str) -> dict[str, torch.Tensor]:
     return state
 
 
-def _save(state: dict[str, torch.Tensor], dst: PathOrFile) -> None:
+def save_atomic(state: dict, dst: PathOrFile) -> None:
+    """``torch.save`` of ``state`` to ``dst``; a path is written to a temporary file and renamed."""
     if not isinstance(dst, (str, os.PathLike)):
         torch.save(state, dst)
         return
@@ -83,7 +84,7 @@ def load_ace_encoder(src: PathOrFile) -> Encoder:
 
 def save_ace_encoder(encoder: Encoder, dst: PathOrFile) -> None:
     """Official encoder format: fp32 state_dict, no prefix."""
-    _save(OrderedDict((k, v.detach().float().cpu().clone()) for k, v in encoder.state_dict().items()), dst)
+    save_atomic(OrderedDict((k, v.detach().float().cpu().clone()) for k, v in encoder.state_dict().items()), dst)
 
 
 def head_config_from_state(state: dict[str, torch.Tensor], src: PathOrFile = "<state_dict>") -> tuple[HeadConfig, int]:
@@ -115,5 +116,5 @@ def head_state_fp16(head: Head) -> "OrderedDict[str, torch.Tensor]":
 
 def save_ace_head(head: Head, dst: PathOrFile) -> None:
     """Official head format (fp16, buffers included, reference key order)."""
-    _save(head_state_fp16(head), dst)
+    save_atomic(head_state_fp16(head), dst)
 

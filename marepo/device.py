@@ -5,8 +5,11 @@ Every component that runs a network has a ``precision`` setting:
 * ``fp32``: exact float32 (the default of the regressor, generation and evaluation);
 * ``bf16``: bfloat16 autocast on CPU or CUDA, parameters stay float32 (master weights), no loss scaling;
 * ``fp16``: float16 autocast with a GradScaler where it trains; CUDA only;
-* ``auto``: the reference's own choice for that component, fp16 on CUDA and fp32 on CPU (ACE mapping and
-  encoder pretraining, whose official code trains under fp16 AMP on a GPU).
+* ``auto`` (:func:`resolve_precision`): on a CPU, bf16 where it has native bf16 matrix units and fp32
+  elsewhere; on CUDA, the reference's own choice for the component (fp16 AMP for ACE mapping and encoder
+  pretraining; fp32 for inference in evaluate and localize, whose reduced-precision cost on a GPU is not
+  measured yet). The default of ACE mapping, encoder pretraining, evaluation and localisation; bf16 there
+  was measured harmless on the demo scenes (docs/benchmarks/regressor.md, "precision auto").
 
 bf16 is fast only where the CPU has native bf16 matrix units (AMX-BF16 or AVX512-BF16); elsewhere oneDNN
 emulates it, several times slower than fp32: :func:`native_bf16` tells which, and the benchmarks print it.
@@ -41,11 +44,33 @@ def pick_device(name: str = "auto") -> torch.device:
     return device
 
 
+def resolve_precision(precision: Precision, device: torch.device, cuda_auto: Precision = "fp16") -> Precision:
+    """The concrete precision (fp32, bf16 or fp16) that ``precision`` means on ``device``: ``auto`` is
+    ``cuda_auto`` on CUDA, bf16 on a CPU with native bf16 (:func:`native_bf16`) and fp32 on other CPUs."""
+    if precision != "auto":
+        return precision
+    if torch.device(device).type == "cuda":
+        return cuda_auto
+    return "bf16" if native_bf16()["native"] else "fp32"
+
+
+def describe_precision(precision: Precision, device: torch.device, cuda_auto: Precision = "fp16") -> str:
+    """One line saying what ``precision`` resolves to on ``device`` and why (for logs and records)."""
+    resolved = resolve_precision(precision, device, cuda_auto)
+    if precision != "auto":
+        return f"{resolved} (as configured)"
+    if torch.device(device).type == "cuda":
+        return f"{resolved} (auto on CUDA)"
+    units = native_bf16()["cpu_flags"]
+    why = "native bf16: " + ", ".join(u for u in units if "bf16" in u) if resolved == "bf16" else "no native bf16"
+    return f"{resolved} (auto on this CPU, {why})"
+
+
 def autocast_dtype(device: torch.device, precision: Precision) -> torch.dtype | None:
-    """The autocast dtype of ``precision`` on ``device`` (None = exact fp32); fp16 on a CPU is an error."""
+    """The autocast dtype of ``precision`` on ``device`` (None = exact fp32; ``auto`` as
+    :func:`resolve_precision` with its CUDA default); fp16 on a CPU is an error."""
     device = torch.device(device)
-    if precision == "auto":
-        precision = "fp16" if device.type == "cuda" else "fp32"
+    precision = resolve_precision(precision, device)
     if precision == "fp32":
         return None
     if precision not in _DTYPES:

@@ -166,9 +166,15 @@ def run_pipeline(cfg: PipelineConfig, stages: list[str] | tuple[str, ...] = STAG
 
 def _run_with_lease(cfg: PipelineConfig, stages: list[str], force: bool, run_storage,
                     lease: driver_lease.DriverLease) -> PipelineResult:
-    check_and_write_config(run_storage, cfg, force)
+    precisions = cfg.resolved_precisions()
+    log.info("precision on this machine (each unit records its own): %s",
+             "; ".join(f"{k} {v}" for k, v in precisions.items()))
+    check_and_write_config(run_storage, cfg, force,
+                           {f"precision of {k} on the driver's machine": v for k, v in precisions.items()})
     fingerprint = config_fingerprint(cfg)
     tracking_uri, parent_run_id = tracking.open_pipeline_run(cfg, run_storage, fingerprint, force)
+    tracking.log_params(tracking.client(tracking_uri), parent_run_id,
+                        {f"resolved_precision.{k}": v for k, v in precisions.items()})
     ray_handle = init_ray(cfg.ray)
     dashboard_url = _dashboard_url(ray_handle)
     ctx = StageContext(run_storage, tracking_uri, parent_run_id, force)

@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import torch
 import yaml
 
 from marepo.config import ConfigError, apply_overrides, from_dict, load_yaml, merge
@@ -20,6 +21,7 @@ from marepo.ace.mapping import MappingConfig
 from marepo.ace.pretrain import PretrainConfig
 from marepo.ace.ransac import RansacConfig
 from marepo.datasets.synth import SynthConfig
+from marepo.device import describe_precision, pick_device
 from marepo.image import PreprocessConfig
 from marepo.regressor.model import RegressorConfig
 from pipelines.stages.generate import GenerateConfig
@@ -135,6 +137,16 @@ class PipelineConfig:
     train: TrainConfig = field(default_factory=TrainConfig)
     finetune: FinetuneConfig = field(default_factory=FinetuneConfig)
     evaluate: EvaluateConfig = field(default_factory=EvaluateConfig)
+
+    def resolved_precisions(self) -> dict[str, str]:
+        """What each network component's ``precision`` means on this machine's device for it (``auto``
+        depends on the CPU: :func:`marepo.device.resolve_precision`); units on other machines record their own."""
+        return {"mapping": describe_precision(self.mapping.precision, pick_device(self.map.device)),
+                "generate": describe_precision(self.generate.precision, pick_device(self.generate.device)),
+                "regressor": describe_precision(self.regressor.precision,
+                                                torch.device("cuda" if self.train.use_gpu else "cpu")),
+                "evaluate": describe_precision(self.evaluate.precision, pick_device(self.evaluate.device),
+                                               cuda_auto="fp32")}
 
 
 def preset_path(name_or_path: str) -> Path:

@@ -1,12 +1,15 @@
 """Encoder pretraining (:mod:`marepo.ace.pretrain`) on a tiny rendered world: it learns, it is
-deterministic under its seed, it writes the official key format, and a time budget bounds it."""
+deterministic under its seed, it writes the official key format, a time budget bounds it, and an
+interrupted run continues from its checkpoint."""
 
+import dataclasses
 import time
 
 import pytest
 import torch
 
 from marepo.ace.head import HeadConfig
+from marepo.ace import pretrain
 from marepo.ace.pretrain import CALIBRATION_STEPS, PretrainConfig, pretrain_encoder, run
 from marepo.checkpoints import load_ace_encoder
 from marepo.datasets import list_scenes, read_scene
@@ -72,3 +75,32 @@ def test_bf16_pretraining_autocasts_and_keeps_fp32_master_weights(scenes, tmp_pa
     # Same seed, same images: only the autocast dtype differs, so the losses differ a little.
     assert bf16["first_loss_m"] != fp32["first_loss_m"]
     assert bf16["first_loss_m"] == pytest.approx(fp32["first_loss_m"], rel=0.05)
+
+
+class Killed(Exception):
+    """Stands for the process dying mid-step."""
+
+
+def test_an_interrupted_run_continues_from_its_checkpoint_to_the_same_encoder(scenes, tmp_path, monkeypatch):
+    cfg = tiny(tmp_path, steps=10, checkpoint=str(tmp_path / "state.pt"), checkpoint_every_s=1e-9)
+    straight, straight_stats = pretrain_encoder(scenes, dataclasses.replace(cfg, checkpoint=""), torch.device("cpu"))
+
+    real_step, calls = pretrain._PretrainState.step, []
+
+    def dies_at_step_7(self):
+        calls.append(1)
+        if len(calls) == 7:
+            raise Killed
+        real_step(self)
+
+    monkeypatch.setattr(pretrain._PretrainState, "step", dies_at_step_7)
+    with pytest.raises(Killed):
+        pretrain_encoder(scenes, cfg, torch.device("cpu"))
+    assert len(torch.load(cfg.checkpoint, weights_only=True)["losses"]) == 6  # saved after every step
+    monkeypatch.setattr(pretrain._PretrainState, "step", real_step)
+
+    resumed, resumed_stats = pretrain_encoder(scenes, cfg, torch.device("cpu"))
+    assert resumed_stats["steps"] == 10 and resumed_stats["final_loss_m"] == straight_stats["final_loss_m"]
+    assert all(torch.equal(a, b) for a, b in zip(straight.state_dict().values(), resumed.state_dict().values()))
+    with pytest.raises(ValueError, match=r"other settings \(lr\)"):
+        pretrain_encoder(scenes, dataclasses.replace(cfg, lr=1e-3), torch.device("cpu"))

@@ -62,10 +62,21 @@ def test_pipeline_on_s3_and_mlflow_server(s3_uri, mlflow_server, ray_cluster, ca
     run_storage = Storage.from_uri(s3_uri).child("demo")
     assert_pipeline_outputs(run_storage, first)
     assert yaml.safe_load(run_storage.read_bytes("config.yaml"))["run"]["dataset"] == str(dataset)
+    # What precision auto meant here: printed once, in config.yaml's head, in every unit record, the
+    # evaluation report and the pipeline run's params.
+    precisions = load_config("demo", overrides[1::2]).resolved_precisions()
+    assert f"# precision of mapping on the driver's machine: {precisions['mapping']}\n" in \
+        run_storage.read_bytes("config.yaml").decode()
+    map_markers = [k for k in run_storage.list("_markers/map/") if k.endswith(".json")]
+    assert map_markers and all(run_storage.read_json(k)["info"]["precision"] == precisions["mapping"]
+                               for k in map_markers)
+    assert run_storage.read_json("eval/report.json")["precision"] == precisions["evaluate"]
 
     mlc = MlflowClient(mlflow_server.tracking_uri)
     parent_id = run_storage.read_json(PIPELINE_RECORD_KEY)["mlflow_run_id"]
     parent = mlc.get_run(parent_id)
+    assert {k: v for k, v in parent.data.params.items() if k.startswith("resolved_precision.")} == \
+        {f"resolved_precision.{k}": v for k, v in precisions.items()}
     assert parent.info.status == "FINISHED"
     assert all(parent.data.tags[f"marepo.stage.{s}"] == "ran" for s in STAGES)
     children = mlc.search_runs([parent.info.experiment_id], f"tags.mlflow.parentRunId = '{parent_id}'")

@@ -6,8 +6,10 @@ from __future__ import annotations
 import copy
 
 import numpy as np
+import pytest
 import torch
 
+from marepo import device
 from marepo.regressor import MarepoRegressor, RegressorConfig, build_optimizer, build_scheduler, train_step
 from marepo.regressor.synthetic import random_correspondences
 from pipelines.config import load_config
@@ -60,5 +62,26 @@ def test_bf16_training_steps_with_fp32_master_weights_and_learns():
 
 def test_every_component_has_a_precision_setting_with_the_documented_defaults():
     cfg = load_config("demo")
-    assert (cfg.regressor.precision, cfg.generate.precision, cfg.evaluate.precision) == ("fp32",) * 3
-    assert (cfg.mapping.precision, cfg.pretrain.precision) == ("auto", "auto")  # fp16 AMP on CUDA, fp32 on CPU
+    assert (cfg.regressor.precision, cfg.generate.precision) == ("fp32",) * 2
+    # auto: bf16 on a CPU with native bf16, fp32 on other CPUs; fp16 AMP (mapping) or fp32 (evaluate) on CUDA
+    assert (cfg.mapping.precision, cfg.pretrain.precision, cfg.evaluate.precision) == ("auto",) * 3
+
+
+@pytest.mark.parametrize("native", [True, False])
+def test_auto_takes_bf16_only_on_a_cpu_with_native_bf16_and_the_components_choice_on_cuda(monkeypatch, native):
+    flags = ["amx_bf16", "amx_tile", "avx512_bf16", "avx512f"] if native else ["avx512f"]
+    monkeypatch.setattr(device, "native_bf16", lambda: {"native": native, "cpu_flags": flags})
+    cpu, cuda = torch.device("cpu"), torch.device("cuda")
+    assert device.resolve_precision("auto", cpu) == ("bf16" if native else "fp32")
+    assert device.autocast_dtype(cpu, "auto") == (torch.bfloat16 if native else None)
+    assert device.resolve_precision("auto", cuda) == "fp16"  # ACE mapping's reference AMP
+    assert device.resolve_precision("auto", cuda, cuda_auto="fp32") == "fp32"  # the regressor's inference
+    for explicit in ("fp32", "bf16"):
+        assert device.resolve_precision(explicit, cpu) == explicit
+        assert device.describe_precision(explicit, cpu) == f"{explicit} (as configured)"
+    note = device.describe_precision("auto", cpu)
+    assert note == ("bf16 (auto on this CPU, native bf16: amx_bf16, avx512_bf16)" if native
+                    else "fp32 (auto on this CPU, no native bf16)")
+    cfg = load_config("demo")
+    assert cfg.resolved_precisions() == {"mapping": note, "generate": "fp32 (as configured)",
+                                         "regressor": "fp32 (as configured)", "evaluate": note}

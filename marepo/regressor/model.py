@@ -9,6 +9,7 @@ with a zero mean.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -115,6 +116,11 @@ class MarepoRegressor(nn.Module):
             logits = [self._pose_logits(t, h, w) for t in outputs]
         poses = [self._decode(t4.float(), rot.float(), mean_b311.reshape(-1, 3)) for t4, rot in logits]
         return poses if all_outputs else poses[0]
+
+    def set_precision(self, precision: Precision) -> None:
+        """Run the forward pass at ``precision`` from now on (e.g. an inference precision other than the
+        one the model was trained in)."""
+        self.cfg = dataclasses.replace(self.cfg, precision=precision)
 
     def inference_chunk(self, b: int, h: int, w: int, device: torch.device) -> int:
         """Frames per chunk of a forward pass of ``b`` frames of ``h x w`` maps (``CPU_CHUNK_ACTIVATIONS``)."""

@@ -34,7 +34,7 @@ import torch
 from marepo.ace.ransac import relocalize
 from marepo.checkpoints import load_ace_encoder, load_ace_head
 from marepo.datasets import read_scene
-from marepo.device import Precision, autocast, pick_device
+from marepo.device import Precision, autocast, describe_precision, pick_device, resolve_precision
 from marepo.geometry import mean_pose_c2w, scene_coordinates_from_depth
 from marepo.image import load_frame_depth, load_frame_gray, native_pose, orient_scene, preprocess
 from marepo.logs import progress
@@ -69,7 +69,9 @@ class EvaluateConfig:
     methods: list[str] = field(default_factory=lambda: ["ace", "marepo", "marepo_s", "constant"])
     batch_size: int = 8
     device: str = "auto"
-    precision: Precision = "fp32"  # encoder + head (marepo.device); the regressor has its own
+    # Encoder, head and regressors (marepo.device): auto = bf16 on a CPU with native bf16, fp32 on other
+    # CPUs and on CUDA (the reference's inference precision of the regressor).
+    precision: Precision = "auto"
     max_frames: int = 0  # 0 = every query frame; else the first N (quick checks)
 
     def validate(self) -> None:
@@ -78,6 +80,9 @@ class EvaluateConfig:
             raise ValueError(f"methods: expected a non-empty subset of {list(METHOD_NAMES)}, got {self.methods}")
         if self.batch_size < 1 or self.max_frames < 0:
             raise ValueError("batch_size: expected >= 1; max_frames: expected >= 0")
+
+    def resolved_precision(self, device: torch.device) -> Precision:
+        return resolve_precision(self.precision, device, cuda_auto="fp32")
 
 
 def regressor_key(train_name: str) -> str:
@@ -117,7 +122,7 @@ def head_coordinates(head, encoder, cfg, device: torch.device):
     def coordinates(frames) -> tuple[torch.Tensor, np.ndarray, None]:
         prepared = [preprocess(load_frame_gray(f), f.K_33, cfg.preprocess) for f in frames]
         images = torch.stack([p[0] for p in prepared]).to(device)
-        with torch.no_grad(), autocast(device, cfg.evaluate.precision):
+        with torch.no_grad(), autocast(device, cfg.evaluate.resolved_precision(device)):
             sc_b3hw = head(encoder(images)).float()
         return sc_b3hw, np.stack([p[1] for p in prepared]), None
     return coordinates
@@ -257,33 +262,41 @@ def run(cfg, run_storage) -> dict:
     if not eval_scenes:
         raise ValueError("run.eval_scenes: no evaluation scenes configured")
     device = pick_device(cfg.evaluate.device)
+    precision = cfg.evaluate.resolved_precision(device)
+    precision_note = describe_precision(cfg.evaluate.precision, device, cuda_auto="fp32")
+    log.info("evaluate: precision %s", precision_note)
     encoder = load_ace_encoder(_load(run_storage, ENCODER_KEY)).to(device).eval()
     marepo = None
     if "marepo" in cfg.evaluate.methods:
         marepo = load_marepo_regressor(_load(run_storage, regressor_key(cfg.train.name))).to(device).eval()
+        marepo.set_precision(precision)
     results: list[SceneResult] = []
     for scene_id in eval_scenes:
         head = load_ace_head(_load(run_storage, head_key(scene_id, "orig"))).to(device).eval()
         regressors = {"marepo": marepo} if marepo is not None else {}
         if "marepo_s" in cfg.evaluate.methods and run_storage.exists(finetuned_key(scene_id)):
             regressors["marepo_s"] = load_marepo_regressor(_load(run_storage, finetuned_key(scene_id))).to(device).eval()
+            regressors["marepo_s"].set_precision(precision)
         payload = source.unit_payload(cfg.run, scene_id)
         with open_scene(payload) as (scene_dir, _):
             results.append(evaluate_scene(scene_dir, payload["layout"], head, encoder, regressors, cfg, device))
     datasets = {d.name: d.scenes for d in cfg.run.eval_datasets}
     if cfg.run.eval_scenes:
         datasets = {Path(cfg.run.dataset).name or "dataset": list(cfg.run.eval_scenes), **datasets}
-    report = write_outputs(run_storage, results, datasets)
+    report = write_outputs(run_storage, results, datasets, precision_note)
     run_storage.write_json(success, {"stage": "evaluate", "scenes": eval_scenes, "methods": list(report["methods"]),
-                                     "created": time.time()})
+                                     "precision": precision_note, "created": time.time()})
     return report
 
 
-def write_outputs(run_storage, results: list[SceneResult], datasets: dict[str, list[str]] | None = None) -> dict:
+def write_outputs(run_storage, results: list[SceneResult], datasets: dict[str, list[str]] | None = None,
+                  precision: str = "fp32") -> dict:
     """Write ``eval/`` from the scene results; ``datasets`` (name -> scenes) adds each dataset's own
-    mean over its scenes (``by_dataset``), as the paper reports 7-Scenes and Wayspots apart."""
+    mean over its scenes (``by_dataset``), as the paper reports 7-Scenes and Wayspots apart; ``precision``
+    says what the networks ran in."""
     methods = [m for m in METHOD_NAMES if any(m in r.poses_c2w for r in results)]
-    report: dict = {"scenes": [r.scene for r in results], "datasets": datasets or {}, "methods": {}}
+    report: dict = {"scenes": [r.scene for r in results], "datasets": datasets or {}, "precision": precision,
+                    "methods": {}}
     cdfs: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     for m in methods:
         per_scene, t_all, r_all, mapfree = [], [], [], {}

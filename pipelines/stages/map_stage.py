@@ -24,7 +24,7 @@ from marepo.ace.mapping import train_head
 from marepo.ace.quality import QualityThresholds, head_quality
 from marepo.checkpoints import load_ace_encoder, save_ace_head
 from marepo.datasets import DatasetError
-from marepo.device import pick_device
+from marepo.device import describe_precision, pick_device
 from pipelines.store import faults, markers
 from pipelines.store.dataset_source import RunDatasets, open_unit_scene
 from pipelines.stages.generate import ENCODER_KEY, set_threads
@@ -103,6 +103,7 @@ def _map_scene(cfg, unit: Unit, storage, attempt: int, scene, fetch: dict) -> Un
     set_threads(cfg.map.num_cpus)
     device = pick_device(cfg.map.device)
     encoder = load_ace_encoder(io.BytesIO(storage.read_bytes(ENCODER_KEY))).to(device).eval()
+    precision = describe_precision(cfg.mapping.precision, device)
     t0 = time.perf_counter()
     head, stats = train_head(train_frames, encoder, cfg.head, cfg.mapping, cfg.preprocess,
                              unit_seed(unit.payload["seed"], unit.scene, unit.direction), device)
@@ -117,11 +118,13 @@ def _map_scene(cfg, unit: Unit, storage, attempt: int, scene, fetch: dict) -> Un
     report = {"unit": unit.key, "scene": unit.scene, "direction": unit.direction,
               "mapping_scan": scene.scans[map_scan_index(unit.direction)].name,
               "mapping_frames": len(train_frames), "held_out_frames": len(held_out),
-              "quality": quality, "training": stats, "train_s": train_s, "torch": torch.__version__}
+              "quality": quality, "training": stats, "train_s": train_s, "precision": precision,
+              "torch": torch.__version__}
     objects = [markers.put(storage, head_key(unit.scene, unit.direction), buffer.getvalue()),
                markers.put(storage, report_key(unit.scene, unit.direction),
                            (json.dumps(report, indent=2, sort_keys=True, default=float) + "\n").encode())]
-    return UnitResult(objects=objects, rows=1, info={"quality": quality, "train_s": train_s, "dataset_fetch": fetch})
+    return UnitResult(objects=objects, rows=1, info={"quality": quality, "train_s": train_s, "precision": precision,
+                                                        "dataset_fetch": fetch})
 
 
 def ensure_run_encoder(cfg, storage, force: bool) -> str:

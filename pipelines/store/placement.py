@@ -7,7 +7,9 @@ of a resumed run, and the stages' unit fingerprints.
 
 from __future__ import annotations
 
-SECTIONS: tuple[str, ...] = ("ray", "mlflow")   # whole sections
+# Whole sections; ``resolved_precision`` is not a config section but the record of what ``precision: auto``
+# meant on the machine that ran (MLflow params of the pipeline run), which may change between invocations.
+SECTIONS: tuple[str, ...] = ("ray", "mlflow", "resolved_precision")
 KEYS: tuple[str, ...] = ("run.storage", "run.dataset_cache", "run.dataset_cache_gb")  # single dotted keys
 FIELDS: frozenset[str] = frozenset({            # field names, in any section
     "num_cpus", "num_gpus", "cpus_per_worker", "use_gpu", "device", "max_retries", "max_failures",

@@ -65,9 +65,11 @@ def config_diff(saved: dict, current: dict) -> list[str]:
     return lines
 
 
-def check_and_write_config(run_storage, cfg: PipelineConfig, force: bool) -> list[str]:
+def check_and_write_config(run_storage, cfg: PipelineConfig, force: bool, notes: dict[str, str] | None = None
+                           ) -> list[str]:
     """Write the resolved config as the run's ``config.yaml``; refuse (:class:`RunConfigMismatch`) if the
-    run was made with different output-determining settings, unless ``force``. Returns the differing keys."""
+    run was made with different output-determining settings, unless ``force``. Returns the differing keys.
+    ``notes`` (name -> text) head the file as YAML comments: facts of this invocation, not settings."""
     current = to_dict(cfg)
     changed: list[str] = []
     if run_storage.exists(CONFIG_KEY):
@@ -87,5 +89,6 @@ def check_and_write_config(run_storage, cfg: PipelineConfig, force: bool) -> lis
                 "new settings (stale units are then detected by their fingerprints).")
         if changed:
             log.warning("--force: continuing run '%s' with changed settings: %s", cfg.run.name, "; ".join(changed))
-    run_storage.write_bytes(CONFIG_KEY, yaml.safe_dump(current, sort_keys=False).encode())
+    header = "".join(f"# {name}: {text}\n" for name, text in (notes or {}).items())
+    run_storage.write_bytes(CONFIG_KEY, (header + yaml.safe_dump(current, sort_keys=False)).encode())
     return changed
