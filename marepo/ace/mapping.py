@@ -11,8 +11,9 @@ Loss per entry (camera point ``c = [R|t]_w2c y``, projection ``p = K c`` with ``
 Optimiser: AdamW(lr=lr_min, weight_decay 0.01) driven by OneCycleLR(max_lr=lr_max), which overwrites
 the optimiser's lr with ``max_lr/25`` (so the real schedule is 2e-4 -> 5e-3 -> 2e-8, as the official ACE code runs it).
 ``precision`` (``marepo.device``): ``auto`` is the reference's fp16 autocast with a GradScaler on CUDA
-(the scheduler only steps when the scaler really stepped) and exact fp32 on a CPU; ``bf16`` runs the
-buffer's encoder pass and the head under bf16 autocast with fp32 master weights, on CPU or CUDA.
+(the scheduler only steps when the scaler really stepped), bf16 on a CPU with native bf16 and exact fp32
+on other CPUs; ``bf16`` runs the buffer's encoder pass and the head under bf16 autocast with fp32 master
+weights, on CPU or CUDA.
 """
 
 from __future__ import annotations
@@ -52,7 +53,7 @@ class MappingConfig:
     repro_loss_hard_clamp: float = 1000.0
     repro_loss_soft_clamp: float = 50.0
     repro_loss_soft_clamp_min: float = 1.0
-    precision: Precision = "auto"  # auto: fp16 autocast + GradScaler on CUDA, fp32 on CPU (marepo.device)
+    precision: Precision = "auto"  # auto: fp16 AMP on CUDA; bf16 on a CPU with native bf16, else fp32 (marepo.device)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
 
     def iterations_per_epoch(self) -> int:

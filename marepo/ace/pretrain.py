@@ -68,7 +68,7 @@ class PretrainConfig:
     images_per_step: int = 8
     lr: float = 5e-4
     weight_decay: float = 0.01
-    precision: Precision = "auto"  # auto: fp16 AMP on CUDA, fp32 on CPU; bf16 on either (marepo.device)
+    precision: Precision = "auto"  # auto: fp16 AMP on CUDA; bf16 on a CPU with native bf16, else fp32 (marepo.device)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     seed: int = 0
     out: str = "weights/ace_encoder_synth.pt"
