@@ -1,13 +1,11 @@
 """Encoder pretraining (:mod:`marepo.ace.pretrain`) on a tiny rendered world: it learns, it is
 deterministic under its seed, it writes the official key format, and a time budget bounds it."""
 
-import time
-
 import pytest
 import torch
 
 from marepo.ace.head import HeadConfig
-from marepo.ace.pretrain import CALIBRATION_STEPS, PretrainConfig, pretrain_encoder, run
+from marepo.ace.pretrain import CALIBRATION_STEPS, PretrainConfig, budget_steps, pretrain_encoder, run
 from marepo.checkpoints import load_ace_encoder
 from marepo.datasets import list_scenes, read_scene
 from marepo.datasets.synth import SynthConfig, generate_dataset
@@ -44,25 +42,42 @@ def test_pretraining_learns_and_is_deterministic(scenes, tmp_path):
     assert all(torch.equal(a, b) for a, b in zip(encoder.state_dict().values(), again.state_dict().values()))
 
 
-def test_time_budget_bounds_the_run_and_the_file_has_the_official_keys(tmp_path):
-    cfg = tiny(tmp_path, steps=100_000, time_budget_s=4.0)
+def test_run_writes_the_official_keys_and_rejects_a_negative_budget(tmp_path):
+    cfg = tiny(tmp_path, steps=3)
     cfg.validate()
-    t0 = time.perf_counter()
-    path = run(cfg, tmp_path / "encoder.pt", "cpu")  # renders the world first (not in the budget)
-    elapsed = time.perf_counter() - t0
+    path = run(cfg, tmp_path / "encoder.pt", "cpu")  # renders the world first
     encoder = load_ace_encoder(path)  # strict load of the official key layout
     assert set(encoder.state_dict()) >= {"conv1.weight", "res2_skip.bias"}
-    # Rendering 16 tiny frames and the budget; far below what 100,000 steps would take.
-    assert elapsed < 60
     with pytest.raises(ValueError, match="time_budget_s"):
         tiny(tmp_path, time_budget_s=-1.0).validate()
 
 
+class TickingClock:
+    """A clock that advances ``tick_s`` per reading: the step rate it measures is known exactly."""
+
+    def __init__(self, tick_s: float):
+        self.tick_s, self.now = tick_s, 0.0
+
+    def __call__(self) -> float:
+        self.now += self.tick_s
+        return self.now
+
+
 def test_time_budget_sizes_the_schedule_from_the_measured_rate(scenes, tmp_path):
-    cfg = tiny(tmp_path, steps=100_000, time_budget_s=3.0)
-    _, stats = pretrain_encoder(scenes, cfg, torch.device("cpu"))
-    assert CALIBRATION_STEPS < stats["steps"] < 100_000
-    assert stats["seconds"] < 3 * cfg.time_budget_s  # the rate estimate is rough, never off by 3x
+    # Readings 1 s apart: start, before and after the CALIBRATION_STEPS - 1 timed steps (rate: 11
+    # steps/s), then the budget left: 4 s - 3 s = 1 s, i.e. 11 more steps after the calibration.
+    cfg = tiny(tmp_path, steps=100_000, time_budget_s=4.0)
+    _, stats = pretrain_encoder(scenes, cfg, torch.device("cpu"), clock=TickingClock(1.0))
+    assert stats["steps_per_s"] == pytest.approx(CALIBRATION_STEPS - 1)
+    assert stats["budget_left_s"] == pytest.approx(1.0)
+    assert stats["steps"] == CALIBRATION_STEPS + CALIBRATION_STEPS - 1
+    assert stats["calibration_steps"] == CALIBRATION_STEPS
+
+
+def test_budget_steps_clips_to_one_step_more_and_to_the_step_cap():
+    assert budget_steps(12, 10.0, 2.5, 100_000) == 37
+    assert budget_steps(12, 10.0, -5.0, 100_000) == 13  # the calibration alone overran the budget
+    assert budget_steps(12, 1e6, 10.0, 500) == 500
 
 
 def test_bf16_pretraining_autocasts_and_keeps_fp32_master_weights(scenes, tmp_path):

@@ -241,7 +241,8 @@ def test_killed_driver_rerun_resumes(ray_cluster, tmp_path, tracking_uri):
     assert resumed and min(resumed) >= first["global_step"] > 0
     steps = [m.step for m in mlc.get_metric_history(run_id, "train_loss")]
     assert len(steps) == len(set(steps)) and max(steps) == run_storage.read_json("train/_SUCCESS")["global_step"]
-    # Idempotent: a finished stage is not run again.
-    t0 = time.monotonic()
+    # Idempotent: a finished stage is not run again (no new checkpoint, MLflow run or summary).
+    before = (run_storage.read_bytes("train/_SUCCESS"), run_storage.list("train/"))
     run_train(cfg, parent_run_id=parent, tracking_uri=tracking_uri)
-    assert time.monotonic() - t0 < 5
+    assert (run_storage.read_bytes("train/_SUCCESS"), run_storage.list("train/")) == before
+    assert [r.info.run_id for r in _train_runs(mlc, parent)] == [run_id]

@@ -13,6 +13,7 @@ from __future__ import annotations
 import logging
 import time
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -89,9 +90,17 @@ def cell_targets(view: AugmentedView, h: int, w: int) -> tuple[torch.Tensor, tor
     return torch.from_numpy(X_3hw.reshape(3, -1).T.astype(np.float32)), torch.from_numpy(valid)
 
 
-def pretrain_encoder(scenes, cfg: PretrainConfig, device: torch.device) -> tuple[Encoder, dict]:
+def budget_steps(calibration: int, rate_steps_per_s: float, left_s: float, max_steps: int) -> int:
+    """Steps of a time-budgeted run: the calibration steps already run plus what fits the budget left at
+    the measured rate, at least one more and at most ``max_steps`` (``PretrainConfig.steps``)."""
+    return int(np.clip(calibration + left_s * rate_steps_per_s, calibration + 1, max_steps))
+
+
+def pretrain_encoder(scenes, cfg: PretrainConfig, device: torch.device,
+                     clock: Callable[[], float] = time.perf_counter) -> tuple[Encoder, dict]:
     """Train a fresh encoder jointly with one head per scene (scenes: dataset Scenes with depth, read in
-    ``cfg.orientation`` as every stage reads them, :func:`marepo.image.orient_scene`)."""
+    ``cfg.orientation`` as every stage reads them, :func:`marepo.image.orient_scene`). ``clock`` times the
+    step rate of ``cfg.time_budget_s`` (tests inject one to check the schedule's arithmetic)."""
     preprocess_cfg = PreprocessConfig(short_side=cfg.short_side, orientation=cfg.orientation)
     scenes = [orient_scene(s, preprocess_cfg) for s in scenes]
     frames = [[f for scan in s.scans for f in scan.frames if f.depth_path is not None] for s in scenes]
@@ -133,8 +142,8 @@ def pretrain_encoder(scenes, cfg: PretrainConfig, device: torch.device) -> tuple
         scaler.update()
         losses.append(float(loss.detach()))
 
-    t0 = time.perf_counter()
-    total_steps, calibration = cfg.steps, 0
+    t0 = clock()
+    total_steps, calibration, rate, left_s = cfg.steps, 0, 0.0, 0.0
     if cfg.time_budget_s > 0:
         # The first steps run at the schedule's initial LR and time the step rate (the very first,
         # with its one-off setup costs, is left out of the rate).
@@ -142,12 +151,12 @@ def pretrain_encoder(scenes, cfg: PretrainConfig, device: torch.device) -> tuple
         if calibration:
             train_step()
         timed = max(calibration - 1, 0)
-        t_rate = time.perf_counter()
+        t_rate = clock()
         for _ in range(timed):
             train_step()
-        rate = timed / max(time.perf_counter() - t_rate, 1e-9)
-        left_s = cfg.time_budget_s - (time.perf_counter() - t0)
-        total_steps = int(np.clip(calibration + left_s * rate, calibration + 1, cfg.steps))
+        rate = timed / max(clock() - t_rate, 1e-9)
+        left_s = cfg.time_budget_s - (clock() - t0)
+        total_steps = budget_steps(calibration, rate, left_s, cfg.steps)
         log.info("pretrain: %.2f steps/s, %d steps fit the %.0f s budget", rate, total_steps, cfg.time_budget_s)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=total_steps, cycle_momentum=False,
                                                 div_factor=ONE_CYCLE_DIV)
@@ -161,10 +170,11 @@ def pretrain_encoder(scenes, cfg: PretrainConfig, device: torch.device) -> tuple
             if sched.last_epoch < total_steps - 1:
                 sched.step()
             bar.update()
-    seconds = time.perf_counter() - t0
+    seconds = clock() - t0
     tail = losses[-max(1, len(losses) // 10):]
     stats = {"steps": total_steps, "scenes": len(scenes), "seconds": seconds, "first_loss_m": losses[0],
-             "final_loss_m": float(np.mean(tail))}
+             "final_loss_m": float(np.mean(tail)), "calibration_steps": calibration, "steps_per_s": rate,
+             "budget_left_s": left_s}
     return encoder.eval(), stats
 
 
