@@ -1,13 +1,44 @@
 """``marepo status`` across every stage: the unit stages' report (:mod:`pipelines.store.status`) completed
-with the stages that are one unit of work (``train``: progress and ETA from its checkpoints)."""
+with the stages that are one unit of work (``train``: progress and ETA from its checkpoints), planned from
+the run's own saved ``config.yaml`` where it has one."""
 
 from __future__ import annotations
 
 import time
 
-from pipelines.config import PipelineConfig
-from pipelines.store.run_config import STAGE_FOLDER, STAGES, train_prefix
+import yaml
+
+from marepo.config import ConfigError, to_dict
+from pipelines.config import PipelineConfig, config_from_dict
+from pipelines.store.run_config import CONFIG_KEY, STAGE_FOLDER, STAGES, config_diff, train_prefix
 from pipelines.store.status import STATES, driver_gone, run_status
+
+
+class NoRun(ValueError):
+    """Nothing at all is stored where the config says the run is."""
+
+
+def status_config(given: PipelineConfig, run_storage, given_name: str) -> tuple[PipelineConfig, str]:
+    """The config to plan a run's status from, and a line that says which it is: the run's saved
+    ``config.yaml`` (the settings the run was made with; ``given`` only located it) where it exists, else
+    ``given`` (a folder with records but no config.yaml: stages run without ``marepo run``). Raises
+    :class:`NoRun` when the run folder holds nothing, and ConfigError for an unreadable saved config."""
+    where = run_storage.uri_of(CONFIG_KEY)
+    if not run_storage.exists(CONFIG_KEY):
+        if not run_storage.list(""):
+            raise NoRun(f"{run_storage.uri_of('')}: no such run (nothing stored there); check run.name "
+                        f"('{given.run.name}') and run.storage / --storage ('{given.run.storage}'), or start it "
+                        "with `marepo run`")
+        return given, f"{given_name} (the run folder has no {CONFIG_KEY}: planned from the config given)"
+    try:
+        saved_dict = yaml.safe_load(run_storage.read_bytes(CONFIG_KEY))
+        saved = config_from_dict(saved_dict)
+    except (yaml.YAMLError, ConfigError, TypeError, ValueError) as exc:
+        raise ConfigError(f"{where}: the run's saved config is unreadable ({exc})") from None
+    saved.run.storage = given.run.storage  # where it was found now, which may differ from where it was made
+    differs = config_diff(saved_dict, to_dict(given))
+    note = f"; {given_name} differs in {len(differs)} setting(s), e.g. {differs[0]}" if differs else ""
+    return saved, f"{where} (the run's saved config{note})"
 
 
 def pipeline_status(cfg: PipelineConfig, run_storage) -> dict:

@@ -1,14 +1,21 @@
 """``marepo status`` is consistent the moment a driver is known dead: its running units and an
-interrupted ``train`` show as interrupted, without an ETA; ``--json`` survives a closed pipe."""
+interrupted ``train`` show as interrupted, without an ETA; ``--json`` survives a closed pipe; it plans
+from the run's saved config and refuses a run folder that holds nothing."""
 
 from __future__ import annotations
 
+import json
 import os
 import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
+
+import yaml
+
+from marepo.config import to_dict
+from orchestration.cli import main
 
 from orchestration.run_status import pipeline_status
 from pipelines.store import markers
@@ -34,7 +41,7 @@ def _setup(tmp_path):
     overrides = [f"run.storage={root}", f"run.dataset={data}", "run.eval_scenes=[]"]
     cfg = load_config("demo", overrides)
     storage = Storage.from_uri(root).child(cfg.run.name)
-    storage.write_bytes("config.yaml", b"run: {}\n")
+    storage.write_bytes("config.yaml", yaml.safe_dump(to_dict(cfg)).encode())
     now = time.time()
     # One finished generate unit (so there is a rate), one with a fresh heartbeat of a live process,
     # and train started (its MLflow record written, no checkpoint yet).
@@ -115,3 +122,34 @@ def test_damage_after_a_stage_finished_shows_as_pending_and_not_complete(tmp_pat
     assert not gen["success"] and gen["units"]["s00000.orig"]["state"] == "pending"
     assert gen["counts"]["pending"] == 1 and gen["counts"]["done"] == 0
     assert "generate: shards/s00000/orig/part-00000.parquet: 9 bytes, the manifest says" in format_status(report)
+
+
+def test_status_plans_from_the_runs_saved_config_and_says_so(tmp_path, capsys):
+    cfg, storage, overrides = _setup(tmp_path)
+    # The run was made with one training scene; the preset given to status (run.train_scenes unset) would
+    # plan every scene of the dataset folder, of which there is another.
+    for scene in ("s00000", "s00001"):
+        (tmp_path / "data" / scene).mkdir()
+        for name in ("poses.txt", "intrinsics.txt"):
+            (tmp_path / "data" / scene / name).write_text("")
+    saved = to_dict(cfg)
+    saved["run"]["train_scenes"] = ["s00000"]
+    storage.write_bytes("config.yaml", yaml.safe_dump(saved).encode())
+    sets = [a for o in overrides for a in ("--set", o)]
+    assert main(["status", "demo", *sets, "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["config"].startswith(storage.uri_of("config.yaml") + " (the run's saved config; demo differs")
+    map_units = _stages(report)["map"]["units"]
+    assert sorted(map_units) == ["s00000.flip", "s00000.orig"]
+    assert main(["status", "demo", *sets]) == 0
+    assert f"config: {storage.uri_of('config.yaml')} (the run's saved config" in capsys.readouterr().out
+
+
+def test_status_of_a_run_folder_that_does_not_exist_is_an_error(tmp_path, capsys):
+    _, _, overrides = _setup(tmp_path)
+    sets = [a for o in overrides for a in ("--set", o)]
+    assert main(["status", "demo", *sets, "--set", "run.name=no-such-run"]) == 2
+    captured = capsys.readouterr()
+    assert captured.out == ""
+    assert "no-such-run: no such run (nothing stored there); check run.name ('no-such-run')" in captured.err
+    assert not (tmp_path / "runs" / "no-such-run").exists()  # status creates nothing

@@ -181,6 +181,7 @@ def format_status(report: dict) -> str:
              f"{'rows':>10}{'MiB':>9}{'units/s':>9}{'ETA':>9}  complete"
     driver = report.get("driver")
     lines = [f"run '{report['run']}' at {report['uri']}",
+             *([f"config: {report['config']}"] if report.get("config") else []),
              "driver: " + ("none (no marepo run is working on it)" if driver is None else
                            f"{driver['state']}: {driver.get('summary', 'unreadable lease record')}"),
              header, "-" * len(header)]
