@@ -36,7 +36,10 @@ def _read_pose_file(text: str, n_fields: int) -> dict[str, np.ndarray]:
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
     root = tmp_path_factory.mktemp("evalworld")
+    # Read as stored (orientation native, short side 48), not as localize's fallbacks would: localize
+    # must take them from the run's config to reproduce the evaluated poses.
     cfg, scene, run_storage = tiny_eval_run(root, "e", {
+        "preprocess": {"orientation": "native"},
         "generate": {"variants": 2},
         "regressor": {"optim": {"finetune_batch_size": 4, "finetune_epochs": 2, "finetune_lr": 1e-3}}})
     tracking_uri = f"sqlite:///{root / 'mlflow.db'}"
@@ -121,22 +124,59 @@ def test_evaluate_is_tracked_in_mlflow(world):
     assert {a.path for a in mlc.list_artifacts(run.info.run_id)} >= {"report.json", "table.md", "plots"}
 
 
-def test_localize_cli_matches_the_evaluated_poses(world, tmp_path):
+REGRESSOR_OF_METHOD = {"marepo": "train/regressor/regressor.pt", "marepo_s": f"finetune/{SCENE}/regressor.pt"}
+
+
+@pytest.mark.parametrize("method", ["ace", "marepo", "marepo_s"])
+def test_localize_takes_the_runs_settings_and_reproduces_the_evaluated_poses(world, tmp_path, capsys, method):
     scene_dir = world.root / "data" / SCENE
     run_dir = world.root / "runs" / "e"
     out = tmp_path / "out"
+    how = ["--method", "ace"] if method == "ace" else ["--regressor", str(run_dir / REGRESSOR_OF_METHOD[method])]
     rc = cli_main(["localize", "--images", str(scene_dir / "seq1"), "--head", str(run_dir / "heads" / SCENE / "orig.pt"),
-                   "--regressor", str(run_dir / "train" / "regressor" / "regressor.pt"),
-                   "--intrinsics", str(scene_dir / "intrinsics.txt"), "--out", str(out), "--short-side", "48"])
+                   *how, "--intrinsics", str(scene_dir / "intrinsics.txt"), "--out", str(out)])
     assert rc == 0
-    localized = _read_pose_file((out / "poses.txt").read_text(), 10)
-    evaluated = _read_pose_file(world.storage.read_bytes(f"eval/poses/marepo/{SCENE}.txt").decode(), 10)
+    printed = capsys.readouterr().out.splitlines()
+    config = str((run_dir / "config.yaml").resolve())
+    assert printed[:5] == [f"short_side: 48 ({config})", f"orientation: native ({config})",
+                           f"precision: fp32 ({config})",
+                           f"encoder: {(run_dir / 'encoder' / 'encoder.pt').resolve()} (the run's encoder)",
+                           f"ransac: the run's, {config}"]
+    n_fields = 11 if method == "ace" else 10
+    localized = _read_pose_file((out / "poses.txt").read_text(), n_fields)
+    evaluated = _read_pose_file(world.storage.read_bytes(f"eval/poses/{method}/{SCENE}.txt").decode(), n_fields)
     assert len(localized) == len(evaluated) == 6
     for name, pose in localized.items():
         np.testing.assert_allclose(pose, evaluated[name], atol=1e-4)
     lines = (out / "submission.txt").read_text().splitlines()
-    # Confidence: the cells consistent with the regressed pose (an integer count, 0..all cells).
+    # Confidence: ACE's inliers, or the cells consistent with the regressed pose (an integer count).
     assert len(lines) == 6 and all(line.startswith("seq1/") and float(line.split()[-1]).is_integer() for line in lines)
+
+
+def test_localize_flags_override_the_run_and_a_head_without_a_run_needs_them(world, tmp_path, capsys):
+    scene_dir = world.root / "data" / SCENE
+    run_dir = world.root / "runs" / "e"
+    common = ["localize", "--images", str(scene_dir / "seq1"), "--method", "ace",
+              "--intrinsics", str(scene_dir / "intrinsics.txt")]
+    assert cli_main([*common, "--head", str(run_dir / "heads" / SCENE / "orig.pt"), "--out", str(tmp_path / "o"),
+                     "--short-side", "40", "--orientation", "landscape"]) == 0
+    printed = capsys.readouterr().out.splitlines()
+    assert printed[:2] == ["short_side: 40 (--short-side)", "orientation: landscape (--orientation)"]
+    assert printed[2] == f"precision: fp32 ({(run_dir / 'config.yaml').resolve()})"
+
+    loose = tmp_path / "orig.pt"  # the same head, outside any run folder
+    loose.write_bytes((run_dir / "heads" / SCENE / "orig.pt").read_bytes())
+    out = tmp_path / "loose"
+    assert cli_main([*common, "--head", str(loose), "--out", str(out), "--orientation", "native"]) == 2
+    err = capsys.readouterr().err
+    assert f"{loose}: not in a run folder" in err and "must be passed: --short-side, --precision, --encoder" in err
+    assert not out.exists()
+    explicit = ["--short-side", "48", "--orientation", "native", "--precision", "fp32",
+                "--encoder", str(run_dir / "encoder" / "encoder.pt")]
+    assert cli_main([*common, "--head", str(loose), "--out", str(out), *explicit]) == 0
+    evaluated = _read_pose_file(world.storage.read_bytes(f"eval/poses/ace/{SCENE}.txt").decode(), 11)
+    for name, pose in _read_pose_file((out / "poses.txt").read_text(), 11).items():
+        np.testing.assert_allclose(pose, evaluated[name], atol=1e-4)
 
 
 def test_localize_names_a_bad_intrinsics_line(world, tmp_path):
@@ -167,7 +207,7 @@ def test_localize_ace_writes_ace_poses_and_a_mapfree_submission_zip(world, tmp_p
     run_dir = world.root / "runs" / "e"
     out, archive = tmp_path / "out", tmp_path / "submission.zip"
     common = ["localize", "--images", str(scene_dir / "seq1"), "--head", str(run_dir / "heads" / SCENE / "orig.pt"),
-              "--intrinsics", str(scene_dir / "intrinsics.txt"), "--out", str(out), "--short-side", "48",
+              "--intrinsics", str(scene_dir / "intrinsics.txt"), "--out", str(out),
               "--mapfree-submission", str(archive)]
     assert cli_main(common + ["--method", "ace"]) == 0
     localized = _read_pose_file((out / "poses.txt").read_text(), 11)
@@ -235,8 +275,7 @@ def test_registered_regressor_has_a_signature_aliases_and_localizes_by_alias(wor
 
     scene_dir = world.root / "data" / SCENE
     head = str(world.root / "runs" / "e" / "heads" / SCENE / "orig.pt")
-    common = ["--images", str(scene_dir / "seq1"), "--head", head, "--intrinsics", str(scene_dir / "intrinsics.txt"),
-              "--short-side", "48"]
+    common = ["--images", str(scene_dir / "seq1"), "--head", head, "--intrinsics", str(scene_dir / "intrinsics.txt")]
     assert cli_main(["localize", *common, "--regressor", str(checkpoint), "--out", str(tmp_path / "file")]) == 0
     monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
     assert cli_main(["localize", *common, "--regressor", f"models:/{name}@{registry.CHAMPION}",

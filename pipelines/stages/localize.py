@@ -9,8 +9,12 @@ Intrinsics come from one of:
 * a file holding a single 3x3 matrix (9 numbers) or a single focal length, used for every image;
 * ``focal``: fx = fy = focal, principal point at the image centre ``(W/2, H/2)`` (ACE's default).
 
-Portrait images are turned to landscape before the networks see them (``orientation`` of
-:class:`marepo.image.PreprocessConfig`); every pose written is that of the stored image's camera.
+How images are read and run (:class:`LocalizeSettings`: the preprocess section, e.g. ``short_side`` and
+``orientation``, the encoder + head precision, the encoder file and RANSAC's settings) comes from the run the
+head belongs to, ``<run>/heads/<scene>/<dir>.pt`` beside ``<run>/config.yaml`` (the values its evaluate stage
+used, so the poses are the same), unless given explicitly; a head outside a run needs every one of them
+given. Portrait images are turned to landscape before the networks see them under ``orientation:
+landscape``; every pose written is that of the stored image's camera.
 
 Writes ``poses.txt`` in the official format of the method (``method="marepo"``: marepo's 10 fields,
 ``"ace"``: ACE's 11 fields with the inlier count; :mod:`pipelines.stages.pose_files`; errors ``nan``, no
@@ -22,25 +26,32 @@ count, for marepo the cells consistent with the regressed pose (:func:`marepo.in
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import re
 import tempfile
 import zipfile
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
+import yaml
 
 from marepo.ace.ransac import RansacConfig
 from marepo.checkpoints import load_ace_encoder, load_ace_head
+from marepo.config import ConfigError, from_dict
 from marepo.datasets.mapfree import is_depth_file
-from marepo.device import pick_device
+from marepo.device import Precision, pick_device
 from marepo.geometry import make_K
 from marepo.image import PreprocessConfig, load_gray
 from marepo.inference import estimate_poses
 from marepo.regressor.checkpoint import load_marepo_regressor
+from pipelines.stages.evaluate import EvaluateConfig
+from pipelines.stages.generate import ENCODER_KEY
 from pipelines.stages.pose_files import ace_pose_lines, mapfree_submission_lines, marepo_pose_lines
+from pipelines.store.run_config import CONFIG_KEY
 
 log = logging.getLogger(__name__)
 
@@ -129,9 +140,80 @@ def _focal_K(focal: float, image: Path) -> np.ndarray:
     return make_K(focal, focal, w / 2.0, h / 2.0)
 
 
-def default_encoder_path(head_path: Path) -> Path:
-    """The encoder of the run a head came from: ``<run>/heads/<scene>/<dir>.pt`` -> ``<run>/encoder/encoder.pt``."""
-    return Path(head_path).resolve().parents[2] / "encoder" / "encoder.pt"
+# The settings a run gives a head, with the ``marepo localize`` flag that gives each explicitly.
+SETTING_FLAGS = {"short_side": "--short-side", "orientation": "--orientation", "precision": "--precision",
+                 "encoder": "--encoder"}
+
+
+@dataclass(frozen=True)
+class LocalizeSettings:
+    """How the images are read and run, and where each setting came from (``sources``: setting -> the
+    flag, or the run's config / encoder file)."""
+
+    preprocess: PreprocessConfig
+    precision: Precision
+    encoder: Path
+    ransac: RansacConfig
+    sources: dict[str, str]
+
+    def describe(self) -> list[str]:
+        """One ``setting: value (source)`` line per setting, as ``marepo localize`` prints them."""
+        values = {"short_side": self.preprocess.short_side, "orientation": self.preprocess.orientation,
+                  "precision": self.precision, "encoder": self.encoder}
+        return [f"{name}: {value} ({self.sources[name]})" for name, value in values.items()] + [
+            f"ransac: {self.sources['ransac']}"]
+
+
+def run_folder_of(head_path: Path) -> Path | None:
+    """The run a head belongs to: ``<run>`` of ``<run>/heads/<scene>/<dir>.pt`` when ``<run>/config.yaml``
+    exists, else None."""
+    head = Path(head_path).resolve()
+    if len(head.parents) < 3 or head.parents[1].name != "heads":
+        return None
+    run = head.parents[2]
+    return run if (run / CONFIG_KEY).is_file() else None
+
+
+def _run_values(run: Path) -> tuple[dict, RansacConfig]:
+    """The localize settings of a run's ``config.yaml`` (``preprocess``, ``evaluate.precision``,
+    ``ransac``, the run's encoder): the values its evaluate stage used."""
+    where = run / CONFIG_KEY
+    try:
+        saved = yaml.safe_load(where.read_text()) or {}
+        preprocess = from_dict(PreprocessConfig, saved.get("preprocess") or {}, "preprocess")
+        precision = from_dict(EvaluateConfig, saved.get("evaluate") or {}, "evaluate").precision
+        ransac = from_dict(RansacConfig, saved.get("ransac") or {}, "ransac")
+    except (yaml.YAMLError, ConfigError, AttributeError, TypeError) as exc:
+        raise ValueError(f"{where}: the run's config, read for the head's settings, is unreadable ({exc}); "
+                         f"give {', '.join(SETTING_FLAGS.values())} explicitly") from None
+    return {"preprocess": preprocess, "precision": precision, "encoder": run / ENCODER_KEY}, ransac
+
+
+def resolve_settings(head_path: Path, short_side: int | None = None, orientation: str | None = None,
+                     precision: Precision | None = None, encoder: Path | None = None) -> LocalizeSettings:
+    """The settings for a head (see the module docstring): each given value, else its run's."""
+    given = {"short_side": short_side, "orientation": orientation, "precision": precision, "encoder": encoder}
+    run = run_folder_of(head_path)
+    if run is None:
+        missing = [SETTING_FLAGS[name] for name, value in given.items() if value is None]
+        if missing:
+            raise ValueError(f"{head_path}: not in a run folder (<run>/heads/<scene>/<dir>.pt beside "
+                             f"<run>/{CONFIG_KEY}), so what a run would give must be passed: {', '.join(missing)} "
+                             "(the values the head was mapped with)")
+        return LocalizeSettings(PreprocessConfig(short_side=short_side, orientation=orientation), precision,
+                                Path(encoder), RansacConfig(),
+                                {**{name: SETTING_FLAGS[name] for name in given}, "ransac": "defaults (no run)"})
+    values, ransac = _run_values(run)
+    config = str(run / CONFIG_KEY)
+    sources = {name: SETTING_FLAGS[name] if value is not None else config for name, value in given.items()}
+    if encoder is None:
+        sources["encoder"] = "the run's encoder"
+    sources["ransac"] = f"the run's, {config}"
+    preprocess = dataclasses.replace(values["preprocess"], **{k: given[k] for k in ("short_side", "orientation")
+                                                              if given[k] is not None})
+    preprocess.validate()
+    return LocalizeSettings(preprocess, precision or values["precision"], Path(encoder or values["encoder"]),
+                            ransac, sources)
 
 
 def mapfree_scene_id(images_dir: Path) -> str:
@@ -167,12 +249,11 @@ def add_to_submission(zip_path: Path, scene: str, text: str) -> None:
 
 
 def localize_folder(images_dir: Path, head_path: Path, regressor_path: Path | None, out_dir: Path,
-                    intrinsics_path: Path | None = None, focal: float | None = None,
-                    encoder_path: Path | None = None, preprocess_cfg: PreprocessConfig | None = None,
+                    settings: LocalizeSettings, intrinsics_path: Path | None = None, focal: float | None = None,
                     batch_size: int = 8, device: str = "auto", method: str = "marepo",
                     mapfree_submission: Path | None = None) -> dict[str, Path]:
-    """Localise every image of ``images_dir``; returns the paths written (``poses``, ``submission``,
-    and ``mapfree_submission`` when asked)."""
+    """Localise every image of ``images_dir`` with ``settings`` (:func:`resolve_settings`); returns the
+    paths written (``poses``, ``submission``, and ``mapfree_submission`` when asked)."""
     if (intrinsics_path is None) == (focal is None):
         raise ValueError("give exactly one of an intrinsics file or a focal length")
     if method not in METHODS:
@@ -182,18 +263,17 @@ def localize_folder(images_dir: Path, head_path: Path, regressor_path: Path | No
     scene = mapfree_scene_id(images_dir) if mapfree_submission else None
     images = list_images(images_dir)
     K_33s = read_intrinsics(intrinsics_path, images) if intrinsics_path else [_focal_K(focal, i) for i in images]
-    encoder_path = Path(encoder_path) if encoder_path else default_encoder_path(head_path)
-    files = (("encoder", encoder_path), ("head", head_path)) + ((("regressor", regressor_path),) if regressor_path else ())
+    files = (("encoder", settings.encoder), ("head", head_path)) + ((("regressor", regressor_path),) if regressor_path else ())
     for what, path in files:
         if not Path(path).is_file():
             raise FileNotFoundError(f"{path}: no such {what} file")
     dev = pick_device(device)
-    encoder = load_ace_encoder(encoder_path)
+    encoder = load_ace_encoder(settings.encoder)
     head = load_ace_head(head_path)
     regressor = load_marepo_regressor(regressor_path) if regressor_path else None
     with torch.no_grad():
-        result = estimate_poses(images, K_33s, encoder, head, regressor, preprocess_cfg or PreprocessConfig(),
-                                RansacConfig(), batch_size=batch_size, device=dev)
+        result = estimate_poses(images, K_33s, encoder, head, regressor, settings.preprocess, settings.ransac,
+                                batch_size=batch_size, device=dev, precision=settings.precision)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     names = [image.name for image in images]
