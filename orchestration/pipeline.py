@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 from marepo.config import ConfigError
 from marepo.logs import Progress
-from orchestration import tracking
+from orchestration import registry, tracking
 from orchestration.eval_runner import run_evaluate, run_finetune
 from orchestration.executor import run_generate, run_map
 from orchestration.run_summary import PipelineResult, StageOutcome
@@ -197,7 +197,9 @@ def _run_stages(cfg: PipelineConfig, stages: list[str], ctx: StageContext, lease
             lease.check()
             if blocked:
                 outcomes.append(StageOutcome(stage, "not run", error=f"stage {blocked} did not complete"))
-            elif not ctx.force and not upstream_changed and _already_done(cfg, ctx.run_storage, stage):
+            # Checked also when the stage is called anyway: a damaged stage is reopened, so that the
+            # call redoes the damage instead of returning at its _SUCCESS.
+            elif _already_done(cfg, ctx, stage) and not ctx.force and not upstream_changed:
                 log.info("stage %s: already done (%s/_SUCCESS), skipping", stage, STAGE_FOLDER[stage])
                 outcomes.append(StageOutcome(stage, "skipped", ctx.run_storage.uri_of(STAGE_FOLDER[stage])))
             else:
@@ -213,10 +215,12 @@ def _run_stages(cfg: PipelineConfig, stages: list[str], ctx: StageContext, lease
                 mlc.log_metric(ctx.parent_run_id, f"units_retried.{stage}", len(outcomes[-1].retried))
 
 
-def _already_done(cfg: PipelineConfig, run_storage, stage: str) -> bool:
-    """Done before this invocation: ``_SUCCESS``, no open failure, and its manifest still matches storage."""
-    return stage_done(run_storage, stage) and verify.stage_intact(run_storage, stage,
-                                                                  deep=_verifies_checksums(cfg, stage))
+def _already_done(cfg: PipelineConfig, ctx: StageContext, stage: str) -> bool:
+    """Done before this invocation: ``_SUCCESS``, no open failure, and its manifest still matches storage
+    (and the registry; a damaged stage is reopened, :func:`pipelines.store.verify.stage_intact`)."""
+    return stage_done(ctx.run_storage, stage) and verify.stage_intact(
+        ctx.run_storage, stage, deep=_verifies_checksums(cfg, stage),
+        external=lambda row: registry.entry_problem(ctx.tracking_uri, row))
 
 
 def _dashboard_url(ray_handle) -> str:

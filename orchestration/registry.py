@@ -7,6 +7,10 @@
 * :func:`promote_if_better` is called by ``evaluate``: the alias ``champion`` moves to the evaluated
   version when there is no champion yet, or when it beats the champion on the same evaluation scenes
   (lower mean of the per-scene median translation errors of ``marepo``; a tie keeps the champion).
+* :func:`entry_uri` / :func:`entry_problem`: a registered version as a row of the train stage's manifest
+  (``models:/<name>/<version>`` with the checkpoint's size and sha256, also the version's
+  ``marepo.checkpoint_sha256`` tag) and its check (the version exists and holds that checkpoint), for
+  ``marepo verify`` and a rerun's check before it skips ``train``.
 * :func:`resolve_regressor` turns ``models:/<name>@<alias>`` (or ``models:/<name>/<version>``) into the
   local checkpoint file for ``marepo localize``.
 """
@@ -29,6 +33,7 @@ CANDIDATE, CHAMPION = "candidate", "champion"
 PYFUNC_CODE = Path(__file__).with_name("regressor_pyfunc.py")
 CHECKPOINT_ARTIFACT = "regressor"  # artifacts/regressor.pt inside the logged model
 SCENES_TAG, SCORE_TAG = "marepo.eval.scenes", "marepo.eval.marepo_median_t_m"
+CHECKPOINT_SHA_TAG = "marepo.checkpoint_sha256"
 
 
 def signature() -> ModelSignature:
@@ -64,6 +69,28 @@ def register_regressor(tracking_uri: str, run_id: str, checkpoint: Path, example
         mlc.set_model_version_tag(name, version, key, value)
     mlc.set_registered_model_alias(name, CANDIDATE, version)
     return version
+
+
+def entry_uri(name: str, version: str) -> str:
+    return f"models:/{name}/{version}"
+
+
+def entry_problem(tracking_uri: str, row: dict) -> str:
+    """What is wrong with a manifest row ``models:/<name>/<version>`` (see the module docstring): "" when
+    the version exists with the row's checkpoint; other keys with ``://`` are not registry entries."""
+    if not row["key"].startswith("models:/"):
+        return f"not a registry entry, no check known for {row['key']}"
+    name, _, version = row["key"].removeprefix("models:/").rpartition("/")
+    if tracking_uri.startswith("sqlite:///") and not Path(tracking_uri.removeprefix("sqlite:///")).is_file():
+        return f"tracking store {tracking.redact_value(tracking_uri)} does not exist"
+    try:
+        entry = tracking.client(tracking_uri).get_model_version(name, version)
+    except mlflow.exceptions.MlflowException as exc:
+        return f"not in the registry at {tracking.redact_value(tracking_uri)} ({exc.error_code})"
+    if entry.tags.get(CHECKPOINT_SHA_TAG) != row["sha256"]:
+        return (f"the registered version holds another checkpoint (tag {CHECKPOINT_SHA_TAG} "
+                f"{entry.tags.get(CHECKPOINT_SHA_TAG) or 'absent'})")
+    return ""
 
 
 def promote_if_better(tracking_uri: str, name: str, version: str, scenes: list[str], median_t_m: float) -> str:

@@ -10,6 +10,7 @@ import yaml
 
 from marepo.config import ConfigError, to_dict
 from pipelines.config import PipelineConfig, config_from_dict
+from pipelines.store import verify
 from pipelines.store.run_config import CONFIG_KEY, STAGE_FOLDER, STAGES, config_diff, train_prefix
 from pipelines.store.status import STATES, driver_gone, run_status
 
@@ -56,25 +57,31 @@ def pipeline_status(cfg: PipelineConfig, run_storage) -> dict:
 
 def _whole_stage_status(cfg: PipelineConfig, run_storage, stage: str, driver: dict | None) -> dict:
     """The schema of :func:`pipelines.store.status.stage_status` for a stage that is one unit of work: done
-    (``_SUCCESS``), pending (nothing written yet), else running while the run's driver lives and
-    interrupted once it is gone (no ETA then)."""
+    (``_SUCCESS`` and its manifest's objects intact), pending (nothing written yet, or damaged since it
+    finished: listed as ``damaged``), else running while the run's driver lives and interrupted once it
+    is gone (no ETA then). Registry entries are checked by ``marepo verify``, not here (storage only)."""
     success_key = f"{STAGE_FOLDER[stage]}/_SUCCESS"
-    done = run_storage.exists(success_key)
+    # A claimed stage whose outputs no longer match its manifest is pending again: the next run redoes it.
+    check = verify.check_stage(run_storage, stage) if run_storage.exists(success_key) else None
+    done = check is not None and check.ok
     detail, eta_s, rate = "", (0.0 if done else None), 0.0
     if stage == "train" and not done:
         detail, eta_s, rate = _train_progress(cfg, run_storage)
     if done:
         state = "done"
-    elif not run_storage.list(f"{STAGE_FOLDER[stage]}/"):
+    elif check is not None or not run_storage.list(f"{STAGE_FOLDER[stage]}/"):
         state = "pending"
     else:
         state = "running" if driver is not None and not driver_gone(driver) else "interrupted"
     if state != "running":
         eta_s = 0.0 if done else None
     counts = {s: int(s == state) for s in STATES}
-    return {"stage": stage, "total": 1, "counts": counts, "rows": 0, "bytes": 0, "units_per_s": rate,
-            "eta_s": eta_s, "success": done, "units": {stage: {"state": state}}, "problems": {},
-            "detail": detail}
+    st = {"stage": stage, "total": 1, "counts": counts, "rows": 0, "bytes": 0, "units_per_s": rate,
+          "eta_s": eta_s, "success": done, "units": {stage: {"state": state}}, "problems": {}, "detail": detail}
+    if check is not None and not check.ok:
+        st["damaged"] = [str(d) for d in check.damage]
+        st["units"][stage]["reason"] = "damaged since the stage finished"
+    return st
 
 
 def _train_progress(cfg: PipelineConfig, run_storage) -> tuple[str, float | None, float]:

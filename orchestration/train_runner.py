@@ -42,7 +42,7 @@ from pipelines.config import PipelineConfig, config_from_dict
 from pipelines.stages import plots
 from pipelines.stages.train import TrainConfig, WorkerEnv, load_state, per_worker_batch, train_worker
 from pipelines.stages.train_data import index_from_manifest, steps_per_epoch, subset
-from pipelines.store import faults
+from pipelines.store import faults, markers
 from pipelines.store import manifest as manifest_lib
 from pipelines.store.run_config import train_prefix
 from pipelines.store.shards import decode_batch
@@ -201,6 +201,13 @@ def run_train(cfg: PipelineConfig, parent_run_id: str | None = None, run_storage
     if latest is not None and latest["mlflow_run_id"] != run_id:
         raise RuntimeError(f"{run_storage.uri_of(latest['key'])} belongs to MLflow run {latest['mlflow_run_id']}, "
                            f"but {run_storage.uri_of(mlflow_record_key(tcfg))} records {run_id}")
+    if latest is not None and latest["epoch"] >= cfg.regressor.optim.epochs:
+        # Trained to the end before (a driver lost after fit(), or the final model or registry entry
+        # damaged since): only the finish is redone, from the final checkpoint, without Ray.
+        log.info("train: finishing from the final checkpoint %s", run_storage.uri_of(latest["key"]))
+        _finish(cfg, run_storage, tracking_uri, run_id, load_state(io.BytesIO(
+            run_storage.read_bytes(f"{latest['key']}/state.pt"))))
+        return run_storage.uri_of(STAGE)
     if not resumed:
         digest = tracking.log_manifest_input(tracking_uri, run_id, manifest, manifest_uri, name="generate-manifest")
         tracking.client(tracking_uri).set_tag(run_id, "marepo.dataset_digest", digest)
@@ -236,7 +243,7 @@ def _finish(cfg: PipelineConfig, run_storage: Storage, tracking_uri: str, run_id
     buf = io.BytesIO()
     save_marepo_regressor(model, buf, meta={"mlflow_run_id": run_id, "global_step": state["global_step"],
                                             "epochs": state["epoch"]})
-    run_storage.write_bytes(model_key(tcfg), buf.getvalue())
+    outputs = [("model", markers.put(run_storage, model_key(tcfg), buf.getvalue()))]
     tracking.log_artifact_bytes(tracking_uri, run_id, buf.getvalue(), "checkpoint/regressor.pt")
     mlc = tracking.client(tracking_uri)
     series = {key: [(m.step, m.value) for m in mlc.get_metric_history(run_id, key)]
@@ -247,7 +254,8 @@ def _finish(cfg: PipelineConfig, run_storage: Storage, tracking_uri: str, run_id
                                     "plots/curves.png")
     validation = state.get("validation") or {}
     if validation:
-        run_storage.write_json(f"{train_prefix(tcfg)}/validation.json", validation)
+        outputs.append(("model", markers.put(run_storage, f"{train_prefix(tcfg)}/validation.json",
+                                             json.dumps(validation).encode())))
         tracking.log_artifact_bytes(tracking_uri, run_id, json.dumps(validation, indent=1).encode(),
                                     "validation/validation.json")
         frames = validation["frames"]
@@ -264,14 +272,24 @@ def _finish(cfg: PipelineConfig, run_storage: Storage, tracking_uri: str, run_id
             {k: (np.array(e), np.array(g)) for k, (e, g) in tracks.items()}, "validation scans: estimated vs true"),
             "plots/trajectories.png")
     version = _register(cfg, run_storage, tracking_uri, run_id, buf.getvalue())
+    outputs += [("model", {**outputs[0][1], "key": registry.entry_uri(cfg.mlflow.registered_model_name, version)}),
+                ("checkpoint", _final_checkpoint_record(run_storage, tcfg, state["global_step"]))]
     summary = {"stage": STAGE, "name": tcfg.name, "model": model_key(tcfg), "mlflow_run_id": run_id,
                "registered_model": cfg.mlflow.registered_model_name, "model_version": version,
                "global_step": state["global_step"], "epochs": state["epoch"],
                "validation": validation.get("average", {}), "created": time.time()}
-    run_storage.write_json(f"{STAGE}/_SUCCESS", summary)
+    manifest_lib.write_outputs_manifest(run_storage, STAGE, outputs, summary)
     tracking.finish_run(tracking_uri, run_id, "FINISHED")
     log.info("train: done, model %s (registered %s v%s, alias %s)", run_storage.uri_of(model_key(tcfg)),
              cfg.mlflow.registered_model_name, version, registry.CANDIDATE)
+
+
+def _final_checkpoint_record(run_storage: Storage, train_cfg: TrainConfig, global_step: int) -> dict:
+    """The manifest record of the final checkpoint's ``state.pt`` (its sha256 from its ``meta.json``)."""
+    folder = f"{train_prefix(train_cfg)}/{checkpoint_dir_name(global_step)}"
+    key = f"{folder}/state.pt"
+    return {"key": key, "bytes": run_storage.sizes(key)[key],
+            "sha256": run_storage.read_json(f"{folder}/meta.json")["state_sha256"]}
 
 
 def _register(cfg: PipelineConfig, run_storage: Storage, tracking_uri: str, run_id: str, checkpoint: bytes) -> str:
@@ -279,6 +297,7 @@ def _register(cfg: PipelineConfig, run_storage: Storage, tracking_uri: str, run_
     first_shard = manifest_lib.read_manifest(run_storage, "generate").column("key")[0].as_py()
     example = registry.input_example(decode_batch(run_storage.read_parquet(first_shard).slice(0, 1)))
     tags = {"marepo.run": cfg.run.name, "marepo.train": cfg.train.name,
+            registry.CHECKPOINT_SHA_TAG: hashlib.sha256(checkpoint).hexdigest(),
             "marepo.dataset_digest": tracking.client(tracking_uri).get_run(run_id).data.tags.get("marepo.dataset_digest", "")}
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "regressor.pt"

@@ -1,7 +1,10 @@
 """Stages ``finetune`` and ``evaluate`` and ``marepo localize`` on one tiny synthetic scene (no Ray):
 a random-weight encoder, a briefly trained ``orig`` head and a small regressor stand in for a run."""
 
+import dataclasses
 import io
+import json
+import shutil
 import zipfile
 from pathlib import Path
 from types import SimpleNamespace
@@ -19,8 +22,10 @@ from marepo.regressor.checkpoint import load_marepo_regressor
 from orchestration import registry, tracking
 from orchestration.cli import main as cli_main
 from orchestration.eval_runner import run_evaluate, run_finetune
+from orchestration.run_status import pipeline_status
 from pipelines.stages import evaluate, finetune
-from pipelines.store import shards
+from pipelines.store import shards, verify
+from pipelines.store.storage import Storage
 
 
 def _read_pose_file(text: str, n_fields: int) -> dict[str, np.ndarray]:
@@ -283,3 +288,34 @@ def test_registered_regressor_has_a_signature_aliases_and_localizes_by_alias(wor
     assert (tmp_path / "alias" / "poses.txt").read_text() == (tmp_path / "file" / "poses.txt").read_text()
     assert cli_main(["localize", *common, "--regressor", f"models:/{name}@nosuch",
                      "--mlflow-uri", world.tracking_uri, "--out", str(tmp_path / "x")]) == 2
+
+
+def test_missing_or_damaged_finetune_and_evaluate_outputs_are_found_and_redone(world, tmp_path):
+    # On a copy of the run: deleting or truncating what the stages' manifests list makes them pending
+    # (verify, status), and the rerun's check reopens them so that they redo exactly that.
+    shutil.copytree(world.root / "runs" / "e", tmp_path / "runs" / "e")
+    cfg = dataclasses.replace(world.cfg, run=dataclasses.replace(world.cfg.run, storage=str(tmp_path / "runs")))
+    storage = Storage.from_uri(cfg.run.storage).child("e")
+    assert all(c.ok and c.claimed for c in verify.check_run(storage) if c.stage in ("finetune", "evaluate"))
+    model, pose_file = finetune.model_key(SCENE), f"eval/poses/ace/{SCENE}.txt"
+    original = {key: storage.read_bytes(key) for key in (model, pose_file, "eval/report.json")}
+    storage.delete(model)
+    storage.delete("eval/report.json")
+    storage.write_bytes(pose_file, original[pose_file][:10])
+
+    checks = {c.stage: c for c in verify.check_run(storage)}
+    assert [str(d) for d in checks["finetune"].damage] == [f"{model}: missing (unit finetune/{SCENE})"]
+    assert sorted(d.key for d in checks["evaluate"].damage) == [pose_file, "eval/report.json"]
+    stages = {st["stage"]: st for st in pipeline_status(cfg, storage)["stages"]}
+    for stage in ("finetune", "evaluate"):
+        assert not stages[stage]["success"] and stages[stage]["counts"]["pending"] == 1 and stages[stage]["damaged"]
+
+    assert not verify.stage_intact(storage, "finetune") and not storage.exists("finetune/_SUCCESS")
+    assert not verify.stage_intact(storage, "evaluate") and not storage.exists("eval/_SUCCESS")
+    assert not storage.exists(pose_file)  # the damaged object is withdrawn with the claim
+    finetune.run(cfg, storage, evaluate.regressor_key(cfg.train.name))
+    evaluate.run(cfg, storage)
+    assert {key: storage.read_bytes(key) for key in original if key != "eval/report.json"} == \
+        {key: value for key, value in original.items() if key != "eval/report.json"}
+    assert storage.read_json("eval/report.json")["methods"].keys() == json.loads(original["eval/report.json"])["methods"].keys()
+    assert all(c.ok for c in verify.check_run(storage) if c.stage in ("finetune", "evaluate"))

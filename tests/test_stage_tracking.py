@@ -1,12 +1,15 @@
 """MLflow the way its users see it, on one tiny pipeline run with the default local store: `map` and
 `generate` each get one run with the distribution of their units' numbers; a resumed pipeline appends to
 the same stage runs (one per stage, no step twice); the MLflow UI, served by a real `mlflow server` from
-that store, shows every stage run, the training curves and the plots in a real (headless) Chromium."""
+that store, shows every stage run, the training curves and the plots in a real (headless) Chromium.
+On a copy of the run: deleted train, finetune and evaluate outputs and a deleted model version are
+found by `marepo verify` and `marepo status` and redone by a plain rerun."""
 
 from __future__ import annotations
 
 import json
 import os
+import shutil
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -168,6 +171,49 @@ def test_mlflow_ui_shows_every_stage_run_the_training_curves_and_plots(tracked, 
                           ".some(i => i.src.startsWith('blob:') && i.complete && i.naturalWidth > 100)",
                           timeout_s=90, what=f"the image {artifact}")
             page.screenshot(SHOTS / shot)
+
+
+def test_a_rerun_redoes_deleted_train_finetune_and_evaluate_outputs_and_registry_entry(tracked, tmp_path, capsys):
+    root = tmp_path / "runs"
+    shutil.copytree(tracked.root, root)  # the run and its SQLite store: the fixture's run stays as it is
+    storage = Storage.from_uri(str(root)).child("demo")
+    argv = ["run", "demo", *set_args([*OVERRIDES, f"run.dataset={tracked.cfg.run.dataset}", f"run.storage={root}"])]
+    status = ["status", "demo", *set_args([*OVERRIDES, f"run.dataset={tracked.cfg.run.dataset}",
+                                           f"run.storage={root}"]), "--json"]
+    assert main(["verify", storage.uri_of("")]) == 0
+    assert "not checked" not in capsys.readouterr().out  # the registry entry was checked too
+    deleted = {"train/regressor/regressor.pt": "train/model", "finetune/s00001/regressor.pt": "finetune/s00001",
+               "eval/report.json": "evaluate/report", "eval/poses/marepo/s00001.txt": "evaluate/s00001"}
+    before = {key: storage.read_bytes(key) for key in deleted}
+    for key in deleted:
+        storage.delete(key)
+    assert main(["verify", storage.uri_of("")]) == 1
+    out = capsys.readouterr().out
+    assert all(f"{key}: missing (unit {unit})" in out for key, unit in deleted.items()), out
+    assert main(status) == 0
+    report = {st["stage"]: st for st in json.loads(capsys.readouterr().out)["stages"]}
+    assert [s for s in STAGES if report[s]["success"]] == ["map", "generate"]
+    assert all(report[s]["damaged"] for s in ("train", "finetune", "evaluate"))
+
+    assert main(argv) == 0
+    assert "ran: train, finetune, evaluate; skipped as already done: map, generate" in capsys.readouterr().out
+    # The final model is rebuilt from the final checkpoint: the same bytes, no training rerun.
+    assert storage.read_bytes("train/regressor/regressor.pt") == before["train/regressor/regressor.pt"]
+    assert all(storage.exists(key) for key in deleted)
+    assert main(["verify", storage.uri_of("")]) == 0
+    capsys.readouterr()
+
+    # A deleted model version: found by verify, re-registered by the rerun (nothing else redone).
+    trained = storage.read_json("train/_SUCCESS")
+    mlc = MlflowClient(f"sqlite:///{root / 'mlflow.db'}")
+    mlc.delete_model_version(trained["registered_model"], trained["model_version"])
+    assert main(["verify", storage.uri_of("")]) == 1
+    assert f"models:/{trained['registered_model']}/{trained['model_version']}: not in the registry" in \
+        capsys.readouterr().out
+    assert main(argv) == 0
+    assert "ran: train; skipped as already done: map, generate, finetune, evaluate" in capsys.readouterr().out
+    assert storage.read_json("train/_SUCCESS")["model_version"] != trained["model_version"]
+    assert main(["verify", storage.uri_of("")]) == 0
 
 
 def _expand_child_runs(page) -> None:

@@ -16,7 +16,8 @@ consistent with the regressed pose), ``table.md`` (the paper's layout: median cm
 then the threshold percentages and frames per second), pose files per method and scene in the
 official formats (``poses/<method>/<scene>.txt``: ACE's 11 fields with the inlier count for ``ace``,
 marepo's 10 for the regressors, image file names, the poses of the stored, un-turned cameras; see
-:mod:`pipelines.stages.pose_files`), error CDFs and trajectory plots, and ``_SUCCESS``.
+:mod:`pipelines.stages.pose_files`), error CDFs and trajectory plots, then ``manifest.parquet`` listing
+them all and ``_SUCCESS``.
 Frames per second count the whole method on this device: encoder + head + the method's pose solver.
 """
 
@@ -43,6 +44,7 @@ from marepo.metrics import THRESHOLDS, SceneMetrics, average_over_scenes, mapfre
 from marepo.regressor.checkpoint import load_marepo_regressor
 from pipelines.stages import plots
 from pipelines.stages.generate import ENCODER_KEY, head_key, require_depth
+from pipelines.store import manifest as manifest_lib
 from pipelines.store.dataset_source import RunDatasets, open_scene
 from pipelines.stages.pose_files import ace_pose_lines, marepo_pose_lines
 from pipelines.store.units import map_scan_index, query_scan_index, resolve_scenes
@@ -274,9 +276,23 @@ def run(cfg, run_storage) -> dict:
     if cfg.run.eval_scenes:
         datasets = {Path(cfg.run.dataset).name or "dataset": list(cfg.run.eval_scenes), **datasets}
     report = write_outputs(run_storage, results, datasets)
-    run_storage.write_json(success, {"stage": "evaluate", "scenes": eval_scenes, "methods": list(report["methods"]),
-                                     "created": time.time()})
+    outputs = [(_output_unit(key, eval_scenes), manifest_lib.object_record(run_storage, key))
+               for key in output_keys(run_storage)]
+    manifest_lib.write_outputs_manifest(run_storage, "evaluate", outputs, {
+        "stage": "evaluate", "scenes": eval_scenes, "methods": list(report["methods"]), "created": time.time()})
     return report
+
+
+def output_keys(run_storage) -> list[str]:
+    """What :func:`write_outputs` wrote: report, table, pose files and plots."""
+    return [f"{STAGE_FOLDER}/report.json", f"{STAGE_FOLDER}/table.md",
+            *run_storage.list(f"{STAGE_FOLDER}/poses/"), *run_storage.list(f"{STAGE_FOLDER}/plots/")]
+
+
+def _output_unit(key: str, scenes: list[str]) -> str:
+    """The manifest unit of an output: its scene for a pose file, else ``report``."""
+    scene = key.rsplit("/", 1)[-1].removesuffix(".txt")
+    return scene if key.startswith(f"{STAGE_FOLDER}/poses/") and scene in scenes else "report"
 
 
 def write_outputs(run_storage, results: list[SceneResult], datasets: dict[str, list[str]] | None = None) -> dict:

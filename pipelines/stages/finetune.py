@@ -105,8 +105,8 @@ def finetune_scene(cfg, run_storage, scene: str, base_model_bytes: bytes, source
 
 
 def run(cfg, run_storage, base_model_key: str) -> dict:
-    """Fine-tune every configured evaluation scene that has no model yet; writes ``finetune/_SUCCESS``
-    and returns its summary. Idempotent per scene."""
+    """Fine-tune every configured evaluation scene that has no model yet; writes ``finetune/manifest.parquet``
+    (each scene's regressor) and ``finetune/_SUCCESS`` and returns its summary. Idempotent per scene."""
     success = f"{STAGE}/_SUCCESS"
     if run_storage.exists(success):
         return run_storage.read_json(success)
@@ -126,5 +126,5 @@ def run(cfg, run_storage, base_model_key: str) -> dict:
         done.append(finetune_scene(cfg, run_storage, scene, base, source))
         log.info("finetune %s: %s", scene, done[-1])
     summary = {"stage": STAGE, "base_model": base_model_key, "scenes": done, "created": time.time()}
-    run_storage.write_json(success, summary)
-    return summary
+    outputs = [(scene, manifest_lib.object_record(run_storage, model_key(scene))) for scene in scenes]
+    return manifest_lib.write_outputs_manifest(run_storage, STAGE, outputs, summary)

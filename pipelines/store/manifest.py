@@ -1,20 +1,25 @@
 """Stage manifests: the list of a finished stage's objects that consumers read instead of a listing.
 
-``<stage>/manifest.parquet`` has one row per data object of every done unit — unit, scene,
+``<stage folder>/manifest.parquet`` has one row per data object of every done unit — unit, scene,
 direction, key, rows, bytes, sha256, the unit's fingerprint — and, for shard objects, the frames
 they hold (``frames``: frame ids in row order, ``frame_row_start``: first row of each frame,
-``variants_per_frame``: rows per frame = the original + the stored variants). It is built from the
-markers only, so it lists exactly what the markers vouch for. ``<stage>/_SUCCESS`` (JSON) is written
-after it, Hadoop style, with the totals and the quarantined units.
+``variants_per_frame``: rows per frame = the original + the stored variants). For the unit stages
+(``map``, ``generate``) it is built from the markers only, so it lists exactly what the markers vouch
+for; the stages that are one piece of work (``train``, ``finetune``, ``evaluate``) list the outputs they
+wrote (:func:`write_outputs_manifest`: a train's final model and checkpoint and its registry entry, each
+scene's fine-tuned regressor, the evaluation report and pose files). ``<stage folder>/_SUCCESS`` (JSON) is
+written after it, Hadoop style, with the totals and the quarantined units.
 """
 
 from __future__ import annotations
 
+import hashlib
 import time
 
 import pyarrow as pa
 
 from pipelines.store import markers
+from pipelines.store.run_config import STAGE_FOLDER
 from pipelines.store.units import Unit, digest
 
 MANIFEST_SCHEMA = pa.schema([
@@ -33,11 +38,11 @@ MANIFEST_SCHEMA = pa.schema([
 
 
 def manifest_key(stage: str) -> str:
-    return f"{stage}/manifest.parquet"
+    return f"{STAGE_FOLDER.get(stage, stage)}/manifest.parquet"
 
 
 def success_key(stage: str) -> str:
-    return f"{stage}/_SUCCESS"
+    return f"{STAGE_FOLDER.get(stage, stage)}/_SUCCESS"
 
 
 def build_manifest(storage, stage: str, units: list[Unit]) -> pa.Table:
@@ -53,11 +58,16 @@ def build_manifest(storage, stage: str, units: list[Unit]) -> pa.Table:
 
 def add_object_rows(rows: dict[str, list], unit: Unit, fingerprint: str, objects: list[dict]) -> None:
     """Append one manifest row per shard object of ``unit`` (records as returned by its unit function)."""
+    _append_rows(rows, unit.key, unit.scene, unit.direction, fingerprint, objects)
+
+
+def _append_rows(rows: dict[str, list], unit_key: str, scene: str, direction: str, fingerprint: str,
+                 objects: list[dict]) -> None:
     for obj in objects:
         frames = obj.get("frames", [])
-        rows["unit"].append(unit.key)
-        rows["scene"].append(unit.scene)
-        rows["direction"].append(unit.direction)
+        rows["unit"].append(unit_key)
+        rows["scene"].append(scene)
+        rows["direction"].append(direction)
         rows["key"].append(obj["key"])
         rows["rows"].append(int(obj.get("rows", 0)))
         rows["bytes"].append(int(obj["bytes"]))
@@ -88,6 +98,28 @@ def write_manifest(storage, stage: str, units: list[Unit], quarantined: dict[str
                                                      table.column("fingerprint").to_pylist())))),
         "created": time.time(),
     }
+    storage.write_json(success_key(stage), summary)
+    return summary
+
+
+def object_record(storage, key: str) -> dict:
+    """The manifest record (key, bytes, sha256) of an object already on storage (reads it)."""
+    data = storage.read_bytes(key)
+    return {"key": key, "bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()}
+
+
+def write_outputs_manifest(storage, stage: str, outputs: list[tuple[str, dict]], summary: dict) -> dict:
+    """``manifest.parquet`` then ``_SUCCESS`` of a stage that is one piece of work: ``outputs`` are
+    ``(unit name, record)`` pairs, the record as :func:`object_record` or :func:`markers.put` returns it
+    (a ``key`` with ``://`` names something outside storage, e.g. ``models:/<name>/<version>``, checked
+    by its owner); ``summary`` goes into ``_SUCCESS`` with the totals. Returns what ``_SUCCESS`` holds."""
+    rows: dict[str, list] = {name: [] for name in MANIFEST_SCHEMA.names}
+    for name, record in sorted(outputs, key=lambda o: (o[0], o[1]["key"])):
+        _append_rows(rows, f"{stage}/{name}", name, "", "", [record])
+    table = pa.Table.from_pydict(rows, schema=MANIFEST_SCHEMA)
+    storage.write_parquet(manifest_key(stage), table, compression="zstd")
+    summary = {**summary, "manifest": manifest_key(stage), "objects": table.num_rows,
+               "bytes": int(sum(table.column("bytes").to_pylist()))}
     storage.write_json(success_key(stage), summary)
     return summary
 
