@@ -77,7 +77,7 @@ def entry_uri(name: str, version: str) -> str:
 
 def entry_problem(tracking_uri: str, row: dict) -> str:
     """What is wrong with a manifest row ``models:/<name>/<version>`` (see the module docstring): "" when
-    the version exists with the row's checkpoint; other keys with ``://`` are not registry entries."""
+    the version exists with the row's checkpoint; other URI keys are not registry entries."""
     if not row["key"].startswith("models:/"):
         return f"not a registry entry, no check known for {row['key']}"
     name, _, version = row["key"].removeprefix("models:/").rpartition("/")

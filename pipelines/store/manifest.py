@@ -14,6 +14,7 @@ written after it, Hadoop style, with the totals and the quarantined units.
 from __future__ import annotations
 
 import hashlib
+import re
 import time
 
 import pyarrow as pa
@@ -102,6 +103,14 @@ def write_manifest(storage, stage: str, units: list[Unit], quarantined: dict[str
     return summary
 
 
+_URI = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]*:/")
+
+
+def is_external(key: str) -> bool:
+    """Whether a manifest key is a URI (``scheme:/...``, e.g. ``models:/<name>/<version>``), not a storage key."""
+    return bool(_URI.match(key))
+
+
 def object_record(storage, key: str) -> dict:
     """The manifest record (key, bytes, sha256) of an object already on storage (reads it)."""
     data = storage.read_bytes(key)
@@ -111,7 +120,7 @@ def object_record(storage, key: str) -> dict:
 def write_outputs_manifest(storage, stage: str, outputs: list[tuple[str, dict]], summary: dict) -> dict:
     """``manifest.parquet`` then ``_SUCCESS`` of a stage that is one piece of work: ``outputs`` are
     ``(unit name, record)`` pairs, the record as :func:`object_record` or :func:`markers.put` returns it
-    (a ``key`` with ``://`` names something outside storage, e.g. ``models:/<name>/<version>``, checked
+    (a ``key`` that is a URI, :func:`is_external`, names something outside storage, e.g. ``models:/<name>/<version>``, checked
     by its owner); ``summary`` goes into ``_SUCCESS`` with the totals. Returns what ``_SUCCESS`` holds."""
     rows: dict[str, list] = {name: [] for name in MANIFEST_SCHEMA.names}
     for name, record in sorted(outputs, key=lambda o: (o[0], o[1]["key"])):

@@ -11,7 +11,7 @@ damage to the next one. :func:`check_stage` compares the manifest with storage:
 * every object exists with the recorded size, from one listing per top-level folder (cheap on S3:
   one request per 1,000 keys, no per-object HEAD);
 * with ``deep=True`` also every object's sha256 (reads every byte);
-* an entry outside storage (a key with ``://``, e.g. ``models:/<name>/<version>``) by the ``external``
+* an entry outside storage (a URI key, e.g. ``models:/<name>/<version>``) by the ``external``
   check the caller passes (the registry's, :func:`orchestration.registry.entry_problem`); without one
   it is counted as not checked.
 
@@ -33,7 +33,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from pipelines.store import markers
-from pipelines.store.manifest import manifest_key, read_manifest, success_key
+from pipelines.store.manifest import is_external, manifest_key, read_manifest, success_key
 from pipelines.store.run_config import STAGES
 
 log = logging.getLogger(__name__)
@@ -91,9 +91,9 @@ def check_stage(storage, stage: str, deep: bool = False, external: ExternalCheck
             key = markers.marker_key(stage, unit.split("/", 1)[1])
             if key not in present_markers:
                 check.damage.append(Damage(unit, key, "completion marker missing"))
-    sizes = _listed_sizes(storage, [row["key"] for row in manifest if "://" not in row["key"]])
+    sizes = _listed_sizes(storage, [row["key"] for row in manifest if not is_external(row["key"])])
     for row in manifest:
-        if "://" not in row["key"]:
+        if not is_external(row["key"]):
             problem = _object_problem(storage, row, sizes, deep)
         elif external is not None:
             problem = external(row)
@@ -172,5 +172,5 @@ def reopen(storage, check: StageCheck) -> None:
     over missing data), then the damaged objects, so that the stage redoes them when it runs."""
     storage.delete(success_key(check.stage))
     for damage in check.damage:
-        if "://" not in damage.key and damage.key != manifest_key(check.stage):
+        if not is_external(damage.key) and damage.key != manifest_key(check.stage):
             storage.delete(damage.key)
