@@ -16,7 +16,7 @@ import time
 import warnings
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Callable, Literal
 
 import numpy as np
 import torch
@@ -189,41 +189,46 @@ def _read_checkpoint(cfg: PretrainConfig, fingerprint: dict) -> dict | None:
     return state
 
 
-def _calibrated_steps(state: _PretrainState, cfg: PretrainConfig, t0: float) -> tuple[int, int]:
-    """``(total_steps, calibration_steps_run)``: ``cfg.steps``, or with a time budget the step count that fits
-    it, from the rate of the first CALIBRATION_STEPS steps (run here; the very first, with its one-off setup
-    costs, is left out of the rate)."""
+def _calibrated_steps(state: _PretrainState, cfg: PretrainConfig, clock: Callable[[], float], t0: float
+                      ) -> tuple[int, dict]:
+    """``(total_steps, stats)``: ``cfg.steps``, or with a time budget the step count that fits it, from the
+    rate of the first CALIBRATION_STEPS steps (run here; the very first, with its one-off setup costs, is
+    left out of the rate); stats: the calibration steps run, the rate and the budget left after them."""
     if cfg.time_budget_s <= 0:
-        return cfg.steps, 0
+        return cfg.steps, {"calibration_steps": 0, "steps_per_s": 0.0, "budget_left_s": 0.0}
     calibration = min(CALIBRATION_STEPS, cfg.steps - 1)
     if calibration:
         state.step()
     timed = max(calibration - 1, 0)
-    t_rate = time.perf_counter()
+    t_rate = clock()
     for _ in range(timed):
         state.step()
-    rate = timed / max(time.perf_counter() - t_rate, 1e-9)
-    total_steps = steps_for_budget(cfg, rate, time.perf_counter() - t0, calibration)
+    rate = timed / max(clock() - t_rate, 1e-9)
+    left_s = cfg.time_budget_s - (clock() - t0)
+    total_steps = budget_steps(calibration, rate, left_s, cfg.steps)
     log.info("pretrain: %.2f steps/s, %d steps fit the %.0f s budget", rate, total_steps, cfg.time_budget_s)
-    return total_steps, calibration
+    return total_steps, {"calibration_steps": calibration, "steps_per_s": rate, "budget_left_s": left_s}
 
 
-def steps_for_budget(cfg: PretrainConfig, rate: float, spent_s: float, calibration: int) -> int:
-    """Steps of a run with ``cfg.time_budget_s``: the calibration steps plus what ``rate`` (steps/s) fits in
-    the budget left after ``spent_s``; at least one more step, at most ``cfg.steps``."""
-    return int(np.clip(calibration + (cfg.time_budget_s - spent_s) * rate, calibration + 1, cfg.steps))
+def budget_steps(calibration: int, rate_steps_per_s: float, left_s: float, max_steps: int) -> int:
+    """Steps of a time-budgeted run: the calibration steps already run plus what fits the budget left at
+    the measured rate, at least one more and at most ``max_steps`` (``PretrainConfig.steps``)."""
+    return int(np.clip(calibration + left_s * rate_steps_per_s, calibration + 1, max_steps))
 
 
-def pretrain_encoder(scenes, cfg: PretrainConfig, device: torch.device) -> tuple[Encoder, dict]:
+def pretrain_encoder(scenes, cfg: PretrainConfig, device: torch.device,
+                     clock: Callable[[], float] = time.perf_counter) -> tuple[Encoder, dict]:
     """Train a fresh encoder jointly with one head per scene (scenes: dataset Scenes with depth, read in
     ``cfg.orientation`` as every stage reads them, :func:`marepo.image.orient_scene`). With
     ``cfg.checkpoint`` the run saves its state every ``cfg.checkpoint_every_s`` and at the end, and continues
-    from that file when it exists: an interrupted run, restarted, ends as the uninterrupted one would."""
-    t0 = time.perf_counter()
+    from that file when it exists: an interrupted run, restarted, ends as the uninterrupted one would.
+    ``clock`` times the step rate of ``cfg.time_budget_s`` (tests inject one to check the arithmetic)."""
+    t0 = clock()
     state = _PretrainState(scenes, cfg, device)
     fingerprint = _fingerprint(cfg, scenes)
     saved = _read_checkpoint(cfg, fingerprint) if cfg.checkpoint else None
-    total_steps, done = (saved["total_steps"], 0) if saved else _calibrated_steps(state, cfg, t0)
+    total_steps, budget = (saved["total_steps"], {}) if saved else _calibrated_steps(state, cfg, clock, t0)
+    done = budget.get("calibration_steps", 0)
     sched = torch.optim.lr_scheduler.OneCycleLR(state.opt, max_lr=cfg.lr, total_steps=total_steps,
                                                 cycle_momentum=False, div_factor=ONE_CYCLE_DIV)
     if saved:  # after the schedule's construction, which resets the optimiser's LR
@@ -254,8 +259,8 @@ def pretrain_encoder(scenes, cfg: PretrainConfig, device: torch.device) -> tuple
     if cfg.checkpoint:
         save()
     tail = state.losses[-max(1, len(state.losses) // 10):]
-    stats = {"steps": total_steps, "scenes": len(scenes), "seconds": time.perf_counter() - t0,
-             "first_loss_m": state.losses[0], "final_loss_m": float(np.mean(tail))}
+    stats = {"steps": total_steps, "scenes": len(scenes), "seconds": clock() - t0,
+             "first_loss_m": state.losses[0], "final_loss_m": float(np.mean(tail)), **budget}
     return state.encoder.eval(), stats
 
 
