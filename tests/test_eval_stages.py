@@ -167,7 +167,7 @@ def test_localize_flags_override_the_run_and_a_head_without_a_run_needs_them(wor
                      "--short-side", "40", "--orientation", "landscape"]) == 0
     printed = capsys.readouterr().out.splitlines()
     assert printed[:2] == ["short_side: 40 (--short-side)", "orientation: landscape (--orientation)"]
-    assert printed[2] == f"precision: fp32 ({(run_dir / 'config.yaml').resolve()})"
+    assert printed[2] == f"precision: auto ({(run_dir / 'config.yaml').resolve()})"
 
     loose = tmp_path / "orig.pt"  # the same head, outside any run folder
     loose.write_bytes((run_dir / "heads" / SCENE / "orig.pt").read_bytes())
@@ -176,7 +176,7 @@ def test_localize_flags_override_the_run_and_a_head_without_a_run_needs_them(wor
     err = capsys.readouterr().err
     assert f"{loose}: not in a run folder" in err and "must be passed: --short-side, --precision, --encoder" in err
     assert not out.exists()
-    explicit = ["--short-side", "48", "--orientation", "native", "--precision", "fp32",
+    explicit = ["--short-side", "48", "--orientation", "native", "--precision", "auto",
                 "--encoder", str(run_dir / "encoder" / "encoder.pt")]
     assert cli_main([*common, "--head", str(loose), "--out", str(out), *explicit]) == 0
     evaluated = _read_pose_file(world.storage.read_bytes(f"eval/poses/ace/{SCENE}.txt").decode(), 11)
