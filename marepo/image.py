@@ -13,14 +13,21 @@ Differences from the reference, on purpose:
 
 Orientation: the official marepo pipeline handles landscape frames only (its positional-encoding grid
 is a fixed 480 x 640, its maps 60 x 80), so its Map-free data, the released Map-free heads and
-``marepo.pt`` are portrait frames turned to landscape. With ``orientation: landscape`` (the default)
-every portrait frame (height > width) is turned 90 degrees **clockwise** when read, by
-:func:`orient_scene` for dataset scenes and :func:`orient_image` for loose images: the image (and
-depth), ``K_33`` and ``pose_c2w_44`` together (:func:`marepo.geometry.quarter_turn_intrinsics`,
-:func:`marepo.geometry.quarter_turn_pose`). The official conversion's direction is not published;
-clockwise is this project's choice (the image's top edge becomes its right edge), kept everywhere.
-Poses written for the outside world (pose files, Map-free submissions) are turned back to the stored
-camera (:func:`native_pose`). ``orientation: native`` keeps frames as stored.
+``marepo.pt`` are portrait frames turned to landscape. ``orientation`` (:data:`Orientation`) says how
+every portrait frame (height > width) is turned when read, by :func:`orient_scene` for dataset scenes
+and :func:`orient_image` for loose images: the image (and depth), ``K_33`` and ``pose_c2w_44`` together
+(:func:`marepo.geometry.quarter_turn_intrinsics`, :func:`marepo.geometry.quarter_turn_pose`):
+
+* ``landscape_ccw`` (the default): 90 degrees counter-clockwise (the image's top edge becomes its left
+  edge). The official conversion's direction is not published; circumstantial evidence (ACE's handling
+  of Niantic's sideways-stored Wayspots frames, whose pixels follow the sensor) favours this one.
+  Unverified until ``marepo datasets orientation`` is run with a released head.
+* ``landscape_cw``: 90 degrees clockwise (this project's earlier ``landscape``);
+* ``native``: frames as stored.
+
+The two landscape directions differ by a 180 degree in-plane rotation: a head mapped one way sees the
+other way's frames upside down. Poses written for the outside world (pose files, Map-free
+submissions) are turned back to the stored camera (:func:`native_pose`).
 """
 
 from __future__ import annotations
@@ -40,6 +47,9 @@ from marepo.geometry import quarter_turn_intrinsics, quarter_turn_pose
 # Normalisation of the ACE encoder ("statistics of 7-Scenes").
 ACE_MEAN = 0.4
 ACE_STD = 0.25
+Orientation = Literal["landscape_ccw", "landscape_cw", "native"]
+# Clockwise quarter turns of a portrait frame under each orientation (negative: counter-clockwise).
+PORTRAIT_TURNS = {"landscape_ccw": -1, "landscape_cw": 1, "native": 0}
 
 
 @dataclass
@@ -47,9 +57,7 @@ class PreprocessConfig:
     """How frames are turned into encoder input."""
 
     short_side: int = 480  # shorter image side fed to the encoder (pixels)
-    # landscape: portrait frames are turned 90 degrees clockwise when read (module docstring);
-    # native: frames as stored.
-    orientation: Literal["landscape", "native"] = "landscape"
+    orientation: Orientation = "landscape_ccw"  # how portrait frames are turned when read (module docstring)
 
     def validate(self) -> None:
         if self.short_side < 8:
@@ -65,14 +73,14 @@ def load_gray(path: Path | str) -> np.ndarray:
 
 
 def landscape_turns(width: int, height: int, cfg: PreprocessConfig) -> int:
-    """Clockwise quarter turns a ``width x height`` frame gets when read: 1 for a portrait frame under
-    ``orientation: landscape``, else 0 (the one rule every stage follows)."""
-    return 1 if cfg.orientation == "landscape" and height > width else 0
+    """Clockwise quarter turns a ``width x height`` frame gets when read (negative: counter-clockwise):
+    :data:`PORTRAIT_TURNS` of the orientation for a portrait frame, else 0 (the rule every stage follows)."""
+    return PORTRAIT_TURNS[cfg.orientation] if height > width else 0
 
 
 def turn_frame(frame: Frame, turns: int) -> Frame:
-    """``frame`` with its image turned ``turns`` more times clockwise on load; size, ``K_33`` and
-    ``pose_c2w_44`` describe the turned image."""
+    """``frame`` with its image turned ``turns`` more times clockwise (negative: counter-clockwise) on
+    load; size, ``K_33`` and ``pose_c2w_44`` describe the turned image."""
     if turns % 4 == 0:
         return frame
     width, height = (frame.height, frame.width) if turns % 2 else (frame.width, frame.height)
@@ -96,13 +104,20 @@ def orient_image(gray_hw: np.ndarray, K_33: np.ndarray, cfg: PreprocessConfig) -
     return turn_pixels(gray_hw, turns), quarter_turn_intrinsics(K_33, width, height, turns), turns
 
 
+def stored_camera(frame: Frame) -> tuple[np.ndarray, tuple[int, int]]:
+    """``(K_33, (width, height))`` of the stored image of a (possibly turned) frame."""
+    size = (frame.height, frame.width) if frame.quarter_turns % 2 else (frame.width, frame.height)
+    return quarter_turn_intrinsics(frame.K_33, frame.width, frame.height, -frame.quarter_turns), size
+
+
 def native_pose(pose_c2w_44: np.ndarray, turns: int) -> np.ndarray:
     """A pose estimated for a turned image, turned back to the camera of the stored image."""
     return quarter_turn_pose(pose_c2w_44, -turns)
 
 
 def turn_pixels(array_hw: np.ndarray, turns: int) -> np.ndarray:
-    """``array_hw`` turned ``turns`` x 90 degrees clockwise (pixel ``(u, v)`` -> ``(H - v, u)``)."""
+    """``array_hw`` turned ``turns`` x 90 degrees clockwise (pixel ``(u, v)`` -> ``(H - v, u)``;
+    negative: counter-clockwise)."""
     return np.ascontiguousarray(np.rot90(array_hw, -turns)) if turns % 4 else array_hw
 
 

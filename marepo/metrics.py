@@ -7,7 +7,8 @@ Errors are computed on camera-to-world poses (OpenCV axes, see :mod:`marepo.geom
 
 Thresholds are strict (``err < threshold``), as in the reference evaluation. Scene-level numbers are
 per-scene medians and percentages, and dataset-level numbers are their **mean over scenes** (not pooled
-over frames), as marepo's log aggregation does. The median is ``numpy.median``.
+over frames), as marepo's log aggregation does. The median is ``numpy.median``. The Map-free
+leaderboard's own numbers (VCRE, pooled precision and AUC) are in :mod:`marepo.mapfree_metrics`.
 """
 
 from __future__ import annotations
@@ -94,61 +95,3 @@ def average_over_scenes(scenes: list[SceneMetrics]) -> dict:
         "pct": {name: float(np.mean([s.pct[name] for s in scenes])) for name, _, _ in THRESHOLDS},
         "fps": float(np.mean(fps)) if fps else None,
     }
-
-
-# --- Map-free benchmark metrics -------------------------------------------------------------------
-# Map-free scores a pose by its Virtual Correspondence Reprojection Error (VCRE): virtual 3-D points in
-# front of the true query camera are projected with the true and with the estimated pose, and the mean
-# pixel distance of the two projections is the error; a frame counts as correct below 90 px. The
-# leaderboard also ranks frames by the submitted confidence: precision is the fraction of correct frames
-# among all, and AUC the area under precision (of the frames kept) against the fraction of frames kept
-# when dropping the least confident first. The grid below is this project's instance of "points in front
-# of the camera" (x, y in [-1, 1] m, z 1-3 m); official leaderboard numbers come from its own server.
-VCRE_THRESHOLD_PX = 90.0
-MAPFREE_POSE_THRESHOLD = (0.25, 5.0)  # metres, degrees: Map-free's "pose precision"
-_VIRTUAL_POINTS_N3 = np.stack(np.meshgrid(np.linspace(-1.0, 1.0, 5), np.linspace(-1.0, 1.0, 5),
-                                          np.array([1.0, 2.0, 3.0]), indexing="ij"), axis=-1).reshape(-1, 3)
-
-
-def vcre_px(pose_est_c2w_n44: np.ndarray, pose_gt_c2w_n44: np.ndarray, K_n33: np.ndarray) -> np.ndarray:
-    """Per-frame VCRE in pixels; infinite for a failed estimate or a virtual point behind its camera."""
-    est = np.asarray(pose_est_c2w_n44, np.float64)
-    gt = np.asarray(pose_gt_c2w_n44, np.float64)
-    K = np.broadcast_to(np.asarray(K_n33, np.float64), est.shape[:-2] + (3, 3))
-    out = np.full(len(est), np.inf)
-    for i in range(len(est)):
-        if not np.isfinite(est[i]).all():
-            continue
-        X_w = _VIRTUAL_POINTS_N3 @ gt[i, :3, :3].T + gt[i, :3, 3]
-        X_est = (X_w - est[i, :3, 3]) @ est[i, :3, :3]  # into the estimated camera (c2w inverse)
-        if (X_est[:, 2] <= 0).any():
-            continue
-        uv_gt = (_VIRTUAL_POINTS_N3 @ K[i].T)[:, :2] / _VIRTUAL_POINTS_N3[:, 2:]
-        uv_est = (X_est @ K[i].T)[:, :2] / X_est[:, 2:]
-        out[i] = float(np.linalg.norm(uv_est - uv_gt, axis=1).mean())
-    return out
-
-
-def precision_and_auc(correct_n: np.ndarray, confidence_n: np.ndarray) -> tuple[float, float]:
-    """``(precision, auc)``: fraction of correct frames, and the mean over k = 1..N of the precision of
-    the k most confident frames (ties broken by frame order)."""
-    correct = np.asarray(correct_n, bool).reshape(-1)
-    confidence = np.asarray(confidence_n, np.float64).reshape(-1)
-    if correct.size == 0 or confidence.shape != correct.shape:
-        raise ValueError(f"precision_and_auc: need equal, non-empty arrays, got {correct.shape}, {confidence.shape}")
-    order = np.argsort(-confidence, kind="stable")
-    kept_precision = np.cumsum(correct[order]) / np.arange(1, correct.size + 1)
-    return float(correct.mean()), float(kept_precision.mean())
-
-
-def mapfree_metrics(pose_est_c2w_n44: np.ndarray, pose_gt_c2w_n44: np.ndarray, K_n33: np.ndarray,
-                    confidence_n: np.ndarray) -> dict:
-    """Map-free's numbers for frames with ground truth: median errors, VCRE and pose precision / AUC."""
-    t_err, r_err = pose_errors(pose_est_c2w_n44, pose_gt_c2w_n44)
-    vcre = vcre_px(pose_est_c2w_n44, pose_gt_c2w_n44, K_n33)
-    vcre_precision, vcre_auc = precision_and_auc(vcre < VCRE_THRESHOLD_PX, confidence_n)
-    t_max, r_max = MAPFREE_POSE_THRESHOLD
-    pose_precision, pose_auc = precision_and_auc((t_err < t_max) & (r_err < r_max), confidence_n)
-    return {"n_frames": int(len(t_err)), "median_t_m": float(np.median(t_err)), "median_r_deg": float(np.median(r_err)),
-            "median_vcre_px": float(np.median(vcre)), "vcre_precision": vcre_precision, "vcre_auc": vcre_auc,
-            "pose_precision": pose_precision, "pose_auc": pose_auc}

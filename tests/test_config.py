@@ -132,7 +132,7 @@ def test_mapfree_paper_names_the_papers_split_evaluation_and_released_encoder(tm
     assert cfg.run.train_scenes == [f"s{i:05d}" for i in range(460)]
     trained = [s for s in cfg.run.train_scenes if s not in set(cfg.train.val_scenes)]
     assert trained == [f"s{i:05d}" for i in range(460) if not 200 <= i <= 209]
-    assert cfg.run.layout == "mapfree" and cfg.preprocess.orientation == "landscape"
+    assert cfg.run.layout == "mapfree" and cfg.preprocess.orientation == "landscape_ccw"
     by_name = {d.name: d for d in cfg.run.eval_datasets}
     assert by_name["7scenes"].scenes == [f"7scenes_{s}" for s in
                                          ("chess", "fire", "heads", "office", "pumpkin", "redkitchen", "stairs")]

@@ -6,8 +6,8 @@ import cv2
 import numpy as np
 import pytest
 
-from marepo.datasets import DatasetError, read_scene
-from marepo.datasets.mapfree import is_depth_file
+from marepo.datasets import DatasetError, load_depth, read_scene
+from marepo.datasets.mapfree import is_depth_file, is_image_file
 from marepo.geometry import invert_pose, make_pose, pose_w2c_from_quat_t, quat_wxyz_to_rotmat
 from pipelines.stages.localize import list_images, read_intrinsics
 from pipelines.stages.pose_files import ace_pose_lines, mapfree_submission_lines, marepo_pose_lines
@@ -28,6 +28,7 @@ def _mapfree_scene(root, query_poses: str, extra=()):
         _jpeg(root / rel)
     (root / "seq1" / "frame_00000.dptnyu.png").write_bytes(b"not an image listed anywhere")
     (root / "seq1" / "frame_00001.dptkitti.png").write_bytes(b"")
+    _jpeg(root / "seq1" / "frame_00001.zoedepth_metric.png")  # any suffix is a depth map, even a decodable one
     (root / "poses.txt").write_text("seq0/frame_00000.jpg 1 0 0 0 0 0 0\n"
                                     f"seq1/frame_00000.jpg {query_poses}\nseq1/frame_00001.jpg {query_poses}\n")
     (root / "intrinsics.txt").write_text("seq0/frame_00000.jpg 500 500 4 6 8 12\n"
@@ -38,7 +39,10 @@ def _mapfree_scene(root, query_poses: str, extra=()):
 
 def test_depth_files_are_not_images():
     assert is_depth_file("frame_00000.dptnyu.png") and is_depth_file("frame_00000.dptkitti.png")
-    assert is_depth_file("frame_00000.depth.png") and not is_depth_file("frame_00000.jpg")
+    assert is_depth_file("frame_00000.depth.png") and is_depth_file("frame_00012.zoedepth_metric.png")
+    assert not is_depth_file("frame_00000.jpg") and not is_depth_file("frame_00000.png")
+    assert is_image_file("frame_00000.jpg") and not is_image_file("frame_0000.jpg")
+    assert not is_image_file("frame_00000.png") and not is_image_file("frame_00000.dptnyu.png")
 
 
 def test_test_split_queries_without_poses_are_counted_not_problems(tmp_path):
@@ -48,8 +52,10 @@ def test_test_split_queries_without_poses_are_counted_not_problems(tmp_path):
 
 
 def test_val_split_scene_reads_with_its_depth_files(tmp_path):
-    scene = read_scene(_mapfree_scene(tmp_path / "s00460", "0.9 0.1 0.3 0.3 1 2 3"), "mapfree")
+    root = _mapfree_scene(tmp_path / "s00460", "0.9 0.1 0.3 0.3 1 2 3")
+    scene = read_scene(root, "mapfree")
     assert [len(s.frames) for s in scene.scans] == [1, 2] and not scene.notes
+    assert [p.name for p in list_images(root / "seq1")] == ["frame_00000.jpg", "frame_00001.jpg"]
 
 
 def test_a_zero_pose_of_the_mapping_scan_is_still_a_problem(tmp_path):
@@ -110,12 +116,18 @@ def test_ace_and_marepo_pose_files_follow_the_published_field_lists():
     assert unknown[-2:] == ["nan", "nan"]  # no ground truth: errors unknown, never invented
 
 
-def test_failed_pose_is_written_as_identity_with_zero_confidence():
-    poses = _poses(2)
+def test_a_failed_pose_has_no_submission_line():
+    poses = _poses(3)
     poses[1] = np.nan
-    lines = mapfree_submission_lines(["seq1/frame_00000.jpg", "seq1/frame_00001.jpg"], poses,
-                                     np.array([0.7, 0.9])).splitlines()
-    assert lines[1].split()[1:] == ["1.000000000"] + ["0.000000000"] * 6 + ["0.000000"]
-    assert lines[0].split()[-1] == "0.700000"
-    with pytest.raises(ValueError, match="confidence_n: expected 2 values"):
-        mapfree_submission_lines(["a", "b"], poses, np.array([1.0]))
+    lines = mapfree_submission_lines(["seq1/frame_00000.jpg", "seq1/frame_00001.jpg", "seq1/frame_00002.jpg"],
+                                     poses, np.array([0.7, 0.9, 0.8])).splitlines()
+    assert [line.split()[0] for line in lines] == ["seq1/frame_00000.jpg", "seq1/frame_00002.jpg"]
+    assert [line.split()[-1] for line in lines] == ["0.700000", "0.800000"]
+    with pytest.raises(ValueError, match="confidence_n: expected 3 values"):
+        mapfree_submission_lines(["a", "b", "c"], poses, np.array([1.0]))
+
+
+def test_seven_scenes_missing_depth_65535_reads_as_no_depth(tmp_path):
+    path = tmp_path / "frame-000000.depth.png"
+    cv2.imwrite(str(path), np.array([[65535, 1500, 0, 65534]], np.uint16))
+    assert load_depth(path).tolist() == [[0.0, 1.5, 0.0, np.float32(65.534)]]

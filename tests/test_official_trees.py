@@ -62,7 +62,7 @@ def test_map_and_generate_on_the_extraction_and_localize_a_test_scene(trees, ray
                 "layout": "mapfree", "eval_scenes": [],
                 "eval_datasets": [{"name": "7scenes", "path": str(trees["seven"]), "layout": "dsac",
                                    "scenes": ["7scenes_chess"]}]},
-        "preprocess": {"short_side": 48, "orientation": "landscape"},  # 540 x 720 turned, 64 x 48: the crop
+        "preprocess": {"short_side": 48, "orientation": "landscape_ccw"},  # 540 x 720 turned, 64 x 48: the crop
         "encoder": {"path": str(root / "encoder.pt")},
         "head": {"width": 32, "num_blocks": 0},
         "mapping": {"buffer_size": 4096, "samples_per_image": 256, "batch_size": 512, "epochs": 2},

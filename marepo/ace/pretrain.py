@@ -15,7 +15,6 @@ import time
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 import torch
@@ -30,7 +29,7 @@ from marepo.datasets.synth.config import SynthConfig
 from marepo.datasets.synth.writer import generate_dataset
 from marepo.device import Precision, autocast, uses_grad_scaler
 from marepo.geometry import scene_coordinates_from_depth
-from marepo.image import PreprocessConfig, load_frame_depth, load_frame_gray, orient_scene
+from marepo.image import Orientation, PreprocessConfig, load_frame_depth, load_frame_gray, orient_scene
 from marepo.logs import Progress
 
 log = logging.getLogger(__name__)
@@ -54,7 +53,7 @@ class PretrainConfig:
     short_side: int = 480
     # How frames are read (marepo.image.PreprocessConfig.orientation); weights/ace_encoder_synth.pt was
     # trained on the synthetic portrait frames as stored (the demo preset's pretrain section: native).
-    orientation: Literal["landscape", "native"] = "landscape"
+    orientation: Orientation = "landscape_ccw"
     head: HeadConfig = field(default_factory=HeadConfig)
     steps: int = 100_000
     # > 0: train for about this many seconds instead (``steps`` is then an upper bound): the step rate

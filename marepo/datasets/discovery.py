@@ -10,9 +10,10 @@ One pure function, :func:`discover`, serves a local folder (its files listed) an
                                                             split is chosen by name (``run.split``)
 <root>/<scene>/{train,test}/{rgb,poses,calibration}/...    DSAC*/ACE-layout scenes
 ```
-Hidden and ``_``-prefixed names are not scenes. The official Map-free extraction keeps depth maps as
-``frame_N.dpt*.png`` beside the JPEGs: :func:`is_ignored` drops them (and hidden files) from a scene's
-files, so they are neither fetched nor part of a scan's inputs.
+Hidden and ``_``-prefixed names are not scenes. The official Map-free extraction keeps estimated depth
+maps as ``frame_NNNNN.<any suffix>.png`` beside the JPEGs: :func:`is_ignored` drops them (and hidden
+files) from a scene's files, so they are neither fetched nor part of a scan's inputs; only this
+project's ``frame_NNNNN.depth.png`` (rendered ground truth of the synthetic world) is read.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ MAPFREE_SPLITS = ("train", "val", "test")
 _MAPFREE_FILES = ("poses.txt", "intrinsics.txt")
 _DSAC_SCANS = ("train", "test")
 _DSAC_FOLDERS = ("rgb", "poses", "calibration")
-_OFFICIAL_DEPTH = re.compile(r"\.dpt[^/]*\.png$")
+_OFFICIAL_DEPTH = re.compile(r"(^|/)frame_\d{5}\.(?!depth\.png$)[^/]+\.png$")
 EXPECTED = ("Map-free scene folders (<scene>/poses.txt, <scene>/intrinsics.txt, <scene>/seq0/...), "
             "the Map-free extraction root ({train,val,test}/<scene>/...) or DSAC*-layout scenes "
             "(<scene>/{train,test}/{rgb,poses,calibration}/...)")

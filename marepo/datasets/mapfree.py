@@ -11,9 +11,15 @@ blank lines are ignored.
 
 The official extraction's val and test scenes differ from training scenes: ``seq0`` holds one reference
 frame (identity pose), the test split's ``seq1`` poses are all-zero lines (ground truth withheld), and
-estimated depth maps ``frame_XXXXX.dpt<model>.png`` lie beside the JPEGs. Depth maps are not images
-(:func:`is_depth_file`); an all-zero pose line of the query scan is a query without ground truth: the
-frame is left out and counted in ``scene.notes``, not reported as a problem.
+estimated depth maps ``frame_XXXXX.<suffix>.png`` (millimetres; any suffix, e.g. ``dptnyu``) lie beside
+the JPEGs. In a scene only ``frame_NNNNN.jpg`` is an image (:func:`is_image_file`); every
+``frame_NNNNN.<suffix>.png`` is a depth map (:func:`is_depth_file`). An all-zero pose line of the query
+scan is a query without ground truth: the frame is left out and counted in ``scene.notes``, not
+reported as a problem.
+
+The leaderboard scores every 5th query line of ``poses.txt`` in file order (linear index 0, 5, 10, ...;
+not frame number / 5 where frames are skipped) and keys frames by their 5-digit number
+(:func:`scored_query_frames`, :func:`frame_number`).
 """
 
 from __future__ import annotations
@@ -30,15 +36,35 @@ from marepo.geometry import invert_pose, make_K, pose_w2c_from_quat_t, quat_t_fr
 
 LAYOUT = "mapfree"
 SCAN_NAMES = ("seq0", "seq1")
-IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 DEPTH_SUFFIX = ".depth.png"
+SCORED_EVERY = 5  # the leaderboard scores query lines 0, 5, 10, ... of poses.txt
 _FRAME_PATH = re.compile(r"^(seq\d+)/([^/]+)$")
-_ESTIMATED_DEPTH = re.compile(r"\.dpt[^./]*\.png$", re.IGNORECASE)  # Map-free: frame_00000.dptnyu.png
+_IMAGE = re.compile(r"^frame_(\d{5})\.jpg$")
+_DEPTH = re.compile(r"^frame_\d{5}\.[^/]+\.png$")  # ours frame_00000.depth.png, Map-free's .dptnyu.png, ...
+
+
+def is_image_file(name: str) -> bool:
+    """Whether a file of a Map-free scan folder is one of its frames (``frame_NNNNN.jpg``)."""
+    return bool(_IMAGE.match(name))
 
 
 def is_depth_file(name: str) -> bool:
-    """Whether a file name is a depth map (ours ``.depth.png``, Map-free's ``.dpt*.png``), not an image."""
-    return name.endswith(DEPTH_SUFFIX) or bool(_ESTIMATED_DEPTH.search(name))
+    """Whether a file name is a Map-free depth map ``frame_NNNNN.<any suffix>.png``, not an image."""
+    return bool(_DEPTH.match(name))
+
+
+def frame_number(frame_path: str) -> int | None:
+    """The 5-digit number of ``seqN/frame_NNNNN.jpg`` (the key the leaderboard matches frames by)."""
+    match = _IMAGE.match(Path(frame_path).name)
+    return int(match.group(1)) if match else None
+
+
+def scored_query_frames(scene_root: Path) -> list[str]:
+    """The query frame paths the leaderboard scores: every :data:`SCORED_EVERY`-th ``seq1`` line of the
+    scene's ``poses.txt`` in file order (comments and blank lines skipped)."""
+    lines = [text.split()[0] for text in (Path(scene_root) / "poses.txt").read_text().splitlines()
+             if text.strip() and not text.lstrip().startswith("#")]
+    return [rel for rel in lines if rel.startswith(f"{SCAN_NAMES[1]}/")][::SCORED_EVERY]
 
 
 def is_scene(path: Path) -> bool:
@@ -128,8 +154,7 @@ def parse_scene(root: Path) -> tuple[Scene, list[Problem]]:
         if not folder.is_dir():
             problems.append(Problem(str(folder), None, f"missing scan folder {name}/"))
             continue
-        on_disk |= {f"{name}/{p.name}" for p in folder.iterdir()
-                    if p.suffix.lower() in IMAGE_SUFFIXES and not is_depth_file(p.name)}
+        on_disk |= {f"{name}/{p.name}" for p in folder.iterdir() if is_image_file(p.name)}
     for rel in sorted(on_disk - set(poses) - rejected):
         if poses_file.is_file():
             problems.append(Problem(str(poses_file), None, f"no pose line for image {rel}"))

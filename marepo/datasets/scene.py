@@ -183,10 +183,14 @@ def _jpeg_size(fh) -> tuple[int, int]:
         fh.seek(length - 2, 1)
 
 
+NO_DEPTH_MM = 65535  # 7-Scenes' missing-depth value
+
+
 def load_depth(path: Path | str) -> np.ndarray:
     """Z-depth map in metres, float32 ``(H, W)``; 0 marks pixels without depth (sky, invalid).
 
-    ``.png``: 16-bit millimetres (the 7-Scenes convention); ``.npy``: float metres.
+    ``.png``: 16-bit millimetres (the 7-Scenes convention); 0 and 65535 (7-Scenes' mark for a pixel
+    without a measurement, not 65.5 m) are no depth. ``.npy``: float metres.
     """
     path = Path(path)
     if path.suffix == ".npy":
@@ -194,4 +198,6 @@ def load_depth(path: Path | str) -> np.ndarray:
     depth_mm = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if depth_mm is None or depth_mm.dtype != np.uint16 or depth_mm.ndim != 2:
         raise DatasetError([Problem(str(path), None, "depth map is not a readable 16-bit single-channel PNG")])
-    return depth_mm.astype(np.float32) / 1000.0
+    depth_m = depth_mm.astype(np.float32) / 1000.0
+    depth_m[depth_mm == NO_DEPTH_MM] = 0.0
+    return depth_m

@@ -31,9 +31,10 @@ def register(subparsers) -> None:
     parser.add_argument("--mapfree-submission", type=Path, default=None, metavar="OUT.zip",
                         help="add this scene's pose_sXXXXX.txt to a Map-free leaderboard zip (--images is the "
                              "scene's seq1 folder; run once per scene)")
-    parser.add_argument("--orientation", choices=["landscape", "native"], default="landscape",
-                        help="landscape: portrait images are turned 90 deg clockwise for the networks; use the "
-                             "preprocess.orientation of the run the head came from (native for demo/synth-bench)")
+    parser.add_argument("--orientation", choices=["landscape_ccw", "landscape_cw", "native"], default="landscape_ccw",
+                        help="how portrait images are turned for the networks (90 deg counter-clockwise, "
+                             "clockwise, or not at all); use the preprocess.orientation of the run the head "
+                             "came from (native for demo/synth-bench; `marepo datasets orientation` tells)")
     calib = parser.add_mutually_exclusive_group(required=True)
     calib.add_argument("--intrinsics", type=Path,
                        help="Map-free intrinsics.txt, or a file with one 3x3 K (9 numbers) or one focal length")

@@ -73,3 +73,4 @@ finetune:
   device: cpu
 evaluate:
   device: cpu
+  all_frames: true  # every query frame: the synthetic world is no leaderboard (its subset: every 5th)

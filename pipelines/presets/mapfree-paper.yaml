@@ -80,7 +80,10 @@ synth:  # only for a synthetic stand-in of the same size (marepo synth mapfree-p
   height: 720
 preprocess:
   short_side: 480  # ACE's reference input size
-  orientation: landscape  # portrait Map-free frames turned, as the official marepo data and weights
+  # Portrait Map-free frames turned to landscape, as the official marepo data and weights. The official
+  # direction is not published; counter-clockwise is what the evidence favours (marepo.image), UNVERIFIED
+  # until `marepo datasets orientation --head <released Map-free head> --scene <its scene>` confirms it.
+  orientation: landscape_ccw
 regressor:  # the paper model and the reference training settings of the official marepo code
   d_model: 256
   nhead: 8

@@ -49,6 +49,7 @@ finetune:
   device: cpu
 evaluate:
   device: cpu
+  all_frames: true  # every query frame: the synthetic world is no leaderboard (its subset: every 5th)
 head:  # the demo's head (~20 s of mapping each on one core): 60 heads map in ~10-15 min on 2 cores
   width: 128
   num_blocks: 1

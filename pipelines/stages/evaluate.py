@@ -9,10 +9,16 @@ by each method from the same scene coordinates (encoder + head computed once per
 * ``constant``: one pose for every frame, the mean of the mapping scan's poses (the floor a regressor
   must beat: a network that ignores the image scores this).
 
+Frames: every query frame, except on a Map-free-layout scene, where the leaderboard's subset is scored
+by default (every 5th query line of ``poses.txt``, :func:`marepo.datasets.mapfree.scored_query_frames`);
+``evaluate.all_frames`` scores every frame (the synthetic presets set it: their world is no benchmark).
+
 Outputs under ``eval/``: ``report.json`` (per method: per-scene metrics and their mean over scenes,
-:mod:`marepo.metrics`, the mean per evaluation dataset, and per scene the Map-free benchmark's numbers,
-``mapfree``: VCRE and pose precision / AUC against the confidence, ACE's inlier count or the cells
-consistent with the regressed pose), ``table.md`` (the paper's layout: median cm / deg per scene and on average,
+:mod:`marepo.metrics`, the mean per evaluation dataset, and ``mapfree``: the Map-free leaderboard's
+numbers, :mod:`marepo.mapfree_metrics`, pooled over the scenes (``leaderboard``) and per scene
+(``scenes``), on the stored cameras, against the confidence: ACE's inlier count or the cells
+consistent with the regressed pose; ``marepo mapfree score`` gives the same numbers for a zip),
+``table.md`` (the paper's layout: median cm / deg per scene and on average,
 then the threshold percentages and frames per second), pose files per method and scene in the
 official formats (``poses/<method>/<scene>.txt``: ACE's 11 fields with the inlier count for ``ace``,
 marepo's 10 for the regressors, image file names, the poses of the stored, un-turned cameras; see
@@ -36,10 +42,12 @@ from marepo.checkpoints import load_ace_encoder, load_ace_head
 from marepo.datasets import read_scene
 from marepo.device import Precision, autocast, pick_device
 from marepo.geometry import mean_pose_c2w, scene_coordinates_from_depth
-from marepo.image import load_frame_depth, load_frame_gray, native_pose, orient_scene, preprocess
+from marepo.datasets.mapfree import LAYOUT as MAPFREE_LAYOUT, scored_query_frames
+from marepo.image import load_frame_depth, load_frame_gray, native_pose, orient_scene, preprocess, stored_camera
 from marepo.logs import progress
 from marepo.ace.quality import reprojection_inliers
-from marepo.metrics import THRESHOLDS, SceneMetrics, average_over_scenes, mapfree_metrics, pose_errors, scene_metrics
+from marepo.mapfree_metrics import METRIC_NAMES, leaderboard, scene_frames
+from marepo.metrics import THRESHOLDS, SceneMetrics, average_over_scenes, pose_errors, scene_metrics
 from marepo.regressor.checkpoint import load_marepo_regressor
 from pipelines.stages import plots
 from pipelines.stages.generate import ENCODER_KEY, head_key, require_depth
@@ -64,13 +72,15 @@ INTERPRETING_DOC = "docs/benchmarks/accuracy.md"
 
 @dataclass
 class EvaluateConfig:
-    """What the evaluation runs and on what device (the paper evaluates every query frame)."""
+    """What the evaluation runs and on what device."""
 
     methods: list[str] = field(default_factory=lambda: ["ace", "marepo", "marepo_s", "constant"])
     batch_size: int = 8
     device: str = "auto"
     precision: Precision = "fp32"  # encoder + head (marepo.device); the regressor has its own
     max_frames: int = 0  # 0 = every query frame; else the first N (quick checks)
+    # Map-free layout: False scores the leaderboard's subset (every 5th query line), True every frame.
+    all_frames: bool = False
 
     def validate(self) -> None:
         unknown = [m for m in self.methods if m not in METHOD_NAMES]
@@ -98,11 +108,20 @@ class SceneResult:
     file_names: list[str] = field(default_factory=list)  # image file names (the pose files' names)
     turns: list[int] = field(default_factory=list)        # each frame's quarter turns (undone in pose files)
     confidence: dict[str, np.ndarray] = field(default_factory=dict)  # method -> per frame (estimate_poses')
-    K_n33: np.ndarray | None = None                       # full-size intrinsics of the frames as read
+    stored_K_n33: np.ndarray | None = None    # full-size intrinsics of the stored (un-turned) images
+    stored_size_n2: np.ndarray | None = None  # their (width, height)
 
     def native_poses(self, method: str) -> np.ndarray:
         """The method's poses for the stored (un-turned) cameras."""
-        return np.stack([native_pose(p, t) for p, t in zip(self.poses_c2w[method], self.turns)])
+        return self._native(self.poses_c2w[method])
+
+    def _native(self, poses_c2w_n44: np.ndarray) -> np.ndarray:
+        return np.stack([native_pose(p, t) for p, t in zip(poses_c2w_n44, self.turns)])
+
+    def mapfree_frames(self, method: str):
+        """The method's frames for :func:`marepo.mapfree_metrics.leaderboard`, stored cameras."""
+        return scene_frames(self.scene, self.native_poses(method), self._native(self.poses_gt_c2w_n44),
+                            self.stored_K_n33, self.stored_size_n2, self.confidence[method])
 
     def metrics(self, method: str) -> tuple[SceneMetrics, np.ndarray, np.ndarray]:
         t_err, r_err = pose_errors(self.poses_c2w[method], self.poses_gt_c2w_n44)
@@ -157,7 +176,7 @@ def evaluate_frames(scene, coordinates, mean_13: torch.Tensor, regressors: dict[
     world frame, K_b33, mask_b1hw or None)`` and the map mean ``mean_13`` the regressors are given.
     Masked cells are left out of RANSAC and of the regressors' attention."""
     ecfg = cfg.evaluate
-    frames = scene.scans[query_scan_index("orig")].frames
+    frames = scored_frames(scene, ecfg)
     if ecfg.max_frames:
         frames = frames[:ecfg.max_frames]
     methods = (["ace"] if "ace" in ecfg.methods else []) + list(regressors)
@@ -192,9 +211,19 @@ def evaluate_frames(scene, coordinates, mean_13: torch.Tensor, regressors: dict[
         poses["constant"] = np.broadcast_to(constant_c2w_44, (len(frames), 4, 4)).copy()
         confidence["constant"] = np.zeros(len(frames))
         seconds["constant"] = 0.0  # no computation per frame: no fps
+    stored = [stored_camera(f) for f in frames]
     return SceneResult(scene.scene_id, [f.frame_id for f in frames], np.stack([f.pose_c2w_44 for f in frames]),
                        poses, seconds, [f.image_path.name for f in frames], [f.quarter_turns for f in frames],
-                       confidence, np.stack([f.K_33 for f in frames]))
+                       confidence, np.stack([K for K, _ in stored]), np.array([size for _, size in stored]))
+
+
+def scored_frames(scene, ecfg: EvaluateConfig) -> list:
+    """The query frames evaluated: the leaderboard's subset on a Map-free scene unless ``all_frames``."""
+    frames = scene.scans[query_scan_index("orig")].frames
+    if scene.layout != MAPFREE_LAYOUT or ecfg.all_frames:
+        return frames
+    scored = set(scored_query_frames(scene.root))
+    return [f for f in frames if f.image_path.relative_to(scene.root).as_posix() in scored]
 
 
 def consistent_cells(sc_b3hw: torch.Tensor, K_b33: np.ndarray, mask_b1hw, poses_c2w_b44: np.ndarray,
@@ -237,7 +266,13 @@ def table_markdown(report: dict) -> str:
         avg = report["methods"][m]["average"]
         fps = "-" if avg["fps"] is None else f"{avg['fps']:.1f}"
         lines.append(f"| {METHOD_NAMES[m]} | " + " | ".join(f"{avg['pct'][n]:.1f}" for n in names) + f" | {fps} |")
-    lines += ["", "Rows (each method localises every query frame of the held-out scenes):"]
+    lines += ["", "The Map-free leaderboard's numbers, pooled over the scenes (marepo.mapfree_metrics; metres, "
+              "degrees, pixels):", "", "| method | " + " | ".join(METRIC_NAMES) + " |",
+              "|" + "---|" * (len(METRIC_NAMES) + 1)]
+    for m in methods:
+        numbers = report["methods"][m]["mapfree"]["leaderboard"]
+        lines.append(f"| {METHOD_NAMES[m]} | " + " | ".join(f"{numbers[n]:.3f}" for n in METRIC_NAMES) + " |")
+    lines += ["", "Rows (each method localises the scored query frames of the held-out scenes):"]
     lines += [f"- {METHOD_NAMES[m]}: {METHOD_MEANINGS[m]}" for m in methods]
     lines += ["- columns: median camera-position (cm) / orientation (deg) error; % of query frames within "
               "both thresholds; fps = encoder + head + the method's solver on this device",
@@ -297,13 +332,14 @@ def write_outputs(run_storage, results: list[SceneResult], datasets: dict[str, l
             native = r.native_poses(m)
             text = (ace_pose_lines(r.file_names, native, r.confidence["ace"], (t_err, r_err)) if m == "ace"
                     else marepo_pose_lines(r.file_names, native, (t_err, r_err)))
-            mapfree[r.scene] = mapfree_metrics(r.poses_c2w[m], r.poses_gt_c2w_n44, r.K_n33, r.confidence[m])
+            mapfree[r.scene] = r.mapfree_frames(m)
             run_storage.write_bytes(f"{STAGE_FOLDER}/poses/{m}/{r.scene}.txt", text.encode())
         report["methods"][m] = {"scenes": [s.to_dict() for s in per_scene], "average": average_over_scenes(per_scene),
                                 "by_dataset": {name: average_over_scenes([s for s in per_scene if s.scene in scenes])
                                                for name, scenes in (datasets or {}).items()
                                                if any(s.scene in scenes for s in per_scene)},
-                                "mapfree": mapfree}
+                                "mapfree": {"leaderboard": leaderboard(list(mapfree.values())),
+                                            "scenes": {s: leaderboard([f]) for s, f in mapfree.items()}}}
         cdfs[METHOD_NAMES[m]] = (np.concatenate(t_all), np.concatenate(r_all))
     run_storage.write_json(f"{STAGE_FOLDER}/report.json", report)
     run_storage.write_bytes(f"{STAGE_FOLDER}/table.md", table_markdown(report).encode())

@@ -15,7 +15,8 @@ Portrait images are turned to landscape before the networks see them (``orientat
 Writes ``poses.txt`` in the official format of the method (``method="marepo"``: marepo's 10 fields,
 ``"ace"``: ACE's 11 fields with the inlier count; :mod:`pipelines.stages.pose_files`; errors ``nan``, no
 ground truth here) and ``submission.txt`` (Map-free: ``frame_path qw qx qy qz tx ty tz confidence``,
-world-to-camera). ``mapfree_submission`` adds the scene's ``pose_sXXXXX.txt`` to a Map-free
+world-to-camera; a frame without an estimate has no line, and the count left out is logged).
+``mapfree_submission`` adds the scene's ``pose_sXXXXX.txt`` to a Map-free
 leaderboard zip (created, or updated in place: one run per scene fills it). Confidence: ACE's inlier
 count, for marepo the cells consistent with the regressed pose (:func:`marepo.inference.estimate_poses`).
 """
@@ -50,7 +51,7 @@ MAPFREE_SCENE = re.compile(r"^s\d{5}$")
 
 
 def list_images(images_dir: Path) -> list[Path]:
-    """The folder's images, sorted; depth maps (``*.depth.png``, Map-free's ``*.dpt*.png``) are not images."""
+    """The folder's images, sorted; depth maps (Map-free's ``frame_NNNNN.<any suffix>.png``) are not images."""
     images = sorted(p for p in Path(images_dir).iterdir()
                     if p.suffix.lower() in IMAGE_SUFFIXES and not is_depth_file(p.name))
     if not images:
@@ -208,5 +209,7 @@ def localize_folder(images_dir: Path, head_path: Path, regressor_path: Path | No
         add_to_submission(mapfree_submission, scene, submission)
         written["mapfree_submission"] = Path(mapfree_submission)
     failed = int((~np.isfinite(poses_c2w).all(axis=(1, 2))).sum())
-    log.info("localised %d images (%d failed) -> %s", len(images), failed, out_dir)
+    log.log(logging.WARNING if failed else logging.INFO,
+            "localised %d images -> %s; %d without an estimate, left out of submission.txt%s", len(images), out_dir,
+            failed, f" and {mapfree_submission}" if mapfree_submission else "")
     return written

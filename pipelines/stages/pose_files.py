@@ -10,8 +10,10 @@ Every format writes the pose **world-to-camera** as ``qw qx qy qz tx ty tz`` (co
   confidence`` with ``frame_path`` relative to the scene (``seq1/frame_00000.jpg``).
 
 Errors (``r_err_deg``, ``t_err_m``) are ``nan`` where no ground truth is known (``marepo localize``).
-A failed estimate (non-finite pose) is written as the identity rotation at the origin with confidence
-(inlier count) 0, so a file always has one line per frame.
+In the ACE and marepo files a failed estimate (non-finite pose) is written as the identity rotation at
+the origin with inlier count 0, so the file has one line per frame. A Map-free submission has **no
+line** for such a frame: the leaderboard counts a missing frame as a failure, whereas the identity is
+the reference camera's pose and could pass its thresholds.
 """
 
 from __future__ import annotations
@@ -79,7 +81,10 @@ def ace_pose_lines(names: list[str], poses_c2w_n44: np.ndarray, inliers_n: np.nd
 
 def mapfree_submission_lines(frame_paths: list[str], poses_c2w_n44: np.ndarray,
                              confidence_n: np.ndarray) -> str:
-    """``frame_path qw qx qy qz tx ty tz confidence`` (w2c) per frame (Map-free submission)."""
+    """``frame_path qw qx qy qz tx ty tz confidence`` (w2c) per frame with an estimate (Map-free
+    submission); frames whose pose is not finite are left out."""
     _, _, ok = _w2c_records(poses_c2w_n44)
-    confidence = np.where(ok, _per_frame(confidence_n, len(ok), "confidence_n"), 0.0)
-    return _lines(frame_paths, poses_c2w_n44, [confidence], ["{:.6f}"])
+    _check_names(frame_paths, len(ok))
+    confidence = _per_frame(confidence_n, len(ok), "confidence_n")
+    keep = np.flatnonzero(ok)
+    return _lines([frame_paths[i] for i in keep], np.asarray(poses_c2w_n44)[keep], [confidence[keep]], ["{:.6f}"])

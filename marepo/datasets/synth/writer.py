@@ -99,6 +99,7 @@ def generate_scene(cfg: SynthConfig, layout: str, out_root: Path | str, index: i
             _encode(image_path, ".jpg", rgb[..., ::-1], jpeg)
             if cfg.write_depth:
                 depth_path.parent.mkdir(parents=True, exist_ok=True)
+                # Beyond 65.534 m: 65535, which reads back as no depth (7-Scenes' mark, load_depth).
                 depth_mm = np.clip(np.rint(depth * 1000.0), 0, 65535).astype(np.uint16)
                 _encode(depth_path, ".png", depth_mm, [cv2.IMWRITE_PNG_COMPRESSION, 3])
             scan.frames.append(Frame(frame_id=image_path.stem, image_path=image_path, width=width, height=height,
