@@ -14,6 +14,8 @@ import torch
 from eval_helpers import SCENE, tiny_eval_run
 from marepo.datasets import read_scene
 from marepo.geometry import invert_pose, mean_pose_c2w, pose_w2c_from_quat_t
+from marepo.mapfree_score import score_submission
+from marepo.mapfree_metrics import AVG_MEDIAN_T, ESTIMATES_PCT, METRIC_NAMES, VCRE_AUC, VCRE_PRECISION
 from marepo.metrics import THRESHOLDS, pose_errors
 from marepo.regressor.checkpoint import load_marepo_regressor
 from orchestration import registry, tracking
@@ -77,6 +79,8 @@ def test_evaluate_report_table_and_pose_files_agree(world):
     assert sorted(report["methods"]) == ["ace", "constant", "marepo", "marepo_s"]
     # Pose files name the image files and hold the stored (portrait) cameras' poses.
     gt = {f.image_path.name: f.pose_c2w_44 for f in read_scene(world.root / "data" / SCENE, "mapfree").scans[1].frames}
+    # The leaderboard's subset of the 6 query frames: query lines 0 and 5 of poses.txt.
+    gt = {name: gt[name] for name in ("frame_00000.jpg", "frame_00005.jpg")}
     table = storage.read_bytes("eval/table.md").decode()
     for method, result in report["methods"].items():
         n_fields = 11 if method == "ace" else 10  # ACE's inlier count last
@@ -99,12 +103,12 @@ def test_constant_pose_is_the_mean_mapping_pose_for_every_frame(world):
     scene = read_scene(world.root / "data" / SCENE, "mapfree")
     expected_c2w = mean_pose_c2w(np.stack([f.pose_c2w_44 for f in scene.scans[0].frames]))
     poses = _read_pose_file(world.storage.read_bytes(f"eval/poses/constant/{SCENE}.txt").decode(), 10)
-    assert len(poses) == len(scene.scans[1].frames)
+    assert len(poses) == 2  # the leaderboard's subset: every 5th of the 6 query frames
     for pose in poses.values():
         np.testing.assert_allclose(pose, expected_c2w, atol=1e-5)
     table = world.storage.read_bytes("eval/table.md").decode()
     rows = [line for line in table.splitlines() if line.startswith("| constant pose |")]
-    assert len(rows) == 2 and rows[1].endswith("| - |")  # no throughput: it computes nothing per frame
+    assert len(rows) == 3 and rows[1].endswith("| - |")  # no throughput: it computes nothing per frame
     assert f"- constant pose: {evaluate.METHOD_MEANINGS['constant']}" in table
 
 
@@ -131,9 +135,9 @@ def test_localize_cli_matches_the_evaluated_poses(world, tmp_path):
     assert rc == 0
     localized = _read_pose_file((out / "poses.txt").read_text(), 10)
     evaluated = _read_pose_file(world.storage.read_bytes(f"eval/poses/marepo/{SCENE}.txt").decode(), 10)
-    assert len(localized) == len(evaluated) == 6
-    for name, pose in localized.items():
-        np.testing.assert_allclose(pose, evaluated[name], atol=1e-4)
+    assert len(localized) == 6 and len(evaluated) == 2  # evaluate scores the leaderboard's subset
+    for name, pose in evaluated.items():
+        np.testing.assert_allclose(pose, localized[name], atol=1e-4)
     lines = (out / "submission.txt").read_text().splitlines()
     # Confidence: the cells consistent with the regressed pose (an integer count, 0..all cells).
     assert len(lines) == 6 and all(line.startswith("seq1/") and float(line.split()[-1]).is_integer() for line in lines)
@@ -153,8 +157,11 @@ def test_table_explains_each_row_and_names_the_doc_that_interprets_it():
     pct = {name: 50.0 for name, _, _ in THRESHOLDS}
     one = {"scene": "s00001", "median_t_m": 0.5, "median_r_deg": 3.0}
     average = {"median_t_m": 0.5, "median_r_deg": 3.0, "pct": pct, "fps": 2.0}
-    report = {"scenes": ["s00001"], "methods": {m: {"scenes": [one], "average": average} for m in ("ace", "marepo")}}
+    mapfree = {"leaderboard": {name: 0.25 for name in METRIC_NAMES}}
+    report = {"scenes": ["s00001"], "methods": {m: {"scenes": [one], "average": average, "mapfree": mapfree}
+                                                for m in ("ace", "marepo")}}
     lines = evaluate.table_markdown(report).splitlines()
+    assert f"| ACE + RANSAC | {' | '.join(['0.250'] * len(METRIC_NAMES))} |" in lines
     assert [l for l in lines if l.startswith("- ") and ":" in l][:2] == [
         f"- ACE + RANSAC: {evaluate.METHOD_MEANINGS['ace']}", f"- marepo: {evaluate.METHOD_MEANINGS['marepo']}"]
     assert not any(l.startswith("- marepo_S") for l in lines)  # only the rows the table has
@@ -172,14 +179,14 @@ def test_localize_ace_writes_ace_poses_and_a_mapfree_submission_zip(world, tmp_p
     assert cli_main(common + ["--method", "ace"]) == 0
     localized = _read_pose_file((out / "poses.txt").read_text(), 11)
     evaluated = _read_pose_file(world.storage.read_bytes(f"eval/poses/ace/{SCENE}.txt").decode(), 11)
-    assert sorted(localized) == sorted(evaluated)
-    for name, pose in localized.items():  # the same RANSAC on the same coordinates
-        np.testing.assert_allclose(pose, evaluated[name], atol=1e-4)
+    assert sorted(evaluated) == ["frame_00000.jpg", "frame_00005.jpg"] and set(evaluated) < set(localized)
+    for name, pose in evaluated.items():  # the same RANSAC on the same coordinates
+        np.testing.assert_allclose(pose, localized[name], atol=1e-4)
     inliers = {line.split()[0]: line.split()[-1] for line in (out / "poses.txt").read_text().splitlines()}
     with zipfile.ZipFile(archive) as z:
         assert z.namelist() == [f"pose_{SCENE}.txt"]
         lines = z.read(f"pose_{SCENE}.txt").decode().splitlines()
-    assert len(lines) == 6
+    assert len(lines) == sum(count != "0" for count in inliers.values())  # failures have no line
     for line in lines:  # frame path within the scene, w2c pose, confidence = ACE's inlier count
         fields = line.split()
         assert len(fields) == 9 and fields[0].startswith("seq1/")
@@ -187,15 +194,22 @@ def test_localize_ace_writes_ace_poses_and_a_mapfree_submission_zip(world, tmp_p
     assert cli_main(common + ["--regressor", str(run_dir / "heads" / SCENE / "orig.pt")]) == 2  # not a regressor
     with zipfile.ZipFile(archive) as z:  # a failed run leaves the archive as it was
         assert z.read(f"pose_{SCENE}.txt").decode().splitlines() == lines
+    # The zip scores as the evaluate stage reported ACE on the same frames (one code path, same poses).
+    scored = score_submission(archive, world.root / "data", "val")
+    assert scored["scored_frames"] == 2 and scored["lines_not_scored"] == len(lines) - 2 + scored["failures"]
+    reported = world.storage.read_json("eval/report.json")["methods"]["ace"]["mapfree"]["leaderboard"]
+    assert scored["metrics"] == pytest.approx(reported, rel=1e-3, abs=1e-3, nan_ok=True)
 
 
 def test_evaluate_reports_mapfree_metrics_and_per_dataset_means(world):
     report = world.storage.read_json("eval/report.json")
     assert report["datasets"] == {"data": [SCENE]}
     for method, result in report["methods"].items():
-        mf = result["mapfree"][SCENE]
-        assert mf["n_frames"] == 6 and 0.0 <= mf["vcre_precision"] <= 1.0 and 0.0 <= mf["vcre_auc"] <= 1.0
-        assert mf["median_t_m"] == pytest.approx(result["scenes"][0]["median_t_m"])
+        mf = result["mapfree"]["scenes"][SCENE]
+        assert mf == result["mapfree"]["leaderboard"]  # one scene: pooled = the scene's own
+        assert 0.0 <= mf[VCRE_PRECISION] <= 1.0 and 0.0 <= mf[VCRE_AUC] <= 1.0
+        if mf[ESTIMATES_PCT] == 100.0:  # every scored frame has an estimate: the same median
+            assert mf[AVG_MEDIAN_T] == pytest.approx(result["scenes"][0]["median_t_m"])
         assert result["by_dataset"]["data"]["median_t_m"] == pytest.approx(result["average"]["median_t_m"])
 
 
