@@ -300,6 +300,11 @@ def test_dsac_image_size_differs_from_depth_found_by_validation(dsac_scene, pris
 
 def test_validate_cli_exit_codes_and_output(mapfree_scene, capsys):
     assert main(["datasets", "validate", str(mapfree_scene.parent)]) == 0
+    scene = read_scene(mapfree_scene)
+    frames = [len(scan.frames) for scan in scene.scans]
+    assert capsys.readouterr().err.splitlines() == [
+        f"dataset: 1 scene(s) checked, valid frames read: {frames[0]} seq0, {frames[1]} seq1",
+        f"{mapfree_scene.parent}: OK"]
     edit_line(mapfree_scene / "poses.txt", 2, replace_field(1, "2.0"))
     assert main(["datasets", "validate", str(mapfree_scene.parent)]) == 1
     out = capsys.readouterr().out.strip().splitlines()
@@ -307,3 +312,4 @@ def test_validate_cli_exit_codes_and_output(mapfree_scene, capsys):
     assert main(["datasets", "validate", str(mapfree_scene), "--json"]) == 1
     report = json.loads(capsys.readouterr().out)
     assert report["ok"] is False and report["problems"][0]["line"] == 2
+    assert report["checked"][""][0]["scene"] == mapfree_scene.name and report["checked"][""][0]["problems"] == 1

@@ -43,6 +43,14 @@ def test_the_official_trees_validate_and_read(trees, capsys):
     mapfree = trees["mapfree"]
     for folder in (mapfree / "train", mapfree / "val", mapfree / "test", trees["seven"]):
         assert main(["datasets", "validate", str(folder)]) == 0, capsys.readouterr()
+    capsys.readouterr()
+    # The extraction root: what was checked, per split, and the test split's note (queries left out).
+    assert main(["datasets", "validate", str(mapfree)]) == 0
+    said = capsys.readouterr().err.splitlines()
+    checked = {line.split(":")[0]: line for line in said if "scene(s) checked" in line}
+    assert sorted(checked) == ["test", "train", "val"] and " 0 seq1" in checked["test"]
+    assert any(line.startswith("  note: ") and "s00003" in line and "all-zero poses" in line for line in said)
+    assert said[-1] == f"{mapfree}: OK"
     test = read_scene(mapfree / "test" / "s00003", "mapfree")
     assert [len(s.frames) for s in test.scans] == [1, 0] and "3 seq1 frames have all-zero poses" in test.notes[0]
     val = read_scene(mapfree / "val" / "s00002", "mapfree")

@@ -2,11 +2,14 @@
 
 :func:`validate_dataset` runs the readers' own checks (so a scene that validates also reads) and then
 decodes every image and depth map, which the readers skip for speed: corrupt pixel data and image sizes
-that differ from the calibration are only found here.
+that differ from the calibration are only found here. :func:`validation_report` also says what was
+checked: per split, the scenes and frames read and every note of the readers (e.g. the test split's
+queries without ground truth, left out).
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -46,36 +49,87 @@ def _decode_problems(scene: Scene) -> list[Problem]:
     return problems
 
 
-def validate_scene(path: Path | str, layout: str | None = None) -> list[Problem]:
+@dataclass
+class SceneCheck:
+    """What validating one scene read: valid frames per scan, the readers' notes, every problem."""
+
+    scene: str
+    frames: dict[str, int]
+    notes: list[str]
+    problems: list[Problem]
+
+
+def check_scene(path: Path | str, layout: str | None = None) -> SceneCheck:
     scene, problems = parse_scene(path, layout)
-    return problems + _decode_problems(scene)
+    return SceneCheck(scene.scene_id, {scan.name: len(scan.frames) for scan in scene.scans}, list(scene.notes),
+                      problems + _decode_problems(scene))
+
+
+def validate_scene(path: Path | str, layout: str | None = None) -> list[Problem]:
+    return check_scene(path, layout).problems
+
+
+@dataclass
+class ValidationReport:
+    """Every problem (the root's first, then scene by scene) and the scenes checked per split (``""``:
+    a root without splits, or one scene)."""
+
+    problems: list[Problem] = field(default_factory=list)
+    checked: dict[str, list[SceneCheck]] = field(default_factory=dict)
+
+    def summary_lines(self) -> list[str]:
+        """Per split: scenes and frames read (per scan), then every note."""
+        lines = []
+        for split, scenes in self.checked.items():
+            per_scan: dict[str, int] = {}
+            for check in scenes:
+                for scan, n in check.frames.items():
+                    per_scan[scan] = per_scan.get(scan, 0) + n
+            frames = ", ".join(f"{n} {scan}" for scan, n in per_scan.items()) or "none"
+            lines.append(f"{split or 'dataset'}: {len(scenes)} scene(s) checked, valid frames read: {frames}")
+            lines += [f"  note: {note}" for check in scenes for note in check.notes]
+        return lines
+
+    def to_dict(self) -> dict:
+        return {"ok": not self.problems, "problems": [p.to_dict() for p in self.problems],
+                "checked": {split: [{"scene": c.scene, "frames": c.frames, "notes": c.notes,
+                                     "problems": len(c.problems)} for c in scenes]
+                            for split, scenes in self.checked.items()}}
 
 
 def validate_dataset(path: Path | str, layout: str | None = None, split: str = "") -> list[Problem]:
-    """Problems of a scene folder or of every scene under a dataset root (empty list = valid). A Map-free
+    """Problems of a scene folder or of every scene under a dataset root (empty list = valid)."""
+    return validation_report(path, layout, split).problems
+
+
+def validation_report(path: Path | str, layout: str | None = None, split: str = "") -> ValidationReport:
+    """:class:`ValidationReport` of a scene folder or of every scene under a dataset root. A Map-free
     extraction root is checked split by split, or only ``split`` when it is named."""
     path = Path(path)
     if layout is not None and layout not in LAYOUTS:
         raise ValueError(f"layout: expected one of {', '.join(LAYOUTS)}, got {layout!r}")
     if not path.is_dir():
-        return [Problem(str(path), None, "does not exist or is not a folder")]
+        return ValidationReport([Problem(str(path), None, "does not exist or is not a folder")])
     names = local_names(path)
     scene_layout = discovery.scene_is_root(names, layout)
     if scene_layout is not None:
-        return validate_scene(path, scene_layout)
+        check = check_scene(path, scene_layout)
+        return ValidationReport(list(check.problems), {"": [check]})
     try:
         found = discovery.discover_splits(names, layout, str(path)) if not split else \
             [discovery.discover(names, layout, split, str(path))]
     except discovery.DiscoveryError as exc:
-        return [Problem(exc.where, None, exc.reason)]
+        return ValidationReport([Problem(exc.where, None, exc.reason)])
     # Empty folders are in no listing: the folder itself is looked at for those.
     used = set(found[0].splits) | {prefix.split("/")[0] for one in found for prefix in one.scenes.values()}
-    problems = []
+    report = ValidationReport()
     for folder in sorted(p.name for p in path.iterdir()
                          if p.is_dir() and not p.name.startswith((".", "_")) and p.name not in used):
-        problems.append(Problem(str(path / folder), None, f"folder is not a {found[0].layout} scene "
-                                                          "(skipped by the readers)"))
+        report.problems.append(Problem(str(path / folder), None, f"folder is not a {found[0].layout} scene "
+                                                                 "(skipped by the readers)"))
     for one in found:
+        checks = report.checked.setdefault(one.split, [])
         for prefix in one.scenes.values():
-            problems.extend(validate_scene(path / prefix, one.layout))
-    return problems
+            checks.append(check_scene(path / prefix, one.layout))
+            report.problems.extend(checks[-1].problems)
+    return report

@@ -5,9 +5,11 @@ see it (in place, or fetched into the node's cache), with problems naming the ob
 
 from __future__ import annotations
 
+import dataclasses
+
 from marepo.datasets import DatasetError, Problem
 from marepo.datasets import discovery
-from marepo.datasets.validate import validate_scene
+from marepo.datasets.validate import SceneCheck, check_scene as check_scene_folder
 from pipelines.store.dataset_source import DatasetSource, open_scene
 
 
@@ -28,17 +30,19 @@ def plan(uri: str, layout: str | None = None, split: str = "", cache: str = "",
                                                               "(skipped by the readers)")
                 for folder in sorted(set(found[0].other_folders) - used)]
     payloads = [{"dataset": uri, "scene_prefix": prefix, "layout": one.layout, "dataset_cache": cache,
-                 "dataset_cache_gb": cache_gb} for one in found for prefix in one.scenes.values()]
+                 "dataset_cache_gb": cache_gb, "split": one.split} for one in found for prefix in one.scenes.values()]
     return payloads, problems
 
 
-def check_scene(payload: dict) -> list[Problem]:
-    """Every problem of one scene (empty: valid); a scene that cannot be fetched is one problem."""
+def check_scene(payload: dict) -> SceneCheck:
+    """What validating one scene read and every problem (none: valid); a scene that cannot be fetched
+    is one problem."""
+    check = SceneCheck(payload["scene_prefix"].rsplit("/", 1)[-1], {}, [], [])
     try:
         with open_scene(payload) as (folder, _):
-            problems = validate_scene(folder, payload["layout"])
-            if problems:
-                raise DatasetError(problems)  # open_scene renames cached paths to the objects' URIs
+            check = check_scene_folder(folder, payload["layout"])
+            if check.problems:
+                raise DatasetError(check.problems)  # open_scene renames cached paths to the objects' URIs
     except DatasetError as exc:
-        return exc.problems
-    return []
+        return dataclasses.replace(check, problems=exc.problems)
+    return check
