@@ -27,7 +27,8 @@ import accuracy  # noqa: E402
 @pytest.fixture(scope="module")
 def bench(tmp_path_factory):
     cfg, scene, run_storage = tiny_eval_run(tmp_path_factory.mktemp("accworld"), "acc",
-                                            {"regressor": {"optim": {"batch_size": 4}}})
+                                            {"regressor": {"optim": {"batch_size": 4}},
+                                             "evaluate": {"all_frames": True}})  # as the synth presets
     run_storage.write_json(report_key(SCENE, "orig"), {"train_s": 12.5})
     report = accuracy.run_accuracy(cfg, run_storage, per_scene_epochs=2, noise_fractions=(0.0, 0.5, 1.0))
     return cfg, scene, run_storage, report

@@ -28,7 +28,7 @@ def test_localize_images_batches_by_size_and_keeps_order():
     assert poses.shape == (4, 4, 4) and poses.dtype == np.float64
     for i in (1, 3):  # the odd-sized (portrait: turned to landscape, pose turned back), the last of a batch
         gray, K_turned, turns = orient_image(images[i], Ks[i], cfg)
-        assert turns == (1 if i == 1 else 0)
+        assert turns == (-1 if i == 1 else 0)  # landscape_ccw, the default
         image_1hw, K_33 = preprocess(gray, K_turned, cfg)
         one = localize_batch(image_1hw[None], torch.tensor(K_33, dtype=torch.float32)[None], encoder, head, regressor)
         assert np.allclose(poses[i], native_pose(one[0].double().numpy(), turns), atol=1e-5)

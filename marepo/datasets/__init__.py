@@ -13,10 +13,11 @@ Conventions (the project's single statement of them; README refers here)
   ``(u, v)`` is (column, row) with the centre of the top-left pixel at ``(0.5, 0.5)``. A DSAC*
   calibration file with a single focal gets the principal point ``(W/2, H/2)``.
 * ``frame.depth_path`` (optional): z-depth (camera-frame z, not ray length) in metres, same size as the
-  image; stored as 16-bit millimetre PNG (0 = no depth, e.g. sky). Load with :func:`load_depth`.
+  image; stored as 16-bit millimetre PNG (0 = no depth, e.g. sky; 7-Scenes' 65535 reads as no depth
+  too). Load with :func:`load_depth`.
 * Map-free frames are portrait 540x720 (W x H); the DSAC* layout is written landscape. Readers return
   frames as stored; the stages read them through :func:`marepo.image.orient_scene` (portrait turned to
-  landscape, as the official marepo data).
+  landscape as ``preprocess.orientation`` says, as the official marepo data).
 * Which scenes a dataset root holds is decided from its listing alone
   (:func:`marepo.datasets.discovery.discover`): scene folders, a Map-free split folder, the official
   Map-free extraction root ``{train,val,test}/<scene>/`` (a split is chosen by name) or DSAC* scenes.
