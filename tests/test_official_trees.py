@@ -99,5 +99,8 @@ def test_map_and_generate_on_the_extraction_and_localize_a_test_scene(trees, ray
     with zipfile.ZipFile(archive) as z:
         assert z.namelist() == ["pose_s00003.txt"]
         lines = z.read("pose_s00003.txt").decode().splitlines()
-    assert [line.split()[0] for line in lines] == [f"seq1/frame_0000{i}.jpg" for i in range(3)]  # no depth files
+    ace_lines = [line.split() for line in (out / "poses.txt").read_text().splitlines()]
+    assert [fields[0] for fields in ace_lines] == [f"frame_0000{i}.jpg" for i in range(3)]  # no depth files
+    # A frame without an estimate (ACE's inlier count 0) has no submission line.
+    assert [line.split()[0] for line in lines] == [f"seq1/{f[0]}" for f in ace_lines if f[-1] != "0"]
     assert all(len(line.split()) == 9 for line in lines)
