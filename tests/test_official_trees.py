@@ -43,6 +43,14 @@ def test_the_official_trees_validate_and_read(trees, capsys):
     mapfree = trees["mapfree"]
     for folder in (mapfree / "train", mapfree / "val", mapfree / "test", trees["seven"]):
         assert main(["datasets", "validate", str(folder)]) == 0, capsys.readouterr()
+    capsys.readouterr()
+    # The extraction root: what was checked, per split, and the test split's note (queries left out).
+    assert main(["datasets", "validate", str(mapfree)]) == 0
+    said = capsys.readouterr().err.splitlines()
+    checked = {line.split(":")[0]: line for line in said if "scene(s) checked" in line}
+    assert sorted(checked) == ["test", "train", "val"] and " 0 seq1" in checked["test"]
+    assert any(line.startswith("  note: ") and "s00003" in line and "all-zero poses" in line for line in said)
+    assert said[-1] == f"{mapfree}: OK"
     test = read_scene(mapfree / "test" / "s00003", "mapfree")
     assert [len(s.frames) for s in test.scans] == [1, 0] and "3 seq1 frames have all-zero poses" in test.notes[0]
     val = read_scene(mapfree / "val" / "s00002", "mapfree")
@@ -62,7 +70,7 @@ def test_map_and_generate_on_the_extraction_and_localize_a_test_scene(trees, ray
                 "layout": "mapfree", "eval_scenes": [],
                 "eval_datasets": [{"name": "7scenes", "path": str(trees["seven"]), "layout": "dsac",
                                    "scenes": ["7scenes_chess"]}]},
-        "preprocess": {"short_side": 48, "orientation": "landscape"},  # 540 x 720 turned, 64 x 48: the crop
+        "preprocess": {"short_side": 48, "orientation": "landscape_ccw"},  # 540 x 720 turned, 64 x 48: the crop
         "encoder": {"path": str(root / "encoder.pt")},
         "head": {"width": 32, "num_blocks": 0},
         "mapping": {"buffer_size": 4096, "samples_per_image": 256, "batch_size": 512, "epochs": 2},
@@ -91,5 +99,8 @@ def test_map_and_generate_on_the_extraction_and_localize_a_test_scene(trees, ray
     with zipfile.ZipFile(archive) as z:
         assert z.namelist() == ["pose_s00003.txt"]
         lines = z.read("pose_s00003.txt").decode().splitlines()
-    assert [line.split()[0] for line in lines] == [f"seq1/frame_0000{i}.jpg" for i in range(3)]  # no depth files
+    ace_lines = [line.split() for line in (out / "poses.txt").read_text().splitlines()]
+    assert [fields[0] for fields in ace_lines] == [f"frame_0000{i}.jpg" for i in range(3)]  # no depth files
+    # A frame without an estimate (ACE's inlier count 0) has no submission line.
+    assert [line.split()[0] for line in lines] == [f"seq1/{f[0]}" for f in ace_lines if f[-1] != "0"]
     assert all(len(line.split()) == 9 for line in lines)

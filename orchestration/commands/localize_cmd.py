@@ -34,9 +34,10 @@ def register(subparsers) -> None:
     parser.add_argument("--mapfree-submission", type=Path, default=None, metavar="OUT.zip",
                         help="add this scene's pose_sXXXXX.txt to a Map-free leaderboard zip (--images is the "
                              "scene's seq1 folder; run once per scene)")
-    parser.add_argument("--orientation", choices=["landscape", "native"], default=None,
-                        help="landscape: portrait images are turned 90 deg clockwise for the networks; native: "
-                             "as stored (default: preprocess.orientation of the head's run)")
+    parser.add_argument("--orientation", choices=["landscape_ccw", "landscape_cw", "native"], default=None,
+                        help="how portrait images are turned for the networks (90 deg counter-clockwise, "
+                             "clockwise, or not at all; default: preprocess.orientation of the head's run; "
+                             "`marepo datasets orientation` tells which one a head was mapped with)")
     calib = parser.add_mutually_exclusive_group(required=True)
     calib.add_argument("--intrinsics", type=Path,
                        help="Map-free intrinsics.txt, or a file with one 3x3 K (9 numbers) or one focal length")
