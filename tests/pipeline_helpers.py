@@ -10,11 +10,13 @@ from conftest import SESSION_DIR
 from orchestration.cli import main
 
 # The demo preset shrunk to what two CPU cores finish in seconds per stage: one training scene (two
-# heads), one evaluation scene, 8 frames per scan at 120x160; sizes only, never the method.
+# heads), one evaluation scene, 8 frames per scan at 120x160; sizes only, never the method (and
+# the head formulation fixed).
 TINY: list[str] = [
     "synth.scenes=2", "synth.frames_per_scan=8", "synth.width=120", "synth.height=160",
     "run.eval_scenes=[s00001]", "preprocess.short_side=120",
     "mapping.buffer_size=4096", "mapping.batch_size=512", "mapping.epochs=1", "head.width=64",
+    "mapping.head_formulation=flat",  # not auto: a measured choice could differ between a run and its rerun
     "ransac.hypotheses=16",
     "generate.variants=1", "generate.crop_height=120", "generate.crop_width=160",
     "regressor.optim.epochs=1", "regressor.optim.finetune_epochs=1",

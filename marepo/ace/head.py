@@ -2,8 +2,9 @@
 
 Key names, buffer names and their order are the official ACE code's, so released head files load
 unchanged. The weights are stored as 1x1 convs but applied as matrix products on flat features
-(``forward_flat``): mathematically the same map, and faster on CPU than the reference's fake
-``(b/512, C, 16, 32)`` image; it also frees the batch size from being a multiple of 512.
+(``forward_flat``): mathematically the same map as the reference's fake ``(b/512, C, 16, 32)`` image
+through 1x1 convs (``forward_conv``, kept: on some machines it is the faster of the two, see
+``marepo.ace.formulation``); the flat form also frees the batch size from being a multiple of 512.
 """
 
 from __future__ import annotations
@@ -21,6 +22,8 @@ from marepo.ace.encoder import FEATURE_DIM
 # marepo regressor's translation uses the same decoding).
 HOMOGENEOUS_MAX_SCALE = 4.0
 HOMOGENEOUS_MIN_SCALE = 0.01
+FAKE_IMAGE_HW = (16, 32)  # forward_conv's fake image of 512 buffer entries
+FAKE_IMAGE_CELLS = FAKE_IMAGE_HW[0] * FAKE_IMAGE_HW[1]
 
 
 def decode_homogeneous(x_n4: torch.Tensor, h_beta: torch.Tensor, max_inv_scale: torch.Tensor,
@@ -85,24 +88,44 @@ class Head(nn.Module):
     def _linear(conv: nn.Conv2d, x_nC: torch.Tensor) -> torch.Tensor:
         return F.linear(x_nC, conv.weight.flatten(1), conv.bias)
 
+    @staticmethod
+    def _conv(conv: nn.Conv2d, x_bchw: torch.Tensor) -> torch.Tensor:
+        return F.conv2d(x_bchw, conv.weight, conv.bias)
+
+    def _layers(self, x, layer) -> torch.Tensor:
+        """The MLP up to ``fc3``'s raw output, each 1x1 conv applied by ``layer(conv, x)``."""
+        res = F.relu(layer(self.res3_conv1, x))
+        res = F.relu(layer(self.res3_conv2, res))
+        res = F.relu(layer(self.res3_conv3, res))
+        res = (layer(self.head_skip, x) if hasattr(self, "head_skip") else x) + res
+        for k in range(self.cfg.num_blocks):
+            y = F.relu(layer(getattr(self, f"{k}c0"), res))
+            y = F.relu(layer(getattr(self, f"{k}c1"), y))
+            y = F.relu(layer(getattr(self, f"{k}c2"), y))
+            res = res + y
+        out = F.relu(layer(self.fc1, res))
+        out = F.relu(layer(self.fc2, out))
+        return layer(self.fc3, out)
+
+    def _decode(self, out_nk: torch.Tensor) -> torch.Tensor:
+        if self.cfg.homogeneous:
+            out_nk = decode_homogeneous(out_nk, self.h_beta, self.max_inv_scale, self.min_inv_scale)
+        return out_nk + self.mean.reshape(1, 3)
+
     def forward_flat(self, features_nC: torch.Tensor) -> torch.Tensor:
         """Scene coordinates ``[N, 3]`` (world frame, mean added) of flat features ``[N, in_channels]``."""
-        lin = self._linear
-        x = F.relu(lin(self.res3_conv1, features_nC))
-        x = F.relu(lin(self.res3_conv2, x))
-        x = F.relu(lin(self.res3_conv3, x))
-        res = (lin(self.head_skip, features_nC) if hasattr(self, "head_skip") else features_nC) + x
-        for k in range(self.cfg.num_blocks):
-            x = F.relu(lin(getattr(self, f"{k}c0"), res))
-            x = F.relu(lin(getattr(self, f"{k}c1"), x))
-            x = F.relu(lin(getattr(self, f"{k}c2"), x))
-            res = res + x
-        sc = F.relu(lin(self.fc1, res))
-        sc = F.relu(lin(self.fc2, sc))
-        sc = lin(self.fc3, sc)
-        if self.cfg.homogeneous:
-            sc = decode_homogeneous(sc, self.h_beta, self.max_inv_scale, self.min_inv_scale)
-        return sc + self.mean.reshape(1, 3)
+        return self._decode(self._layers(features_nC, self._linear))
+
+    def forward_conv(self, features_nC: torch.Tensor) -> torch.Tensor:
+        """The same map as :meth:`forward_flat`, computed the ACE paper's code's way: the flat features
+        as a fake ``[N/512, C, 16, 32]`` image through 1x1 convs (``N`` a multiple of 512). Which of the
+        two is faster depends on the machine (``marepo.ace.formulation``)."""
+        N, C = features_nC.shape
+        if N % FAKE_IMAGE_CELLS:
+            raise ValueError(f"forward_conv: expected a multiple of {FAKE_IMAGE_CELLS} features, got {N}")
+        x_bchw = features_nC.reshape(N // FAKE_IMAGE_CELLS, *FAKE_IMAGE_HW, C).permute(0, 3, 1, 2)
+        out_bkhw = self._layers(x_bchw, self._conv)
+        return self._decode(out_bkhw.permute(0, 2, 3, 1).reshape(N, -1))
 
     def forward(self, features_bchw: torch.Tensor) -> torch.Tensor:
         if features_bchw.dim() != 4 or features_bchw.shape[1] != self.in_channels:

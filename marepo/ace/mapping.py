@@ -27,6 +27,7 @@ import torch
 
 from marepo.ace.buffer import AugmentConfig, TrainingBuffer, fill_buffer
 from marepo.ace.encoder import FEATURE_DIM, Encoder
+from marepo.ace.formulation import HEAD_FORMULATIONS, HeadFormulation, head_step, resolve
 from marepo.ace.head import Head, HeadConfig
 from marepo.device import Precision, autocast, uses_grad_scaler
 from marepo.image import PreprocessConfig
@@ -53,6 +54,8 @@ class MappingConfig:
     repro_loss_soft_clamp: float = 50.0
     repro_loss_soft_clamp_min: float = 1.0
     precision: Precision = "auto"  # auto: fp16 autocast + GradScaler on CUDA, fp32 on CPU (marepo.device)
+    # flat | conv | auto: the faster of the two on this machine, only if beyond the spread (marepo.ace.formulation)
+    head_formulation: HeadFormulation = "flat"
     augment: AugmentConfig = field(default_factory=AugmentConfig)
 
     def iterations_per_epoch(self) -> int:
@@ -69,6 +72,8 @@ class MappingConfig:
             raise ValueError("epochs, samples_per_image: expected >= 1")
         if self.lr_min <= 0 or self.lr_max <= 0:
             raise ValueError("lr_min, lr_max: expected > 0")
+        if self.head_formulation not in HEAD_FORMULATIONS:
+            raise ValueError(f"head_formulation: expected one of {HEAD_FORMULATIONS}, got {self.head_formulation!r}")
 
 
 def soft_clamp(iteration: int, total: int, cfg: MappingConfig) -> float:
@@ -134,6 +139,8 @@ def optimise_head(head: Head, buffer: TrainingBuffer, cfg: MappingConfig, gen: t
     total = cfg.epochs * per_epoch
     scaled = uses_grad_scaler(device, cfg.precision)
     head.to(device).train()
+    formulation = resolve(cfg.head_formulation, head, buffer.features_nC, B, device, cfg.precision)
+    forward = head_step(head, formulation["choice"])
     opt, sched = make_optimizer(head.parameters(), cfg, per_epoch)
     scaler = torch.amp.GradScaler("cuda", enabled=scaled)
     iteration, valid_frac, loss_value = 0, 0.0, float("nan")
@@ -145,7 +152,7 @@ def optimise_head(head: Head, buffer: TrainingBuffer, cfg: MappingConfig, gen: t
                 idx = perm[b * B:(b + 1) * B]
                 view = buffer.view_n[idx]
                 with autocast(device, cfg.precision):
-                    sc_n3 = head.forward_flat(buffer.features_nC[idx])
+                    sc_n3 = forward(buffer.features_nC[idx])
                 loss, valid = reprojection_loss(sc_n3.float(), buffer.uv_n2[idx], buffer.w2c_v34[view],
                                                 buffer.K_v33[view], buffer.K_inv_v33[view],
                                                 soft_clamp(iteration, total, cfg), cfg)
@@ -164,7 +171,8 @@ def optimise_head(head: Head, buffer: TrainingBuffer, cfg: MappingConfig, gen: t
         valid_frac = float(valid.float().mean())
     seconds = time.perf_counter() - t0
     return {"iterations": total, "train_s": seconds, "it_per_s": total / max(seconds, 1e-9),
-            "final_loss": loss_value, "final_valid_fraction": valid_frac, "final_lr": opt.param_groups[0]["lr"]}
+            "final_loss": loss_value, "final_valid_fraction": valid_frac, "final_lr": opt.param_groups[0]["lr"],
+            "head_formulation": formulation}
 
 
 def train_head(frames, encoder: Encoder, head_cfg: HeadConfig, mapping_cfg: MappingConfig,

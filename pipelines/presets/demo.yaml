@@ -42,6 +42,7 @@ mapping:
   # 2,048 iterations: on indoor scenes s00000-2 (benchmarks/ace_demo.py) 1,024 gave ACE + RANSAC
   # 0.20 / 0.47 / 0.37 m median, 2,048 0.16 / 0.32 / 0.17 m (docs/benchmarks/ace.md)
   epochs: 32
+  head_formulation: auto  # flat or the ACE code's fake-image convs, whichever is faster here beyond the spread
 ransac:
   max_tries: 1000  # per hypothesis; bounds the time spent on a hopeless map
 pretrain:  # weights/ace_encoder_synth.pt: this, then 1800 and 4000 more steps (docs/benchmarks/ace.md has the commands)

@@ -56,6 +56,7 @@ mapping:
   buffer_size: 131072  # 128 frames x 1024 cells
   batch_size: 1024
   epochs: 16  # 2,048 iterations
+  head_formulation: auto  # flat or the ACE code's fake-image convs, whichever is faster here beyond the spread
 ransac:
   max_tries: 10000
 pretrain:  # the GPU encoder run this benchmark waits for (benchmarks/gpu_pretrain.sh, sized to a 15-min device lease)

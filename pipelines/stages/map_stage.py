@@ -32,7 +32,8 @@ from pipelines.store.units import (DIRECTIONS, Fingerprint, StageDef, Unit, Unit
                              config_digest, map_scan_index)
 
 STAGE = "map"
-CODE_MODULES = ["pipelines.stages.map_stage", "marepo.ace.mapping", "marepo.ace.buffer", "marepo.ace.head",
+CODE_MODULES = ["pipelines.stages.map_stage", "marepo.ace.mapping", "marepo.ace.formulation", "marepo.ace.buffer",
+                "marepo.ace.head", "marepo.timing",
                 "marepo.ace.encoder", "marepo.ace.quality", "marepo.ace.ransac", "marepo.image",
                 "marepo.checkpoints"]
 
