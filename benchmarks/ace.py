@@ -3,13 +3,17 @@
 
     .venv/bin/python benchmarks/ace.py [--repeats 5] [--buffer-images 6] [--only ransac,head]
 
-Measures, in one run: encoder forward at 480x640; one head training step at batch 5120 (ours: flat
-matrix products; reference-style: the fake (b/512, 512, 16, 32) image through 1x1 convs, with the
-optimiser built over encoder + head as the reference does; ours also in bf16, as
-``mapping.precision: bf16`` runs it); buffer fill (augmented 480-px frames:
+Measures, in one run: encoder forward at 480x640; one head training step at batch 5120 in both of the
+head's formulations (ours: flat matrix products, ``Head.forward_flat``; reference-style: the fake
+(b/512, 512, 16, 32) image through 1x1 convs, ``Head.forward_conv``, with the optimiser built over
+encoder + head as the reference does), each in fp32 and in bf16 (as ``mapping.precision: bf16`` runs
+it), and the formulation ``mapping.head_formulation: auto`` would take from these timings (conv only
+if faster beyond the spread); buffer fill (augmented 480-px frames:
 images/s and entries/s, ours vs reference-style per-entry K/K^-1/pose storage); RANSAC per frame on a
 60x80 map with 40% outliers (ours vs OpenCV's solvePnPRansac + LM refinement, the pure-Python
-alternative to a compiled DSAC*). Prints a table and writes bench_out/ace.json. Medians over ``--repeats``.
+alternative to a compiled DSAC*). Prints a table and writes bench_out/ace.json. Every figure is the
+median of ``--repeats`` (default 5; RANSAC 4x as many) process-CPU-time repeats with the min-max
+spread, the variants of one measurement interleaved (marepo.timing).
 """
 
 from __future__ import annotations
@@ -22,15 +26,12 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 import argparse  # noqa: E402
 import json  # noqa: E402
 import platform  # noqa: E402
-import statistics  # noqa: E402
 import tempfile  # noqa: E402
-import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-import torch.nn.functional as F  # noqa: E402
 
 from marepo.ace.buffer import AugmentConfig, augment_view, cell_mask, fill_buffer  # noqa: E402
 from marepo.ace.encoder import Encoder  # noqa: E402
@@ -41,6 +42,7 @@ from marepo.datasets.scene import Frame  # noqa: E402
 from marepo.device import autocast, native_bf16  # noqa: E402
 from marepo.geometry import cell_centres_uv, make_K, make_pose, quat_wxyz_to_rotmat  # noqa: E402
 from marepo.image import PreprocessConfig, load_gray  # noqa: E402
+from marepo.timing import DEFAULT_REPEATS, faster_beyond_spread, interleaved, spread_text  # noqa: E402
 
 CPU = torch.device("cpu")
 
@@ -52,24 +54,19 @@ REFERENCE = {  # docs/reference.md, 4: a 2-core x86 CPU, torch 2.13 CPU, fp32, 2
 }
 
 
-def median_time(fn, repeats: int, warmup: int = 1) -> float:
-    """Median process CPU time of ``fn``: on a shared machine, what the code costs on the cores it gets
-    (with one thread it is the uncontended wall-clock time); wall clock is at the mercy of other jobs."""
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.process_time()
-        fn()
-        times.append(time.process_time() - t0)
-    return statistics.median(times)
+def cpu_stats(variants: dict, repeats: int, warmup: int = 1, scale: float = 1.0) -> dict[str, dict]:
+    """Interleaved repeats of each variant: ``{name: {median, min, max, repeats}}`` of process CPU time
+    (times ``scale``): on a shared machine, what the code costs on the cores it gets (with one thread it
+    is the uncontended wall-clock time); wall clock is at the mercy of other jobs."""
+    timings = interleaved(variants, repeats, warmup)
+    return {name: t.stats("cpu", scale) for name, t in timings.items()}
 
 
 def bench_encoder(repeats: int) -> dict:
     enc = Encoder().eval()
     x = torch.randn(1, 1, 480, 640)
     with torch.no_grad():
-        return {"ours": median_time(lambda: enc(x), repeats)}
+        return cpu_stats({"ours": lambda: enc(x)}, repeats)
 
 
 def _step_data(B: int):
@@ -84,40 +81,30 @@ def _step_data(B: int):
 def bench_head_step(repeats: int) -> dict:
     cfg, B = MappingConfig(), 5120
     f, uv, w2c, K, K_inv = _step_data(B)
-    head = Head(HeadConfig())
+    f_bf16 = f.to(torch.bfloat16)  # bf16 as mapping.precision=bf16 runs it: features stored in bf16
+
+    def step(forward, opt, precision: str):
+        def run() -> None:
+            with autocast(CPU, precision):
+                sc = forward(f if precision == "fp32" else f_bf16)
+            loss, _ = reprojection_loss(sc.float(), uv, w2c, K, K_inv, 25.0, cfg)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+        return run
+
+    head, ref_head, enc = Head(HeadConfig()), Head(HeadConfig()), Encoder()
     opt, _ = make_optimizer(head.parameters(), cfg, 1000)
-
-    def ours(precision: str = "fp32", features=f):
-        with autocast(CPU, precision):
-            sc = head.forward_flat(features)
-        loss, _ = reprojection_loss(sc.float(), uv, w2c, K, K_inv, 25.0, cfg)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-
-    ref_head, enc = Head(HeadConfig()), Encoder()
     ref_opt, _ = make_optimizer(list(enc.parameters()) + list(ref_head.parameters()), cfg, 1000)
-
-    def conv_relu(name, x):
-        layer = getattr(ref_head, name)
-        return F.relu(F.conv2d(x, layer.weight, layer.bias))
-
-    def reference_style():
-        res = f.view(B // 512, 16, 32, 512).permute(0, 3, 1, 2)  # the reference's fake image
-        res = res + conv_relu("res3_conv3", conv_relu("res3_conv2", conv_relu("res3_conv1", res)))
-        res = res + conv_relu("0c2", conv_relu("0c1", conv_relu("0c0", res)))
-        s = F.conv2d(conv_relu("fc2", conv_relu("fc1", res)), ref_head.fc3.weight, ref_head.fc3.bias)
-        h = torch.clamp(F.softplus(s[:, 3:], beta=float(ref_head.h_beta)) + 0.25, max=100.0)
-        sc = (s[:, :3] / h + ref_head.mean).permute(0, 2, 3, 1).reshape(-1, 3)
-        loss, _ = reprojection_loss(sc, uv, w2c, K, K_inv, 25.0, cfg)
-        ref_opt.zero_grad(set_to_none=True)
-        loss.backward()
-        ref_opt.step()
-
-    # bf16 as mapping.precision=bf16 runs it: features stored in bf16, head under autocast, fp32 weights.
-    f_bf16 = f.to(torch.bfloat16)
-    return {"ours": median_time(ours, repeats), "reference_style": median_time(reference_style, repeats),
-            "ours_bf16": median_time(lambda: ours("bf16", f_bf16), repeats)}
+    variants = {"ours": step(head.forward_flat, opt, "fp32"),
+                "reference_style": step(ref_head.forward_conv, ref_opt, "fp32"),
+                "ours_bf16": step(head.forward_flat, opt, "bf16"),
+                "reference_style_bf16": step(ref_head.forward_conv, ref_opt, "bf16")}
+    stats = cpu_stats(variants, repeats)
+    # mapping.head_formulation=auto's rule (marepo.ace.formulation) applied to these timings
+    stats["formulation"] = {p: "conv" if faster_beyond_spread(stats["reference_style" + s], stats["ours" + s]) else "flat"
+                            for p, s in (("fp32", ""), ("bf16", "_bf16"))}
+    return stats
 
 
 def bench_buffer(repeats: int, images: int) -> dict:
@@ -155,9 +142,9 @@ def bench_buffer(repeats: int, images: int) -> dict:
                               torch.tensor(view.pose_c2w_44[:3], dtype=torch.float32).expand(1024, 3, 4).clone()))
             torch.cat([s[0] for s in store]), torch.cat([s[1] for s in store])
 
-        t_ours = median_time(ours, repeats, warmup=0) / images
-        t_ref = median_time(reference_style, repeats, warmup=0) / images
-    return {"ours": t_ours, "reference_style": t_ref, "entries_per_s_ours": 1024 / t_ours}
+        stats = cpu_stats({"ours": ours, "reference_style": reference_style}, repeats, warmup=0, scale=1 / images)
+    stats["entries_per_s_ours"] = 1024 / stats["ours"]["median"]
+    return stats
 
 
 def bench_ransac(repeats: int) -> dict:
@@ -179,13 +166,31 @@ def bench_ransac(repeats: int) -> dict:
                                                  flags=cv2.SOLVEPNP_P3P)
         cv2.solvePnPRefineLM(X_w[inl[:, 0]], uv[inl[:, 0]], K, None, rvec, tvec)
 
-    return {"ours": median_time(lambda: relocalize(sc, K, RansacConfig()), repeats),
-            "opencv_ransac_refine": median_time(opencv, repeats)}
+    return cpu_stats({"ours": lambda: relocalize(sc, K, RansacConfig()), "opencv_ransac_refine": opencv}, repeats)
+
+
+def print_table(results: dict) -> None:
+    """One row per variant: median (min-max) CPU time, the reference figure and the ratio to it; each
+    measurement's ``ratio_to_reference`` is added to ``results``."""
+    print(f"{'measurement':42s} {'median (min-max) CPU time':>30s} {'reference':>11s} {'ratio':>11s}")
+    for name, res in results.items():
+        lo, hi = REFERENCE[name]
+        ref_txt = f"{lo * 1e3:.0f}" + (f"-{hi * 1e3:.0f}" if hi != lo else "") + " ms"
+        res["reference_s"], res["ratio_to_reference"] = [lo, hi], [res["ours"]["median"] / hi, res["ours"]["median"] / lo]
+        for variant, stats in res.items():
+            if not isinstance(stats, dict) or "median" not in stats:
+                continue
+            ratio = f"{stats['median'] / hi:.2f}" + (f"-{stats['median'] / lo:.2f}" if hi != lo else "")
+            print(f"{name + ' ' + variant:42s} {spread_text(stats):>30s} {ref_txt:>11s} {ratio:>11s}")
+        if "formulation" in res:
+            print(f"head formulation by the auto rule (conv only if faster beyond the spread): "
+                  f"fp32 {res['formulation']['fp32']}, bf16 {res['formulation']['bf16']} "
+                  f"(native bf16: {native_bf16()['native']})")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--repeats", type=int, default=DEFAULT_REPEATS, help="timed repeats per variant (median, min-max)")
     parser.add_argument("--buffer-images", type=int, default=6)
     parser.add_argument("--only", default="", help="comma-separated subset: encoder,head,buffer,ransac")
     args = parser.parse_args()
@@ -193,27 +198,18 @@ def main() -> None:
     cv2.setNumThreads(1)
     benches = {"encoder": ("encoder_fwd_480x640_s", lambda: bench_encoder(args.repeats)),
                "head": ("head_train_step_b5120_s", lambda: bench_head_step(args.repeats)),
-               "buffer": ("buffer_fill_s_per_image", lambda: bench_buffer(max(1, args.repeats // 2), args.buffer_images)),
+               "buffer": ("buffer_fill_s_per_image", lambda: bench_buffer(args.repeats, args.buffer_images)),
                "ransac": ("ransac_per_frame_s", lambda: bench_ransac(args.repeats * 4))}
     chosen = args.only.split(",") if args.only else list(benches)
     unknown = set(chosen) - set(benches)
     if unknown:
         parser.error(f"--only: unknown {sorted(unknown)}; expected a subset of {list(benches)}")
     results = {benches[name][0]: benches[name][1]() for name in chosen}
-    print(f"{'measurement':28s} {'ours':>10s} {'ref-style':>10s} {'reference':>13s} {'ours/ref':>12s}")
-    for name, res in results.items():
-        lo, hi = REFERENCE[name]
-        other = res.get("reference_style", res.get("opencv_ransac_refine", float("nan")))
-        ref_txt = f"{lo * 1e3:.0f}" + (f"-{hi * 1e3:.0f}" if hi != lo else "") + " ms"
-        ratio = f"{res['ours'] / hi:.2f}" + (f"-{res['ours'] / lo:.2f}" if hi != lo else "")
-        res["reference_s"], res["ratio_to_reference"] = [lo, hi], [res["ours"] / hi, res["ours"] / lo]
-        print(f"{name:28s} {res['ours'] * 1e3:8.1f}ms {other * 1e3:8.1f}ms {ref_txt:>13s} {ratio:>12s}")
-        if "ours_bf16" in res:
-            print(f"{name + ' bf16':28s} {res['ours_bf16'] * 1e3:8.1f}ms {'':>10s} {ref_txt:>13s} "
-                  f"{res['ours_bf16'] / hi:.2f}-{res['ours_bf16'] / lo:.2f}   (native bf16: {native_bf16()['native']})")
+    print_table(results)
     out = Path("bench_out")
     out.mkdir(exist_ok=True)
-    meta = {"threads": 1, "timer": "process CPU time", "torch": torch.__version__, "machine": platform.processor() or platform.machine(),
+    meta = {"threads": 1, "timer": "process CPU time", "repeats": args.repeats, "interleaved": True,
+            "load": os.getloadavg(), "torch": torch.__version__, "machine": platform.processor() or platform.machine(),
             "cpus": os.cpu_count(), "cpu": native_bf16()}
     (out / "ace.json").write_text(json.dumps({"meta": meta, "results": results}, indent=2) + "\n")
 

@@ -10,7 +10,8 @@ workers at the measured rate. Also measures the shard encoding on synthetic SC m
     .venv/bin/python benchmarks/generate.py                       # paper size: 480x640, 16 variants
     .venv/bin/python benchmarks/generate.py --short-side 96 --head-width 128 --frames 6
 
-Prints a table and writes ``bench_out/generate.json``.
+Prints a table and writes ``bench_out/generate.json``. The unit runs ``--repeats`` times (default 5):
+the breakdown is the median run's, samples/s its median with the min-max over the runs.
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ from marepo.datasets import read_scene
 from marepo.datasets.synth import SynthConfig, generate_dataset
 from marepo.device import pick_device
 from marepo.image import PreprocessConfig
+from marepo.timing import DEFAULT_REPEATS
 from pipelines.stages import generate
 from pipelines.store import markers, shards
 from pipelines.store.storage import Storage
@@ -109,24 +111,27 @@ def run(args) -> dict:
         markers.run_unit(stage, unit, storage)
         marker = storage.read_json(markers.marker_key("generate", unit.name))
         runs.append(marker)
-    best = min(runs, key=lambda m: m["info"]["timings"]["wall_s"])
-    t = best["info"]["timings"]
-    samples = best["rows"]
+    # The run of median wall clock gives the breakdown; the spread is the fastest and slowest runs'.
+    walls = sorted(m["info"]["timings"]["wall_s"] for m in runs)
+    median_run = sorted(runs, key=lambda m: m["info"]["timings"]["wall_s"])[(len(runs) - 1) // 2]
+    t = median_run["info"]["timings"]
+    samples = median_run["rows"]
     rate = samples / t["wall_s"]
     overhead = (t["wall_s"] - t["compute_s"]) / t["compute_s"]
     per_head = PAPER_QUERY_FRAMES * (1 + 16)
     scaling = {k: PAPER_HEADS * per_head / (k * rate) / 3600 for k in (1, 8, 64)}
     return {
         "device": str(device), "threads": args.threads, "short_side": args.short_side,
-        "map_hw": list(shards.decode_batch(storage.read_parquet(best["objects"][0]["key"]))["sc_b3hw"].shape[2:]),
+        "map_hw": list(shards.decode_batch(storage.read_parquet(median_run["objects"][0]["key"]))["sc_b3hw"].shape[2:]),
         "head_width": args.head_width, "variants": args.variants, "frames": args.frames, "samples": samples,
         "batch_size": args.batch_size, "precision": args.precision,
         "encoder_load_s": encoder_load_s, "wall_s": t["wall_s"], "compute_s": t["compute_s"],
         "decode_augment_s": t["decode_augment_s"], "encode_write_s": t["encode_write_s"],
         "compute_wait_s": t["compute_wait_s"], "samples_per_s": rate,
+        "samples_per_s_spread": [samples / walls[-1], samples / walls[0]], "repeats": len(runs),
         "compute_share": t["compute_s"] / t["wall_s"], "overhead_vs_compute": overhead,
-        "bytes_per_sample": best["bytes"] / samples,
-        "reference_bytes_ratio": REFERENCE_BYTES_PER_VARIANT / (best["bytes"] / samples),
+        "bytes_per_sample": median_run["bytes"] / samples,
+        "reference_bytes_ratio": REFERENCE_BYTES_PER_VARIANT / (median_run["bytes"] / samples),
         "hours_900_heads_on_k_workers": scaling,
         "encoding": encoding_table(np.random.default_rng(0)),
     }
@@ -144,13 +149,16 @@ def main() -> None:
     parser.add_argument("--device", default="auto")
     parser.add_argument("--precision", default="fp32", choices=["fp32", "bf16", "fp16"],
                         help="encoder + head autocast (fp16: CUDA only)")
-    parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=DEFAULT_REPEATS,
+                        help="unit runs (the median run reported, with the min-max of samples/s)")
     parser.add_argument("--out", default="bench_out/generate.json")
     args = parser.parse_args()
     result = run(args)
     print(f"generate benchmark ({result['device']}, {result['threads']} threads, "
           f"short side {result['short_side']} -> map {result['map_hw']}, head width {result['head_width']})")
-    rows = [("samples", f"{result['samples']}"), ("samples/s per worker", f"{result['samples_per_s']:.2f}"),
+    lo, hi = result["samples_per_s_spread"]
+    rows = [("samples", f"{result['samples']}"),
+            (f"samples/s per worker (median of {result['repeats']})", f"{result['samples_per_s']:.2f} ({lo:.2f}-{hi:.2f})"),
             ("wall s", f"{result['wall_s']:.2f}"), ("network compute s", f"{result['compute_s']:.2f}"),
             ("decode+augment s (overlapped)", f"{result['decode_augment_s']:.2f}"),
             ("encode+write s (overlapped)", f"{result['encode_write_s']:.2f}"),

@@ -7,9 +7,10 @@ Run through ``benchmarks/gpu_check.sh`` (bounded to 8 minutes). Models: ACE enco
    head's scene coordinates and the regressor's pose for the same input and weights;
 2. end-to-end fps (:func:`marepo.inference.localize_batch`: encoder + head + regressor) at batch 1 and
    16, each model at fp32, bf16 and fp16 (``precision`` of ``marepo.device``), with the pose's largest
-   difference from fp32 on the same input;
+   difference from fp32 on the same input; the median fps of 5 equal windows of 2 s, with their min-max;
 3. ACE head training iterations/s at batch 5120 (:func:`marepo.ace.mapping.optimise_head` on a
-   synthetic buffer) at fp32, bf16 and fp16 (GradScaler), as ``mapping.precision`` selects;
+   synthetic buffer) at fp32, bf16 and fp16 (GradScaler), as ``mapping.precision`` selects; the
+   median of 5 runs of 20 iterations, with their min-max;
 4. peak GPU memory (``torch.cuda.max_memory_allocated``) of each measurement.
 
 Without CUDA it says so, runs the CPU side of step 1 at a reduced size to exercise the code path,
@@ -21,6 +22,7 @@ from __future__ import annotations
 import json
 import os
 import platform
+import statistics
 import sys
 import time
 from pathlib import Path
@@ -38,6 +40,7 @@ from marepo.ace.mapping import MappingConfig, optimise_head  # noqa: E402
 from marepo.device import autocast_dtype  # noqa: E402
 from marepo.inference import localize_batch  # noqa: E402
 from marepo.regressor import MarepoRegressor, RegressorConfig  # noqa: E402
+from marepo.timing import DEFAULT_REPEATS  # noqa: E402
 
 PRECISIONS = ("fp32", "bf16", "fp16")
 
@@ -101,16 +104,21 @@ def fps_run(models, device, batch: int, precision: str, seconds: float = 10.0) -
     torch.cuda.reset_peak_memory_stats(device)
     for _ in range(3):  # warm-up: cuDNN algorithm choice, allocator
         pose = localize_batch(image_b1hw, K_b33, *models, precision=precision)
-    torch.cuda.synchronize(device)
-    n, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
-        localize_batch(image_b1hw, K_b33, *models, precision=precision)
-        n += 1
-    torch.cuda.synchronize(device)
-    elapsed = time.perf_counter() - t0
+    window_fps, n = [], 0
+    for _ in range(DEFAULT_REPEATS):  # the median of equal windows, with their min-max
+        torch.cuda.synchronize(device)
+        k, t0 = 0, time.perf_counter()
+        while time.perf_counter() - t0 < seconds / DEFAULT_REPEATS:
+            localize_batch(image_b1hw, K_b33, *models, precision=precision)
+            k += 1
+        torch.cuda.synchronize(device)
+        window_fps.append(k * batch / (time.perf_counter() - t0))
+        n += k
     regressor.cfg.precision = "fp32"
-    return {"batch": batch, "precision": precision, "iterations": n, "fps": n * batch / elapsed,
-            "ms_per_batch": 1000 * elapsed / n, "peak_mib": peak_mib(device),
+    fps = statistics.median(window_fps)
+    return {"batch": batch, "precision": precision, "iterations": n, "fps": fps,
+            "fps_spread": [min(window_fps), max(window_fps)], "windows": len(window_fps),
+            "ms_per_batch": 1000 * batch / fps, "peak_mib": peak_mib(device),
             "max_pose_diff_vs_fp32": float((pose.float() - pose_fp32).abs().max())}
 
 
@@ -130,7 +138,7 @@ def synthetic_buffer(n: int, views: int, device: torch.device, dtype: torch.dtyp
         K_inv_v33=torch.linalg.inv(K_33).expand(views, 3, 3).contiguous().to(device))
 
 
-def head_training(device: torch.device, precision: str, iterations: int = 100) -> dict:
+def head_training(device: torch.device, precision: str, iterations: int = 20) -> dict:
     cfg = MappingConfig(buffer_size=HEAD_BATCH * iterations, batch_size=HEAD_BATCH, epochs=1, precision=precision)
     dtype = autocast_dtype(device, precision) or torch.float32  # the buffer stores features in it
     buffer = synthetic_buffer(cfg.buffer_size, 64, device, dtype)
@@ -141,10 +149,14 @@ def head_training(device: torch.device, precision: str, iterations: int = 100) -
                   torch.Generator().manual_seed(1), device)
     torch.cuda.synchronize(device)
     torch.cuda.reset_peak_memory_stats(device)
-    stats = optimise_head(head, buffer, cfg, torch.Generator().manual_seed(0), device)
-    torch.cuda.synchronize(device)
-    return {"batch": HEAD_BATCH, "precision": precision,
-            "iterations": stats["iterations"], "it_per_s": stats["it_per_s"], "peak_mib": peak_mib(device)}
+    rates = []
+    for r in range(DEFAULT_REPEATS):  # the median of equal runs, with their min-max
+        stats = optimise_head(head, buffer, cfg, torch.Generator().manual_seed(r), device)
+        torch.cuda.synchronize(device)
+        rates.append(stats["it_per_s"])
+    return {"batch": HEAD_BATCH, "precision": precision, "iterations": stats["iterations"], "runs": len(rates),
+            "it_per_s": statistics.median(rates), "it_per_s_spread": [min(rates), max(rates)],
+            "peak_mib": peak_mib(device)}
 
 
 def main() -> int:
@@ -189,11 +201,13 @@ def print_tables(result: dict) -> None:
         print(f"| {name} | {d['max_abs']:.2e} | {d['max_rel']:.2e} | {d['ref_max_abs_value']:.2e} |")
     print("\n| end to end | batch | fps | ms / batch | peak MiB | pose diff vs fp32 |\n|---|---|---|---|---|---|")
     for r in result["fps"]:
-        print(f"| {r['precision']} | {r['batch']} | {r['fps']:.1f} | {r['ms_per_batch']:.2f} | {r['peak_mib']:.0f} "
-              f"| {r['max_pose_diff_vs_fp32']:.1e} |")
+        lo, hi = r["fps_spread"]
+        print(f"| {r['precision']} | {r['batch']} | {r['fps']:.1f} ({lo:.1f}-{hi:.1f}) | {r['ms_per_batch']:.2f} "
+              f"| {r['peak_mib']:.0f} | {r['max_pose_diff_vs_fp32']:.1e} |")
     print("\n| ACE head training | batch | it/s | peak MiB |\n|---|---|---|---|")
     for r in result["head_training"]:
-        print(f"| {r['precision']} | {r['batch']} | {r['it_per_s']:.1f} | {r['peak_mib']:.0f} |")
+        print(f"| {r['precision']} | {r['batch']} | {r['it_per_s']:.1f} ({r['it_per_s_spread'][0]:.1f}-{r['it_per_s_spread'][1]:.1f}) "
+              f"| {r['peak_mib']:.0f} |")
 
 
 if __name__ == "__main__":

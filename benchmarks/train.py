@@ -7,14 +7,14 @@ In one run, on synthetic correspondences (:mod:`marepo.regressor.synthetic`) enc
 (:mod:`pipelines.store.shards`) on a local folder, with the demo preset's regressor and batch:
 
 * loader samples/s: :func:`pipelines.stages.train_data.iterate_batches` over one epoch plan (one rank of 1
-  and of 2), decoding included, no model;
+  and of 2, interleaved, ``--repeats`` epochs each), decoding included, no model;
 * training samples/s on 1 and 2 Ray Train workers (DDP, gloo): the ``samples_per_s`` the job logs to
   MLflow (median of its points, the first point of each attempt left out as warm-up), for each Ray
   Train health-check interval of ``--poll-s`` (the controller's polling costs the workers CPU);
 * evaluation fps of the regressor alone (batch of the evaluate section) and of ACE's RANSAC per frame,
-  on the same maps (encoder + head cost excluded: see benchmarks/ace.py for those).
+  interleaved, ``--repeats`` each, on the same maps (encoder + head cost excluded: see benchmarks/ace.py for those).
 
-Prints a table and writes bench_out/train.json. The loader target is >= 3x the 2-worker trainer.
+Rates are medians with their min-max (marepo.timing). Prints a table and writes bench_out/train.json. The loader target is >= 3x the 2-worker trainer.
 """
 
 from __future__ import annotations
@@ -35,6 +35,7 @@ from marepo.ace.ransac import relocalize
 from marepo.config import to_dict
 from marepo.regressor import MarepoRegressor
 from marepo.regressor.synthetic import random_correspondences
+from marepo.timing import DEFAULT_REPEATS, interleaved
 from orchestration import tracking
 from orchestration.runtime import init_ray
 from orchestration.train_runner import HEALTH_CHECK_ENV, run_train
@@ -71,16 +72,29 @@ def write_shards(storage, heads: int, frames: int, variants: int, h: int, w: int
     return table
 
 
-def loader_rate(storage, index, world: int, batch: int, window: int) -> float:
-    plan = train_data.epoch_plan(index, seed=0, epoch=0, world_size=world, rank=0, shuffle_window=window)
-    t0 = time.perf_counter()
-    n = sum(len(b["frame"]) for b in train_data.iterate_batches(storage, index, plan, batch))
-    return n / (time.perf_counter() - t0)
+def rate_stats(timing, items: int) -> dict[str, float]:
+    """Items/s by wall clock: median and the min-max over the repeats of one :class:`Timing`."""
+    st = timing.stats("wall")
+    return {"median": items / st["median"], "min": items / st["max"], "max": items / st["min"], "repeats": st["repeats"]}
 
 
-def trainer_rate(cfg, run_dir: Path, workers: int, epochs: int, poll_s: float) -> tuple[float, float]:
-    """(median samples/s the job logged, wall seconds of the fit incl. Ray Train start-up); ``poll_s``:
-    Ray Train's health-check interval."""
+def loader_rates(storage, index, batch: int, window: int, repeats: int) -> dict[str, dict]:
+    """Samples/s of one epoch plan's batches (decoding included) for rank 0 of 1 and of 2, interleaved."""
+    plans = {world: train_data.epoch_plan(index, seed=0, epoch=0, world_size=world, rank=0, shuffle_window=window)
+             for world in (1, 2)}
+    counts = {world: sum(len(b["frame"]) for b in train_data.iterate_batches(storage, index, plan, batch))
+              for world, plan in plans.items()}  # also the warm-up (file cache)
+
+    def epoch(world: int):
+        return lambda: sum(1 for _ in train_data.iterate_batches(storage, index, plans[world], batch))
+
+    timings = interleaved({world: epoch(world) for world in plans}, repeats, warmup=0)
+    return {f"rank_of_{world}": rate_stats(timings[world], counts[world]) for world in plans}
+
+
+def trainer_rate(cfg, run_dir: Path, workers: int, epochs: int, poll_s: float) -> tuple[dict, float]:
+    """(samples/s the job logged: median and min-max of its points, wall seconds of the fit incl. Ray
+    Train start-up); ``poll_s``: Ray Train's health-check interval."""
     data = to_dict(cfg)
     data["run"].update(name=f"w{workers}-poll{poll_s:g}", storage=str(run_dir))
     data["train"].update(num_workers=workers, val_scenes=[], log_every_steps=2, checkpoint_every_epochs=epochs,
@@ -99,26 +113,24 @@ def trainer_rate(cfg, run_dir: Path, workers: int, epochs: int, poll_s: float) -
     wall = time.perf_counter() - t0
     run_id = run_storage.read_json("train/_SUCCESS")["mlflow_run_id"]
     points = sorted(tracking.client(uri).get_metric_history(run_id, "samples_per_s"), key=lambda m: m.step)
-    return statistics.median(m.value for m in points[1:] or points), wall
+    values = [m.value for m in points[1:] or points]
+    return {"median": statistics.median(values), "min": min(values), "max": max(values), "points": len(values)}, wall
 
 
-def eval_fps(cfg, h: int, w: int, frames: int = 32) -> dict[str, float]:
-    rng = np.random.default_rng(1)
-    batch = random_correspondences(rng, frames, h, w, rot_deg=180.0)
+def eval_fps(cfg, h: int, w: int, repeats: int) -> dict[str, dict]:
+    """Frames/s of the regressor on one evaluation batch and of RANSAC on one frame, interleaved."""
+    batch = random_correspondences(np.random.default_rng(1), cfg.evaluate.batch_size, h, w, rot_deg=180.0)
     model = MarepoRegressor(cfg.regressor).eval()
-    sc = torch.from_numpy(batch["sc_b3hw"])
-    K = torch.from_numpy(batch["K_b33"])
-    b = cfg.evaluate.batch_size
-    with torch.no_grad():
-        model(sc[:b], K[:b], None, torch.zeros(b, 3))  # warm-up
-        t0 = time.perf_counter()
-        for s in range(0, frames, b):
-            model(sc[s:s + b], K[s:s + b], None, torch.zeros(len(sc[s:s + b]), 3))
-        regressor_fps = frames / (time.perf_counter() - t0)
-    t0 = time.perf_counter()
-    for i in range(frames):
-        relocalize(batch["sc_b3hw"][i], batch["K_b33"][i], cfg.ransac)
-    return {"regressor_fps": regressor_fps, "ransac_fps": frames / (time.perf_counter() - t0)}
+    sc, K = torch.from_numpy(batch["sc_b3hw"]), torch.from_numpy(batch["K_b33"])
+    b = len(sc)
+
+    def regressor() -> None:
+        with torch.no_grad():
+            model(sc, K, None, torch.zeros(b, 3))
+
+    timings = interleaved({"regressor": regressor,
+                           "ransac": lambda: relocalize(batch["sc_b3hw"][0], batch["K_b33"][0], cfg.ransac)}, repeats)
+    return {"regressor_fps": rate_stats(timings["regressor"], b), "ransac_fps": rate_stats(timings["ransac"], 1)}
 
 
 def main() -> None:
@@ -128,6 +140,8 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=40)
     parser.add_argument("--variants", type=int, default=4)
     parser.add_argument("--epochs", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=DEFAULT_REPEATS,
+                        help="timed loader epochs and evaluation batches (median, min-max)")
     parser.add_argument("--skip-ray", action="store_true", help="loader and evaluation only")
     parser.add_argument("--poll-s", default=None,
                         help="Ray Train health-check intervals to compare, comma-separated (default: the demo preset's)")
@@ -141,9 +155,9 @@ def main() -> None:
         data = Storage.from_uri(Path(tmp) / "data")
         index = train_data.index_from_manifest(write_shards(data, args.heads, args.frames, args.variants, h, w, 0))
         out["bytes_per_sample"] = sum(data.size(k) for k in index.shard_keys) / (args.heads * args.frames * (1 + args.variants))
-        out["loader_samples_per_s_rank_of_1"] = loader_rate(data, index, 1, batch, cfg.train.shuffle_window)
-        out["loader_samples_per_s_rank_of_2"] = loader_rate(data, index, 2, batch, cfg.train.shuffle_window)
-        out.update(eval_fps(cfg, h, w))
+        loader = loader_rates(data, index, batch, cfg.train.shuffle_window, args.repeats)
+        out.update({f"loader_samples_per_s_{rank}": rate for rank, rate in loader.items()})
+        out.update(eval_fps(cfg, h, w, args.repeats))
         if not args.skip_ray:
             init_ray(cfg.ray)
             polls = [float(v) for v in args.poll_s.split(",")] if args.poll_s else [cfg.train.health_check_interval_s]
@@ -153,12 +167,15 @@ def main() -> None:
                     rate, wall = trainer_rate(cfg, Path(tmp), workers, args.epochs, poll_s)
                     out[f"train_samples_per_s_{workers}w{tag}"] = rate
                     out[f"train_fit_wall_s_{workers}w{tag}"] = wall
-                out[f"scaling_2w_over_1w{tag}"] = out[f"train_samples_per_s_2w{tag}"] / out[f"train_samples_per_s_1w{tag}"]
-            slowest = min(v for k, v in out.items() if k.startswith("train_samples_per_s_2w"))
-            out["loader_over_trainer_2w"] = (2 * out["loader_samples_per_s_rank_of_2"]) / slowest
+                out[f"scaling_2w_over_1w{tag}"] = (out[f"train_samples_per_s_2w{tag}"]["median"]
+                                                   / out[f"train_samples_per_s_1w{tag}"]["median"])
+            slowest = min(v["median"] for k, v in out.items() if k.startswith("train_samples_per_s_2w"))
+            out["loader_over_trainer_2w"] = (2 * out["loader_samples_per_s_rank_of_2"]["median"]) / slowest
     out["load_avg_end"] = os.getloadavg()[0]
-    print(f"{'measurement':<34} value")
+    print(f"{'measurement':<34} value (median (min-max) for rates)")
     for key, value in out.items():
+        if isinstance(value, dict):
+            value = f"{value['median']:.2f} ({value['min']:.2f}-{value['max']:.2f})"
         print(f"{key:<34} {value:.2f}" if isinstance(value, float) else f"{key:<34} {value}")
     Path("bench_out").mkdir(exist_ok=True)
     Path("bench_out/train.json").write_text(json.dumps(out, indent=1))
