@@ -7,8 +7,9 @@ import pytest
 import torch
 
 from marepo.ace import formulation
+from marepo.ace.buffer import TrainingBuffer
 from marepo.ace.head import Head, HeadConfig
-from marepo.ace.mapping import MappingConfig
+from marepo.ace.mapping import MappingConfig, optimise_head
 from marepo.config import ConfigError, from_dict
 from test_timing import StepClock
 
@@ -90,3 +91,25 @@ def test_config_rejects_an_unknown_formulation():
     with pytest.raises((ConfigError, ValueError), match="head_formulation"):
         cfg = from_dict(MappingConfig, {"head_formulation": "fastest"})
         cfg.validate()
+
+
+def synthetic_buffer(n: int = 1024, channels: int = 16) -> TrainingBuffer:
+    gen = torch.Generator().manual_seed(2)
+    K_33 = torch.tensor([[100.0, 0, 64], [0, 100.0, 48], [0, 0, 1]])
+    w2c_v34 = torch.cat([torch.eye(3).expand(4, 3, 3), torch.tensor([0.0, 0.0, 4.0]).expand(4, 3)[:, :, None]], dim=2)
+    return TrainingBuffer(torch.randn(n, channels, generator=gen), torch.rand(n, 2, generator=gen) * 96,
+                          torch.randint(0, 4, (n,), generator=gen), w2c_v34, K_33.expand(4, 3, 3).contiguous(),
+                          torch.linalg.inv(K_33).expand(4, 3, 3).contiguous())
+
+
+def test_mapping_trains_the_same_head_with_either_formulation():
+    buffer, heads = synthetic_buffer(), {}
+    for name in ("flat", "conv"):
+        cfg = MappingConfig(buffer_size=1024, batch_size=512, epochs=3, head_formulation=name)
+        heads[name] = small_head()
+        stats = optimise_head(heads[name], buffer, cfg, torch.Generator().manual_seed(0), CPU)
+        assert stats["head_formulation"] == {"choice": name, "reason": "configured"}
+    flat, conv = heads["flat"].state_dict(), heads["conv"].state_dict()
+    assert not torch.equal(flat["fc3.weight"], small_head().state_dict()["fc3.weight"])  # it trained
+    for key in flat:
+        torch.testing.assert_close(conv[key], flat[key], rtol=1e-4, atol=1e-5)
