@@ -97,7 +97,7 @@ def run(args) -> dict:
                                   batch_size=args.batch_size, rows_per_shard=args.rows_per_shard,
                                   num_cpus=args.threads, device=str(device), precision=args.precision)
     pre = PreprocessConfig(short_side=args.short_side)
-    payload = {"dataset": str(data_root), "layout": "mapfree", "seed": 0,
+    payload = {"dataset": str(data_root), "scene_prefix": "s00000", "layout": "mapfree", "seed": 0,
                "encoder_sha256": hashlib.sha256(enc_buf.getvalue()).hexdigest(),
                "head_sha256": hashlib.sha256(head_buf.getvalue()).hexdigest()}
     unit = Unit("generate", "s00000", "orig", Fingerprint({"bench": "1"}), payload)
