@@ -67,7 +67,8 @@ def summarise(runs: list[dict], keys: tuple[str, ...]) -> dict:
 
 
 def planner_timing(scenes: int, frames: int, repeats: int) -> dict:
-    cfg = load_config("mapfree-paper", ["run.dataset=/nowhere/mapfree", "run.split=train"])
+    # The Map-free listing alone: the preset's extra evaluation datasets are not part of this listing.
+    cfg = load_config("mapfree-paper", ["run.dataset=/nowhere/mapfree", "run.split=train", "run.eval_datasets=[]"])
     listing = {}
     for s in range(scenes):
         scene = f"train/s{s:05d}"
