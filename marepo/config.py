@@ -139,7 +139,7 @@ def apply_overrides(data: dict, overrides: list[str]) -> dict:
     """Apply ``section.key=value`` overrides (value parsed as YAML) to a nested dict, in place."""
     for item in overrides:
         if "=" not in item:
-            raise ConfigError(f"override {item!r}: expected KEY=VALUE, e.g. trainer.lr=1e-4")
+            raise ConfigError(f"override {item!r}: expected KEY=VALUE, e.g. regressor.optim.epochs=3")
         key, raw = item.split("=", 1)
         parts = key.strip().split(".")
         node = data

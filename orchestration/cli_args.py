@@ -35,7 +35,7 @@ def add_config_args(parser: argparse.ArgumentParser) -> None:
     """The config arguments shared by every command that runs a preset."""
     parser.add_argument("config", help="preset name (configs/<name>.yaml) or path to a YAML file")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                        help="override a config value, e.g. --set train.epochs=3 (repeatable)")
+                        help="override a config value, e.g. --set regressor.optim.epochs=3 (repeatable)")
 
 
 def add_service_args(parser: argparse.ArgumentParser) -> None:
