@@ -124,6 +124,15 @@ def from_dict(cls: type, data: dict, path: str = "") -> Any:
     return obj
 
 
+def require_at_least(obj: Any, minimum: float, *names: str, strict: bool = False) -> None:
+    """For a ``validate()``: a ValueError naming the first field of ``names`` below ``minimum`` (with
+    ``strict``: not above it) and its value."""
+    for name in names:
+        value = getattr(obj, name)
+        if value < minimum or (strict and value == minimum):
+            raise ValueError(f"{name}: expected {'>' if strict else '>='} {minimum}, got {value!r}")
+
+
 def to_dict(obj: Any) -> Any:
     """Plain, YAML-safe representation of a (nested) dataclass config."""
     if dataclasses.is_dataclass(obj):
@@ -139,14 +148,14 @@ def apply_overrides(data: dict, overrides: list[str]) -> dict:
     """Apply ``section.key=value`` overrides (value parsed as YAML) to a nested dict, in place."""
     for item in overrides:
         if "=" not in item:
-            raise ConfigError(f"override {item!r}: expected KEY=VALUE, e.g. regressor.optim.epochs=3")
+            raise ConfigError(f"--set {item}: expected KEY=VALUE, e.g. regressor.optim.epochs=3")
         key, raw = item.split("=", 1)
         parts = key.strip().split(".")
         node = data
         for part in parts[:-1]:
             child = node.setdefault(part, {})
             if not isinstance(child, dict):
-                raise ConfigError(f"override {item!r}: '{part}' is a value, not a section")
+                raise ConfigError(f"--set {item}: '{part}' is a value, not a section")
             node = child
         node[parts[-1]] = load_yaml(raw)
     return data

@@ -8,6 +8,7 @@ validates everything (unknown keys and wrong types are errors naming the dotted 
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -166,12 +167,33 @@ def _load_raw(path: Path, seen: tuple[Path, ...] = ()) -> dict:
 
 
 def load_config(name_or_path: str, overrides: list[str] | tuple[str, ...] = ()) -> PipelineConfig:
+    """The preset (name or path) with ``--set`` overrides, validated. An error names the preset's file when
+    the preset itself is wrong, else the ``--set`` items it comes from."""
     path = preset_path(name_or_path)
-    data = apply_overrides(_load_raw(path), list(overrides))
+    raw = _load_raw(path)
+    try:
+        preset = from_dict(PipelineConfig, raw)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
+    if not overrides:
+        return preset
+    data = apply_overrides(copy.deepcopy(raw), list(overrides))
     try:
         return from_dict(PipelineConfig, data)
     except ConfigError as exc:
-        raise ConfigError(f"{path}: {exc}") from None
+        raise ConfigError(f"{_blamed_overrides(overrides, str(exc))}: {exc}") from None
+
+
+def _blamed_overrides(overrides: list[str] | tuple[str, ...], message: str) -> str:
+    """``--set K=V`` for the overrides inside (or above) the dotted path an error message starts with;
+    all of them where none is."""
+    where = message.split(":", 1)[0].split("[", 1)[0]
+    blamed = [item for item in overrides if _within(item.split("=", 1)[0].strip(), where)]
+    return ", ".join(f"--set {item}" for item in blamed or overrides)
+
+
+def _within(key: str, where: str) -> bool:
+    return key == where or key.startswith(f"{where}.") or where.startswith(f"{key}.")
 
 
 def config_from_dict(data: dict) -> PipelineConfig:

@@ -86,6 +86,23 @@ def test_preset_error_names_the_file(tmp_path):
         load_config(str(bad))
 
 
+@pytest.mark.parametrize("overrides, message", [
+    (["run.seed=3", "mapping.epochs=-1"], "--set mapping.epochs=-1: mapping: epochs: expected >= 1, got -1"),
+    (["mapping.epoch=3"], "--set mapping.epoch=3: mapping.epoch: unknown key"),
+    (["regressor.optim.max_lr=0"], "--set regressor.optim.max_lr=0: regressor.optim: max_lr: expected > 0, got 0.0"),
+    (["run.eval_scenes=[s00000]", "run.train_scenes=[s00000]", "mapping.epochs=2"],
+     "--set run.eval_scenes=[s00000], --set run.train_scenes=[s00000]: run: scenes in both"),
+    (["regressor={optim: {epochs: x}}"], "--set regressor={optim: {epochs: x}}: regressor.optim.epochs: expected an integer"),
+    (["run.seed"], "--set run.seed: expected KEY=VALUE"),
+])
+def test_an_override_error_names_the_override_not_the_preset(overrides, message):
+    """The preset is fine: the error starts with the --set items at fault, then the field and its value."""
+    with pytest.raises(ConfigError) as error:
+        load_config("demo", overrides)
+    assert str(error.value).startswith(message), str(error.value)
+    assert "demo.yaml" not in str(error.value)
+
+
 def test_base_inheritance_and_override(tmp_path):
     child = tmp_path / "child.yaml"
     child.write_text("base: demo\nrun:\n  seed: 7\n")

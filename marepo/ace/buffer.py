@@ -25,6 +25,7 @@ import torch
 import torch.nn.functional as F
 
 from marepo.ace.encoder import OUTPUT_SUBSAMPLE, Encoder
+from marepo.config import require_at_least
 from marepo.device import Precision, autocast, autocast_dtype
 from marepo.geometry import invert_pose, rotation_z_33
 from marepo.image import ACE_MEAN, ACE_STD, PreprocessConfig, load_frame_gray, preprocess
@@ -47,8 +48,7 @@ class AugmentConfig:
     def validate(self) -> None:
         if not 0 < self.scale_min <= self.scale_max:
             raise ValueError(f"scale_min/scale_max: expected 0 < min <= max, got {self.scale_min}, {self.scale_max}")
-        if self.rotation_deg < 0 or self.brightness < 0 or self.contrast < 0:
-            raise ValueError("rotation_deg, brightness, contrast: expected >= 0")
+        require_at_least(self, 0, "rotation_deg", "brightness", "contrast")
 
 
 @dataclass

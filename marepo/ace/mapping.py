@@ -28,6 +28,7 @@ import torch
 from marepo.ace.buffer import AugmentConfig, TrainingBuffer, fill_buffer
 from marepo.ace.encoder import FEATURE_DIM, Encoder
 from marepo.ace.head import Head, HeadConfig
+from marepo.config import require_at_least
 from marepo.device import Precision, autocast, uses_grad_scaler
 from marepo.image import PreprocessConfig
 from marepo.logs import Progress
@@ -65,10 +66,8 @@ class MappingConfig:
         if self.batch_size < 1 or self.buffer_size < self.batch_size:
             raise ValueError(f"batch_size/buffer_size: expected 1 <= batch_size <= buffer_size, "
                              f"got {self.batch_size}, {self.buffer_size}")
-        if self.epochs < 1 or self.samples_per_image < 1:
-            raise ValueError("epochs, samples_per_image: expected >= 1")
-        if self.lr_min <= 0 or self.lr_max <= 0:
-            raise ValueError("lr_min, lr_max: expected > 0")
+        require_at_least(self, 1, "epochs", "samples_per_image")
+        require_at_least(self, 0, "lr_min", "lr_max", strict=True)
 
 
 def soft_clamp(iteration: int, total: int, cfg: MappingConfig) -> float:

@@ -23,6 +23,7 @@ import torch
 from marepo.ace.buffer import AugmentConfig, AugmentedView, augment_view, cell_mask
 from marepo.ace.encoder import Encoder, EncoderConfig
 from marepo.ace.head import Head, HeadConfig
+from marepo.config import require_at_least
 from marepo.ace.mapping import camera_centre_mean
 from marepo.checkpoints import load_ace_encoder, save_ace_encoder
 from marepo.datasets import list_scenes, read_scene
@@ -73,8 +74,7 @@ class PretrainConfig:
     init: str = ""
 
     def validate(self) -> None:
-        if self.steps < 1 or self.images_per_step < 1:
-            raise ValueError("steps, images_per_step: expected >= 1")
+        require_at_least(self, 1, "steps", "images_per_step")
         if self.time_budget_s < 0:
             raise ValueError(f"time_budget_s: expected >= 0 (0 = run `steps`), got {self.time_budget_s}")
         if self.short_side < 8:

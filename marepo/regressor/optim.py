@@ -15,6 +15,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from marepo.config import require_at_least
 from marepo.regressor.augment import jitter_batch
 from marepo.regressor.loss import coarse_to_fine_loss
 
@@ -44,16 +45,12 @@ class RegressorOptimConfig:
     finetune_batch_size: int = 8
 
     def validate(self) -> None:
-        for name in ("max_lr", "constant_lr", "finetune_lr", "div_factor", "final_div_factor"):
-            if getattr(self, name) <= 0:
-                raise ValueError(f"{name}: expected > 0, got {getattr(self, name)}")
+        require_at_least(self, 0, "max_lr", "constant_lr", "finetune_lr", "div_factor", "final_div_factor",
+                         strict=True)
         if not 0 < self.pct_start < 1:
             raise ValueError(f"pct_start: expected in (0, 1), got {self.pct_start}")
-        for name in ("batch_size", "epochs", "finetune_epochs", "finetune_batch_size"):
-            if getattr(self, name) <= 0:
-                raise ValueError(f"{name}: expected >= 1, got {getattr(self, name)}")
-        if self.jitter_rot_deg < 0 or self.jitter_trans_m < 0 or self.weight_decay < 0:
-            raise ValueError("jitter_rot_deg, jitter_trans_m, weight_decay: expected >= 0")
+        require_at_least(self, 1, "batch_size", "epochs", "finetune_epochs", "finetune_batch_size")
+        require_at_least(self, 0, "jitter_rot_deg", "jitter_trans_m", "weight_decay")
 
 
 def for_finetuning(cfg: RegressorOptimConfig) -> RegressorOptimConfig:

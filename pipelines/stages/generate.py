@@ -34,7 +34,7 @@ import torch
 
 from marepo.ace.mapping import camera_centre_mean, camera_centres_n3
 from marepo.checkpoints import load_ace_encoder, load_ace_head
-from marepo.config import to_dict
+from marepo.config import require_at_least, to_dict
 from marepo.datasets import DatasetError, Problem
 from marepo.device import Precision, autocast, pick_device
 from marepo.geometry import scene_coordinates_from_depth
@@ -90,8 +90,7 @@ class GenerateConfig:
             raise ValueError(f"rotation_deg: expected 0..180, got {self.rotation_deg}")
         if self.crop_height < 8 or self.crop_width < 8:
             raise ValueError(f"crop_height/crop_width: expected >= 8, got {self.crop_height}x{self.crop_width}")
-        if self.batch_size < 1 or self.rows_per_shard < 1 or self.prefetch_batches < 1:
-            raise ValueError("batch_size, rows_per_shard and prefetch_batches must be >= 1")
+        require_at_least(self, 1, "batch_size", "rows_per_shard", "prefetch_batches")
         if self.num_cpus <= 0 or self.num_gpus < 0 or self.max_retries < 0:
             raise ValueError("num_cpus must be > 0, num_gpus and max_retries >= 0")
         if self.max_view_distance_m < 0:

@@ -27,6 +27,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from marepo.config import require_at_least
 from marepo.device import uses_grad_scaler
 from marepo.metrics import average_over_scenes, pose_errors, scene_metrics
 from marepo.regressor import (MarepoRegressor, RegressorConfig, RegressorOptimConfig, build_optimizer,
@@ -70,13 +71,10 @@ class TrainConfig:
     system_metrics_interval_s: float = 10.0
 
     def validate(self) -> None:
-        for name in ("num_workers", "cpus_per_worker", "shuffle_window", "prefetch_batches",
-                     "checkpoint_every_epochs", "num_to_keep", "val_every_epochs", "val_batch_size",
-                     "log_every_steps"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name}: expected >= 1, got {getattr(self, name)}")
-        if self.checkpoint_every_steps < 0 or self.max_failures < 0:
-            raise ValueError("checkpoint_every_steps, max_failures: expected >= 0")
+        require_at_least(self, 1, "num_workers", "cpus_per_worker", "shuffle_window", "prefetch_batches",
+                         "checkpoint_every_epochs", "num_to_keep", "val_every_epochs", "val_batch_size",
+                         "log_every_steps")
+        require_at_least(self, 0, "checkpoint_every_steps", "max_failures")
         if self.system_metrics_interval_s < 0:
             raise ValueError(f"system_metrics_interval_s: expected >= 0, got {self.system_metrics_interval_s}")
         if self.health_check_interval_s <= 0:
