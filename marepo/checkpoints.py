@@ -21,6 +21,7 @@ import torch
 
 from marepo.ace.encoder import Encoder
 from marepo.ace.head import Head, HeadConfig
+from marepo.regressor.checkpoint import FORMAT as REGRESSOR_FORMAT
 from marepo.regressor.checkpoint import load_marepo_regressor, save_marepo_regressor  # noqa: F401
 
 PathOrFile = Union[str, os.PathLike, BinaryIO]
@@ -42,8 +43,19 @@ def _load_tensor_dict(src: PathOrFile, what: str) -> dict[str, torch.Tensor]:
     except Exception as exc:  # torch raises several types for corrupt / non-torch files
         raise CheckpointError(f"{_name(src)}: cannot read as a {what} file ({type(exc).__name__}: {exc})") from None
     if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
-        raise CheckpointError(f"{_name(src)}: expected a dict of tensors ({what} state_dict), got {type(state).__name__}")
+        raise CheckpointError(f"{_name(src)}: not an {what} file: {_what_it_holds(state)} (an {what} file holds "
+                              f"a dict of tensors, its state_dict)")
     return state
+
+
+def _what_it_holds(state) -> str:
+    """What a weights file that is not a plain tensor dict looks like, for the error message."""
+    if not isinstance(state, dict):
+        return f"it holds a {type(state).__name__}"
+    if state.get("format") == REGRESSOR_FORMAT or "aceformer_head" in state:
+        return "it looks like a marepo regressor checkpoint (`marepo localize` takes one as --regressor)"
+    other = [str(k) for k, v in state.items() if not isinstance(v, torch.Tensor)]
+    return f"it holds a dict with entries that are not tensors ({', '.join(other[:5])})"
 
 
 def _save(state: dict[str, torch.Tensor], dst: PathOrFile) -> None:

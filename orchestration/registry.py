@@ -94,6 +94,10 @@ def resolve_regressor(ref: str, tracking_uri: str, dest: Path) -> Path:
     the registry of ``tracking_uri`` into ``dest`` (only its checkpoint)."""
     if not ref.startswith("models:/"):
         return Path(ref)
+    store = Path(tracking_uri.removeprefix("sqlite:///")) if tracking_uri.startswith("sqlite:///") else None
+    if store is not None and not store.is_file():  # MLflow would create an empty store there
+        raise FileNotFoundError(f"--regressor {ref}: no MLflow store at {store}; run from the folder whose runs/ "
+                                "holds the run's mlflow.db, or pass --mlflow-uri")
     name, sep, alias = ref.removeprefix("models:/").partition("@")
     name, _, number = name.partition("/") if not sep else (name, "", "")
     mlc = tracking.client(tracking_uri)

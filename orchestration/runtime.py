@@ -153,12 +153,13 @@ def apply_mlflow_env(tracking_cfg: TrackingConfig, flag_uri: str | None = None,
 
 
 def resolve_mlflow_uri(tracking_cfg: TrackingConfig, storage_root_local_dir: str | os.PathLike | None,
-                       run_local_dir: str | os.PathLike | None = None) -> str:
+                       run_local_dir: str | os.PathLike | None = None, create: bool = True) -> str:
     """``tracking_cfg.tracking_uri`` if set; else ``MLFLOW_TRACKING_URI``; else one SQLite store per
     storage root, ``<root>/mlflow.db`` (``./mlflow/mlflow.db`` when the storage is not local), so that
     every run of a project is in one experiment list. A run folder that already holds its own
     ``mlflow.db`` (the layout before) keeps it: its resume records name runs of that store. Create
-    experiments with :func:`default_artifact_location` so that their artifacts land beside the database."""
+    experiments with :func:`default_artifact_location` so that their artifacts land beside the database.
+    ``create=False`` (a reader of an existing store) leaves a missing folder missing."""
     if tracking_cfg.tracking_uri:
         return tracking_cfg.tracking_uri
     if os.environ.get(TRACKING_URI_ENV):
@@ -166,7 +167,8 @@ def resolve_mlflow_uri(tracking_cfg: TrackingConfig, storage_root_local_dir: str
     if run_local_dir and (Path(run_local_dir) / LEGACY_STORE).is_file():
         return f"sqlite:///{Path(run_local_dir).resolve() / LEGACY_STORE}"
     folder = Path(storage_root_local_dir).resolve() if storage_root_local_dir else Path("mlflow").resolve()
-    folder.mkdir(parents=True, exist_ok=True)
+    if create:
+        folder.mkdir(parents=True, exist_ok=True)
     return f"sqlite:///{folder / 'mlflow.db'}"
 
 

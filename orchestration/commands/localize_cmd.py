@@ -74,4 +74,4 @@ def _regressor_file(args, tmp: Path) -> Path:
     from pipelines.config import RunConfig, TrackingConfig
     tracking_cfg = TrackingConfig()
     apply_mlflow_env(tracking_cfg, args.mlflow_uri)
-    return resolve_regressor(args.regressor, resolve_mlflow_uri(tracking_cfg, RunConfig().storage), tmp)
+    return resolve_regressor(args.regressor, resolve_mlflow_uri(tracking_cfg, RunConfig().storage, create=False), tmp)

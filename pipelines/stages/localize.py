@@ -130,8 +130,17 @@ def _focal_K(focal: float, image: Path) -> np.ndarray:
 
 
 def default_encoder_path(head_path: Path) -> Path:
-    """The encoder of the run a head came from: ``<run>/heads/<scene>/<dir>.pt`` -> ``<run>/encoder/encoder.pt``."""
-    return Path(head_path).resolve().parents[2] / "encoder" / "encoder.pt"
+    """The encoder of the run a head came from: ``<run>/heads/<scene>/<dir>.pt`` -> ``<run>/encoder/encoder.pt``;
+    a FileNotFoundError that asks for ``--encoder`` for a head outside a run folder or a run without it."""
+    folders = Path(head_path).resolve().parents
+    if len(folders) < 3 or folders[1].name != "heads":
+        raise FileNotFoundError(f"{head_path}: not in a run folder (<run>/heads/<scene>/<name>.pt), so there is "
+                                "no run encoder to use: pass --encoder with the encoder the head was mapped with")
+    encoder = folders[2] / "encoder" / "encoder.pt"
+    if not encoder.is_file():
+        raise FileNotFoundError(f"{encoder}: no such encoder file (the encoder of the run of {head_path}); "
+                                "pass --encoder with the encoder the head was mapped with")
+    return encoder
 
 
 def mapfree_scene_id(images_dir: Path) -> str:
@@ -182,11 +191,12 @@ def localize_folder(images_dir: Path, head_path: Path, regressor_path: Path | No
     scene = mapfree_scene_id(images_dir) if mapfree_submission else None
     images = list_images(images_dir)
     K_33s = read_intrinsics(intrinsics_path, images) if intrinsics_path else [_focal_K(focal, i) for i in images]
-    encoder_path = Path(encoder_path) if encoder_path else default_encoder_path(head_path)
-    files = (("encoder", encoder_path), ("head", head_path)) + ((("regressor", regressor_path),) if regressor_path else ())
-    for what, path in files:
+    # The head first: the default encoder is found from it.
+    files = (("head", head_path),) + ((("regressor", regressor_path),) if regressor_path else ())
+    for what, path in files + ((("encoder", encoder_path),) if encoder_path else ()):
         if not Path(path).is_file():
             raise FileNotFoundError(f"{path}: no such {what} file")
+    encoder_path = Path(encoder_path) if encoder_path else default_encoder_path(head_path)
     dev = pick_device(device)
     encoder = load_ace_encoder(encoder_path)
     head = load_ace_head(head_path)
