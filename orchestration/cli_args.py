@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
+import re
 from collections.abc import Iterator
 
 DEFAULT_JOBS_ADDRESS = "http://127.0.0.1:8265"
@@ -28,7 +29,21 @@ def user_errors(*types: type[BaseException]) -> Iterator[None]:
 
 
 class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
-    """Shows defaults and keeps hand-formatted descriptions."""
+    """Shows defaults (not for an option without one, such as a required one) and keeps hand-formatted
+    descriptions; a description taken from a module docstring loses its reST markup (``x``, :mod:`x`)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        if action.default is None or action.required:
+            return action.help or ""
+        return super()._get_help_string(action)
+
+    def _format_text(self, text: str) -> str:
+        return super()._format_text(plain_text(text))
+
+
+def plain_text(text: str) -> str:
+    """reST inline markup as a terminal shows it: ``x`` and :role:`x` -> `x`."""
+    return re.sub(r"(?::[a-z]+:)?`{1,2}([^`]+)`{1,2}", r"`\1`", text)
 
 
 def add_config_args(parser: argparse.ArgumentParser) -> None:

@@ -41,9 +41,11 @@ def _whole_stage_status(cfg: PipelineConfig, run_storage, stage: str, driver: di
     if state != "running":
         eta_s = 0.0 if done else None
     counts = {s: int(s == state) for s in STATES}
-    return {"stage": stage, "total": 1, "counts": counts, "rows": 0, "bytes": 0, "units_per_s": rate,
-            "eta_s": eta_s, "success": done, "units": {stage: {"state": state}}, "problems": {},
-            "detail": detail}
+    # Rows, bytes and units/s measure the unit stages' output; a one-unit stage has none of them (train's
+    # rate is in epochs, its detail and ETA say it).
+    return {"stage": stage, "total": 1, "counts": counts, "rows": None, "bytes": None, "units_per_s": None,
+            "epochs_per_s": rate if stage == "train" else None, "eta_s": eta_s, "success": done,
+            "units": {stage: {"state": state}}, "problems": {}, "detail": detail}
 
 
 def _train_progress(cfg: PipelineConfig, run_storage) -> tuple[str, float | None, float]:

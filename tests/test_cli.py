@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import re
 import subprocess
 import sys
 
@@ -47,3 +48,22 @@ def test_every_option_with_a_default_shows_it():
                 f"`marepo {' '.join(path)} --help`: {action.option_strings or action.dest} shows no default: {entry}"
             checked += 1
     assert checked >= 10  # the walk reached the sub-commands' options
+
+
+def test_an_option_without_a_default_shows_none():
+    """Required arguments and options whose absence means "not given" show no "(default: None)"."""
+    checked = 0
+    for path, sub in _subcommand_parsers(build_parser()):
+        for action in sub._actions:
+            if action.help not in (None, argparse.SUPPRESS) and (action.default is None or action.required):
+                entry = _entry(sub, action)
+                assert "(default: None)" not in entry, f"`marepo {' '.join(path)} --help`: {entry}"
+                checked += 1
+    assert checked >= 10
+
+
+def test_help_texts_show_no_rest_markup():
+    """Descriptions taken from module docstrings read as plain text: no ``x`` or :mod:`x`."""
+    for path, sub in _subcommand_parsers(build_parser()):
+        text = sub.format_help()
+        assert "``" not in text and not re.search(r":[a-z]+:`", text), f"`marepo {' '.join(path)} --help`:\n{text}"

@@ -115,3 +115,17 @@ def test_damage_after_a_stage_finished_shows_as_pending_and_not_complete(tmp_pat
     assert not gen["success"] and gen["units"]["s00000.orig"]["state"] == "pending"
     assert gen["counts"]["pending"] == 1 and gen["counts"]["done"] == 0
     assert "generate: shards/s00000/orig/part-00000.parquet: 9 bytes, the manifest says" in format_status(report)
+
+
+def test_one_unit_stages_show_no_rows_bytes_or_rate(tmp_path):
+    """train, finetune and evaluate write no rows: the table shows '-' there, not zeros; generate's
+    measured rate is still shown."""
+    cfg, storage, _ = _setup(tmp_path)
+    report = pipeline_status(cfg, storage)
+    stages = _stages(report)
+    rows = {line.split()[0]: line.split() for line in format_status(report).splitlines()
+            if line.split() and line.split()[0] in stages}
+    for stage in ("train", "finetune", "evaluate"):
+        assert rows[stage][7:10] == ["-", "-", "-"], rows[stage]
+        assert stages[stage]["rows"] is None
+    assert rows["generate"][7] == "3" and float(rows["generate"][9]) > 0

@@ -189,8 +189,9 @@ def format_status(report: dict) -> str:
     for st in report["stages"]:
         c = st["counts"]
         lines.append(f"{st['stage']:<10}{c['done']:>6}{c['running']:>9}{c['failed']:>8}{c['quarantined']:>7}"
-                     f"{c['interrupted']:>9}{c['pending']:>9}{st['rows']:>10}{st['bytes'] / 2**20:>9.1f}"
-                     f"{st['units_per_s']:>9.3f}{_eta(st['eta_s']):>9}  {'yes' if st['success'] else 'no'}")
+                     f"{c['interrupted']:>9}{c['pending']:>9}{_shown(st['rows'], 'd'):>10}"
+                     f"{_shown(st['bytes'] and st['bytes'] / 2**20, '.1f'):>9}{_shown(st['units_per_s'], '.3f'):>9}"
+                     f"{_eta(st['eta_s']):>9}  {'yes' if st['success'] else 'no'}")
     lines += [f"  {st['stage']}: {st['detail']}" for st in report["stages"] if st.get("detail")]
     damaged = [(st["stage"], line) for st in report["stages"] for line in st.get("damaged", [])]
     if damaged:
@@ -202,6 +203,11 @@ def format_status(report: dict) -> str:
         lines.append("failures:")
         lines += [f"  {stage}/{name} ({report_state(report, stage, name)}): {why}" for stage, name, why in problems]
     return "\n".join(lines) + "\n"
+
+
+def _shown(value: float | None, spec: str) -> str:
+    """A table cell: ``-`` where the measure does not apply to the stage (None)."""
+    return "-" if value is None else format(value, spec)
 
 
 def report_state(report: dict, stage: str, name: str) -> str:
