@@ -3,7 +3,10 @@ the Ray dashboard are, and what to do about an incomplete run."""
 
 from __future__ import annotations
 
+import os
+import sys
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from orchestration.tracking import shown_uri
 
@@ -116,4 +119,11 @@ def next_steps(outcomes: list[StageOutcome], run_name: str) -> list[str]:
 def mlflow_open_hint(tracking_uri: str) -> str:
     if tracking_uri.startswith(("http://", "https://")):
         return f"open {shown_uri(tracking_uri)}"
-    return f"view with: mlflow ui --backend-store-uri {tracking_uri} --host 127.0.0.1"
+    return f"view with: {mlflow_command()} ui --backend-store-uri {tracking_uri} --host 127.0.0.1"
+
+
+def mlflow_command() -> str:
+    """The ``mlflow`` executable beside this Python (a venv's ``.venv/bin/mlflow`` works without activating
+    the venv), else plain ``mlflow``."""
+    beside = Path(sys.executable).parent / "mlflow"
+    return str(beside) if beside.is_file() and os.access(beside, os.X_OK) else "mlflow"

@@ -3,7 +3,11 @@ a rerun helps; Ray's retries shown per stage."""
 
 from __future__ import annotations
 
-from orchestration.run_summary import PipelineResult, StageOutcome
+import subprocess
+import sys
+from pathlib import Path
+
+from orchestration.run_summary import PipelineResult, StageOutcome, mlflow_open_hint
 
 
 def _summary(outcomes: list[StageOutcome]) -> str:
@@ -34,3 +38,11 @@ def test_crash_and_damage_say_rerun_and_bad_settings_say_fix_first():
     both = _summary([StageOutcome("map", "incomplete", failures=[
         f"map/s00002.orig (quarantined, 1 attempts): {ROOT}", "map/s00003.orig (failed, 3 attempts): WorkerCrashedError"])])
     assert "QUARANTINED" in both and "rerun the same command" in both
+
+
+def test_the_mlflow_ui_hint_runs_without_an_activated_venv():
+    """The printed command names the mlflow beside this Python (the venv's), which exists and runs."""
+    hint = mlflow_open_hint("sqlite:////tmp/x/mlflow.db")
+    command = hint.removeprefix("view with: ").split()[0]
+    assert command == str(Path(sys.executable).parent / "mlflow")
+    assert subprocess.run([command, "--version"], capture_output=True, text=True, check=True).stdout.strip()

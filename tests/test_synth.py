@@ -170,12 +170,16 @@ def test_synth_cli_config_form_renders_the_preset_section(tmp_path, capsys):
     config = tmp_path / "tiny.yaml"
     config.write_text(yaml.safe_dump({"base": "demo", "run": {"dataset": str(tmp_path / "data"), "layout": "mapfree"},
                                       "synth": {"scenes": 1, "frames_per_scan": 2, "width": 24, "height": 32}}))
+    assert main(["synth", str(config), "--workers", "2"]) == 0
+    assert "(rendered 1, 0 already complete)" in capsys.readouterr().out
     assert main(["synth", str(config), "--set", "synth.scenes=2", "--workers", "2"]) == 0
+    assert "(rendered 1, 1 already complete)" in capsys.readouterr().out
     assert sorted(p.name for p in (tmp_path / "data").iterdir()) == ["s00000", "s00001"]
     marker = tmp_path / "data" / "s00001" / ".synth.json"
     stamp = marker.stat().st_mtime_ns
     assert main(["synth", str(config), "--set", "synth.scenes=2"]) == 0
     assert marker.stat().st_mtime_ns == stamp
+    assert "nothing rendered: every scene was already complete" in capsys.readouterr().out
     assert main(["synth", str(config), "--scenes", "3"]) == 2
     assert "not used with a CONFIG" in capsys.readouterr().err
 

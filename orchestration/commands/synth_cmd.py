@@ -70,9 +70,12 @@ def resolve(args: argparse.Namespace):
 
 
 def _run(args) -> int:
-    from marepo.datasets.synth import generate_dataset  # as in resolve
+    from marepo.datasets.synth import generate_dataset, scenes_to_render  # as in resolve
     synth, layout, out = resolve(args)
     workers = args.workers or os.cpu_count() or 1
+    todo = scenes_to_render(synth, layout, out)
     generate_dataset(synth, layout, out, workers=min(workers, synth.scenes))
-    print(f"{out}: {synth.scenes} {layout} scenes, {synth.frames_per_scan} frames per scan")
+    done = (f"rendered {len(todo)}, {synth.scenes - len(todo)} already complete" if todo else
+            "nothing rendered: every scene was already complete with these settings")
+    print(f"{out}: {synth.scenes} {layout} scenes, {synth.frames_per_scan} frames per scan ({done})")
     return 0

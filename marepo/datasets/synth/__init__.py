@@ -9,6 +9,6 @@ trees: the Map-free extraction with train/val/test, 7-Scenes file names).
 """
 
 from marepo.datasets.synth.config import SynthConfig
-from marepo.datasets.synth.writer import generate_dataset, generate_scene, scene_id
+from marepo.datasets.synth.writer import generate_dataset, generate_scene, scene_id, scenes_to_render
 
-__all__ = ["SynthConfig", "generate_dataset", "generate_scene", "scene_id"]
+__all__ = ["SynthConfig", "generate_dataset", "generate_scene", "scene_id", "scenes_to_render"]

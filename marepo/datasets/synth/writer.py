@@ -121,14 +121,19 @@ def _generate_one(args) -> str:
     return str(generate_scene(cfg, layout, out_root, index))
 
 
+def scenes_to_render(cfg: SynthConfig, layout: str, out_root: Path | str) -> list[int]:
+    """The indices of ``cfg``'s scenes not yet complete (with these settings) under ``out_root``."""
+    return [i for i in range(cfg.scenes)
+            if not is_complete(Path(out_root) / scene_id(i), cfg.scene_fingerprint(layout, i))]
+
+
 def generate_dataset(cfg: SynthConfig, layout: str, out_root: Path | str, workers: int = 1) -> Path:
     """Render all ``cfg.scenes`` scenes (complete ones are skipped); returns ``out_root``."""
     if layout not in LAYOUTS:
         raise ValueError(f"layout: expected one of {', '.join(LAYOUTS)}, got {layout!r}")
     out_root = Path(out_root)
     out_root.mkdir(parents=True, exist_ok=True)
-    todo = [i for i in range(cfg.scenes)
-            if not is_complete(out_root / scene_id(i), cfg.scene_fingerprint(layout, i))]
+    todo = scenes_to_render(cfg, layout, out_root)
     if not todo:
         log.info("synth: all %d scenes in %s are complete", cfg.scenes, out_root)
         return out_root
