@@ -153,3 +153,17 @@ def test_status_of_a_run_folder_that_does_not_exist_is_an_error(tmp_path, capsys
     assert captured.out == ""
     assert "no-such-run: no such run (nothing stored there); check run.name ('no-such-run')" in captured.err
     assert not (tmp_path / "runs" / "no-such-run").exists()  # status creates nothing
+
+
+def test_one_unit_stages_show_no_rows_bytes_or_rate(tmp_path):
+    """train, finetune and evaluate write no rows: the table shows '-' there, not zeros; generate's
+    measured rate is still shown."""
+    cfg, storage, _ = _setup(tmp_path)
+    report = pipeline_status(cfg, storage)
+    stages = _stages(report)
+    rows = {line.split()[0]: line.split() for line in format_status(report).splitlines()
+            if line.split() and line.split()[0] in stages}
+    for stage in ("train", "finetune", "evaluate"):
+        assert rows[stage][7:10] == ["-", "-", "-"], rows[stage]
+        assert stages[stage]["rows"] is None
+    assert rows["generate"][7] == "3" and float(rows["generate"][9]) > 0

@@ -81,8 +81,10 @@ def _orientation(args) -> int:
     from marepo.device import pick_device
     from marepo.orientation_check import check_orientation
     from pipelines.stages.localize import default_encoder_path
-    encoder_path = args.encoder or default_encoder_path(args.head)
     with user_errors(ValueError, FileNotFoundError):
+        if not Path(args.head).is_file():
+            raise FileNotFoundError(f"{args.head}: no such head file")
+        encoder_path = args.encoder or default_encoder_path(args.head)
         for what, path in (("head", args.head), ("encoder", encoder_path)):
             if not Path(path).is_file():
                 raise FileNotFoundError(f"{path}: no such {what} file")

@@ -175,6 +175,20 @@ def run_folder_of(head_path: Path) -> Path | None:
     return run if (run / CONFIG_KEY).is_file() else None
 
 
+def default_encoder_path(head_path: Path) -> Path:
+    """The encoder of the run a head came from: ``<run>/heads/<scene>/<dir>.pt`` -> ``<run>/encoder/encoder.pt``;
+    a FileNotFoundError that asks for ``--encoder`` for a head outside a run folder or a run without it."""
+    folders = Path(head_path).resolve().parents
+    if len(folders) < 3 or folders[1].name != "heads":
+        raise FileNotFoundError(f"{head_path}: not in a run folder (<run>/heads/<scene>/<name>.pt), so there is "
+                                "no run encoder to use: pass --encoder with the encoder the head was mapped with")
+    encoder = folders[2] / ENCODER_KEY
+    if not encoder.is_file():
+        raise FileNotFoundError(f"{encoder}: no such encoder file (the encoder of the run of {head_path}); "
+                                "pass --encoder with the encoder the head was mapped with")
+    return encoder
+
+
 def _run_values(run: Path) -> tuple[dict, RansacConfig]:
     """The localize settings of a run's ``config.yaml`` (``preprocess``, ``evaluate.precision``,
     ``ransac``, the run's encoder): the values its evaluate stage used."""
@@ -187,13 +201,15 @@ def _run_values(run: Path) -> tuple[dict, RansacConfig]:
     except (yaml.YAMLError, ConfigError, AttributeError, TypeError) as exc:
         raise ValueError(f"{where}: the run's config, read for the head's settings, is unreadable ({exc}); "
                          f"give {', '.join(SETTING_FLAGS.values())} explicitly") from None
-    return {"preprocess": preprocess, "precision": precision, "encoder": run / ENCODER_KEY}, ransac
+    return {"preprocess": preprocess, "precision": precision}, ransac
 
 
 def resolve_settings(head_path: Path, short_side: int | None = None, orientation: str | None = None,
                      precision: Precision | None = None, encoder: Path | None = None) -> LocalizeSettings:
     """The settings for a head (see the module docstring): each given value, else its run's."""
     given = {"short_side": short_side, "orientation": orientation, "precision": precision, "encoder": encoder}
+    if not Path(head_path).is_file():  # before its run: a mistyped head is named, not what its run lacks
+        raise FileNotFoundError(f"{head_path}: no such head file")
     run = run_folder_of(head_path)
     if run is None:
         missing = [SETTING_FLAGS[name] for name, value in given.items() if value is None]
@@ -213,7 +229,7 @@ def resolve_settings(head_path: Path, short_side: int | None = None, orientation
     preprocess = dataclasses.replace(values["preprocess"], **{k: given[k] for k in ("short_side", "orientation")
                                                               if given[k] is not None})
     preprocess.validate()
-    return LocalizeSettings(preprocess, precision or values["precision"], Path(encoder or values["encoder"]),
+    return LocalizeSettings(preprocess, precision or values["precision"], Path(encoder or default_encoder_path(head_path)),
                             ransac, sources)
 
 
@@ -264,7 +280,9 @@ def localize_folder(images_dir: Path, head_path: Path, regressor_path: Path | No
     scene = mapfree_scene_id(images_dir) if mapfree_submission else None
     images = list_images(images_dir)
     K_33s = read_intrinsics(intrinsics_path, images) if intrinsics_path else [_focal_K(focal, i) for i in images]
-    files = (("encoder", settings.encoder), ("head", head_path)) + ((("regressor", regressor_path),) if regressor_path else ())
+    # The head first: the run's encoder is found from it.
+    files = (("head", head_path),) + ((("regressor", regressor_path),) if regressor_path else ()) + (
+        ("encoder", settings.encoder),)
     for what, path in files:
         if not Path(path).is_file():
             raise FileNotFoundError(f"{path}: no such {what} file")
