@@ -26,6 +26,7 @@ from pathlib import Path
 from ray.job_submission import JobSubmissionClient
 
 from marepo.ace.encoder import EncoderConfig
+from orchestration.ray_auth import auth_disabled, find_ray_token, missing_token_message
 from pipelines.config import LEGACY_PRESET_FOLDER, PRESET_DIR, REPO_ROOT, PipelineConfig, preset_path
 from pipelines.store.run_config import config_fingerprint
 
@@ -69,22 +70,11 @@ class SubmitResult:
 
 def check_auth_token() -> None:
     """Fail with instructions unless the Jobs client has a Ray auth token (or auth is disabled)."""
-    if os.environ.get("RAY_AUTH_MODE", "").strip().lower() == "disabled":
+    if auth_disabled():
         return
-    if os.environ.get("RAY_AUTH_TOKEN", "").strip():
-        return
-    path_env = os.environ.get("RAY_AUTH_TOKEN_PATH")
-    path = Path(path_env) if path_env else Path.home() / ".ray" / "auth_token"
-    try:
-        if path.read_text().strip():
-            return
-        problem = f"{path} is empty"
-    except OSError as exc:
-        problem = f"cannot read {path} ({exc.strerror})"
-    raise JobsError(
-        f"no Ray auth token for the Jobs API: {problem}. Run `ray get-auth-token` on the head node and "
-        "put the token in ~/.ray/auth_token here, or in a file named by RAY_AUTH_TOKEN_PATH (or set "
-        "RAY_AUTH_MODE=disabled if the cluster was started with auth disabled).")
+    lookup = find_ray_token()
+    if not lookup.found:
+        raise JobsError(missing_token_message(lookup, "the Jobs API"))
 
 
 def _retrying(call, what: str, timeout_s: float = CONNECT_TIMEOUT_S):

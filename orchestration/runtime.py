@@ -14,13 +14,11 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
-from orchestration.services import write_ray_token
+from orchestration.ray_auth import auth_disabled, find_ray_token, missing_token_message, token_env_for_local_ray
 from pipelines.config import RayConfig, TrackingConfig
 from pipelines.store.storage import Storage
 
 log = logging.getLogger(__name__)
-
-DEFAULT_TOKEN_PATH = Path("~/.cache/marepo/ray_auth_token").expanduser()
 
 # Variables that configure S3 access (pipelines.store.storage reads them in each process); their values are
 # never written into files, configs or MLflow.
@@ -33,17 +31,22 @@ S3_ENV_VARS = ("AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY", "AWS_SESSION_TOKEN"
 S3_FORWARDED_ENV_VARS = ("AWS_DEFAULT_REGION", "AWS_REGION", "AWS_ENDPOINT_URL", "AWS_ENDPOINT_URL_S3")
 
 
+class RayTokenMissing(RuntimeError):
+    """The driver is to join a cluster but has no token to present (:mod:`orchestration.ray_auth`)."""
+
+
 def ray_env(local: bool = True) -> dict[str, str]:
-    """The environment Ray needs here: usage stats off, an auth token file (Ray 2.61 enables token auth
-    and needs the token in every client), and for a local cluster loopback-only binding."""
+    """The environment Ray needs here: usage stats off; for a local cluster loopback-only binding and, if
+    Ray would find no auth token, a token made for it (Ray 2.61 enables token auth and needs the token in
+    every client). A cluster the driver joins keeps its own token: none is made, and a missing one is a
+    :class:`RayTokenMissing` naming where it was looked for."""
     env = {"RAY_USAGE_STATS_ENABLED": "0"}
     if local:
         # Without it a local cluster advertises the routable address and binds some listeners to 0.0.0.0.
         env["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"
-    if not os.environ.get("RAY_AUTH_TOKEN") and not os.environ.get("RAY_AUTH_TOKEN_PATH"):
-        if not (DEFAULT_TOKEN_PATH.exists() and DEFAULT_TOKEN_PATH.read_text().strip()):
-            write_ray_token(DEFAULT_TOKEN_PATH)
-        env["RAY_AUTH_TOKEN_PATH"] = str(DEFAULT_TOKEN_PATH)
+        env.update(token_env_for_local_ray())
+    elif not auth_disabled() and not (lookup := find_ray_token()).found:
+        raise RayTokenMissing(missing_token_message(lookup, "the Ray cluster this driver joins"))
     return env
 
 
