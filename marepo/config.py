@@ -96,6 +96,11 @@ def _convert(value: Any, tp: Any, path: str) -> Any:
             args = (args[0] if args else Any,) * len(value)
         items = [_convert(v, a, f"{path}[{i}]") for i, (v, a) in enumerate(zip(value, args))]
         return tuple(items) if origin is tuple else items
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(f"{path}: expected a mapping, got {value!r}")
+        key_type, value_type = args or (Any, Any)
+        return {_convert(k, key_type, f"{path}"): _convert(v, value_type, f"{path}.{k}") for k, v in value.items()}
     raise ConfigError(f"{path}: unsupported config type {tp!r}")
 
 

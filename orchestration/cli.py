@@ -13,11 +13,12 @@ import sys
 from marepo.config import ConfigError
 from marepo.logs import setup_logging
 from orchestration.cli_args import HelpFormatter, UserError
-from orchestration.commands import (config_cmd, datasets_cmd, jobs_cmd, localize_cmd, pretrain_cmd, run_cmd,
+from orchestration.commands import (config_cmd, datasets_cmd, jobs_cmd, localize_cmd, preflight_cmd, pretrain_cmd,
+                                    run_cmd,
                                     serve_cmd, status_cmd, submit_cmd, synth_cmd, verify_cmd)
 
 # Order is the order shown by `marepo --help`.
-COMMAND_MODULES = (config_cmd, synth_cmd, datasets_cmd, pretrain_cmd, run_cmd, submit_cmd, jobs_cmd, status_cmd,
+COMMAND_MODULES = (config_cmd, synth_cmd, datasets_cmd, pretrain_cmd, preflight_cmd, run_cmd, submit_cmd, jobs_cmd, status_cmd,
                    verify_cmd, serve_cmd, localize_cmd)
 
 

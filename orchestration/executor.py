@@ -127,6 +127,8 @@ def run_stage(stage: StageDef, units: list[Unit], storage, force: bool = False, 
 
     options = dict(num_cpus=stage.num_cpus, num_gpus=stage.num_gpus, max_retries=stage.max_retries,
                    retry_exceptions=True)
+    if stage.resources:
+        options["resources"] = dict(stage.resources)
     if runtime_env:
         options["runtime_env"] = runtime_env
     task = ray.remote(max_calls=0)(_run_unit_task).options(**options)

@@ -166,9 +166,11 @@ def run_pipeline(cfg: PipelineConfig, stages: list[str] | tuple[str, ...] = STAG
 
 def _run_with_lease(cfg: PipelineConfig, stages: list[str], force: bool, run_storage,
                     lease: driver_lease.DriverLease) -> PipelineResult:
-    check_and_write_config(run_storage, cfg, force)
+    # A config taken without --force (the run produced nothing) still gets a new MLflow pipeline run:
+    # the old one's params describe the old settings.
+    changed = check_and_write_config(run_storage, cfg, force)
     fingerprint = config_fingerprint(cfg)
-    tracking_uri, parent_run_id = tracking.open_pipeline_run(cfg, run_storage, fingerprint, force)
+    tracking_uri, parent_run_id = tracking.open_pipeline_run(cfg, run_storage, fingerprint, force or bool(changed))
     ray_handle = init_ray(cfg.ray)
     dashboard_url = _dashboard_url(ray_handle)
     ctx = StageContext(run_storage, tracking_uri, parent_run_id, force)

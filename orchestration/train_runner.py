@@ -160,12 +160,13 @@ def _train_loop(config: dict) -> None:
 
 def _trainer(cfg: PipelineConfig, run_storage: Storage, loop_config: dict):
     tcfg = cfg.train
-    resources = {"CPU": tcfg.cpus_per_worker, **({"GPU": 1} if tcfg.use_gpu else {})}
+    resources = {"CPU": tcfg.cpus_per_worker, **({"GPU": 1} if tcfg.use_gpu else {}), **tcfg.resources}
     return TorchTrainer(
         _train_loop, train_loop_config=loop_config,
         torch_config=TorchConfig(backend="nccl" if tcfg.use_gpu else "gloo"),
         scaling_config=ScalingConfig(num_workers=tcfg.num_workers, use_gpu=tcfg.use_gpu,
-                                     resources_per_worker=resources),
+                                     resources_per_worker=resources,
+                                     placement_strategy=tcfg.placement_strategy),
         run_config=RunConfig(name=tcfg.name, storage_path=run_storage.arrow_path(STAGE),
                              storage_filesystem=run_storage.arrow_fs,
                              checkpoint_config=CheckpointConfig(num_to_keep=tcfg.num_to_keep),

@@ -141,7 +141,7 @@ def test_mapfree_paper_names_the_papers_split_evaluation_and_released_encoder(tm
     # The released encoder, never the synthetic one; missing, it is an error naming the file.
     assert Path(cfg.encoder.path).name == "ace_encoder_pretrained.pt"
     missing = load_config("mapfree-paper", [f"encoder.path={tmp_path / 'ace_encoder_pretrained.pt'}"])
-    with pytest.raises(FileNotFoundError, match=r"encoder.path: .*ace_encoder_pretrained\.pt does not exist"):
+    with pytest.raises(FileNotFoundError, match=r"encoder.path: .*ace_encoder_pretrained\.pt: no such file"):
         ensure_run_encoder(missing, Storage.from_uri(str(tmp_path / "run")), force=False)
 
 

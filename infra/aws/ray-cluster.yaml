@@ -56,7 +56,7 @@ available_node_types:
   ray.worker.map-spot:
     min_workers: 0
     max_workers: 16
-    resources: {CPU: 8, GPU: 1}
+    resources: {CPU: 8, GPU: 1, marepo_map: 1000}   # map and generate only (the preset's resources)
     node_config:
       InstanceType: g5.2xlarge     # 1x A10G 24 GB, 8 vCPU, 32 GiB
       ImageId: ami-0REPLACE_WITH_DEEP_LEARNING_AMI
@@ -71,7 +71,7 @@ available_node_types:
   ray.worker.train:
     min_workers: 0
     max_workers: 1
-    resources: {CPU: 96, GPU: 8}
+    resources: {CPU: 96, GPU: 8, marepo_train: 1000}   # Ray Train only, all workers on one node
     node_config:
       InstanceType: p3dn.24xlarge  # 8x V100 32 GB, 96 vCPU, 768 GiB
       ImageId: ami-0REPLACE_WITH_DEEP_LEARNING_AMI

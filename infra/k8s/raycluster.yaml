@@ -60,7 +60,10 @@ spec:
       replicas: 0
       minReplicas: 0
       maxReplicas: 16
-      rayStartParams: {}
+      rayStartParams:
+        # Placement by node group: map and generate units ask for marepo_map (the mapfree-paper preset's
+        # map/generate.resources), so only this group runs them; never the 8-GPU train node.
+        resources: '"{\"marepo_map\": 1000}"'
       template:
         spec:
           serviceAccountName: marepo-ray
@@ -87,7 +90,9 @@ spec:
       replicas: 0
       minReplicas: 0
       maxReplicas: 1
-      rayStartParams: {}
+      rayStartParams:
+        # Ray Train's workers ask for marepo_train (train.resources), all 8 on this one node (STRICT_PACK).
+        resources: '"{\"marepo_train\": 1000}"'
       template:
         spec:
           serviceAccountName: marepo-ray

@@ -28,11 +28,16 @@ class EncoderConfig:
 
     The default is the project's own encoder, pretrained on the synthetic world
     (``marepo pretrain-encoder``); point ``path`` at the official ``ace_encoder_pretrained.pt``
-    to use the released one. A relative path is resolved against the repository root, or, for an
+    to use the released one, or at an ``s3://bucket/key`` object (``marepo datasets upload``). A relative path is resolved against the repository root, or, for an
     installed wheel, against the data folder it installs (``<prefix>/share/marepo-scale``).
     """
 
     path: str = "weights/ace_encoder_synth.pt"
+
+    def location(self) -> str:
+        """Where the weights are: an ``s3://`` URI as given (fetched by the pipeline's storage layer),
+        otherwise :meth:`resolved_path`."""
+        return self.path if self.path.startswith("s3://") else str(self.resolved_path())
 
     def resolved_path(self) -> Path:
         path = Path(self.path).expanduser()

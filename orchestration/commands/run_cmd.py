@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import logging
 import sys
 
 from marepo.config import ConfigError
-from orchestration.cli_args import HelpFormatter, add_config_args, add_service_args, apply_service_args, user_errors
+from orchestration.cli_args import UserError, HelpFormatter, add_config_args, add_service_args, apply_service_args, user_errors
 from pipelines.store.run_config import STAGES
+
+log = logging.getLogger(__name__)
 
 
 def register(subparsers) -> None:
@@ -39,6 +42,16 @@ def parse_stages(text: str) -> list[str]:
     return [s for s in STAGES if s in names]
 
 
+def check_first(cfg, stages, **kwargs) -> None:
+    """:func:`orchestration.preflight.preflight`; its problems are a UserError (exit 2, nothing written)."""
+    from orchestration.preflight import preflight
+    report = preflight(cfg, stages, **kwargs)
+    if not report.ok:
+        raise UserError(f"preflight found {len(report.problems)} problem(s), nothing was started:\n  "
+                        + "\n  ".join(report.problems))
+    log.info("%s", report.text().rstrip())
+
+
 def _run(args) -> int:
     # Imported when the command runs, not for --help: the pipeline loads Ray, MLflow and torch.
     from orchestration.pipeline import run_pipeline
@@ -47,6 +60,7 @@ def _run(args) -> int:
     cfg = load_config(args.config, args.overrides)
     apply_service_args(cfg, args)
     stages = parse_stages(args.stages)
+    check_first(cfg, stages)
     # A changed config in the run folder is a ConfigError (pipelines.store.run_config.RunConfigMismatch).
     with user_errors(RunLocked):
         result = run_pipeline(cfg, stages, force=args.force)

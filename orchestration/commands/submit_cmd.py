@@ -34,11 +34,15 @@ def _submit(args) -> int:
     # Imported when the command runs, not for --help: they load Ray and every stage's config (torch).
     from orchestration import jobs
     from orchestration.runtime import EXPERIMENT_ENV
+    from orchestration.commands.run_cmd import check_first, parse_stages
     from pipelines.config import load_config
+    from pipelines.store.run_config import STAGES
     with user_errors(jobs.JobsError):
         cfg = load_config(args.config, args.overrides)
         apply_service_args(cfg, args)
         args.address = jobs_address(args.address, cfg.ray.address)
+        # What this machine can see (object storage); the job's `marepo run` checks the cluster's own paths.
+        check_first(cfg, parse_stages(",".join(STAGES)), local_paths=False, cluster=False)
         overrides = list(args.overrides)
         if args.mlflow_experiment or os.environ.get(EXPERIMENT_ENV):  # the job's driver has neither
             overrides.append(f"mlflow.experiment={cfg.mlflow.experiment}")

@@ -104,6 +104,7 @@ regressor:  # the paper model and the reference training settings of the officia
 map:  # 900 heads; one ACE training per GPU (its 8M-entry buffer, 8.3 GB, peaks at twice that while assembled)
   num_cpus: 4
   num_gpus: 1
+  resources: {marepo_map: 1}  # only the map group declares it (infra/): never on the 8-GPU train node
   device: auto
 generate:  # the paper's 16 variants, 480x640 crops (60x80 maps), fp32 like the reference; two per GPU
   variants: 16
@@ -112,11 +113,14 @@ generate:  # the paper's 16 variants, 480x640 crops (60x80 maps), fp32 like the 
   batch_size: 32
   num_cpus: 3
   num_gpus: 0.5
+  resources: {marepo_map: 1}
   device: auto
 train:  # 8 GPUs, DDP over NCCL, 8 samples per GPU; validation and checkpoints as the reference
   num_workers: 8
   use_gpu: true
   cpus_per_worker: 7
+  resources: {marepo_train: 1}  # only the train group declares it
+  placement_strategy: STRICT_PACK  # all 8 workers on the one 8-GPU node, never DDP across map workers
   # The paper's validation scenes, held out of training (their heads and shards are made as for the
   # training scenes), validated every 5 epochs as the reference.
   val_scenes: [s00200, s00201, s00202, s00203, s00204, s00205, s00206, s00207, s00208, s00209]

@@ -9,7 +9,6 @@ is simply sent again by the next run.
 
 from __future__ import annotations
 
-import hashlib
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -20,9 +19,9 @@ from boto3.s3.transfer import TransferConfig
 
 from pipelines.store.dataset_cache import ObjectInfo
 from pipelines.store.dataset_source import list_objects
+from pipelines.store.input_files import SHA_METADATA, file_digests
 from pipelines.store.storage import LocalStorage, S3Storage, Storage
 
-SHA_METADATA = "sha256"
 MULTIPART_BYTES = 64 * 2**20
 
 
@@ -38,15 +37,6 @@ class UploadReport:
         return (f"{uri}: sent {len(self.sent)} objects ({self.bytes_sent / 1e6:.1f} MB), skipped "
                 f"{len(self.skipped)} already there with the same size and checksum "
                 f"({self.bytes_skipped / 1e6:.1f} MB) in {self.seconds:.1f}s")
-
-
-def _digests(path: Path) -> tuple[str, str]:
-    md5, sha = hashlib.md5(usedforsecurity=False), hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(1 << 20):
-            md5.update(block)
-            sha.update(block)
-    return md5.hexdigest(), sha.hexdigest()
 
 
 def _object_key(storage: S3Storage, key: str) -> str:
@@ -80,7 +70,7 @@ def upload_dataset(local_dir: str | Path, uri: str, workers: int = 16,
 
     def one(key: str) -> tuple[str, str, int]:
         path, size = root / key, local[key].size
-        md5, sha = _digests(path)
+        md5, sha = file_digests(path)
         if _same(storage, key, remote.get(key), size, md5, sha):
             return "skipped", key, size
         storage.client.upload_file(str(path), storage.bucket, _object_key(storage, key),

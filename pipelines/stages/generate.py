@@ -24,7 +24,7 @@ import io
 import logging
 import time
 from contextlib import closing
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import partial
 from typing import Literal
 
@@ -42,7 +42,7 @@ from marepo.image import load_frame_depth, load_frame_gray
 from pipelines.stages.prefetch import prefetch, write_behind
 from pipelines.store import faults, markers, placement, shards
 from pipelines.store.dataset_source import RunDatasets, open_unit_scene
-from pipelines.store.units import (DIRECTIONS, Fingerprint, StageDef, Unit, UnitResult, code_version,
+from pipelines.store.units import (DIRECTIONS, Fingerprint, check_custom_resources, StageDef, Unit, UnitResult, code_version,
                              config_digest, map_scan_index, query_scan_index, unit_name)
 from pipelines.stages.variants import Variant, VariantSpec, augmented, original, to_uint8, variant_rng
 
@@ -72,6 +72,9 @@ class GenerateConfig:
     prefetch_batches: int = 2  # decoded + augmented batches kept ready ahead of the compute
     num_cpus: float = 1.0
     num_gpus: float = 0.0
+    # Custom Ray resources per unit (e.g. {marepo_map: 1}): only nodes that declare them take it, so
+    # a node group runs only its own stages (infra/k8s/raycluster.yaml declares them per worker group).
+    resources: dict[str, float] = field(default_factory=dict)
     max_retries: int = 3
     device: str = "auto"
     precision: Precision = "fp32"  # encoder + head autocast (marepo.device)
@@ -94,6 +97,7 @@ class GenerateConfig:
             raise ValueError("batch_size, rows_per_shard and prefetch_batches must be >= 1")
         if self.num_cpus <= 0 or self.num_gpus < 0 or self.max_retries < 0:
             raise ValueError("num_cpus must be > 0, num_gpus and max_retries >= 0")
+        check_custom_resources(self.resources)
         if self.max_view_distance_m < 0:
             raise ValueError(f"max_view_distance_m: expected >= 0 (0 = every frame), got {self.max_view_distance_m}")
 
@@ -449,7 +453,7 @@ def stage_def(cfg) -> StageDef:
     g = cfg.generate
     return StageDef(name=STAGE, run=partial(run_generate_unit, g, cfg.preprocess),
                     outputs=lambda unit: [shard_prefix(unit.scene, unit.direction)],
-                    num_cpus=g.num_cpus, num_gpus=g.num_gpus, max_retries=g.max_retries,
+                    num_cpus=g.num_cpus, num_gpus=g.num_gpus, resources=g.resources, max_retries=g.max_retries,
                     quarantine_on=(DatasetError,))
 
 

@@ -14,7 +14,7 @@ import hashlib
 import io
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import partial
 from typing import Literal
 
@@ -27,8 +27,9 @@ from marepo.datasets import DatasetError
 from marepo.device import pick_device
 from pipelines.store import faults, markers
 from pipelines.store.dataset_source import RunDatasets, open_unit_scene
+from pipelines.store.input_files import InputFileError, open_input_file
 from pipelines.stages.generate import ENCODER_KEY, set_threads
-from pipelines.store.units import (DIRECTIONS, Fingerprint, StageDef, Unit, UnitResult, code_version,
+from pipelines.store.units import (DIRECTIONS, check_custom_resources, Fingerprint, StageDef, Unit, UnitResult, code_version,
                              config_digest, map_scan_index)
 
 STAGE = "map"
@@ -47,6 +48,9 @@ class MapStageConfig:
 
     num_cpus: float = 1.0
     num_gpus: float = 0.0  # fractional values pack several heads on one GPU
+    # Custom Ray resources per unit (e.g. {marepo_map: 1}): only nodes that declare them take it, so
+    # a node group runs only its own stages (infra/k8s/raycluster.yaml declares them per worker group).
+    resources: dict[str, float] = field(default_factory=dict)
     max_retries: int = 2
     device: str = "auto"
     # Quality report on every k-th mapping frame, held out of training (0: no held-out slice, the
@@ -61,6 +65,7 @@ class MapStageConfig:
     def validate(self) -> None:
         if self.num_cpus <= 0 or self.num_gpus < 0 or self.max_retries < 0:
             raise ValueError("num_cpus must be > 0, num_gpus and max_retries >= 0")
+        check_custom_resources(self.resources)
         if self.holdout_every < 0 or self.holdout_every == 1:
             raise ValueError(f"holdout_every: expected 0 (off) or >= 2, got {self.holdout_every}")
         if min(self.max_median_t_m, self.max_median_r_deg, self.min_inlier_ratio) < 0:
@@ -130,11 +135,8 @@ def ensure_run_encoder(cfg, storage, force: bool) -> str:
     A run keeps the encoder it started with: a different file at ``encoder.path`` is a fingerprint
     change of every unit and is refused unless ``force``.
     """
-    path = cfg.encoder.resolved_path()
-    if not path.is_file():
-        raise FileNotFoundError(f"encoder.path: {path} does not exist (train one with `marepo pretrain-encoder` "
-                                "or point encoder.path at ace_encoder_pretrained.pt)")
-    data = path.read_bytes()
+    path = cfg.encoder.location()
+    data = read_encoder_bytes(cfg)
     sha = hashlib.sha256(data).hexdigest()
     if storage.exists(ENCODER_KEY):
         current = hashlib.sha256(storage.read_bytes(ENCODER_KEY)).hexdigest()
@@ -144,6 +146,17 @@ def ensure_run_encoder(cfg, storage, force: bool) -> str:
             raise markers.FingerprintMismatch([(ENCODER_KEY, [f"encoder ({path} differs from the run's copy)"])])
     storage.write_bytes(ENCODER_KEY, data)
     return sha
+
+
+def read_encoder_bytes(cfg) -> bytes:
+    """The bytes of the configured encoder (``encoder.path``: a file, or an ``s3://`` object fetched into
+    the node's cache); a missing one is a FileNotFoundError naming the setting and what to do."""
+    try:
+        with open_input_file(cfg.encoder.location(), cfg.run.dataset_cache, cfg.run.dataset_cache_gb) as path:
+            return path.read_bytes()
+    except InputFileError as exc:
+        raise InputFileError(f"encoder.path: {exc} (train one with `marepo pretrain-encoder` or point "
+                             "encoder.path at ace_encoder_pretrained.pt, or at an s3:// copy of it)") from None
 
 
 def plan(cfg, train_scenes: list[str], eval_scenes: list[str], encoder_sha: str,
@@ -168,6 +181,7 @@ def plan(cfg, train_scenes: list[str], eval_scenes: list[str], encoder_sha: str,
 def stage_def(cfg) -> StageDef:
     return StageDef(name=STAGE, run=partial(run_map_unit, cfg),
                     outputs=lambda unit: [head_key(unit.scene, unit.direction), report_key(unit.scene, unit.direction)],
-                    num_cpus=cfg.map.num_cpus, num_gpus=cfg.map.num_gpus, max_retries=cfg.map.max_retries,
+                    num_cpus=cfg.map.num_cpus, num_gpus=cfg.map.num_gpus, resources=cfg.map.resources,
+                    max_retries=cfg.map.max_retries,
                     quarantine_on=(DatasetError, HeadQualityError))
 

@@ -21,7 +21,7 @@ import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -33,6 +33,7 @@ from marepo.regressor import (MarepoRegressor, RegressorConfig, RegressorOptimCo
                               build_scheduler, train_step)
 from marepo.regressor.optim import batch_to_tensors
 from pipelines.stages import train_data
+from pipelines.store.units import check_custom_resources
 
 log = logging.getLogger(__name__)
 
@@ -50,6 +51,12 @@ class TrainConfig:
     num_workers: int = 8
     use_gpu: bool = True
     cpus_per_worker: int = 4
+    # Custom Ray resources per worker (e.g. {marepo_map: 1}): only nodes that declare them take it, so
+    # a node group runs only its own stages (infra/k8s/raycluster.yaml declares them per worker group).
+    resources: dict[str, float] = field(default_factory=dict)
+    # Ray Train's placement group strategy; STRICT_PACK keeps every worker on one node (NVLink, no
+    # DDP over the network), as the paper's 8-GPU machine.
+    placement_strategy: Literal["PACK", "SPREAD", "STRICT_PACK", "STRICT_SPREAD"] = "PACK"
     seed: int = 0
     # Samples shuffled together within a rank's part of an epoch (memory ~ window x decoded sample).
     shuffle_window: int = 2048
@@ -75,6 +82,7 @@ class TrainConfig:
                      "log_every_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}: expected >= 1, got {getattr(self, name)}")
+        check_custom_resources(self.resources)
         if self.checkpoint_every_steps < 0 or self.max_failures < 0:
             raise ValueError("checkpoint_every_steps, max_failures: expected >= 0")
         if self.system_metrics_interval_s < 0:

@@ -11,7 +11,7 @@ SECTIONS: tuple[str, ...] = ("ray", "mlflow")   # whole sections
 KEYS: tuple[str, ...] = ("run.storage", "run.dataset_cache", "run.dataset_cache_gb")  # single dotted keys
 FIELDS: frozenset[str] = frozenset({            # field names, in any section
     "num_cpus", "num_gpus", "cpus_per_worker", "use_gpu", "device", "max_retries", "max_failures",
-    "verify", "prefetch_batches", "health_check_interval_s", "system_metrics_interval_s"})
+    "verify", "prefetch_batches", "resources", "placement_strategy", "health_check_interval_s", "system_metrics_interval_s"})
 
 
 def is_placement(dotted: str) -> bool:

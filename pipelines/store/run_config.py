@@ -23,6 +23,9 @@ STAGES: tuple[str, ...] = ("map", "generate", "train", "finetune", "evaluate")
 STAGE_FOLDER: dict[str, str] = {"map": "map", "generate": "generate", "train": "train",
                                 "finetune": "finetune", "evaluate": "eval"}
 CONFIG_KEY = "config.yaml"
+# What a run folder holds before any stage produced something: its config, the driver's lease and MLflow
+# record (_pipeline/), heartbeats and failure records.
+BOOKKEEPING_PREFIXES: tuple[str, ...] = (CONFIG_KEY, "_pipeline/", "_running/", "_failures/")
 
 
 def train_prefix(train_cfg) -> str:
@@ -65,9 +68,15 @@ def config_diff(saved: dict, current: dict) -> list[str]:
     return lines
 
 
+def produced_anything(run_storage) -> bool:
+    """Whether the run folder holds anything besides :data:`BOOKKEEPING_PREFIXES` (an output, a marker)."""
+    return any(not key.startswith(BOOKKEEPING_PREFIXES) for key in run_storage.list(""))
+
+
 def check_and_write_config(run_storage, cfg: PipelineConfig, force: bool) -> list[str]:
     """Write the resolved config as the run's ``config.yaml``; refuse (:class:`RunConfigMismatch`) if the
-    run was made with different output-determining settings, unless ``force``. Returns the differing keys."""
+    run was made with different output-determining settings, unless ``force`` or the run produced nothing
+    yet (:func:`produced_anything`: a corrected config is then simply taken). Returns the differing keys."""
     current = to_dict(cfg)
     changed: list[str] = []
     if run_storage.exists(CONFIG_KEY):
@@ -79,7 +88,9 @@ def check_and_write_config(run_storage, cfg: PipelineConfig, force: bool) -> lis
         if not isinstance(saved, dict):
             raise RunConfigMismatch(f"{where}: expected a mapping of config sections")
         changed = config_diff(saved, current)
-        if changed and not force:
+        if changed and not force and not produced_anything(run_storage):
+            log.info("run '%s' produced nothing yet: its config is replaced (%s)", cfg.run.name, "; ".join(changed))
+        elif changed and not force:
             raise RunConfigMismatch(
                 f"run '{cfg.run.name}' at {run_storage.uri_of('')} was made with a different config "
                 f"({where}); changed output-determining settings:\n  " + "\n  ".join(changed) +

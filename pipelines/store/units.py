@@ -150,9 +150,23 @@ class StageDef:
     num_cpus: float
     num_gpus: float
     max_retries: int
+    resources: dict[str, float] = field(default_factory=dict)  # custom Ray resources per task
     finalize: Callable[..., Any] | None = None
     # Exceptions that mean "this scene's input is bad": quarantined at once, not retried.
     quarantine_on: tuple[type[BaseException], ...] = ()
+
+
+RESERVED_RESOURCES = ("CPU", "GPU", "memory", "object_store_memory")
+
+
+def check_custom_resources(resources: dict[str, float]) -> None:
+    """A stage's ``resources``: custom Ray resource names (not CPU/GPU/memory, set by their own keys)
+    with positive amounts."""
+    for name, amount in resources.items():
+        if name in RESERVED_RESOURCES or not name:
+            raise ValueError(f"resources: {name!r} is not a custom resource (use num_cpus/num_gpus)")
+        if amount <= 0:
+            raise ValueError(f"resources.{name}: expected > 0, got {amount}")
 
 
 def resolve_scenes(run_cfg, source=None) -> tuple[list[str], list[str]]:

@@ -1,0 +1,141 @@
+"""Checks of a run's inputs and storage that need neither Ray nor MLflow (the first half of ``marepo
+preflight``): every dataset lists and holds the scenes the config names, the encoder exists and loads,
+the storage root is writable. Each problem is one line naming the setting and the root cause; nothing
+is written anywhere except one probe object on object storage, deleted again.
+"""
+
+from __future__ import annotations
+
+import os
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from marepo.checkpoints import CheckpointError, load_ace_encoder
+from marepo.datasets import DatasetError
+from pipelines.store.dataset_source import DatasetSource, RunDatasets
+from pipelines.store.input_files import InputFileError, is_remote, open_input_file
+from pipelines.store.storage import LocalStorage, Storage
+from pipelines.store.units import resolve_scenes
+
+PROBE_FOLDER = "_preflight"
+
+
+@dataclass
+class InputReport:
+    """What the checks found: ``problems`` (each a reason the run cannot work), ``lines`` (what was
+    checked, for the plan), and the scenes the stages would work on (empty when unknown)."""
+
+    problems: list[str] = field(default_factory=list)
+    lines: list[str] = field(default_factory=list)
+    train_scenes: list[str] = field(default_factory=list)
+    eval_scenes: list[str] = field(default_factory=list)
+
+
+def _shown(exc: BaseException) -> str:
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
+def _local_missing(location: str) -> str:
+    """Why a local dataset root cannot be listed ('' when it is a folder; S3 roots are listed instead)."""
+    storage = Storage.from_uri(location)
+    if not isinstance(storage, LocalStorage):
+        return ""
+    if not storage.root.exists():
+        return f"{storage.root}: no such folder"
+    return "" if storage.root.is_dir() else f"{storage.root}: not a folder"
+
+
+def _check_dataset(setting: str, source_uri: str, make_source, report: InputReport) -> DatasetSource | None:
+    try:
+        if missing := _local_missing(source_uri):
+            report.problems.append(f"{setting}: {missing}")
+            return None
+        source = make_source()
+        count = len(source.scene_ids())
+    except (DatasetError, OSError, ValueError) as exc:  # a listing error: bad URI, no bucket, no access
+        report.problems.append(f"{setting}: {_shown(exc)}")
+        return None
+    except Exception as exc:  # noqa: BLE001 - botocore's endpoint and credential errors have no common base
+        report.problems.append(f"{setting}: {source_uri}: cannot list ({type(exc).__name__}: {_shown(exc)})")
+        return None
+    report.lines.append(f"{setting}: {source.storage.uri} ({source.found.layout}): {count} scenes")
+    return source
+
+
+def check_datasets(run_cfg, report: InputReport) -> None:
+    """``run.dataset`` and every ``run.eval_datasets`` entry list, and hold the scenes named."""
+    datasets = RunDatasets(run_cfg)
+    ok = _check_dataset("run.dataset", run_cfg.dataset, lambda: datasets.main, report) is not None
+    for extra in run_cfg.eval_datasets:
+        setting = f"run.eval_datasets {extra.name}"
+        ok = _check_dataset(setting, extra.path, lambda e=extra: datasets.extra[e.name], report) is not None and ok
+    if not ok:
+        return
+    try:
+        report.train_scenes, report.eval_scenes = resolve_scenes(run_cfg, datasets)
+    except ValueError as exc:
+        report.problems.append(_shown(exc))
+
+
+def check_encoder(cfg, report: InputReport) -> None:
+    """``encoder.path`` exists (fetched if on S3) and loads as an ACE encoder in the official format."""
+    location = cfg.encoder.location()
+    try:
+        with open_input_file(location, cfg.run.dataset_cache, cfg.run.dataset_cache_gb) as path:
+            load_ace_encoder(path)
+            size = path.stat().st_size
+    except (InputFileError, CheckpointError) as exc:
+        report.problems.append(f"encoder.path: {_shown(exc)}")
+        return
+    except Exception as exc:  # noqa: BLE001 - endpoint and credential errors of the S3 client
+        report.problems.append(f"encoder.path: {location}: cannot read ({type(exc).__name__}: {_shown(exc)})")
+        return
+    report.lines.append(f"encoder.path: {location}: ACE encoder, {size / 1e6:.1f} MB")
+
+
+def _writable_folder(root: Path) -> str:
+    """'' if a run folder can be made under ``root`` (nothing is created to find out), else why not."""
+    existing = root.absolute()
+    while not existing.exists():
+        existing = existing.parent
+    if not existing.is_dir():
+        return f"{existing} is not a folder"
+    return "" if os.access(existing, os.W_OK | os.X_OK) else f"{existing} is not writable"
+
+
+def check_storage(run_cfg, report: InputReport) -> None:
+    """``run.storage`` parses and is writable: a local folder by its permissions, object storage by
+    writing and deleting a probe object under ``<storage>/_preflight/``."""
+    try:
+        storage = Storage.from_uri(run_cfg.storage)
+    except ValueError as exc:
+        report.problems.append(f"run.storage: {_shown(exc)}")
+        return
+    if isinstance(storage, LocalStorage):
+        if why := _writable_folder(storage.root):
+            report.problems.append(f"run.storage: {storage.root}: {why}")
+            return
+    else:
+        key = f"{PROBE_FOLDER}/{uuid.uuid4().hex}"
+        try:
+            storage.write_bytes(key, b"marepo preflight probe\n")
+            storage.delete(key)
+        except Exception as exc:  # noqa: BLE001 - ClientError (no bucket, denied), endpoint errors
+            report.problems.append(f"run.storage: {storage.uri}: not writable ({type(exc).__name__}: {_shown(exc)})")
+            return
+    report.lines.append(f"run.storage: {storage.uri}: writable")
+
+
+def check_inputs(cfg, *, local_paths: bool = True) -> InputReport:
+    """Every check of this module. ``local_paths=False`` (``marepo submit``: the cluster's own paths are
+    not visible here) checks only what is on object storage; the job's driver checks the rest."""
+    report = InputReport()
+    if local_paths or is_remote(cfg.run.storage):
+        check_storage(cfg.run, report)
+    paths = [cfg.run.dataset] + [d.path for d in cfg.run.eval_datasets]
+    if local_paths or all(is_remote(p) for p in paths):
+        check_datasets(cfg.run, report)
+    if local_paths or is_remote(cfg.encoder.location()):
+        check_encoder(cfg, report)
+    return report
