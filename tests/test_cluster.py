@@ -1,18 +1,19 @@
 """The cluster path, proven on a real multi-node Ray cluster on this machine.
 
-A head (``ray start --head``, no CPUs or GPUs for tasks, as in infra/k8s/raycluster.yaml) and two worker
-nodes (``ray start --address=...``), each declaring one GPU and a node label, on their own loopback
-addresses. The pipeline is submitted through Ray Jobs with the RayJob manifest's own entrypoint, on the
-tiny world with the ``mapfree-paper`` preset's GPU-shaped requests (map: 1 GPU, generate: 0.5 GPU), so
-they can only run on the worker nodes; torch sees no CUDA device there (Ray sets
-``CUDA_VISIBLE_DEVICES``), so the units run on the CPU. Storage is the SeaweedFS S3 server, whose
+A head (``ray start --head``, no CPUs or GPUs for tasks, as in infra/k8s/raycluster.yaml) and worker
+nodes (``ray start --address=...``) started from the worker groups of that manifest: two of the map group
+and one of the train group, each with its group's GPUs and custom resources (``rayStartParams``), CPUs
+scaled down to this machine, on their own loopback addresses. The pipeline is submitted through Ray Jobs
+with the RayJob manifest's own entrypoint, on the tiny world with the ``mapfree-paper`` preset's requests
+(map: 1 GPU and ``marepo_map``, generate: 0.5 GPU and ``marepo_map``, train: ``marepo_train``, STRICT_PACK),
+so map and generate can only run on map nodes and every Ray Train worker on the train node; torch sees no
+CUDA device there (Ray sets ``CUDA_VISIBLE_DEVICES``), so the units run on the CPU. Storage is the SeaweedFS S3 server, whose
 credentials the nodes have in their own environment (never in a job's runtime_env); tracking is the
 MLflow server.
 
 In the middle of ``generate`` the raylet of the node running a unit is SIGKILLed (the unit is held
 there by a SIGSTOP fault point so that the kill lands mid-unit); Ray retries the unit on the other
-node, a replacement node joins (as an autoscaler would start one), training spreads over both live
-worker nodes, and the dataset equals, row for row, an uninterrupted generation of the same heads.
+node, a replacement map node joins (as an autoscaler would start one), training runs on the train node, and the dataset equals, row for row, an uninterrupted generation of the same heads.
 """
 
 from __future__ import annotations
@@ -44,11 +45,13 @@ from test_generate_pipeline import assert_same_rows, copy_map_outputs, dataset_r
 pytestmark = pytest.mark.slow
 
 RAYJOB = REPO_ROOT / "infra" / "k8s" / "rayjob.yaml"
-HEAD_IP, WORKER_IPS = "127.0.0.2", ("127.0.0.3", "127.0.0.4")
+RAYCLUSTER = REPO_ROOT / "infra" / "k8s" / "raycluster.yaml"
+HEAD_IP, MAP_IPS, TRAIN_IP = "127.0.0.2", ("127.0.0.3", "127.0.0.4"), "127.0.0.5"
 LABEL = "marepo/group"
 JOB_DEADLINE_S = 900
 # The paper preset shrunk to the tiny world: sizes and CPU counts only. Its GPU requests stay (map and
-# generate units need a GPU node); training runs on the CPU (NCCL needs real GPUs), one worker per node.
+# generate units need a GPU node), and so do its custom resources; training runs on the CPU (NCCL needs
+# real GPUs), both workers on the train node.
 CLUSTER_OVERRIDES = [
     *TINY, "map.num_cpus=1", "generate.num_cpus=1", "head.num_blocks=1",
     "regressor.d_model=64", "regressor.nhead=4", "regressor.nlayers=6", "regressor.optim.batch_size=8",
@@ -74,9 +77,10 @@ def _nested(dotted: list[str]) -> dict:
     return out
 
 
-def _write_config(folder: Path, name: str, experiment: str) -> Path:
+def _write_config(folder: Path, name: str, experiment: str, encoder: Path | None = None) -> Path:
     overrides = [*CLUSTER_OVERRIDES, f"run.name={name}", f"run.dataset={tiny_world()}",
-                 f"encoder.path={load_config('demo').encoder.resolved_path()}", f"mlflow.experiment={experiment}"]
+                 f"encoder.path={encoder or load_config('demo').encoder.resolved_path()}",
+                 f"mlflow.experiment={experiment}"]
     path = folder / f"{name}.yaml"
     path.write_text(yaml.safe_dump({"base": "mapfree-paper", **_nested(overrides)}))
     load_config(str(path))  # a typo here should fail now, not inside the job
@@ -125,9 +129,27 @@ def _held_unit_node(run_storage) -> str | None:
     return record.get("ray_node_id") if _process_state(record["pid"]) == "T" else None
 
 
+def worker_group_args(group_name: str) -> list[str]:
+    """``ray start`` arguments of a node of the manifest's worker group: its GPUs (the container's
+    ``nvidia.com/gpu`` limit), its ``rayStartParams`` resources and the group's name as a node label.
+    Its CPUs are not taken (this machine has two cores): the caller gives ``--num-cpus``."""
+    spec = yaml.safe_load(RAYCLUSTER.read_text())["spec"]
+    (group,) = [g for g in spec["workerGroupSpecs"] if g["groupName"] == group_name]
+    (container,) = group["template"]["spec"]["containers"]
+    params = dict(group["rayStartParams"])
+    args = [f"--num-gpus={container['resources']['limits'].get('nvidia.com/gpu', '0')}",
+            f"--labels={json.dumps({LABEL: group_name})}"]
+    if "resources" in params:
+        # KubeRay passes the value to `ray start --resources=` as written: a quoted JSON string.
+        args.append(f"--resources={json.dumps(json.loads(json.loads(params.pop('resources'))))}")
+    assert not params, f"{group_name}: rayStartParams this test does not apply: {params}"
+    return args
+
+
 @pytest.fixture
 def cluster(s3_server):
-    """Head + two GPU-declaring worker nodes; node death detected in ~2 s instead of Ray's ~30 s."""
+    """Head, two map-group nodes and one train-group node (infra/k8s/raycluster.yaml); node death
+    detected in ~2 s instead of Ray's ~30 s."""
     s3_server.client().create_bucket(Bucket="marepo")  # the RayJob's storage URI, s3://marepo/runs
     env = {"RAY_health_check_period_ms": "500", "RAY_health_check_timeout_ms": "1000",
            "RAY_health_check_failure_threshold": "3",
@@ -138,16 +160,17 @@ def cluster(s3_server):
                    extra_args=["--num-gpus=0"], extra_env=env).start()
     nodes = []
 
-    def add_node(ip: str) -> RayWorkerNode:
-        node = RayWorkerNode(head, ip, num_cpus=1,
-                             extra_args=["--num-gpus=1", f"--labels={json.dumps({LABEL: 'map-workers'})}"]).start()
+    def add_node(ip: str, group: str = "map-workers", num_cpus: int = 1) -> RayWorkerNode:
+        node = RayWorkerNode(head, ip, num_cpus=num_cpus, extra_args=worker_group_args(group)).start()
         nodes.append(node)
         return node
 
     try:
-        for ip in WORKER_IPS:
+        for ip in MAP_IPS:
             add_node(ip)
-        yield head, nodes, add_node
+        # Both Ray Train workers of CLUSTER_OVERRIDES (1 CPU each) on the one train node.
+        train_node = add_node(TRAIN_IP, "train-workers", num_cpus=2)
+        yield head, nodes, add_node, train_node
     finally:
         for node in nodes:
             node.stop()
@@ -162,11 +185,21 @@ def _train_worker_nodes(head) -> set[str]:
 
 @pytest.mark.timeout(1500)
 def test_pipeline_on_a_multi_node_cluster_survives_a_node_loss(cluster, mlflow_server, s3_server, tmp_path):
-    head, nodes, add_node = cluster
+    head, nodes, add_node, train_node = cluster
     client = jobs.client(head.dashboard_url)
     tag = uuid.uuid4().hex[:8]
     experiment = f"cluster-{tag}"
     config = _write_config(tmp_path, f"cluster-{tag}", experiment)
+    # The paper preset's missing encoder: the job's preflight names it before Ray or MLflow is used.
+    absent = tmp_path / "ace_encoder_pretrained.pt"
+    early = f"no-encoder-{tag}"
+    client.submit_job(entrypoint=_entrypoint(_write_config(tmp_path, early, experiment, absent),
+                                             mlflow_server.tracking_uri), submission_id=early)
+    assert _wait(client, early) == "FAILED"
+    early_logs = client.get_job_logs(early)
+    assert f"encoder.path: {absent}: no such file" in early_logs and "Traceback" not in early_logs, early_logs[-3000:]
+    assert Storage.from_uri("s3://marepo/runs").child(early).list("") == []  # no unit, nothing written
+
     submission = f"cluster-{tag}"
     client.submit_job(entrypoint=_entrypoint(config, mlflow_server.tracking_uri), submission_id=submission,
                       runtime_env={"env_vars": {FAULT_ENV: f"{HELD_UNIT}@1:after_shard_0:stop"}})
@@ -190,19 +223,19 @@ def test_pipeline_on_a_multi_node_cluster_survives_a_node_loss(cluster, mlflow_s
     assert f"ran: {', '.join(STAGES)}" in logs
     assert_pipeline_outputs(run_storage, logs)
 
-    # Every map and generate unit ran on a worker node (the head offers no CPU or GPU to tasks), and
-    # the held unit finished on another node than the one that died.
-    worker_ids = {n.node_id for n in nodes}
+    # Every map and generate unit ran on a map node (the head offers no CPU or GPU to tasks, the train
+    # node no marepo_map), and the held unit finished on another node than the one that died.
+    map_ids = {n.node_id for n in nodes if n is not train_node}
     for stage in ("map", "generate"):
         where = {key: run_storage.read_json(key)["where"]["ray_node_id"]
                  for key in run_storage.list(f"_markers/{stage}/")}
-        assert where and set(where.values()) <= worker_ids, (stage, where)
+        assert where and set(where.values()) <= map_ids, (stage, where)
     held = run_storage.read_json(f"_markers/{HELD_UNIT}.json")
     assert held["attempt"] >= 2 and held["where"]["ray_node_id"] != victim.node_id
-    # Ray Train's two workers were spread over the two live worker nodes.
-    live = {n.node_id for n in nodes if n.running()}
+    # Ray Train's two workers both ran on the train node (STRICT_PACK and marepo_train).
+    live = {n.node_id for n in nodes if n.running() and n is not train_node}
     assert replacement.node_id in live and victim.node_id not in live and len(live) == 2
-    assert _train_worker_nodes(head) == live
+    assert _train_worker_nodes(head) == {train_node.node_id}
 
     # One MLflow pipeline run, finished; credentials never in the job's runtime_env.
     mlc = MlflowClient(mlflow_server.tracking_uri)
