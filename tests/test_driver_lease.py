@@ -17,6 +17,7 @@ from pipelines.store import driver_lease
 from pipelines.store.driver_lease import LEASE_KEY, RunLocked
 from pipelines.store.status import format_status, run_status
 from pipelines.store.storage import Storage
+from pipeline_helpers import TINY, set_args, tiny_world
 
 
 @pytest.fixture
@@ -92,12 +93,11 @@ def test_a_lease_taken_over_is_detected_and_not_deleted(storage):
 
 
 def test_marepo_run_is_refused_while_another_driver_holds_the_run(tmp_path, capsys):
-    root, data = tmp_path / "runs", tmp_path / "data"
-    data.mkdir()
+    root, data = tmp_path / "runs", tiny_world()  # inputs that pass the preflight, which runs first
     storage = Storage.from_uri(root).child("demo")
     now = time.time()
     storage.write_json(LEASE_KEY, {"token": "t", "host": "elsewhere", "pid": 4321, "started": now, "heartbeat": now})
-    assert main(["run", "demo", "--set", f"run.storage={root}", "--set", f"run.dataset={data}"]) == 2
+    assert main(["run", "demo", *set_args(TINY), "--set", f"run.storage={root}", "--set", f"run.dataset={data}"]) == 2
     err = capsys.readouterr().err
     assert "pid 4321 on host 'elsewhere'" in err and "being driven by" in err
     assert not storage.exists("config.yaml")  # refused before anything was written

@@ -29,6 +29,7 @@ def test_changed_output_settings_are_refused_with_the_changed_keys(local_uri):
     # Placement may change between invocations of one run (local first, then on a cluster).
     moved = load_config("demo", ["ray.num_cpus=1", "map.num_cpus=2", "mlflow.experiment=elsewhere"])
     assert check_and_write_config(run_storage, moved, force=False) == []
+    run_storage.write_bytes("_markers/map/s00000.orig.json", b"{}")  # the run has produced something
     changed = load_config("demo", ["run.seed=7", "generate.variants=3"])
     try:
         check_and_write_config(run_storage, changed, force=False)

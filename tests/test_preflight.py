@@ -20,7 +20,7 @@ from pipelines.store.input_checks import check_inputs
 from pipelines.store.input_files import InputFileError, open_input_file
 from pipelines.store.run_config import RunConfigMismatch, check_and_write_config
 from pipelines.store.storage import Storage
-from tests.pipeline_helpers import TINY, set_args, tiny_world
+from pipeline_helpers import TINY, set_args, tiny_world
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SYNTH_ENCODER = EncoderConfig().resolved_path()
