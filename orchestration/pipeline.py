@@ -169,10 +169,12 @@ def _run_with_lease(cfg: PipelineConfig, stages: list[str], force: bool, run_sto
     precisions = cfg.resolved_precisions()
     log.info("precision on this machine (each unit records its own): %s",
              "; ".join(f"{k} {v}" for k, v in precisions.items()))
-    check_and_write_config(run_storage, cfg, force,
-                           {f"precision of {k} on the driver's machine": v for k, v in precisions.items()})
+    # A config taken without --force (the run produced nothing) still gets a new MLflow pipeline run:
+    # the old one's params describe the old settings.
+    changed = check_and_write_config(run_storage, cfg, force,
+                                     {f"precision of {k} on the driver's machine": v for k, v in precisions.items()})
     fingerprint = config_fingerprint(cfg)
-    tracking_uri, parent_run_id = tracking.open_pipeline_run(cfg, run_storage, fingerprint, force)
+    tracking_uri, parent_run_id = tracking.open_pipeline_run(cfg, run_storage, fingerprint, force or bool(changed))
     tracking.log_params(tracking.client(tracking_uri), parent_run_id,
                         {f"resolved_precision.{k}": v for k, v in precisions.items()})
     ray_handle = init_ray(cfg.ray)
