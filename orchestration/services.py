@@ -297,8 +297,10 @@ class MlflowServer(_Service):
     (Ray workers included) need only the tracking URI."""
 
     def __init__(self, backend_uri: str, artifacts_destination: str, port: int | None = None,
-                 log_dir: str | os.PathLike | None = None, start_timeout_s: float = 120.0):
+                 log_dir: str | os.PathLike | None = None, start_timeout_s: float = 120.0,
+                 extra_args: tuple[str, ...] = ()):
         self.backend_uri = backend_uri
+        self.extra_args = tuple(extra_args)  # further `mlflow server` flags, e.g. --allowed-hosts=...
         self.artifacts_destination = artifacts_destination
         self.port = port
         self.start_timeout_s = start_timeout_s
@@ -327,7 +329,7 @@ class MlflowServer(_Service):
         self.port = self.port or free_ports(1)[0]
         argv = [venv_bin("mlflow"), "server", "--host", LOOPBACK, "--port", str(self.port), "--workers", "1",
                 "--backend-store-uri", self.backend_uri, "--artifacts-destination", self.artifacts_destination,
-                "--serve-artifacts"]
+                "--serve-artifacts", *self.extra_args]
         # The job runner is an extra ~270 MiB process we never use.
         env = {**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false", "MLFLOW_DISABLE_TELEMETRY": "true"}
         self._process.spawn(argv, env)

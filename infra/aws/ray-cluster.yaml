@@ -5,8 +5,13 @@
 #   head         g4dn.2xlarge on demand: the driver and its finetune/evaluate stages (no Ray tasks: CPU/GPU 0)
 #   map workers  g5.2xlarge spot (1x A10G 24 GB, 8 vCPU), 0..16: ACE mapping (4 CPU, 1 GPU; its buffer peaks
 #                at 2 x 8.3 GB), generation (3 CPU, 0.5 GPU)
-#   train worker p3dn.24xlarge on demand (8x V100 32 GB, 96 vCPU), 0..1: the 8 Ray Train workers (7 CPU,
+#   train worker p4d.24xlarge on demand (8x A100 40 GB, 96 vCPU), 0..1: the 8 Ray Train workers (7 CPU,
 #                1 GPU each); its GPUs also hold an ACE head, should the scheduler place one there
+# Every GPU type is one the image's torch build has kernels for (infra/gpu-support.yaml). The head and the
+# train worker are on-demand instances (no InstanceMarketOptions), the map workers spot.
+# Object store: Ray's default (30 % of the node's memory, at most 200 GB, capped by /dev/shm); each node
+# type's --shm-size leaves it that whole default, so plasma is in shared memory, never on /tmp.
+# The dataset is read from the bucket (run.dataset: s3://...), through each node's dataset cache.
 # Object-store credentials come from the instance profile (IAM role); no keys in any file. Nodes use
 # private IPs only (run `ray up` from inside the VPC or over VPN). Every node type names its security
 # group, so the launcher creates none (its default group would admit SSH from 0.0.0.0/0): create one
@@ -30,13 +35,14 @@ auth:
 
 docker:
   # Based on rayproject/ray (user `ray` with passwordless sudo), as the launcher's docker runner expects.
-  image: ghcr.io/marepo-scale/marepo:0.1.0-cuda
+  # The project's image, named here once for the launcher (by digest, image@sha256:..., once pushed).
+  image: ghcr.io/marepo-scale/marepo-cuda:0.1.0
   container_name: marepo_ray
   pull_before_run: true
+  head_run_options:
+    - --shm-size=11g   # 30 % of the head's 32 GiB, with room
   run_options:
     - --ulimit nofile=65536:65536
-    - --shm-size=8g
-    - -v /data:/data:ro
     - --env AWS_DEFAULT_REGION=us-east-1
     - --env MLFLOW_DISABLE_TELEMETRY=true
     - --env RAY_USAGE_STATS_ENABLED=0
@@ -57,6 +63,8 @@ available_node_types:
     min_workers: 0
     max_workers: 16
     resources: {CPU: 8, GPU: 1}
+    docker:
+      worker_run_options: [--shm-size=11g]   # 30 % of 32 GiB, with room
     node_config:
       InstanceType: g5.2xlarge     # 1x A10G 24 GB, 8 vCPU, 32 GiB
       ImageId: ami-0REPLACE_WITH_DEEP_LEARNING_AMI
@@ -72,8 +80,10 @@ available_node_types:
     min_workers: 0
     max_workers: 1
     resources: {CPU: 96, GPU: 8}
+    docker:
+      worker_run_options: [--shm-size=220g]   # Ray's 200 GB cap, with room for NCCL
     node_config:
-      InstanceType: p3dn.24xlarge  # 8x V100 32 GB, 96 vCPU, 768 GiB
+      InstanceType: p4d.24xlarge   # 8x A100 40 GB, 96 vCPU, 1152 GiB
       ImageId: ami-0REPLACE_WITH_DEEP_LEARNING_AMI
       SecurityGroupIds: [sg-0REPLACE_WITH_VPC_ONLY_GROUP]
       IamInstanceProfile:
@@ -90,12 +100,7 @@ file_mounts_sync_continuously: false
 rsync_exclude: [".git", ".venv", "data", "runs", "mlruns", "bench_out"]
 rsync_filter: [".gitignore"]
 
-# On the host, before the container starts: the instance profile's credentials and the AMI's aws CLI
-# sync the dataset (the Map-free training scenes) from the bucket to local disk once per node; the
-# container mounts it read-only at /data.
-initialization_commands:
-  - sudo mkdir -p /data && sudo chown ubuntu /data
-  - test -d /data/mapfree || aws s3 sync --only-show-errors s3://marepo/datasets/mapfree /data/mapfree
+initialization_commands: []
 setup_commands: []
 head_setup_commands: []
 worker_setup_commands: []

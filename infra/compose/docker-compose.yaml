@@ -13,6 +13,7 @@
 #   export MAREPO_RAY_TOKEN=$(openssl rand -hex 32); echo "$MAREPO_RAY_TOKEN" > ~/.ray/auth_token
 #   marepo submit configs/demo.yaml --address http://127.0.0.1:8265 --storage s3://marepo/runs \
 #     --mlflow-uri http://mlflow:5000 --set run.dataset=/data/demo --set encoder.path=/home/ray/anaconda3/share/marepo-scale/weights/ace_encoder_synth.pt
+# Third-party images are by tag until digests are filled in (infra/images.yaml lists them).
 name: marepo
 
 services:
@@ -47,7 +48,7 @@ services:
     restart: unless-stopped
 
   mlflow:
-    image: ghcr.io/marepo-scale/marepo:0.1.0-cpu
+    image: ghcr.io/marepo-scale/marepo-cpu:0.1.0
     build: &marepo-build
       context: ../..
       dockerfile: infra/docker/Dockerfile
@@ -60,6 +61,9 @@ services:
       - --workers=2
       - --artifacts-destination=s3://mlflow/artifacts
       - --serve-artifacts
+      # Every Host header it is reached by: `mlflow:5000` from the Ray head, the published port from
+      # this host (MLflow >= 3.18 answers 403 to any other; the flag replaces its localhost default).
+      - --allowed-hosts=mlflow:5000,localhost:5000,127.0.0.1:5000
     environment:
       MLFLOW_BACKEND_STORE_URI: postgresql://mlflow:${MAREPO_PG_PASSWORD:?set MAREPO_PG_PASSWORD}@postgres:5432/mlflow
       MLFLOW_S3_ENDPOINT_URL: http://seaweedfs:8333
@@ -78,7 +82,7 @@ services:
     restart: unless-stopped
 
   ray-head:
-    image: ghcr.io/marepo-scale/marepo:0.1.0-cpu
+    image: ghcr.io/marepo-scale/marepo-cpu:0.1.0
     build: *marepo-build
     # The container's own address space: the dashboard listens on all of the container's interfaces,
     # the host publishes it on 127.0.0.1 only. Token auth as on the clusters (the token from the shell).
@@ -90,6 +94,7 @@ services:
       - --port=6379
       - --dashboard-host=0.0.0.0
       - --disable-usage-stats
+      - --object-store-memory=3000000000   # 3 GB, inside shm_size: plasma in shared memory, not /tmp
     environment:
       RAY_AUTH_MODE: token
       RAY_AUTH_TOKEN: ${MAREPO_RAY_TOKEN:?set MAREPO_RAY_TOKEN}

@@ -1,7 +1,11 @@
 # In-cluster MLflow tracking server: PostgreSQL backend (connection URI from a Secret created out of
 # band: kubectl -n marepo create secret generic marepo-mlflow-db --from-literal=uri=postgresql://...),
-# artifacts proxied to the object store through the service account's IAM role. ClusterIP only:
-# reach it with `kubectl -n marepo port-forward svc/marepo-mlflow 5000:5000`.
+# artifacts proxied to the object store through its own service account's IAM role. ClusterIP only,
+# and network-policies.yaml admits only the Ray pods and the submitter; reach the UI with
+# `kubectl -n marepo port-forward svc/marepo-mlflow 5000:5000`.
+# --allowed-hosts: MLflow (>= 3.18) answers 403 to a Host header it does not list; with the flag set,
+# its defaults (localhost, private IPs) no longer apply, so every name used to reach it is listed,
+# with the port, as clients send it (tests/test_infra.py sends each to a real `mlflow server`).
 apiVersion: apps/v1
 kind: Deployment
 metadata:
@@ -15,10 +19,15 @@ spec:
     metadata:
       labels: {app: marepo-mlflow}
     spec:
-      serviceAccountName: marepo-ray
+      serviceAccountName: marepo-mlflow
+      securityContext:
+        runAsNonRoot: true
+        runAsUser: 1000
+        runAsGroup: 100
+        seccompProfile: {type: RuntimeDefault}
       containers:
         - name: mlflow
-          image: ghcr.io/marepo-scale/marepo:0.1.0-cpu
+          image: ghcr.io/marepo-scale/marepo-cpu:0.1.0
           args:
             - mlflow
             - server
@@ -27,7 +36,12 @@ spec:
             - --workers=2
             - --artifacts-destination=s3://marepo/mlflow
             - --serve-artifacts
-            - --allowed-hosts=marepo-mlflow,marepo-mlflow.marepo.svc.cluster.local,marepo-mlflow.marepo.svc.cluster.local:5000,localhost:5000,127.0.0.1:5000
+            - --allowed-hosts=marepo-mlflow:5000,marepo-mlflow.marepo:5000,marepo-mlflow.marepo.svc:5000,marepo-mlflow.marepo.svc.cluster.local:5000,localhost:5000,127.0.0.1:5000
+          securityContext:
+            runAsNonRoot: true
+            allowPrivilegeEscalation: false
+            capabilities: {drop: [ALL]}
+            seccompProfile: {type: RuntimeDefault}
           env:
             - name: MLFLOW_BACKEND_STORE_URI
               valueFrom:
@@ -38,7 +52,7 @@ spec:
           ports:
             - {containerPort: 5000, name: http}
           readinessProbe:
-            httpGet: {path: /health, port: 5000}
+            httpGet: {path: /health, port: 5000}   # /health is exempt from the Host check
           resources:
             requests: {cpu: "1", memory: 2Gi}
             limits: {cpu: "2", memory: 4Gi}

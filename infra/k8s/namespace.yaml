@@ -1,27 +1,41 @@
-# Namespace, the pods' service account (bound to a cloud IAM role: no keys in files) and the
-# read-only dataset volume (the Map-free training scenes, mounted at /data in every Ray pod).
+# Namespace and one service account per role, each bound (EKS IRSA; GKE Workload Identity: the
+# iam.gke.io/gcp-service-account annotation) to a cloud role that grants only what that role needs;
+# no keys in any file. Replace ACCOUNT_ID. The dataset is read from the bucket by default
+# (run.dataset: s3://...); overlays/dataset-volume adds an EFS volume instead.
+# Pod Security Admission warns about and audits any pod that breaks the `restricted` profile (every
+# pod here meets it: non-root, no privilege escalation, capabilities dropped, seccomp RuntimeDefault);
+# switch `warn` to `enforce` once the KubeRay version in use is checked to inject compliant containers.
 apiVersion: v1
 kind: Namespace
 metadata:
   name: marepo
+  labels:
+    pod-security.kubernetes.io/warn: restricted
+    pod-security.kubernetes.io/audit: restricted
 ---
+# Ray head and workers: s3:GetObject/PutObject/DeleteObject/ListBucket on the marepo bucket.
 apiVersion: v1
 kind: ServiceAccount
 metadata:
   name: marepo-ray
   namespace: marepo
   annotations:
-    # EKS IRSA: the role grants s3:GetObject/PutObject/ListBucket on the marepo bucket only.
-    # Replace ACCOUNT_ID; on GKE use iam.gke.io/gcp-service-account instead.
     eks.amazonaws.com/role-arn: arn:aws:iam::ACCOUNT_ID:role/marepo-ray-s3
 ---
+# The RayJob's submitter pod: talks to the head's Jobs API only; no cloud role, no Kubernetes API token.
 apiVersion: v1
-kind: PersistentVolumeClaim
+kind: ServiceAccount
 metadata:
-  name: marepo-dataset
+  name: marepo-submitter
   namespace: marepo
-spec:
-  accessModes: [ReadOnlyMany]
-  resources:
-    requests:
-      storage: 250Gi
+automountServiceAccountToken: false
+---
+# The MLflow server: its artifact prefix s3://marepo/mlflow only.
+apiVersion: v1
+kind: ServiceAccount
+metadata:
+  name: marepo-mlflow
+  namespace: marepo
+  annotations:
+    eks.amazonaws.com/role-arn: arn:aws:iam::ACCOUNT_ID:role/marepo-mlflow-s3
+automountServiceAccountToken: false

@@ -1,14 +1,20 @@
 # KubeRay RayCluster for the paper-scale run: a head (runs the pipeline driver, the dashboard, and the
 # driver-side stages finetune/evaluate on its GPU; no Ray tasks: num-cpus/num-gpus 0) and two autoscaled
 # worker groups whose resources fit every request of the mapfree-paper preset (tests/test_infra.py):
-#   map-workers    1 GPU (24 GB), 7 CPUs: one ACE head (map: 4 CPU, 1 GPU) or two generate units (3 CPU, 0.5 GPU)
-#   train-workers  8 GPUs (32 GB), 90 CPUs: the 8 Ray Train workers (7 CPU, 1 GPU each), DDP over NCCL;
-#                  its 32 GB GPUs also hold an ACE head, should the scheduler place one there
-# Requires KubeRay >= 1.5.1 (token auth) and the NVIDIA device plugin.
-#   kubectl apply -f infra/k8s/namespace.yaml -f infra/k8s/raycluster.yaml
-# Object-store access: the pods' service account is bound to an IAM role (EKS IRSA / GKE Workload
+#   map-workers    1 GPU (A10G 24 GB), 7 CPUs, spot: one ACE head (map: 4 CPU, 1 GPU) or two generate
+#                  units (3 CPU, 0.5 GPU)
+#   train-workers  8 GPUs (A100 40 GB), 90 CPUs, on demand: the 8 Ray Train workers (7 CPU, 1 GPU each),
+#                  DDP over NCCL
+# Every GPU type here is one the image's torch build has kernels for (infra/gpu-support.yaml,
+# infra/README.md "CUDA build and GPU types"). Requires KubeRay >= 1.5.1 (token auth) and the NVIDIA
+# device plugin. Apply with `kubectl apply -k infra/k8s` (kustomization.yaml sets the images).
+# Object-store access: the Ray pods' service account is bound to an IAM role (EKS IRSA / GKE Workload
 # Identity); no keys in any file. The dashboard and GCS are reachable only inside the cluster
-# (ClusterIP); use `kubectl -n marepo port-forward svc/marepo-ray-head-svc 8265:8265` to reach them.
+# (ClusterIP, network-policies.yaml); `kubectl -n marepo port-forward svc/marepo-ray-head-svc 8265:8265`.
+# The head and the train group run on on-demand capacity and are never disrupted voluntarily
+# (disruption.yaml, karpenter.sh/do-not-disrupt); overlays/gcs-ft makes the head restartable.
+# Object store: set explicitly per group (object-store-memory, bytes) and /dev/shm sized above it, so
+# plasma is in shared memory, never on /tmp (tests/test_infra.py checks the numbers).
 apiVersion: ray.io/v1
 kind: RayCluster
 metadata:
@@ -24,21 +30,43 @@ spec:
   autoscalerOptions:
     upscalingMode: Default
     idleTimeoutSeconds: 300
+    securityContext: &container-security
+      runAsNonRoot: true
+      allowPrivilegeEscalation: false
+      capabilities: {drop: [ALL]}
+      seccompProfile: {type: RuntimeDefault}
   headGroupSpec:
     serviceType: ClusterIP
     rayStartParams:
       num-cpus: "0"             # no Ray tasks on the head: it only drives
       num-gpus: "0"             # its GPU is for the driver's own stages (finetune, evaluate)
       dashboard-host: "0.0.0.0" # inside the pod; the Service is ClusterIP, never public
+      object-store-memory: "2000000000"   # 2 GB: the driver's own objects; /dev/shm below is 3 GiB
     template:
+      metadata:
+        annotations:
+          karpenter.sh/do-not-disrupt: "true"   # the driver of a 10-day run
       spec:
         serviceAccountName: marepo-ray
+        securityContext: &pod-security
+          runAsNonRoot: true
+          runAsUser: 1000   # the image's `ray` user
+          runAsGroup: 100
+          fsGroup: 100
+          seccompProfile: {type: RuntimeDefault}
         nodeSelector: {node.kubernetes.io/instance-type: g4dn.2xlarge}   # 8 vCPU, 32 GiB, 1x T4 16 GB
+        affinity: &on-demand
+          nodeAffinity:
+            requiredDuringSchedulingIgnoredDuringExecution:
+              nodeSelectorTerms:   # either term: Karpenter node pools or EKS managed node groups
+                - matchExpressions: [{key: karpenter.sh/capacity-type, operator: In, values: [on-demand]}]
+                - matchExpressions: [{key: eks.amazonaws.com/capacityType, operator: In, values: [ON_DEMAND]}]
         tolerations:
           - {key: nvidia.com/gpu, operator: Exists, effect: NoSchedule}
         containers:
           - name: ray-head
-            image: ghcr.io/marepo-scale/marepo:0.1.0-cuda
+            image: ghcr.io/marepo-scale/marepo-cuda:0.1.0
+            securityContext: *container-security
             resources:
               requests: {cpu: "4", memory: 16Gi, nvidia.com/gpu: "1"}
               limits: {cpu: "4", memory: 16Gi, nvidia.com/gpu: "1"}
@@ -51,61 +79,73 @@ spec:
               - {name: MLFLOW_DISABLE_TELEMETRY, value: "true"}
               - {name: RAY_USAGE_STATS_ENABLED, value: "0"}
             volumeMounts:
-              - {name: dataset, mountPath: /data, readOnly: true}
+              - {name: dshm, mountPath: /dev/shm}
         volumes:
-          - name: dataset
-            persistentVolumeClaim: {claimName: marepo-dataset, readOnly: true}
+          - name: dshm   # Ray's object store lives here (the container default is 64 MiB)
+            emptyDir: {medium: Memory, sizeLimit: 3Gi}
   workerGroupSpecs:
     - groupName: map-workers
       replicas: 0
       minReplicas: 0
       maxReplicas: 16
-      rayStartParams: {}
+      rayStartParams:
+        object-store-memory: "8000000000"   # 8 GB; /dev/shm below is 9 GiB
       template:
         spec:
           serviceAccountName: marepo-ray
+          automountServiceAccountToken: false   # workers do not call the Kubernetes API
+          securityContext: *pod-security
           # The ACE buffer peaks at 2 x 8.3 GB while it is assembled: a 24 GB GPU per head.
           nodeSelector: {node.kubernetes.io/instance-type: g5.2xlarge}   # 8 vCPU, 32 GiB, 1x A10G 24 GB
+          affinity:   # spot preferred: units are idempotent and short, a preempted one is redone alone
+            nodeAffinity:
+              preferredDuringSchedulingIgnoredDuringExecution:
+                - weight: 100
+                  preference:
+                    matchExpressions: [{key: karpenter.sh/capacity-type, operator: In, values: [spot]}]
           tolerations:
             - {key: nvidia.com/gpu, operator: Exists, effect: NoSchedule}
           containers:
             - name: ray-worker
-              image: ghcr.io/marepo-scale/marepo:0.1.0-cuda
+              image: ghcr.io/marepo-scale/marepo-cuda:0.1.0
+              securityContext: *container-security
               resources:
                 requests: {cpu: "7", memory: 28Gi, nvidia.com/gpu: "1"}
                 limits: {cpu: "7", memory: 28Gi, nvidia.com/gpu: "1"}
               env: *marepo-env
               volumeMounts:
-                - {name: dataset, mountPath: /data, readOnly: true}
                 - {name: dshm, mountPath: /dev/shm}
           volumes:
-            - name: dataset
-              persistentVolumeClaim: {claimName: marepo-dataset, readOnly: true}
             - name: dshm   # Ray's object store needs more shared memory than the 64 MiB default
-              emptyDir: {medium: Memory, sizeLimit: 8Gi}
+              emptyDir: {medium: Memory, sizeLimit: 9Gi}
     - groupName: train-workers
       replicas: 0
       minReplicas: 0
       maxReplicas: 1
-      rayStartParams: {}
+      rayStartParams:
+        object-store-memory: "48000000000"   # 48 GB; /dev/shm below is 64 GiB (the rest for NCCL)
       template:
+        metadata:
+          annotations:
+            karpenter.sh/do-not-disrupt: "true"   # a consolidation would cost a checkpoint interval
         spec:
           serviceAccountName: marepo-ray
-          nodeSelector: {node.kubernetes.io/instance-type: p3dn.24xlarge} # 96 vCPU, 768 GiB, 8x V100 32 GB
+          automountServiceAccountToken: false
+          securityContext: *pod-security
+          nodeSelector: {node.kubernetes.io/instance-type: p4d.24xlarge} # 96 vCPU, 1152 GiB, 8x A100 40 GB
+          affinity: *on-demand
           tolerations:
             - {key: nvidia.com/gpu, operator: Exists, effect: NoSchedule}
           containers:
             - name: ray-worker
-              image: ghcr.io/marepo-scale/marepo:0.1.0-cuda
+              image: ghcr.io/marepo-scale/marepo-cuda:0.1.0
+              securityContext: *container-security
               resources:
                 requests: {cpu: "90", memory: 700Gi, nvidia.com/gpu: "8"}
                 limits: {cpu: "90", memory: 700Gi, nvidia.com/gpu: "8"}
               env: *marepo-env
               volumeMounts:
-                - {name: dataset, mountPath: /data, readOnly: true}
                 - {name: dshm, mountPath: /dev/shm}
           volumes:
-            - name: dataset
-              persistentVolumeClaim: {claimName: marepo-dataset, readOnly: true}
             - name: dshm   # NCCL between the 8 DDP workers and Ray's object store use shared memory
               emptyDir: {medium: Memory, sizeLimit: 64Gi}

@@ -7,8 +7,10 @@ run:
   storage: s3://marepo/runs
   # The official extraction's training split (mapfree/train/sXXXXX): scenes 0-459 are mapped in both
   # directions; the paper trains on 450 of them, 0-459 without 200-209, which validate the regressor
-  # (train.val_scenes: their shards are held out of training).
-  dataset: /data/mapfree/train
+  # (train.val_scenes: their shards are held out of training). On the bucket, uploaded with
+  # `marepo datasets upload`; each node reads it through its dataset cache (infra/overlays/dataset-volume
+  # mounts an EFS copy at /data instead and sets run.dataset=/data/mapfree/train).
+  dataset: s3://marepo/datasets/mapfree/train
   layout: mapfree
   train_scenes: [
     s00000, s00001, s00002, s00003, s00004, s00005, s00006, s00007, s00008, s00009,
@@ -99,7 +101,7 @@ regressor:  # the paper model and the reference training settings of the officia
     finetune_epochs: 2
     finetune_batch_size: 8
 # Resources: every request below fits the worker groups of infra/ (tests/test_infra.py checks it):
-# the map group's nodes have 1 GPU of 24 GB and 7 usable CPUs, the training group's node 8 GPUs of 32 GB and
+# the map group's nodes have 1 GPU of 24 GB and 7 usable CPUs, the training group's node 8 GPUs of 40 GB and
 # 90 CPUs. Devices are `auto`: CUDA wherever Ray granted a GPU, the CPU otherwise.
 map:  # 900 heads; one ACE training per GPU (its 8M-entry buffer, 8.3 GB, peaks at twice that while assembled)
   num_cpus: 4
@@ -123,7 +125,11 @@ train:  # 8 GPUs, DDP over NCCL, 8 samples per GPU; validation and checkpoints a
   val_every_epochs: 5
   checkpoint_every_epochs: 1
   num_to_keep: 3
-  max_failures: 3
+  # Worker-group failures Ray Train absorbs over the whole run; each resumes from the last checkpoint
+  # (at most one epoch lost: ~0.8 h on 8 A100, ~1.6 h on 8 V100). 5-10 days on on-demand nodes see a
+  # few node or GPU faults (Xid errors, instance retirements); 20 allows two a day with room and costs
+  # at most ~20 h; beyond that the fault is systematic, and the run is better stopped than retried.
+  max_failures: 20
 finetune:  # marepo_S, in the driver (on the head's GPU)
   device: auto
 evaluate:  # in the driver (on the head's GPU)

@@ -1,0 +1,99 @@
+# Redis for the GCS: append-only file on a ReadWriteOnce volume (EBS gp3), one replica, reachable
+# only from the Ray head.
+apiVersion: v1
+kind: ServiceAccount
+metadata:
+  name: marepo-redis
+  namespace: marepo
+automountServiceAccountToken: false
+---
+apiVersion: v1
+kind: PersistentVolumeClaim
+metadata:
+  name: marepo-redis
+  namespace: marepo
+spec:
+  accessModes: [ReadWriteOnce]
+  storageClassName: gp3
+  resources:
+    requests: {storage: 10Gi}
+---
+apiVersion: apps/v1
+kind: Deployment
+metadata:
+  name: marepo-redis
+  namespace: marepo
+spec:
+  replicas: 1
+  strategy: {type: Recreate}   # one writer of the append-only file at a time
+  selector:
+    matchLabels: {app: marepo-redis}
+  template:
+    metadata:
+      labels: {app: marepo-redis}
+      annotations:
+        karpenter.sh/do-not-disrupt: "true"
+    spec:
+      serviceAccountName: marepo-redis
+      securityContext:
+        runAsNonRoot: true
+        runAsUser: 999   # the image's `redis` user
+        runAsGroup: 999
+        fsGroup: 999
+        seccompProfile: {type: RuntimeDefault}
+      affinity:
+        nodeAffinity:
+          requiredDuringSchedulingIgnoredDuringExecution:
+            nodeSelectorTerms:
+              - matchExpressions: [{key: karpenter.sh/capacity-type, operator: In, values: [on-demand]}]
+              - matchExpressions: [{key: eks.amazonaws.com/capacityType, operator: In, values: [ON_DEMAND]}]
+      containers:
+        - name: redis
+          image: redis
+          args: ["--appendonly", "yes", "--dir", "/data", "--requirepass", "$(REDIS_PASSWORD)"]
+          env:
+            - name: REDIS_PASSWORD
+              valueFrom:
+                secretKeyRef: {name: marepo-redis, key: password}
+          securityContext:
+            runAsNonRoot: true
+            allowPrivilegeEscalation: false
+            capabilities: {drop: [ALL]}
+            seccompProfile: {type: RuntimeDefault}
+          ports:
+            - {containerPort: 6379, name: redis}
+          resources:
+            requests: {cpu: 500m, memory: 1Gi}
+            limits: {cpu: "1", memory: 2Gi}
+          volumeMounts:
+            - {name: data, mountPath: /data}
+      volumes:
+        - name: data
+          persistentVolumeClaim: {claimName: marepo-redis}
+---
+apiVersion: v1
+kind: Service
+metadata:
+  name: marepo-redis
+  namespace: marepo
+spec:
+  type: ClusterIP
+  selector: {app: marepo-redis}
+  ports:
+    - {name: redis, port: 6379, targetPort: 6379}
+---
+apiVersion: networking.k8s.io/v1
+kind: NetworkPolicy
+metadata:
+  name: marepo-redis
+  namespace: marepo
+spec:
+  podSelector:
+    matchLabels: {app: marepo-redis}
+  policyTypes: [Ingress]
+  ingress:
+    - from:
+        - podSelector:
+            matchLabels: {ray.io/cluster: marepo-ray, ray.io/node-type: head}
+      ports:
+        - {protocol: TCP, port: 6379}
