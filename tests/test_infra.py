@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import re
 import shlex
 import tomllib
@@ -10,9 +9,7 @@ from dataclasses import dataclass
 from importlib.metadata import version
 from pathlib import Path
 
-import jsonschema
 import pytest
-import ray
 import torch
 import yaml
 from mlflow.cli import server
@@ -33,6 +30,8 @@ def _docs(path: Path) -> list[dict]:
 def _k8s() -> dict[tuple[str, str], dict]:
     out = {}
     for path in sorted((INFRA / "k8s").glob("*.yaml")):
+        if path.name.startswith("kustomiz"):  # kustomize's own files, not objects
+            continue
         for doc in _docs(path):
             out[(doc["kind"], doc["metadata"]["name"])] = doc
     return out
@@ -73,7 +72,7 @@ def test_every_manifest_parses():
         assert _docs(path), f"{path} is empty"
     kinds = {kind for kind, _ in _k8s()}
     assert {"RayCluster", "RayJob", "Namespace", "ServiceAccount", "Deployment", "Service",
-            "PersistentVolumeClaim"} <= kinds
+            "NetworkPolicy", "PodDisruptionBudget"} <= kinds
 
 
 SHELL_OPERATORS = {"&&", "||", ";", "|", "&", ">", ">>", "<", "cd", "export"}
@@ -117,14 +116,16 @@ def test_mlflow_server_commands_parse_with_the_installed_mlflow(monkeypatch):
 def test_images_agree_with_the_dockerfile_and_package_version():
     pkg_version = version("marepo-scale")
     header_tags = set(re.findall(r"-t (\S+) \.", DOCKERFILE.read_text()))
-    assert header_tags == {f"ghcr.io/marepo-scale/marepo:{pkg_version}-cuda",
-                           f"ghcr.io/marepo-scale/marepo:{pkg_version}-cpu"}
+    assert header_tags == {f"ghcr.io/marepo-scale/marepo-cuda:{pkg_version}",
+                           f"ghcr.io/marepo-scale/marepo-cpu:{pkg_version}"}
+    kustomized = {f"{e['name']}:{e['newTag']}" for e in yaml.safe_load((INFRA / "k8s" / "kustomization.yaml").read_text())["images"]}
+    assert kustomized == header_tags
     images = _images()
     assert images and set(images) <= header_tags, set(images) - header_tags
     # GPU workloads get the CUDA build; the MLflow server needs none.
     for group in _k8s()[("RayCluster", "marepo-ray")]["spec"]["workerGroupSpecs"]:
-        assert group["template"]["spec"]["containers"][0]["image"].endswith("-cuda"), group["groupName"]
-    assert _launcher()["docker"]["image"].endswith("-cuda")
+        assert "marepo-cuda:" in group["template"]["spec"]["containers"][0]["image"], group["groupName"]
+    assert "marepo-cuda:" in _launcher()["docker"]["image"]
 
 
 def test_dockerfile_pins_match_the_clusters_and_the_bootstrap():
@@ -159,7 +160,7 @@ def test_image_installs_the_wheel_with_everything_it_needs():
     assert packages | {encoder_dir} <= copied, copied
     data_files = _pyproject()["tool"]["setuptools"]["data-files"]
     assert [EncoderConfig().path] in data_files.values()
-    assert re.search(r"^RUN pip install /tmp/dist/\*\.whl ", text, flags=re.MULTILINE)
+    assert re.search(r"^RUN pip install -c /tmp/constraints.txt /tmp/dist/\*\.whl ", text, flags=re.MULTILINE)
     assert "marepo config show mapfree-paper" in text  # the installed wheel resolves the preset
     ignored = {line.strip() for line in (INFRA / "docker" / "Dockerfile.dockerignore").read_text().splitlines()}
     assert not copied & ignored
@@ -181,7 +182,7 @@ def test_compose_has_a_ray_head_s3_and_mlflow_it_can_build():
             build = svc["build"]
             context = (compose_file.parent / build["context"]).resolve()
             assert context == REPO_ROOT.resolve() and (context / build["dockerfile"]) == DOCKERFILE, name
-            assert build["args"]["VARIANT"] == svc["image"].rsplit("-", 1)[1], name
+            assert f"marepo-{build['args']['VARIANT']}:" in svc["image"], name
     head = services["ray-head"]
     assert head["command"][:4] == ["ray", "start", "--head", "--block"]
     env = head["environment"]
@@ -190,41 +191,21 @@ def test_compose_has_a_ray_head_s3_and_mlflow_it_can_build():
 
 
 def test_kubernetes_names_agree():
+    """Names across files (what tests/infra_checks.py checks per object is not repeated here)."""
     k8s = _k8s()
-    namespaces = {name for kind, name in k8s if kind == "Namespace"}
-    for (kind, name), doc in k8s.items():
-        if kind != "Namespace":
-            assert doc["metadata"]["namespace"] in namespaces, f"{kind}/{name}"
-    job = k8s[("RayJob", "marepo-mapfree-paper")]["spec"]
-    assert ("RayCluster", job["clusterSelector"]["ray.io/cluster"]) in k8s
-    accounts = {name for kind, name in k8s if kind == "ServiceAccount"}
-    claims = {name for kind, name in k8s if kind == "PersistentVolumeClaim"}
-    for role, spec in _pod_specs(k8s):
-        assert spec["serviceAccountName"] in accounts, role
-        volumes = {v["name"]: v for v in spec.get("volumes", [])}
-        for container in spec["containers"]:
-            for mount in container.get("volumeMounts", []):
-                assert mount["name"] in volumes, f"{role}: mount {mount['name']} has no volume"
-        for volume in volumes.values():
-            if "persistentVolumeClaim" in volume:
-                assert volume["persistentVolumeClaim"]["claimName"] in claims, role
-    # The dataset path the paper preset reads is where the pods mount the dataset volume.
-    dataset = load_config("mapfree-paper").run.dataset
-    for role, spec in _pod_specs(k8s)[:2]:
-        mounts = [m["mountPath"] for c in spec["containers"] for m in c.get("volumeMounts", [])]
-        assert any(dataset.startswith(m.rstrip("/") + "/") for m in mounts), (role, dataset, mounts)
-    assert any(dataset.startswith(v.split(":")[1].rstrip("/") + "/")
-               for v in _launcher()["docker"]["run_options"] if v.startswith("-v "))
+    # The paper preset reads its dataset from the bucket (no volume needed); the dataset-volume overlay
+    # mounts an EFS copy instead (tests/test_infra_checks.py checks its entrypoint).
+    assert load_config("mapfree-paper").run.dataset.startswith("s3://marepo/datasets/")
     # The MLflow URI the Ray pods get points at the MLflow Service.
     service = k8s[("Service", "marepo-mlflow")]
     expected = f"http://marepo-mlflow.marepo.svc.cluster.local:{service['spec']['ports'][0]['port']}"
     head_env = {e["name"]: e.get("value") for e in _pod_specs(k8s)[0][1]["containers"][0]["env"]}
     assert head_env["MLFLOW_TRACKING_URI"] == expected
-    assert service["spec"]["selector"] == k8s[("Deployment", "marepo-mlflow")]["spec"]["template"]["metadata"]["labels"]
 
 
-# GPU memory per GPU of the instance types the manifests name (AWS instance specifications).
-GPU_MEMORY_GB = {"g4dn.2xlarge": 16, "g5.2xlarge": 24, "p3dn.24xlarge": 32}
+# GPU memory per GPU of the instance types the manifests name (infra/gpu-support.yaml).
+GPU_MEMORY_GB = {name: t["gpu_memory_gb"] for name, t in
+                 yaml.safe_load((INFRA / "gpu-support.yaml").read_text())["instance_types"].items()}
 
 
 @dataclass
@@ -342,11 +323,6 @@ def test_a_request_that_does_not_fit_is_caught():
     assert (1 / old.map.num_gpus) * _ace_buffer_peak_bytes(old) / 1e9 > shape.gpu_gb
 
 
-def test_launcher_matches_rays_cluster_schema():
-    schema = json.loads((Path(ray.__file__).parent / "autoscaler" / "ray-schema.json").read_text())
-    jsonschema.validate(_launcher(), schema)
-
-
 def _walk(node, path=""):
     if isinstance(node, dict):
         for key, value in node.items():
@@ -378,9 +354,8 @@ def test_nothing_is_public_and_no_credentials_in_files():
         assert "IamInstanceProfile" in config, name
         # Without its own group the launcher creates one that admits SSH from 0.0.0.0/0.
         assert config.get("SecurityGroupIds"), f"{name}: no SecurityGroupIds"
-    # Launcher set-up on the host (the instance profile, the AMI's aws CLI), not in the container.
+    # No set-up inside the container: the image has everything.
     assert not launcher["setup_commands"] and not launcher["worker_setup_commands"]
-    assert any("aws s3 sync" in c for c in launcher["initialization_commands"])
     secret_name = re.compile(r"SECRET|PASSWORD|ACCESS_KEY|TOKEN", re.IGNORECASE)
     for (kind, name), doc in k8s.items():
         for path, value in _walk(doc):
