@@ -129,16 +129,22 @@ def _held_unit_node(run_storage) -> str | None:
     return record.get("ray_node_id") if _process_state(record["pid"]) == "T" else None
 
 
+LOCAL_OBJECT_STORE_BYTES = 300_000_000  # four local nodes in this machine's memory
+
+
 def worker_group_args(group_name: str) -> list[str]:
     """``ray start`` arguments of a node of the manifest's worker group: its GPUs (the container's
-    ``nvidia.com/gpu`` limit), its ``rayStartParams`` resources and the group's name as a node label.
-    Its CPUs are not taken (this machine has two cores): the caller gives ``--num-cpus``."""
+    ``nvidia.com/gpu`` limit), its ``rayStartParams`` resources and object store (at most
+    LOCAL_OBJECT_STORE_BYTES) and the group's name as a node label. Its CPUs are not taken (this machine
+    has two cores): the caller gives ``--num-cpus``."""
     spec = yaml.safe_load(RAYCLUSTER.read_text())["spec"]
     (group,) = [g for g in spec["workerGroupSpecs"] if g["groupName"] == group_name]
     (container,) = group["template"]["spec"]["containers"]
     params = dict(group["rayStartParams"])
     args = [f"--num-gpus={container['resources']['limits'].get('nvidia.com/gpu', '0')}",
             f"--labels={json.dumps({LABEL: group_name})}"]
+    if "object-store-memory" in params:  # GBs in the manifest; scaled down to this machine's memory
+        args.append(f"--object-store-memory={min(int(params.pop('object-store-memory')), LOCAL_OBJECT_STORE_BYTES)}")
     if "resources" in params:
         # KubeRay passes the value to `ray start --resources=` as written: a quoted JSON string.
         args.append(f"--resources={json.dumps(json.loads(json.loads(params.pop('resources'))))}")
