@@ -13,7 +13,7 @@ import torch
 from marepo.ace.buffer import AugmentConfig, cell_mask, color_jitter, rotate_about_principal_point
 from marepo.ace.mapping import MappingConfig, make_optimizer, reprojection_loss, soft_clamp
 from marepo.config import ConfigError, from_dict
-from marepo.device import autocast, pick_device, uses_grad_scaler
+from marepo.device import autocast, native_bf16, pick_device, uses_grad_scaler
 from marepo.geometry import invert_pose, make_K, make_pose, project_points, rotation_z_33
 
 
@@ -119,7 +119,8 @@ def test_config_validation_and_device_helpers():
     cpu = pick_device("cpu")
     with autocast(cpu, "auto"):
         x = torch.ones(2, 2) @ torch.ones(2, 2)
-    assert x.dtype == torch.float32  # "auto" (the reference's fp16 AMP on a GPU) stays exact fp32 on a CPU
+    # "auto" (the reference's fp16 AMP on a GPU) is bf16 on a CPU with native bf16, exact fp32 on others
+    assert x.dtype == (torch.bfloat16 if native_bf16()["native"] else torch.float32)
     with autocast(cpu, "bf16"):
         x = torch.ones(2, 2) @ torch.ones(2, 2)
     assert x.dtype == torch.bfloat16
