@@ -47,7 +47,12 @@ def test_submit_runs_the_pipeline_and_resubmitting_resumes_it(ray_head, tmp_path
     # While it runs, a resubmission reports the running attempt instead of starting a second driver.
     assert main(argv) == 0
     assert f"{base}: attempt 1 of run 'demo' is already" in capsys.readouterr().out
-    # Status reads storage only, so it works while the job runs.
+    # Status reads storage only, so it works while the job runs (once the job has written the run's
+    # config: before that there is no run to show, which status says with exit code 2).
+    deadline = time.monotonic() + JOB_DEADLINE_S
+    while not (storage / "demo" / "config.yaml").exists():
+        assert time.monotonic() < deadline and jobs.job_status(address, base) not in ("FAILED", "STOPPED")
+        time.sleep(0.5)
     assert main(["status", "demo", *set_args(overrides), "--storage", str(storage), "--json"]) == 0
     assert [st["stage"] for st in json.loads(capsys.readouterr().out)["stages"]] == list(STAGES)
     status = _wait(address, base)

@@ -36,7 +36,7 @@ def test_paper_preset_names_the_missing_encoder(capsys):
     assert main(["preflight", "mapfree-paper", "--set", "ray.address=''"]) == 1
     out = capsys.readouterr().out
     assert "encoder.path: " in out and "ace_encoder_pretrained.pt: no such file" in out
-    assert "run.dataset: /data/mapfree/train: no such folder" in out
+    assert "run.dataset: s3://marepo/datasets/mapfree/train" in out  # the preset reads the bucket
     assert "run.eval_datasets 7scenes: /data/ace/datasets: no such folder" in out
 
 

@@ -68,8 +68,11 @@ class DatasetSource:
     """A dataset root and its listing (taken once, when first needed)."""
 
     def __init__(self, uri: str, layout: str, split: str = ""):
-        self.uri, self.layout, self.split = str(uri), layout, split
-        self.storage = Storage.from_uri(self.uri)
+        self.layout, self.split = layout, split
+        self.storage = Storage.from_uri(str(uri))
+        # The storage's own URI: a relative folder made absolute here, on the driver, for the units that
+        # read it in workers whose working directory is another.
+        self.uri = self.storage.uri
 
     @cached_property
     def listing(self) -> dict[str, ObjectInfo]:
