@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -170,7 +171,9 @@ def test_eval_datasets_are_checked():
     cfg = load_config("demo", ["run.eval_datasets=[{name: 7scenes, path: /d, scenes: [7scenes_chess]}]"])
     datasets = RunDatasets(cfg.run)  # a scene is read from the dataset that names it
     assert (datasets.of_scene("7scenes_chess").uri, datasets.of_scene("7scenes_chess").layout) == ("/d", "dsac")
-    assert (datasets.of_scene("s00004").uri, datasets.of_scene("s00004").layout) == (cfg.run.dataset, "mapfree")
+    # A relative run.dataset is made absolute on the driver (the workers' working directory is another).
+    assert (datasets.of_scene("s00004").uri, datasets.of_scene("s00004").layout) == (
+        os.path.abspath(cfg.run.dataset), "mapfree")
 
 
 def test_presets_with_scenes_to_spare_validate_on_held_out_training_scenes():
