@@ -142,12 +142,18 @@ class PipelineConfig:
     def resolved_precisions(self) -> dict[str, str]:
         """What each network component's ``precision`` means on this machine's device for it (``auto``
         depends on the CPU: :func:`marepo.device.resolve_precision`); units on other machines record their own."""
-        return {"mapping": describe_precision(self.mapping.precision, pick_device(self.map.device)),
-                "generate": describe_precision(self.generate.precision, pick_device(self.generate.device)),
-                "regressor": describe_precision(self.regressor.precision,
-                                                torch.device("cuda" if self.train.use_gpu else "cpu")),
-                "evaluate": describe_precision(self.evaluate.precision, pick_device(self.evaluate.device),
+        return {"mapping": describe_precision(self.mapping.precision, _device_kind(self.map.device)),
+                "generate": describe_precision(self.generate.precision, _device_kind(self.generate.device)),
+                "regressor": describe_precision(self.regressor.precision, _device_kind("cuda" if self.train.use_gpu
+                                                                                       else "cpu")),
+                "evaluate": describe_precision(self.evaluate.precision, _device_kind(self.evaluate.device),
                                                cuda_auto="fp32")}
+
+
+def _device_kind(name: str) -> torch.device:
+    """The device a component's ``device`` setting names, without requiring it here: a driver without a GPU
+    describes the precision of GPU workers too (``auto``: this machine's choice)."""
+    return pick_device("auto") if name == "auto" else torch.device("cuda" if name.startswith("cuda") else "cpu")
 
 
 def preset_path(name_or_path: str) -> Path:

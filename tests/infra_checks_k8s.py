@@ -10,7 +10,7 @@ from pathlib import Path
 
 import jsonschema
 
-from infra_model import Manifests, Pod, pods, quantity
+from infra_model import Pod, pods, quantity
 
 SCHEMAS = Path(__file__).parent / "schemas"
 API_VERSIONS = {
