@@ -2,7 +2,7 @@
 
 Every component that runs a network has a ``precision`` setting:
 
-* ``fp32``: exact float32 (the default of the regressor, generation and evaluation);
+* ``fp32``: exact float32 (the default of regressor training and generation);
 * ``bf16``: bfloat16 autocast on CPU or CUDA, parameters stay float32 (master weights), no loss scaling;
 * ``fp16``: float16 autocast with a GradScaler where it trains; CUDA only;
 * ``auto`` (:func:`resolve_precision`): on a CPU, bf16 where it has native bf16 matrix units and fp32
