@@ -7,8 +7,10 @@ Scene ``i`` of the demo world (``configs/demo.yaml``: 180x240 frames, seed 0) is
 ``--world`` (default ``bench_out/ace_demo_world/``; another folder for other ``synth`` settings); a
 head is trained with the demo preset's head, mapping and preprocessing settings (``--set`` overrides
 them), then :func:`marepo.ace.quality.head_quality` relocalises every ``--every``-th query frame with
-the demo RANSAC. Prints a table (median error, strict-threshold percentages, mapping inlier ratio,
-CPU and wall seconds) and writes ``--out`` (default ``bench_out/ace_demo.json``). The thresholds of
+the demo RANSAC, and :func:`pipelines.stages.analysis.query_coordinate_error` measures the head's scene
+coordinates on the query frames against the rendered depth's. Prints a table (median error,
+strict-threshold percentages, mapping inlier ratio, the coordinates' median error and share within
+10 cm, CPU and wall seconds) and writes ``--out`` (default ``bench_out/ace_demo.json``). The thresholds of
 ``tests/test_ace_mapping.py`` are set from its output.
 """
 
@@ -30,6 +32,8 @@ from marepo.datasets import read_scene
 from marepo.image import orient_scene
 from marepo.datasets.synth import generate_scene
 from pipelines.config import load_config
+from pipelines.stages.analysis import query_coordinate_error
+from pipelines.stages.evaluate import head_coordinates
 
 CPU = torch.device("cpu")
 
@@ -43,7 +47,9 @@ def map_and_relocalise(cfg, encoder, root: Path, index: int, every: int) -> dict
     wall = time.perf_counter()
     report = head_quality(head, encoder, scene.scans[0].frames, scene.scans[1].frames[::every], cfg.preprocess,
                           cfg.ransac, CPU, QualityThresholds())
-    return {"scene": scene.scene_id, "train_cpu_s": train_cpu_s, "train_wall_s": train_wall_s,
+    coordinates = query_coordinate_error(cfg, head_coordinates(head.eval(), encoder.eval(), cfg, CPU),
+                                         scene.scans[1].frames[::every], CPU)
+    return {"coordinates": coordinates, "scene": scene.scene_id, "train_cpu_s": train_cpu_s, "train_wall_s": train_wall_s,
             "quality_wall_s": time.perf_counter() - wall, "buffer": stats.get("buffer"),
             **{k: v for k, v in report.items() if k not in ("problems",)}}
 
@@ -67,12 +73,19 @@ def main() -> None:
                for i in args.scenes.split(",")]
     print(f"encoder {encoder_path}; overrides {args.overrides or 'none'}; {args.threads} threads")
     print(f"{'scene':8} {'median t':>9} {'median r':>9} {'10cm/5d':>8} {'50cm/5d':>8} {'inliers':>8} "
-          f"{'train cpu s':>11} {'train wall s':>12}")
+          f"{'sc median':>9} {'sc <10cm':>8} {'train cpu s':>11} {'train wall s':>12}")
     for r in results:
         pct = r.get("pct", {})
         print(f"{r['scene']:8} {r['median_t_m']:8.3f}m {r['median_r_deg']:8.2f}d {pct.get('10cm5deg', float('nan')):8.1f} "
-              f"{pct.get('50cm5deg', float('nan')):8.1f} {r['inlier_ratio']:8.3f} {r['train_cpu_s']:11.1f} "
+              f"{pct.get('50cm5deg', float('nan')):8.1f} {r['inlier_ratio']:8.3f} {r['coordinates']['median_m']:8.3f}m "
+              f"{100 * r['coordinates']['within']['0.1']:7.1f}% {r['train_cpu_s']:11.1f} "
               f"{r['train_wall_s']:12.1f}")
+    if len(results) > 1:
+        mean = {k: sum(f(r) for r in results) / len(results) for k, f in (
+            ("t", lambda r: r["median_t_m"]), ("r", lambda r: r["median_r_deg"]),
+            ("sc", lambda r: r["coordinates"]["median_m"]), ("sc10", lambda r: r["coordinates"]["within"]["0.1"]))}
+        print(f"{'mean':8} {mean['t']:8.3f}m {mean['r']:8.2f}d {'':8} {'':8} {'':8} {mean['sc']:8.3f}m "
+              f"{100 * mean['sc10']:7.1f}%")
     meta = {"encoder": encoder_path, "overrides": args.overrides, "threads": args.threads, "every": args.every,
             "machine": platform.machine(), "time": time.time()}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
