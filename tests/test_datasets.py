@@ -132,7 +132,10 @@ def test_missing_intrinsics_line(mapfree_scene):
     intrinsics = mapfree_scene / "intrinsics.txt"
     lines = intrinsics.read_text().splitlines()
     intrinsics.write_text("\n".join(lines[:-1]) + "\n")
-    assert_problem(problems_of(mapfree_scene), intrinsics, None, "no intrinsics line for seq1/frame_00002.jpg")
+    problems = problems_of(mapfree_scene)
+    assert_problem(problems, intrinsics, None, "no intrinsics line for seq1/frame_00002.jpg (listed at poses.txt:")
+    # One problem for the one missing line (not one for the image on disk and another for the pose line).
+    assert len(problems) == 1, "\n".join(map(str, problems))
 
 
 def test_malformed_number(mapfree_scene):
@@ -233,7 +236,17 @@ def test_dataset_error_survives_pickling(mapfree_scene):
 
 def test_missing_poses_file(mapfree_scene):
     (mapfree_scene / "poses.txt").unlink()
-    assert_problem(problems_of(mapfree_scene), mapfree_scene / "poses.txt", None, "missing poses.txt")
+    problems = problems_of(mapfree_scene)
+    assert_problem(problems, mapfree_scene / "poses.txt", None, "missing poses.txt")
+    assert len(problems) == 1, "\n".join(map(str, problems))  # no frame or scan repeats it
+
+
+@pytest.mark.parametrize("content", ["", "# frame_path qw qx qy qz tx ty tz\n\n"])
+def test_empty_poses_file_is_one_problem(mapfree_scene, content):
+    (mapfree_scene / "poses.txt").write_text(content)
+    problems = problems_of(mapfree_scene)
+    assert_problem(problems, mapfree_scene / "poses.txt", None, "empty: expected one line 'frame_path qw")
+    assert len(problems) == 1, "\n".join(map(str, problems))  # not one line per frame and scan
 
 
 # ---- DSAC* bad inputs --------------------------------------------------------------------------------

@@ -98,19 +98,23 @@ def write_metadata(scene: Scene) -> None:
 
 
 def _records(path: Path, n_values: int, what: str, problems: list[Problem],
-             rejected: set[str]) -> dict[str, tuple[int, np.ndarray]]:
+             rejected: set[str]) -> dict[str, tuple[int, np.ndarray]] | None:
     """``frame_path -> (line number, values)`` of a per-frame text file; problems for every bad line,
     whose frame path (when it has one) goes into ``rejected``: its problem is the root cause, the
-    frame's missing record in this file is a follow-on that is not reported again."""
+    frame's missing record in this file is a follow-on that is not reported again. ``None`` (with one
+    problem) for a file that is missing or has no record line: no frame of the scene can be read."""
     out: dict[str, tuple[int, np.ndarray]] = {}
     bad: set[str] = set()
     if not path.is_file():
         problems.append(Problem(str(path), None, f"missing {path.name}"))
-        return out
-    for lineno, raw in enumerate(path.read_text().splitlines(), start=1):
-        text = raw.strip()
-        if not text or text.startswith("#"):
-            continue
+        return None
+    lines = [(lineno, raw.strip()) for lineno, raw in enumerate(path.read_text().splitlines(), start=1)
+             if raw.strip() and not raw.strip().startswith("#")]
+    if not lines:
+        problems.append(Problem(str(path), None, "empty: expected one line "
+                                                 f"'frame_path {what}' per frame, found none"))
+        return None
+    for lineno, text in lines:
         tokens = text.split()
         bad.add(tokens[0])  # taken back below if a valid line of this file has it
         if len(tokens) != n_values + 1:
@@ -155,20 +159,14 @@ def parse_scene(root: Path) -> tuple[Scene, list[Problem]]:
             problems.append(Problem(str(folder), None, f"missing scan folder {name}/"))
             continue
         on_disk |= {f"{name}/{p.name}" for p in folder.iterdir() if is_image_file(p.name)}
-    for rel in sorted(on_disk - set(poses) - rejected):
-        if poses_file.is_file():
-            problems.append(Problem(str(poses_file), None, f"no pose line for image {rel}"))
-    for rel in sorted(on_disk - set(intrinsics) - rejected):
-        if intr_file.is_file():
-            problems.append(Problem(str(intr_file), None, f"no intrinsics line for image {rel}"))
-    for rel in sorted(set(intrinsics) - set(poses) - rejected):
-        if poses_file.is_file():
-            problems.append(Problem(str(poses_file), None,
-                                    f"no pose line for {rel} (listed at {intr_file.name}:{intrinsics[rel][0]})"))
-    for rel in sorted(set(poses) - set(intrinsics) - rejected):
-        if intr_file.is_file():
-            problems.append(Problem(str(intr_file), None,
-                                    f"no intrinsics line for {rel} (listed at {poses_file.name}:{poses[rel][0]})"))
+    if poses is None or intrinsics is None:
+        # The missing or empty file is the one problem: each frame without its line, and each scan
+        # without frames, would only repeat it.
+        scene.scans = [Scan(name=name, frames=[]) for name in SCAN_NAMES]
+        return scene, problems
+    listed = (on_disk | set(poses) | set(intrinsics)) - rejected
+    _missing_lines(poses_file, poses, intr_file, intrinsics, listed, "pose", problems)
+    _missing_lines(intr_file, intrinsics, poses_file, poses, listed, "intrinsics", problems)
 
     frames_by_scan: dict[str, list[Frame]] = {name: [] for name in SCAN_NAMES}
     unposed = sorted(rel for rel in set(poses) & set(intrinsics)
@@ -190,6 +188,18 @@ def parse_scene(root: Path) -> tuple[Scene, list[Problem]]:
             problems.append(Problem(str(root / name), None, f"scan {name} is empty (no valid frames)"))
         scene.scans.append(Scan(name=name, frames=frames_by_scan[name]))
     return scene, problems
+
+
+def _missing_lines(file: Path, records: dict, other_file: Path, other: dict, frames: set[str], what: str,
+                   problems: list[Problem]) -> None:
+    """One problem per frame of ``frames`` (images on disk and lines of either file) that ``file`` has no
+    line for, naming the other file's line when it has one."""
+    for rel in sorted(frames - set(records)):
+        if rel in other:
+            problems.append(Problem(str(file), None, f"no {what} line for {rel} "
+                                                     f"(listed at {other_file.name}:{other[rel][0]})"))
+        else:
+            problems.append(Problem(str(file), None, f"no {what} line for image {rel}"))
 
 
 def _frame(root: Path, rel: str, poses_file: Path, pose_rec, intr_file: Path, intr_rec,
