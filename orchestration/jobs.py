@@ -19,9 +19,11 @@ import logging
 import os
 import re
 import shlex
+import socket
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from urllib.parse import urlparse
 
 from ray.job_submission import JobSubmissionClient
 
@@ -50,6 +52,7 @@ DEFAULT_FORWARDED_ENV: tuple[str, ...] = (
 NEVER_FORWARDED_ENV: frozenset[str] = frozenset({"RAY_AUTH_TOKEN", "RAY_AUTH_TOKEN_PATH"})
 ACTIVE_STATUSES = frozenset({"PENDING", "RUNNING"})
 CONNECT_TIMEOUT_S = 60.0
+PROBE_TIMEOUT_S = 3.0  # a TCP connect to the Jobs API's port: a cluster that is there answers at once
 _SECRET_HINT = re.compile(r"SECRET|TOKEN|PASSWORD|SESSION|PRIVATE", re.IGNORECASE)
 
 
@@ -91,8 +94,31 @@ def _retrying(call, what: str, timeout_s: float = CONNECT_TIMEOUT_S):
             time.sleep(1.0)
 
 
-def client(address: str):
-    """A JobSubmissionClient for ``http://HOST:8265`` with the auth token checked first."""
+def probe(address: str, timeout_s: float = PROBE_TIMEOUT_S) -> None:
+    """Fail in ``timeout_s`` with one clear message unless something listens at the Jobs API's
+    ``HOST:PORT`` (the SDK alone retries a closed port for over a minute). An address that is not
+    ``[http(s)://]HOST[:PORT]`` is left to the SDK."""
+    url = urlparse(address if "://" in address else f"http://{address}")
+    try:
+        host, port = url.hostname, url.port or (443 if url.scheme == "https" else 80)
+    except ValueError:  # a port that is not a number
+        return
+    if not host or url.scheme not in ("http", "https"):
+        return
+    try:
+        socket.create_connection((host, port), timeout=timeout_s).close()
+    except OSError as exc:
+        why = (f"no answer within {timeout_s:g} s" if isinstance(exc, TimeoutError)
+               else (exc.strerror or type(exc).__name__).lower())
+        raise JobsError(f"cannot reach the Ray Jobs API at {address} ({host}:{port}: {why}). Is the cluster "
+                        "up? Name its dashboard with --address http://HOST:8265 or export "
+                        "RAY_ADDRESS=http://HOST:8265.") from None
+
+
+def client(address: str, probe_timeout_s: float = PROBE_TIMEOUT_S):
+    """A JobSubmissionClient for ``http://HOST:8265``: the address is probed (:func:`probe`), then the
+    auth token checked (it only matters for a cluster that is there)."""
+    probe(address, probe_timeout_s)
     check_auth_token()
     try:
         return _retrying(lambda: JobSubmissionClient(address), f"cannot reach the Ray Jobs API at {address}")

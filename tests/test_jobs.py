@@ -4,6 +4,7 @@ world, then a resubmission that resumes the run (a new attempt that redoes nothi
 from __future__ import annotations
 
 import json
+import socket
 import sys
 import time
 from pathlib import Path
@@ -99,14 +100,38 @@ def test_submit_refuses_paths_the_cluster_cannot_see():
         jobs.submit("http://127.0.0.1:9", cfg, "demo", [])
 
 
-def test_missing_ray_token_is_explained(tmp_path, monkeypatch):
+@pytest.fixture
+def no_token(tmp_path, monkeypatch) -> Path:
+    """No Ray auth token anywhere Ray looks; returns the (absent) token file named by RAY_AUTH_TOKEN_PATH."""
     monkeypatch.delenv("RAY_AUTH_TOKEN", raising=False)
     monkeypatch.delenv("RAY_AUTH_MODE", raising=False)
     monkeypatch.setenv("RAY_AUTH_TOKEN_PATH", str(tmp_path / "absent"))
-    with pytest.raises(jobs.JobsError, match=r"cannot read .*absent.*ray get-auth-token"):
-        jobs.client("http://127.0.0.1:9")
-    (tmp_path / "absent").write_text("tok\n")
+    return tmp_path / "absent"
+
+
+def test_missing_ray_token_is_explained(no_token):
+    with socket.socket() as listening:  # something at the address: the token is what is missing
+        listening.bind(("127.0.0.1", 0))
+        listening.listen()
+        with pytest.raises(jobs.JobsError, match=r"cannot read .*absent.*ray get-auth-token"):
+            jobs.client(f"http://127.0.0.1:{listening.getsockname()[1]}")
+    no_token.write_text("tok\n")
     jobs.check_auth_token()  # a readable token passes
+
+
+def test_jobs_list_without_a_cluster_names_the_address_not_the_token(no_token, monkeypatch, capsys):
+    with socket.socket() as free:
+        free.bind(("127.0.0.1", 0))
+        port = free.getsockname()[1]  # closed again when the block ends: nothing listens there
+    address = f"http://127.0.0.1:{port}"
+    monkeypatch.setenv("RAY_ADDRESS", address)
+    monkeypatch.delenv("RAY_API_SERVER_ADDRESS", raising=False)
+    assert main(["jobs", "list"]) == 2
+    err = capsys.readouterr().err
+    # One line, the address first and how to name another; no retries and no token complaint.
+    assert err.splitlines() == [f"error: cannot reach the Ray Jobs API at {address} (127.0.0.1:{port}: connection "
+                                "refused). Is the cluster up? Name its dashboard with --address "
+                                "http://HOST:8265 or export RAY_ADDRESS=http://HOST:8265."]
 
 
 def test_entrypoint_is_the_run_command_joining_the_cluster():
