@@ -84,6 +84,32 @@ def test_local_listing_hides_in_flight_temp_files(local_uri):
     assert storage.list("d/") == ["d/real.bin"]
 
 
+def test_empty_bookkeeping_folders_are_removed_and_others_kept(local_uri):
+    storage = Storage.from_uri(local_uri)
+    storage.write_json("_running/map/s1.orig.json", {"attempt": 1})
+    storage.write_json("_running/generate/s1.orig.json", {"attempt": 1})  # another unit still running
+    storage.delete("_running/map/s1.orig.json")
+    (storage.root / "_running" / "train" / "deep").mkdir(parents=True)
+    storage.remove_empty_folders("_running")
+    assert sorted(p.name for p in (storage.root / "_running").iterdir()) == ["generate"]
+    assert storage.list("_running/") == ["_running/generate/s1.orig.json"]
+    storage.delete("_running/generate/s1.orig.json")
+    storage.remove_empty_folders("_running")
+    assert not (storage.root / "_running").exists()
+    storage.remove_empty_folders("_running")  # nothing there: nothing to do
+
+
+def test_a_write_whose_folder_was_removed_as_empty_still_lands(local_uri):
+    """The folder a writer staged into can be removed by another process's remove_empty_folders before
+    the writer opens its temp file: the writer makes it again."""
+    storage = Storage.from_uri(local_uri)
+    tmp = storage._stage(storage.root / "_running" / "map" / "s1.orig.json")
+    storage.remove_empty_folders("_running")
+    assert not (storage.root / "_running").exists()
+    storage._write_synced(tmp, b"{}")
+    assert tmp.read_bytes() == b"{}"
+
+
 def test_create_only_creates_once_and_never_overwrites(storage):
     assert storage.create_only("_markers/map/s1.orig.json", b'{"rows": 1}') is True
     assert storage.create_only("_markers/map/s1.orig.json", b'{"rows": 2}') is False

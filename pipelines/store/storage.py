@@ -133,6 +133,11 @@ class Storage(ABC):
     def write_parquet(self, key: str, table: pa.Table, **pq_kwargs: Any) -> None:
         """Write ``table`` as one Parquet object atomically (kwargs go to ``pq.write_table``)."""
 
+    def remove_empty_folders(self, prefix: str) -> None:
+        """Remove the folder ``prefix`` and the folders under it that hold no file (bookkeeping folders
+        whose records are all gone). A folder with anything in it is kept. Object stores have no
+        folders: nothing to do."""
+
     @abstractmethod
     def child(self, prefix: str) -> Storage:
         """A Storage rooted at ``<root>/<prefix>``."""
@@ -239,8 +244,17 @@ class LocalStorage(Storage):
         return path.parent / f"{TMP_PREFIX}{path.name}.{uuid.uuid4().hex}"
 
     @staticmethod
-    def _write_synced(tmp: Path, data: bytes) -> None:
-        with open(tmp, "xb") as f:
+    def _open_new(tmp: Path):
+        try:
+            return open(tmp, "xb")
+        except FileNotFoundError:
+            # remove_empty_folders (another process) took the folder away after _stage made it.
+            tmp.parent.mkdir(parents=True, exist_ok=True)
+            return open(tmp, "xb")
+
+    @classmethod
+    def _write_synced(cls, tmp: Path, data: bytes) -> None:
+        with cls._open_new(tmp) as f:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
@@ -319,13 +333,24 @@ class LocalStorage(Storage):
         path = self._path(key)
         tmp = self._stage(path)
         try:
-            pq.write_table(table, tmp, **pq_kwargs)
-            with open(tmp, "rb+") as f:
+            with self._open_new(tmp) as f:
+                pq.write_table(table, f, **pq_kwargs)
+                f.flush()
                 os.fsync(f.fileno())
             os.replace(tmp, path)
         finally:
             tmp.unlink(missing_ok=True)
         _fsync_dir(path.parent)
+
+    def remove_empty_folders(self, prefix: str) -> None:
+        folder = self._path(prefix.strip("/"))
+        if not folder.is_dir():
+            return
+        for dirpath, _, _ in os.walk(folder, topdown=False):  # children first
+            try:
+                os.rmdir(dirpath)
+            except OSError:
+                continue  # not empty (e.g. another driver's unit is running) or already gone
 
     def child(self, prefix: str) -> LocalStorage:
         return LocalStorage(self._path(prefix.strip("/")))
