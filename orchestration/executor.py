@@ -37,6 +37,10 @@ class StageFailed(RuntimeError):
     """Some units of a stage failed after their retries (their records are under ``_failures/``)."""
 
 
+class AllQuarantined(StageFailed):
+    """Every unit of a stage was quarantined (bad input): the stage made nothing and is not complete."""
+
+
 @dataclass
 class StageReport:
     stage: str
@@ -177,14 +181,26 @@ def _task_runtime_env() -> dict | None:
 OnReport = Callable[[StageReport], None] | None
 
 
-def _finish(storage, stage: str, units: list[Unit], report: StageReport, on_report: OnReport = None) -> None:
+def _finish(storage, stage: str, units: list[Unit], report: StageReport, made: str,
+            on_report: OnReport = None) -> None:
+    """Write the stage's manifest and ``_SUCCESS``, or raise when it is not complete. ``made``: what
+    a finished unit gives, plural (``heads``), for the message of a stage whose units all failed."""
     if on_report is not None:
         on_report(report)
+    # Every unit has returned and deleted its running record: the folders left empty record nothing.
+    storage.remove_empty_folders(markers.RUNNING)
     if report.failed:
         lines = "\n".join(f"  {key}: {why}" for key, why in sorted(report.failed.items()))
         raise StageFailed(f"stage {stage}: {len(report.failed)} unit(s) failed after retries "
                           f"(records under {storage.uri_of('_failures/' + stage)}):\n{lines}\n"
                           "Rerun the same command to retry them; finished units are kept.")
+    if report.quarantined and not report.done_now and not report.skipped:
+        # A _SUCCESS here would call a stage complete that made nothing for the next one to read.
+        records = sorted(storage.uri_of(markers.failure_key(stage, key.split("/", 1)[1]))
+                         for key in report.quarantined)
+        where = (f"record {records[0]}" if len(records) == 1
+                 else f"records under {storage.uri_of(f'{markers.FAILURES}/{stage}')}")
+        raise AllQuarantined(f"stage {stage}: 0 {made}, {len(records)} quarantined ({where})")
     write_manifest(storage, stage, units, report.quarantined, retried=report.retried)
 
 
@@ -208,7 +224,7 @@ def run_map(cfg, force: bool = False, on_report: OnReport = None) -> str:
         units = map_stage.plan(cfg, train, evals, encoder_sha, source)
         report = run_stage(map_stage.stage_def(cfg), units, storage, force=force,
                            verify=cfg.map.verify, runtime_env=_task_runtime_env())
-        _finish(storage, map_stage.STAGE, units, report, on_report)
+        _finish(storage, map_stage.STAGE, units, report, "heads", on_report)
         return storage.uri_of("heads")
 
     return _with_ray(cfg, go)
@@ -239,7 +255,7 @@ def run_generate(cfg, force: bool = False, on_report: OnReport = None) -> str:
         units = generate.plan(cfg, storage, train, finished_map_markers(cfg, storage, source), source)
         report = run_stage(generate.stage_def(cfg), units, storage, force=force, verify=cfg.generate.verify,
                            runtime_env=_task_runtime_env())
-        _finish(storage, generate.STAGE, units, report, on_report)
+        _finish(storage, generate.STAGE, units, report, "units of shards", on_report)
         return storage.uri_of("shards")
 
     return _with_ray(cfg, go)
@@ -258,7 +274,7 @@ def run_generate_from_depth(cfg, force: bool = False) -> str:
         units = generate.plan_depth(cfg, train, source)
         report = run_stage(generate.depth_stage_def(cfg), units, storage, force=force, verify=cfg.generate.verify,
                            runtime_env=_task_runtime_env())
-        _finish(storage, generate.STAGE, units, report)
+        _finish(storage, generate.STAGE, units, report, "units of shards")
         return storage.uri_of("shards")
 
     return _with_ray(cfg, go)

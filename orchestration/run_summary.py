@@ -85,7 +85,7 @@ def _outcome_lines(o: StageOutcome) -> list[str]:
 
 
 # Errors a plain rerun repeats: the input or the settings must change first.
-_NEEDS_A_FIX = ("DatasetError", "ConfigError", "FingerprintMismatch", "HeadQualityError")
+_NEEDS_A_FIX = ("DatasetError", "ConfigError", "FingerprintMismatch", "HeadQualityError", "AllQuarantined")
 
 
 def next_steps(outcomes: list[StageOutcome], run_name: str) -> list[str]:

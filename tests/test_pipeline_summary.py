@@ -7,7 +7,11 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
+from orchestration.executor import AllQuarantined, StageReport, _finish
 from orchestration.run_summary import PipelineResult, StageOutcome, mlflow_open_hint
+from pipelines.store.storage import Storage
 
 
 def _summary(outcomes: list[StageOutcome]) -> str:
@@ -38,6 +42,26 @@ def test_crash_and_damage_say_rerun_and_bad_settings_say_fix_first():
     both = _summary([StageOutcome("map", "incomplete", failures=[
         f"map/s00002.orig (quarantined, 1 attempts): {ROOT}", "map/s00003.orig (failed, 3 attempts): WorkerCrashedError"])])
     assert "QUARANTINED" in both and "rerun the same command" in both
+
+
+def test_a_stage_whose_units_were_all_quarantined_is_not_complete(local_uri):
+    storage = Storage.from_uri(local_uri)
+    (storage.root / "_running" / "map").mkdir(parents=True)  # left empty by the quarantined unit
+    report = StageReport("map", quarantined={"map/s00002.orig": ROOT})
+    with pytest.raises(AllQuarantined) as info:
+        _finish(storage, "map", [], report, "heads")
+    assert str(info.value) == f"stage map: 0 heads, 1 quarantined (record {storage.uri_of('_failures/map/s00002.orig.json')})"
+    assert storage.list("") == []  # no _SUCCESS, no manifest, no empty _running folder
+    assert not (storage.root / "_running").exists()
+    report.quarantined["map/s00003.orig"] = ROOT
+    with pytest.raises(AllQuarantined, match=r"0 heads, 2 quarantined \(records under .*_failures/map\)"):
+        _finish(storage, "map", [], report, "heads")
+    text = _summary([StageOutcome("map", "failed", error=f"AllQuarantined: {info.value}",
+                                  failures=[f"map/s00002.orig (quarantined, 1 attempts): {ROOT}"]),
+                     StageOutcome("generate", "not run", error="stage map did not complete")])
+    assert "AllQuarantined: stage map: 0 heads, 1 quarantined (record " in text
+    assert "QUARANTINED: 1 unit(s)" in text and "PIPELINE STOPPED at map: fix the cause" in text
+    assert "rerun the same command" not in text  # it would quarantine them again
 
 
 def test_the_mlflow_ui_hint_runs_without_an_activated_venv():
