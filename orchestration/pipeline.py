@@ -17,7 +17,7 @@ from orchestration import registry, tracking
 from orchestration.eval_runner import run_evaluate, run_finetune
 from orchestration.executor import run_generate, run_map
 from orchestration.run_summary import PipelineResult, StageOutcome
-from orchestration.runtime import init_ray
+from orchestration.runtime import LazyRay
 from orchestration.stage_tracking import run_tracked
 from orchestration.train_runner import run_train
 from pipelines.config import PipelineConfig
@@ -38,6 +38,7 @@ class StageContext:
     tracking_uri: str
     parent_run_id: str
     force: bool
+    ray: LazyRay  # started before the first RAY_STAGES stage that is called (a skipped one needs none)
 
 
 def _run_map(cfg: PipelineConfig, ctx: StageContext) -> str:
@@ -63,6 +64,9 @@ def _run_evaluate(cfg: PipelineConfig, ctx: StageContext) -> str:
     return run_evaluate(cfg, parent_run_id=ctx.parent_run_id, run_storage=ctx.run_storage,
                         tracking_uri=ctx.tracking_uri)
 
+
+# The stages that run on Ray (units as tasks, Ray Train); finetune and evaluate run in the driver.
+RAY_STAGES = ("map", "generate", "train")
 
 STAGE_RUNNERS: dict[str, Callable[[PipelineConfig, StageContext], str]] = {
     "map": _run_map, "generate": _run_generate, "train": _run_train,
@@ -177,18 +181,17 @@ def _run_with_lease(cfg: PipelineConfig, stages: list[str], force: bool, run_sto
     tracking_uri, parent_run_id = tracking.open_pipeline_run(cfg, run_storage, fingerprint, force or bool(changed))
     tracking.log_params(tracking.client(tracking_uri), parent_run_id,
                         {f"resolved_precision.{k}": v for k, v in precisions.items()})
-    ray_handle = init_ray(cfg.ray)
-    dashboard_url = _dashboard_url(ray_handle)
-    ctx = StageContext(run_storage, tracking_uri, parent_run_id, force)
+    ctx = StageContext(run_storage, tracking_uri, parent_run_id, force, LazyRay(cfg.ray))
     outcomes: list[StageOutcome] = []
     try:
         _run_stages(cfg, stages, ctx, lease, outcomes)
     finally:
         ok = all(o.status in ("ran", "skipped") for o in outcomes) and len(outcomes) == len(stages)
         tracking.finish_run(tracking_uri, parent_run_id, "FINISHED" if ok else "FAILED")
-        ray_handle.shutdown()
+        ctx.ray.shutdown()
     return PipelineResult(cfg.run.name, run_storage.uri_of(""), fingerprint, outcomes, tracking_uri,
-                          cfg.mlflow.experiment, parent_run_id, dashboard_url, _read_eval_table(run_storage))
+                          cfg.mlflow.experiment, parent_run_id, ctx.ray.dashboard_url, _read_eval_table(run_storage),
+                          ray_started=ctx.ray.started)
 
 
 def _run_stages(cfg: PipelineConfig, stages: list[str], ctx: StageContext, lease: driver_lease.DriverLease,
@@ -212,6 +215,8 @@ def _run_stages(cfg: PipelineConfig, stages: list[str], ctx: StageContext, lease
                 outcomes.append(StageOutcome(stage, "skipped", ctx.run_storage.uri_of(STAGE_FOLDER[stage])))
             else:
                 log.info("stage %s: running", stage)
+                if stage in RAY_STAGES:
+                    ctx.ray.start()
                 outcome = _run_one(stage, cfg, ctx)
                 outcomes.append(outcome)
                 upstream_changed = upstream_changed or outcome.status != "skipped"
@@ -229,12 +234,3 @@ def _already_done(cfg: PipelineConfig, ctx: StageContext, stage: str) -> bool:
     return stage_done(ctx.run_storage, stage) and verify.stage_intact(
         ctx.run_storage, stage, deep=_verifies_checksums(cfg, stage),
         external=lambda row: registry.entry_problem(ctx.tracking_uri, row))
-
-
-def _dashboard_url(ray_handle) -> str:
-    url = getattr(ray_handle, "dashboard_url", "") or ""
-    if url and "://" not in url:
-        url = f"http://{url}"
-    return url
-
-

@@ -36,6 +36,7 @@ class PipelineResult:
     mlflow_run_id: str
     dashboard_url: str
     eval_table: str
+    ray_started: bool = True  # False: map, generate and train were skipped as done (no Ray needed)
 
     @property
     def ran(self) -> list[str]:
@@ -64,7 +65,10 @@ class PipelineResult:
         lines.append("")
         lines.append(f"MLflow: experiment '{self.experiment}', pipeline run {self.mlflow_run_id}; "
                      + mlflow_open_hint(self.tracking_uri))
-        lines.append(f"Ray dashboard: {self.dashboard_url or 'off for this local run (--set ray.include_dashboard=true)'}")
+        if not self.ray_started:
+            lines.append("Ray: not started (no stage that runs on Ray had work)")
+        else:
+            lines.append(f"Ray dashboard: {self.dashboard_url or 'off for this local run (--set ray.include_dashboard=true)'}")
         if not self.ok:
             lines += next_steps(self.outcomes, self.run_name)
         return "\n".join(lines) + "\n"

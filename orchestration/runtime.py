@@ -88,6 +88,33 @@ class RayHandle:
             self.started = False
 
 
+class LazyRay:
+    """Ray for a pipeline whose stages may all be done: :func:`init_ray` on the first :meth:`start` (a
+    stage with work), so that a rerun which only verifies finished stages starts no local Ray."""
+
+    def __init__(self, ray_cfg: RayConfig):
+        self.ray_cfg = ray_cfg
+        self.handle: RayHandle | None = None
+
+    @property
+    def started(self) -> bool:
+        return self.handle is not None
+
+    def start(self) -> None:
+        if self.handle is None:
+            self.handle = init_ray(self.ray_cfg)
+
+    @property
+    def dashboard_url(self) -> str:
+        """``http://...`` of the started Ray's dashboard; empty if none (not started, or off)."""
+        url = self.handle.dashboard_url if self.handle else ""
+        return f"http://{url}" if url and "://" not in url else url
+
+    def shutdown(self) -> None:
+        if self.handle is not None:
+            self.handle.shutdown()
+
+
 # Ray Train's PlacementGroupCleaner asks the state API (served by the dashboard) every second whether
 # the training controller still lives and warns on every failed query. Without a dashboard no query
 # can succeed, and on a local Ray the placement groups end with the driver's Ray anyway: noise only.

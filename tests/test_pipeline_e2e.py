@@ -60,6 +60,7 @@ def test_pipeline_on_s3_and_mlflow_server(s3_uri, mlflow_server, ray_cluster, ca
     assert main(argv) == 0
     first = capsys.readouterr().out
     assert f"ran: {', '.join(STAGES)}; skipped as already done: nothing" in first
+    assert "Ray: not started" not in first
     run_storage = Storage.from_uri(s3_uri).child("demo")
     assert_pipeline_outputs(run_storage, first)
     assert yaml.safe_load(run_storage.read_bytes("config.yaml"))["run"]["dataset"] == str(dataset)
@@ -96,6 +97,7 @@ def test_pipeline_on_s3_and_mlflow_server(s3_uri, mlflow_server, ray_cluster, ca
     assert main(argv) == 0
     second = capsys.readouterr().out
     assert f"ran: nothing; skipped as already done: {', '.join(STAGES)}" in second
+    assert "Ray: not started (no stage that runs on Ray had work)" in second  # verified, skipped, no Ray needed
     assert marker_snapshot(run_storage) == before  # nothing rewritten
     assert run_storage.read_json(PIPELINE_RECORD_KEY)["mlflow_run_id"] == parent_id  # same parent run
     assert mlc.get_run(parent_id).info.status == "FINISHED"
