@@ -15,7 +15,7 @@ from marepo.config import ConfigError
 from marepo.logs import Progress
 from orchestration import registry, tracking
 from orchestration.eval_runner import run_evaluate, run_finetune
-from orchestration.executor import run_generate, run_map
+from orchestration.executor import StageFailed, run_generate, run_map
 from orchestration.run_summary import PipelineResult, StageOutcome
 from orchestration.runtime import LazyRay
 from orchestration.stage_tracking import run_tracked
@@ -127,7 +127,10 @@ def _run_one(stage: str, cfg: PipelineConfig, ctx: StageContext) -> StageOutcome
     try:
         output = STAGE_RUNNERS[stage](cfg, ctx)
     except Exception as exc:  # noqa: BLE001 - reported in the summary and the exit code, not swallowed
-        log.exception("stage %s failed", stage)
+        if isinstance(exc, StageFailed):  # its message names the units and their records: no traceback
+            log.error("stage %s failed: %s", stage, exc)
+        else:
+            log.exception("stage %s failed", stage)
         return StageOutcome(stage, "failed", seconds=time.monotonic() - t0, error=f"{type(exc).__name__}: {exc}",
                             failures=open_failures(ctx.run_storage, stage))
     seconds = time.monotonic() - t0

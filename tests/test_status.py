@@ -157,7 +157,7 @@ def test_status_of_a_run_folder_that_does_not_exist_is_an_error(tmp_path, capsys
 
 def test_one_unit_stages_show_no_rows_bytes_or_rate(tmp_path):
     """train, finetune and evaluate write no rows: the table shows '-' there, not zeros; generate's
-    measured rate is still shown."""
+    measured rate is still shown, a unit stage without a finished unit has none."""
     cfg, storage, _ = _setup(tmp_path)
     report = pipeline_status(cfg, storage)
     stages = _stages(report)
@@ -167,3 +167,5 @@ def test_one_unit_stages_show_no_rows_bytes_or_rate(tmp_path):
         assert rows[stage][7:10] == ["-", "-", "-"], rows[stage]
         assert stages[stage]["rows"] is None
     assert rows["generate"][7] == "3" and float(rows["generate"][9]) > 0
+    # map has no finished unit: no rate measured ('-'), not 0 units/s.
+    assert rows["map"][9] == "-" and stages["map"]["units_per_s"] is None, rows["map"]

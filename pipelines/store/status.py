@@ -105,14 +105,14 @@ def stage_status(storage, stage: str, expected: list[str] | None = None, now: fl
     counts = {s: sum(1 for u in units.values() if u["state"] == s) for s in STATES}
     finished = sorted((m.get("timings", {}) for m in done.values()), key=lambda t: t.get("finished", 0))
     window = [t for t in finished if "finished" in t][-_RATE_WINDOW:]
-    rate = 0.0
+    rate = None  # no finished unit: nothing measured yet ('-', not 0 units/s)
     if window:
         span = window[-1]["finished"] - min(t["started"] for t in window)
-        rate = len(window) / span if span > 0 else 0.0
+        rate = len(window) / span if span > 0 else None
     remaining = counts["running"] + counts["failed"] + counts["interrupted"] + counts["pending"]
     # An ETA needs something at work: a live driver, or (a stage run without a lease) a running unit.
     working = (driver is not None and not driver_dead) or (driver is None and counts["running"] > 0)
-    eta_s = (remaining / rate if rate > 0 and working else None) if remaining else 0.0
+    eta_s = (remaining / rate if rate and working else None) if remaining else 0.0
     return {
         "stage": stage,
         "total": len(units),
