@@ -153,7 +153,7 @@ def test_a_run_that_produced_nothing_takes_a_corrected_config(tmp_path):
 
 
 @pytest.mark.slow
-def test_run_with_a_missing_dataset_fails_fast_then_the_fix_runs_without_force(tmp_path):
+def test_run_with_a_missing_dataset_fails_fast_then_the_fix_runs_without_force(tmp_path, ray_cluster):
     env = {**os.environ, "PYTHONPATH": str(REPO_ROOT)}
     argv = [sys.executable, "-m", "orchestration.cli", "run", "demo", *set_args([*TINY, "run.storage=runs"])]
     bad = subprocess.run([*argv, "--set", "run.dataset=/does/not/exist", "--stages", "map"], cwd=tmp_path,
@@ -162,7 +162,9 @@ def test_run_with_a_missing_dataset_fails_fast_then_the_fix_runs_without_force(t
     assert "run.dataset: /does/not/exist: no such folder" in bad.stderr
     assert "Traceback" not in bad.stderr + bad.stdout
     assert list(tmp_path.iterdir()) == []  # no run folder, no config.yaml, no MLflow store
-    good = subprocess.run([*argv, "--set", f"run.dataset={tiny_world()}", "--stages", "map"], cwd=tmp_path,
+    # The fix joins the session's Ray (the bad run fails before any Ray is used): no second local Ray to start.
+    joined = ["--ray-address", ray_cluster.get_runtime_context().gcs_address]
+    good = subprocess.run([*argv, "--set", f"run.dataset={tiny_world()}", "--stages", "map", *joined], cwd=tmp_path,
                           env=env, capture_output=True, text=True, timeout=300)
     assert good.returncode == 0, good.stderr[-3000:]
     assert Storage.from_uri(str(tmp_path / "runs" / "demo")).exists("map/_SUCCESS")
