@@ -20,6 +20,7 @@ from marepo.ace.encoder import Encoder
 from marepo.ace.head import Head
 from marepo.ace.predict import frame_scene_coordinates
 from marepo.ace.ransac import RansacConfig, relocalize
+from marepo.device import Precision
 from marepo.geometry import cell_centres_uv, invert_pose, project_points
 from marepo.image import PreprocessConfig
 from marepo.metrics import pose_errors, scene_metrics
@@ -74,18 +75,23 @@ def reprojection_inlier_ratio(sc_3hw: torch.Tensor, K_33: np.ndarray, pose_c2w_4
 
 def head_quality(head: Head, encoder: Encoder, mapping_frames, held_out_frames, preprocess_cfg: PreprocessConfig,
                  ransac_cfg: RansacConfig, device: torch.device, thresholds: QualityThresholds | None = None,
-                 max_mapping_frames: int = 20) -> dict:
-    """The report (plain dict, JSON-ready) of a freshly trained head; frames are dataset Frames."""
+                 max_mapping_frames: int = 20, precision: Precision = "fp32") -> dict:
+    """The report (plain dict, JSON-ready) of a freshly trained head; frames are dataset Frames.
+
+    ``precision`` is the encoder and head's (the map stage passes the mapping's own). Without held-out
+    frames the relocalised frames are the checked mapping frames, whose scene coordinates are computed
+    once for both parts of the report.
+    """
     head, encoder = head.to(device).eval(), encoder.to(device).eval()
-    ratios = []
-    for frame in _evenly_spaced(mapping_frames, max_mapping_frames):
-        sc_3hw, K_33 = frame_scene_coordinates(encoder, head, frame, preprocess_cfg, device)
-        ratios.append(reprojection_inlier_ratio(sc_3hw, K_33, frame.pose_c2w_44, ransac_cfg.threshold_px,
-                                                ransac_cfg.subsample))
-    eval_frames = list(held_out_frames) or _evenly_spaced(mapping_frames, max_mapping_frames)
+    checked = [(frame, frame_scene_coordinates(encoder, head, frame, preprocess_cfg, device, precision))
+               for frame in _evenly_spaced(mapping_frames, max_mapping_frames)]
+    ratios = [reprojection_inlier_ratio(sc_3hw, K_33, frame.pose_c2w_44, ransac_cfg.threshold_px, ransac_cfg.subsample)
+              for frame, (sc_3hw, K_33) in checked]
+    relocalised = checked if not held_out_frames else [
+        (frame, frame_scene_coordinates(encoder, head, frame, preprocess_cfg, device, precision))
+        for frame in held_out_frames]
     est, gt, inliers = [], [], []
-    for frame in eval_frames:
-        sc_3hw, K_33 = frame_scene_coordinates(encoder, head, frame, preprocess_cfg, device)
+    for frame, (sc_3hw, K_33) in relocalised:
         pose_c2w_44, n_inliers = relocalize(sc_3hw, K_33, ransac_cfg)
         est.append(pose_c2w_44)
         gt.append(frame.pose_c2w_44)

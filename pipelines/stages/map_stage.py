@@ -116,7 +116,8 @@ def _map_scene(cfg, unit: Unit, storage, attempt: int, scene, fetch: dict) -> Un
     train_s = time.perf_counter() - t0
     faults.unit_point(unit, attempt, "after_training")
     gates = QualityThresholds(cfg.map.max_median_t_m, cfg.map.max_median_r_deg, cfg.map.min_inlier_ratio)
-    quality = head_quality(head, encoder, train_frames, held_out, cfg.preprocess, cfg.ransac, device, gates)
+    quality = head_quality(head, encoder, train_frames, held_out, cfg.preprocess, cfg.ransac, device, gates,
+                           precision=cfg.mapping.precision)
     if not quality["passed"]:
         raise HeadQualityError(f"{unit.key}: head below the quality gates: {'; '.join(quality['problems'])}")
     buffer = io.BytesIO()
