@@ -33,16 +33,19 @@ class Progress:
     """Counts work; renders as tqdm on a TTY, else logs one line every ``interval_s`` seconds."""
 
     def __init__(self, label: str, total: int | None, logger: logging.Logger | None = None,
-                 interval_s: float = 10.0, initial: int = 0):
+                 interval_s: float = 10.0, initial: int = 0, unit: str = ""):
         self.label, self.total, self.n = label, total, initial
+        self._unit = f" {unit}" if unit else ""
         self._log = logger or logging.getLogger("marepo.progress")
         self._interval = interval_s
         self._t0 = time.monotonic()
         self._last = self._t0
         self._start_n = initial
+        self._postfix = ""
         self._bar = None
         if _is_tty():
-            self._bar = tqdm(total=total, initial=initial, desc=label, dynamic_ncols=True, leave=True)
+            self._bar = tqdm(total=total, initial=initial, desc=label, unit=unit or "it", dynamic_ncols=True,
+                             leave=True)
 
     def update(self, k: int = 1) -> None:
         self.n += k
@@ -54,14 +57,22 @@ class Progress:
             self._last = now
             self._log.info("%s", self.line())
 
+    def set_postfix(self, text: str) -> None:
+        """Details appended to the line (tqdm's postfix on a terminal), shown from the next update on."""
+        self._postfix = text
+        if self._bar is not None:
+            self._bar.set_postfix_str(text, refresh=False)
+
     def line(self) -> str:
         elapsed = max(time.monotonic() - self._t0, 1e-9)
         rate = (self.n - self._start_n) / elapsed
+        tail = f", {self._postfix}" if self._postfix else ""
         if self.total:
             eta = (self.total - self.n) / rate if rate > 0 else float("inf")
             eta_s = f"{eta:.0f}s" if eta != float("inf") else "?"
-            return f"[{self.label}] {self.n}/{self.total} ({100 * self.n / self.total:.0f}%) {rate:.2f}/s ETA {eta_s}"
-        return f"[{self.label}] {self.n} done {rate:.2f}/s"
+            return (f"[{self.label}] {self.n}/{self.total} ({100 * self.n / self.total:.0f}%) "
+                    f"{rate:.2f}{self._unit}/s ETA {eta_s}{tail}")
+        return f"[{self.label}] {self.n} done {rate:.2f}{self._unit}/s{tail}"
 
     def close(self) -> None:
         if self._bar is not None:

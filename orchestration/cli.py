@@ -12,9 +12,14 @@ import sys
 
 from marepo.config import ConfigError
 from marepo.logs import setup_logging
+from orchestration import console
 from orchestration.cli_args import HelpFormatter, UserError
 from orchestration.commands import (config_cmd, datasets_cmd, jobs_cmd, localize_cmd, mapfree_cmd, preflight_cmd,
                                     pretrain_cmd, run_cmd, serve_cmd, status_cmd, submit_cmd, synth_cmd, verify_cmd)
+
+VERBOSE_FLAGS = ("-v", "--verbose")
+VERBOSE_HELP = ("also show Ray's and MLflow's own output: Ray worker, task and Ray Train lines, MLflow's "
+                "info lines, warnings and progress bars (default: only marepo's lines; also $MAREPO_VERBOSE=1)")
 
 # Order is the order shown by `marepo --help`.
 COMMAND_MODULES = (config_cmd, synth_cmd, datasets_cmd, pretrain_cmd, preflight_cmd, run_cmd, submit_cmd, jobs_cmd,
@@ -26,15 +31,19 @@ def build_parser() -> argparse.ArgumentParser:
         prog="marepo", formatter_class=HelpFormatter,
         description="marepo-scale: ACE mapping, correspondence generation and marepo training on Ray.")
     parser.add_argument("--log-level", default="INFO", help="logging level (DEBUG, INFO, WARNING, ...)")
+    parser.add_argument(*VERBOSE_FLAGS, action="store_true", help=VERBOSE_HELP)
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     for module in COMMAND_MODULES:
         module.register(subparsers)
+    for sub in subparsers.choices.values():  # also after the command: `marepo run demo --verbose`
+        sub.add_argument(*VERBOSE_FLAGS, action="store_true", default=argparse.SUPPRESS, help=VERBOSE_HELP)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    console.configure(args.verbose)  # before logging takes its stream, and before Ray and MLflow start
     setup_logging(args.log_level)
     if not getattr(args, "func", None):
         parser.print_help()

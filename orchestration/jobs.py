@@ -26,6 +26,7 @@ from pathlib import Path
 from ray.job_submission import JobSubmissionClient
 
 from marepo.ace.encoder import EncoderConfig
+from orchestration import console
 from orchestration.ray_auth import auth_disabled, find_ray_token, missing_token_message
 from pipelines.config import LEGACY_PRESET_FOLDER, PRESET_DIR, REPO_ROOT, PipelineConfig, preset_path
 from pipelines.store.run_config import config_fingerprint
@@ -45,6 +46,7 @@ WORKING_DIR_EXCLUDES: list[str] = [
 # machine does (a port-forward here, a Service name there); forward it with --env AWS_ENDPOINT_URL.
 DEFAULT_FORWARDED_ENV: tuple[str, ...] = (
     "AWS_DEFAULT_REGION", "AWS_REGION", "MLFLOW_DISABLE_TELEMETRY", "RAY_TRAIN_HEALTH_CHECK_INTERVAL_S",
+    console.VERBOSE_ENV,  # `marepo --verbose submit`: the job's driver streams Ray's and MLflow's lines too
 )
 # Forwarding these would leak the cluster token into the runtime env, which the dashboard shows.
 NEVER_FORWARDED_ENV: frozenset[str] = frozenset({"RAY_AUTH_TOKEN", "RAY_AUTH_TOKEN_PATH"})

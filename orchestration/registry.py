@@ -17,6 +17,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import logging
 from pathlib import Path
 
@@ -24,8 +25,9 @@ import mlflow
 import numpy as np
 from mlflow.models import ModelSignature
 from mlflow.types.schema import Schema, TensorSpec
+from mlflow.utils import logging_utils
 
-from orchestration import tracking
+from orchestration import console, tracking
 
 log = logging.getLogger(__name__)
 
@@ -58,7 +60,7 @@ def input_example(batch: dict) -> dict[str, np.ndarray]:
 def register_regressor(tracking_uri: str, run_id: str, checkpoint: Path, example: dict, name: str,
                        tags: dict[str, str]) -> str:
     """Log, register and alias (``candidate``) the regressor of ``run_id``; returns the version."""
-    with tracking._active(tracking_uri, run_id):
+    with tracking._active(tracking_uri, run_id), _mlflow_notices_hidden():
         info = mlflow.pyfunc.log_model(name="model", python_model=str(PYFUNC_CODE),
                                        artifacts={CHECKPOINT_ARTIFACT: str(checkpoint)}, signature=signature(),
                                        input_example=example, pip_requirements=tracking.model_requirements(),
@@ -69,6 +71,22 @@ def register_regressor(tracking_uri: str, run_id: str, checkpoint: Path, example
         mlc.set_model_version_tag(name, version, key, value)
     mlc.set_registered_model_alias(name, CANDIDATE, version)
     return version
+
+
+@contextlib.contextmanager
+def _mlflow_notices_hidden():
+    """MLflow prints "Successfully registered model" and "Created version" itself, at any log level; the
+    train stage's own line says both. Shown with ``--verbose`` (:mod:`orchestration.console`); an error
+    is raised either way."""
+    if console.verbose():
+        yield
+        return
+    was_enabled = logging_utils.MLFLOW_LOGGING_STREAM.enabled
+    logging_utils.disable_logging()
+    try:
+        yield
+    finally:
+        logging_utils.MLFLOW_LOGGING_STREAM.enabled = was_enabled
 
 
 def entry_uri(name: str, version: str) -> str:

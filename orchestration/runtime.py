@@ -14,6 +14,7 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
+from orchestration import console
 from orchestration.ray_auth import auth_disabled, find_ray_token, missing_token_message, token_env_for_local_ray
 from pipelines.config import RayConfig, TrackingConfig
 from pipelines.store.storage import Storage
@@ -104,7 +105,11 @@ def init_ray(ray_cfg: RayConfig, runtime_env: dict | None = None,
     """Connect to ``ray_cfg.address``, or start a local Ray sized to this machine (``ray_cfg.num_cpus``
     or all cores; dashboard on 127.0.0.1 only if ``ray_cfg.include_dashboard``). The driver's S3
     variables are forwarded to the workers. Idempotent: if Ray is already initialised in this process
-    it is reused and the returned handle's ``shutdown`` does nothing."""
+    it is reused and the returned handle's ``shutdown`` does nothing.
+
+    The workers' and actors' output reaches this console only with ``--verbose``
+    (:mod:`orchestration.console`); otherwise it stays in the Ray session's log files, and what fails
+    there reaches the driver as the exception Ray raises."""
     local = not ray_cfg.address
     for name, value in ray_env(local=local).items():
         os.environ.setdefault(name, value)
@@ -124,7 +129,8 @@ def init_ray(ray_cfg: RayConfig, runtime_env: dict | None = None,
     runtime_env = forward_s3_env(runtime_env)
     if not local:
         log.info("connecting to Ray at %s", ray_cfg.address)
-        context = ray.init(address=ray_cfg.address, runtime_env=runtime_env, logging_level=logging.WARNING)
+        context = ray.init(address=ray_cfg.address, runtime_env=runtime_env, logging_level=logging.WARNING,
+                           log_to_driver=console.verbose())
         return RayHandle(dashboard_url=context.dashboard_url or "", started=True)
     num_cpus = ray_cfg.num_cpus or os.cpu_count() or 1
     temp_dir = Path(temp_dir) if temp_dir else default_ray_temp_dir()
@@ -132,12 +138,14 @@ def init_ray(ray_cfg: RayConfig, runtime_env: dict | None = None,
     object_store = ray_cfg.object_store_memory_mb * 2**20 if ray_cfg.object_store_memory_mb else None
     if not ray_cfg.include_dashboard:
         runtime_env = {**runtime_env, "worker_process_setup_hook": f"{__name__}.quiet_placement_group_cleaner"}
-    log.info("starting local Ray: %d CPUs, dashboard %s, temp dir %s", num_cpus,
-             "on 127.0.0.1" if ray_cfg.include_dashboard else "off", temp_dir)
+    worker_output = ("on this console" if console.verbose()
+                     else f"in {temp_dir / 'session_latest' / 'logs'} (--verbose shows it)")
+    log.info("starting local Ray: %d CPUs, dashboard %s, temp dir %s; worker output %s", num_cpus,
+             "on 127.0.0.1" if ray_cfg.include_dashboard else "off", temp_dir, worker_output)
     # address="local" so that a RAY_ADDRESS left in the environment cannot redirect the embedded default.
     context = ray.init(address="local", num_cpus=num_cpus, include_dashboard=ray_cfg.include_dashboard,
                        dashboard_host="127.0.0.1", object_store_memory=object_store, _temp_dir=str(temp_dir),
-                       runtime_env=runtime_env, logging_level=logging.WARNING)
+                       runtime_env=runtime_env, logging_level=logging.WARNING, log_to_driver=console.verbose())
     return RayHandle(dashboard_url=context.dashboard_url or "", started=True)
 
 

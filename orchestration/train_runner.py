@@ -38,10 +38,12 @@ from marepo.regressor import MarepoRegressor
 from marepo.regressor.checkpoint import save_marepo_regressor
 from orchestration import registry, tracking
 from orchestration.runtime import init_ray, tracking_uri_for
+from orchestration.train_follow import MetricFollower
 from pipelines.config import PipelineConfig, config_from_dict
 from pipelines.stages import plots
 from pipelines.stages.train import TrainConfig, WorkerEnv, load_state, per_worker_batch, train_worker
 from pipelines.stages.train_data import index_from_manifest, steps_per_epoch, subset
+from pipelines.stages.train_progress import TrainProgress
 from pipelines.store import faults, markers
 from pipelines.store import manifest as manifest_lib
 from pipelines.store.run_config import train_prefix
@@ -222,8 +224,10 @@ def run_train(cfg: PipelineConfig, parent_run_id: str | None = None, run_storage
     loop_config = {"cfg": to_dict(cfg), "storage": run_storage, "tracking_uri": tracking_uri,
                    "mlflow_run_id": run_id, "manifest_uri": manifest_uri, "fault_injection": fault_injection,
                    "stored_checkpoint": latest and {"key": latest["key"], "global_step": latest["global_step"]}}
+    progress = TrainProgress(f"train {tcfg.name}", steps, cfg.regressor.optim.epochs, log)
     try:
-        result = _trainer(cfg, run_storage, loop_config).fit()
+        with MetricFollower(tracking_uri, run_id, progress):
+            result = _trainer(cfg, run_storage, loop_config).fit()
     except Exception:
         tracking.finish_run(tracking_uri, run_id, "FAILED")
         raise

@@ -28,7 +28,8 @@ from pipelines.store import manifest as manifest_lib
 from pipelines.store.dataset_source import RunDatasets
 from pipelines.stages.generate import ENCODER_KEY, head_key, run_generate_unit
 from pipelines.stages.train import TrainConfig, WorkerEnv, train_worker
-from pipelines.stages.train_data import DatasetIndex, index_from_manifest
+from pipelines.stages.train_data import DatasetIndex, index_from_manifest, steps_per_epoch
+from pipelines.stages.train_progress import TrainProgress
 from pipelines.store.units import Fingerprint, Unit, resolve_scenes
 
 log = logging.getLogger(__name__)
@@ -95,8 +96,10 @@ def finetune_scene(cfg, run_storage, scene: str, base_model_bytes: bytes, source
     regressor_cfg = dataclasses.replace(base.cfg, optim=for_finetuning(cfg.regressor.optim))
     train_cfg = TrainConfig(name=f"finetune-{scene}", num_workers=1, use_gpu=False, seed=cfg.finetune.seed,
                             shuffle_window=cfg.finetune.shuffle_window)
-    env = WorkerEnv(device=pick_device(cfg.finetune.device))
-    model, _ = train_worker(regressor_cfg, train_cfg, data, index, env, init_weights=base.state_dict())
+    steps = steps_per_epoch(index, 1, regressor_cfg.optim.batch_size)
+    with TrainProgress(f"finetune {scene}", steps, regressor_cfg.optim.epochs, log) as progress:
+        env = WorkerEnv(device=pick_device(cfg.finetune.device), log_metrics=progress.observe)
+        model, _ = train_worker(regressor_cfg, train_cfg, data, index, env, init_weights=base.state_dict())
     buf = io.BytesIO()
     save_marepo_regressor(model.cpu().eval(), buf, meta={"scene": scene, "frames": index.n_frames})
     run_storage.write_bytes(model_key(scene), buf.getvalue())
