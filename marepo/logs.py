@@ -68,7 +68,8 @@ class Progress:
         rate = (self.n - self._start_n) / elapsed
         tail = f", {self._postfix}" if self._postfix else ""
         if self.total:
-            eta = (self.total - self.n) / rate if rate > 0 else float("inf")
+            left = max(self.total - self.n, 0)
+            eta = left / rate if rate > 0 else (0.0 if left == 0 else float("inf"))
             eta_s = f"{eta:.0f}s" if eta != float("inf") else "?"
             return (f"[{self.label}] {self.n}/{self.total} ({100 * self.n / self.total:.0f}%) "
                     f"{rate:.2f}{self._unit}/s ETA {eta_s}{tail}")

@@ -15,6 +15,7 @@ gets the variable forwarded, makes the same one.
 
 from __future__ import annotations
 
+import importlib.util
 import logging
 import os
 import re
@@ -44,7 +45,27 @@ def configure(verbose_flag: bool = False) -> None:
     # Read when mlflow is imported; set on its logger as well for a process that imported it already.
     os.environ.setdefault("MLFLOW_LOGGING_LEVEL", "WARNING")
     logging.getLogger("mlflow").setLevel(logging.WARNING)
-    warnings.filterwarnings("ignore", module=r"mlflow\.")
+    _hide_mlflow_warnings()
+
+
+def _hide_mlflow_warnings() -> None:
+    """Python warnings issued from MLflow's own files are not displayed. A warnings filter is not enough:
+    some MLflow functions reset the filters around themselves (``simplefilter("once")``), so the display
+    (``warnings.showwarning``) skips them instead."""
+    spec = importlib.util.find_spec("mlflow")  # locates the package without importing it
+    if spec is None or not spec.submodule_search_locations:
+        return
+    folder = os.path.join(os.path.realpath(next(iter(spec.submodule_search_locations))), "")
+    show = warnings.showwarning
+    if getattr(show, "hides", None) == folder:
+        return
+
+    def showwarning(message, category, filename, lineno, file=None, line=None):
+        if not os.path.realpath(str(filename)).startswith(folder):
+            show(message, category, filename, lineno, file, line)
+
+    showwarning.hides = folder  # type: ignore[attr-defined]
+    warnings.showwarning = showwarning
 
 
 def colour_allowed() -> bool:

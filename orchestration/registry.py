@@ -18,14 +18,15 @@
 from __future__ import annotations
 
 import contextlib
+import io
 import logging
+import sys
 from pathlib import Path
 
 import mlflow
 import numpy as np
 from mlflow.models import ModelSignature
 from mlflow.types.schema import Schema, TensorSpec
-from mlflow.utils import logging_utils
 
 from orchestration import console, tracking
 
@@ -75,18 +76,21 @@ def register_regressor(tracking_uri: str, run_id: str, checkpoint: Path, example
 
 @contextlib.contextmanager
 def _mlflow_notices_hidden():
-    """MLflow prints "Successfully registered model" and "Created version" itself, at any log level; the
-    train stage's own line says both. Shown with ``--verbose`` (:mod:`orchestration.console`); an error
-    is raised either way."""
+    """MLflow prints "Successfully registered model" and "Created version" to stderr at any log level (and
+    its own ``disable_logging`` does not last through ``log_model``, which re-enables its stream); the
+    train stage's line says both. So the block's stderr is held and dropped, or written out if the block
+    raises; this process's log records go to the handler's own stream, not through ``sys.stderr``. As
+    printed with ``--verbose`` (:mod:`orchestration.console`)."""
     if console.verbose():
         yield
         return
-    was_enabled = logging_utils.MLFLOW_LOGGING_STREAM.enabled
-    logging_utils.disable_logging()
+    held = io.StringIO()
     try:
-        yield
-    finally:
-        logging_utils.MLFLOW_LOGGING_STREAM.enabled = was_enabled
+        with contextlib.redirect_stderr(held):
+            yield
+    except BaseException:
+        sys.stderr.write(held.getvalue())
+        raise
 
 
 def entry_uri(name: str, version: str) -> str:

@@ -8,6 +8,7 @@ correspondence dataset written straight into shards (tests/train_helpers.py).
 
 from __future__ import annotations
 
+import importlib.util
 import io
 import logging
 import os
@@ -61,7 +62,12 @@ class _Terminal(io.StringIO):
 
 
 def _mlflow_and_own_warning() -> None:
-    warnings.warn_explicit("from mlflow", UserWarning, "mlflow/data/x.py", 1, module="mlflow.data.x")
+    """One warning from a file of MLflow's package, issued as MLflow does for some (filters reset around
+    it, :func:`mlflow.utils.annotations.filter_user_warnings_once`), and one from ours."""
+    mlflow_file = str(Path(importlib.util.find_spec("mlflow").origin).with_name("fake.py"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("once", category=UserWarning)
+        warnings.warn_explicit("from mlflow", UserWarning, mlflow_file, 1, module="mlflow.fake")
     warnings.warn_explicit("from marepo", UserWarning, "orchestration/x.py", 1, module="orchestration.x")
 
 
