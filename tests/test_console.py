@@ -3,7 +3,9 @@ and MLflow's with ``--verbose``, no ANSI codes off a terminal, and the train sta
 
 The slow tests run ``marepo run --stages train`` in a subprocess on a real local Ray (2 workers, DDP over
 gloo) with its stdout and stderr in a pipe, as a user's log file or CI would see them, on a tiny
-correspondence dataset written straight into shards (tests/train_helpers.py).
+correspondence dataset written straight into shards (tests/train_helpers.py). ``--verbose`` is checked
+where it acts (``ray.init``'s ``log_to_driver``, MLflow's settings, the ANSI-free streams): a verbose run
+too would cost one more Ray Train start-up (~80 s here).
 """
 
 from __future__ import annotations
@@ -164,7 +166,7 @@ def test_training_progress_line_counts_steps_epochs_and_loss(caplog):
 
 # --- marepo run --stages train, in a subprocess on a real local Ray -----------------------------------
 
-def _train_run(tmp_path: Path, *flags: str, break_a_shard: bool = False) -> tuple[int, str]:
+def _train_run(tmp_path: Path, break_a_shard: bool = False) -> tuple[int, str]:
     """``marepo run demo --stages train`` on the tiny dataset; returns (exit code, stdout + stderr)."""
     run_storage = Storage.from_uri(str(tmp_path / "runs")).child("console")
     write_dataset(run_storage, SCENES, FRAMES, 1, seed=0)
@@ -175,7 +177,7 @@ def _train_run(tmp_path: Path, *flags: str, break_a_shard: bool = False) -> tupl
     env = {name: value for name, value in os.environ.items()
            if name not in (*CONSOLE_ENV, "RAY_ADDRESS", "PYTHONWARNINGS")}
     done = subprocess.run([sys.executable, "-m", "orchestration.cli", "run", "demo", *set_args(overrides),
-                           "--stages", "train", *flags], cwd=tmp_path, env={**env, "PYTHONPATH": str(REPO_ROOT)},
+                           "--stages", "train"], cwd=tmp_path, env={**env, "PYTHONPATH": str(REPO_ROOT)},
                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, timeout=600)
     return done.returncode, done.stdout
 
@@ -199,12 +201,3 @@ def test_a_failing_train_worker_is_shown_with_worker_output_off(tmp_path):
     assert not [line for line in output.splitlines() if line.startswith(RAY_PREFIXES)], output[-4000:]
     # The worker's own error (pipelines.stages.train_data.ShardUnreadable), raised again on the driver.
     assert f"shards/{SCENES[1]}/orig/part-00000.parquet: cannot read this Parquet shard" in output, output[-4000:]
-
-
-@pytest.mark.slow
-def test_verbose_brings_rays_lines_back_without_colour(tmp_path):
-    code, output = _train_run(tmp_path, "--verbose")
-    assert code == 0, output[-4000:]
-    assert [line for line in output.splitlines() if line.startswith("(RayTrainWorker")], output[-4000:]
-    assert "\x1b[" not in output  # not a terminal: Ray's prefixes uncoloured, MLflow's colours dropped
-    assert FINAL_LINE.search(output), output[-4000:]
