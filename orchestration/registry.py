@@ -17,7 +17,10 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
 import logging
+import sys
 from pathlib import Path
 
 import mlflow
@@ -25,7 +28,7 @@ import numpy as np
 from mlflow.models import ModelSignature
 from mlflow.types.schema import Schema, TensorSpec
 
-from orchestration import tracking
+from orchestration import console, tracking
 
 log = logging.getLogger(__name__)
 
@@ -58,7 +61,7 @@ def input_example(batch: dict) -> dict[str, np.ndarray]:
 def register_regressor(tracking_uri: str, run_id: str, checkpoint: Path, example: dict, name: str,
                        tags: dict[str, str]) -> str:
     """Log, register and alias (``candidate``) the regressor of ``run_id``; returns the version."""
-    with tracking._active(tracking_uri, run_id):
+    with tracking._active(tracking_uri, run_id), _mlflow_notices_hidden():
         info = mlflow.pyfunc.log_model(name="model", python_model=str(PYFUNC_CODE),
                                        artifacts={CHECKPOINT_ARTIFACT: str(checkpoint)}, signature=signature(),
                                        input_example=example, pip_requirements=tracking.model_requirements(),
@@ -69,6 +72,25 @@ def register_regressor(tracking_uri: str, run_id: str, checkpoint: Path, example
         mlc.set_model_version_tag(name, version, key, value)
     mlc.set_registered_model_alias(name, CANDIDATE, version)
     return version
+
+
+@contextlib.contextmanager
+def _mlflow_notices_hidden():
+    """MLflow prints "Successfully registered model" and "Created version" to stderr at any log level (and
+    its own ``disable_logging`` does not last through ``log_model``, which re-enables its stream); the
+    train stage's line says both. So the block's stderr is held and dropped, or written out if the block
+    raises; this process's log records go to the handler's own stream, not through ``sys.stderr``. As
+    printed with ``--verbose`` (:mod:`orchestration.console`)."""
+    if console.verbose():
+        yield
+        return
+    held = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(held):
+            yield
+    except BaseException:
+        sys.stderr.write(held.getvalue())
+        raise
 
 
 def entry_uri(name: str, version: str) -> str:
