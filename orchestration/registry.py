@@ -116,14 +116,14 @@ def promote_if_better(tracking_uri: str, name: str, version: str, scenes: list[s
     return f"version {version} is the new champion ({median_t_m:.4f} m)"
 
 
-def resolve_regressor(ref: str, tracking_uri: str, dest: Path) -> Path:
+def resolve_regressor(ref: str, tracking_uri: str, dest: Path, setting: str = "--regressor") -> Path:
     """A local regressor checkpoint for ``ref``: a file path as is, or a ``models:/`` URI downloaded from
-    the registry of ``tracking_uri`` into ``dest`` (only its checkpoint)."""
+    the registry of ``tracking_uri`` into ``dest`` (only its checkpoint); errors name ``setting``."""
     if not ref.startswith("models:/"):
         return Path(ref)
     store = Path(tracking_uri.removeprefix("sqlite:///")) if tracking_uri.startswith("sqlite:///") else None
     if store is not None and not store.is_file():  # MLflow would create an empty store there
-        raise FileNotFoundError(f"--regressor {ref}: no MLflow store at {store}; run from the folder whose runs/ "
+        raise FileNotFoundError(f"{setting} {ref}: no MLflow store at {store}; run from the folder whose runs/ "
                                 "holds the run's mlflow.db, or pass --mlflow-uri")
     name, sep, alias = ref.removeprefix("models:/").partition("@")
     name, _, number = name.partition("/") if not sep else (name, "", "")
@@ -134,9 +134,9 @@ def resolve_regressor(ref: str, tracking_uri: str, dest: Path) -> Path:
         folder = mlflow.artifacts.download_artifacts(artifact_uri=f"{source.rstrip('/')}/artifacts",
                                                      dst_path=str(dest), tracking_uri=tracking_uri)
     except mlflow.exceptions.MlflowException as exc:
-        raise FileNotFoundError(f"--regressor {ref}: not in the registry of {tracking.redact_value(tracking_uri)} "
+        raise FileNotFoundError(f"{setting} {ref}: not in the registry of {tracking.redact_value(tracking_uri)} "
                                 f"({str(exc).splitlines()[0]})") from None
     files = sorted(Path(folder).glob(f"{CHECKPOINT_ARTIFACT}*"))
     if not files:
-        raise FileNotFoundError(f"--regressor {ref}: the model holds no {CHECKPOINT_ARTIFACT} checkpoint")
+        raise FileNotFoundError(f"{setting} {ref}: the model holds no {CHECKPOINT_ARTIFACT} checkpoint")
     return files[0]

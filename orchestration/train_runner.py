@@ -41,6 +41,8 @@ from orchestration.runtime import init_ray, tracking_uri_for
 from pipelines.config import PipelineConfig, config_from_dict
 from pipelines.stages import plots
 from pipelines.stages.train import TrainConfig, WorkerEnv, load_state, per_worker_batch, train_worker
+from pipelines.stages.train_init import (TrainingStart, claim_training, is_trained, load_init, read_init_bytes,
+                                         training_start)
 from pipelines.stages.train_data import index_from_manifest, steps_per_epoch, subset
 from pipelines.store import faults, markers
 from pipelines.store import manifest as manifest_lib
@@ -147,8 +149,10 @@ def _train_loop(config: dict) -> None:
                                                cfg.train.system_metrics_interval_s)
                if rank == 0 and cfg.train.system_metrics_interval_s > 0 else None)
     try:
+        # A resumed training loads its checkpoint over these: it continues, it does not restart from init.
         train_worker(cfg.regressor, cfg.train, storage, index, env,
-                     extra_state={"mlflow_run_id": config["mlflow_run_id"]})
+                     extra_state={"mlflow_run_id": config["mlflow_run_id"], "fingerprint": config["fingerprint"]},
+                     init_weights=load_init(storage, cfg))
     finally:
         if monitor is not None:
             monitor.finish()
@@ -183,7 +187,10 @@ def run_train(cfg: PipelineConfig, parent_run_id: str | None = None, run_storage
     """
     run_storage = run_storage or Storage.from_uri(cfg.run.storage).child(cfg.run.name)
     tcfg = cfg.train
-    if run_storage.exists(f"{STAGE}/_SUCCESS"):
+    tracking_uri = tracking_uri or tracking_uri_for(cfg, run_storage)
+    init_bytes = _init_bytes(cfg, tracking_uri)
+    start = training_start(cfg, init_bytes)
+    if is_trained(run_storage, cfg, start):
         log.info("train: already done (%s)", run_storage.uri_of(f"{STAGE}/_SUCCESS"))
         return run_storage.uri_of(STAGE)
     if not run_storage.exists(manifest_lib.manifest_key("generate")):
@@ -194,7 +201,7 @@ def run_train(cfg: PipelineConfig, parent_run_id: str | None = None, run_storage
     index = index_from_manifest(manifest, where=manifest_uri)
     batch = per_worker_batch(cfg.regressor.optim.batch_size, tcfg.num_workers)
     steps = steps_per_epoch(subset(index, set(tcfg.val_scenes), keep=False), tcfg.num_workers, batch)
-    tracking_uri = tracking_uri or tracking_uri_for(cfg, run_storage)
+    claim_training(run_storage, cfg, start, init_bytes)
     run_id, resumed = tracking.resume_or_start(run_storage, mlflow_record_key(tcfg), tracking_uri,
                                                cfg.mlflow.experiment, parent_run_id, STAGE, cfg,
                                                run_name=f"train:{tcfg.name}")
@@ -202,25 +209,28 @@ def run_train(cfg: PipelineConfig, parent_run_id: str | None = None, run_storage
     if latest is not None and latest["mlflow_run_id"] != run_id:
         raise RuntimeError(f"{run_storage.uri_of(latest['key'])} belongs to MLflow run {latest['mlflow_run_id']}, "
                            f"but {run_storage.uri_of(mlflow_record_key(tcfg))} records {run_id}")
+    tracking.log_params(tracking.client(tracking_uri), run_id,
+                        {"regressor.init_sha256": start.init_sha256 or "none", "train.fingerprint": start.fingerprint})
     if latest is not None and latest["epoch"] >= cfg.regressor.optim.epochs:
         # Trained to the end before (a driver lost after fit(), or the final model or registry entry
         # damaged since): only the finish is redone, from the final checkpoint, without Ray.
         log.info("train: finishing from the final checkpoint %s", run_storage.uri_of(latest["key"]))
         _finish(cfg, run_storage, tracking_uri, run_id, load_state(io.BytesIO(
-            run_storage.read_bytes(f"{latest['key']}/state.pt"))))
+            run_storage.read_bytes(f"{latest['key']}/state.pt"))), start)
         return run_storage.uri_of(STAGE)
     if not resumed:
         digest = tracking.log_manifest_input(tracking_uri, run_id, manifest, manifest_uri, name="generate-manifest")
         tracking.client(tracking_uri).set_tag(run_id, "marepo.dataset_digest", digest)
-    log.info("train: %s MLflow run %s; %d frames, ~%d steps/epoch on %d workers%s", "resuming" if resumed else "new",
+    log.info("train: %s MLflow run %s; %d frames, ~%d steps/epoch on %d workers, %s", "resuming" if resumed else "new",
              run_id, index.n_frames, steps, tcfg.num_workers,
-             f", from checkpoint at step {latest['global_step']}" if latest else "")
+             f"from checkpoint at step {latest['global_step']}" if latest else f"starting from {start.started_from}")
 
     # Propagated by Ray Train to its controller and workers; reports wait for the controller's poll.
     os.environ.setdefault(HEALTH_CHECK_ENV, str(tcfg.health_check_interval_s))
     init_ray(cfg.ray)
     loop_config = {"cfg": to_dict(cfg), "storage": run_storage, "tracking_uri": tracking_uri,
                    "mlflow_run_id": run_id, "manifest_uri": manifest_uri, "fault_injection": fault_injection,
+                   "fingerprint": start.fingerprint,
                    "stored_checkpoint": latest and {"key": latest["key"], "global_step": latest["global_step"]}}
     try:
         result = _trainer(cfg, run_storage, loop_config).fit()
@@ -231,11 +241,21 @@ def run_train(cfg: PipelineConfig, parent_run_id: str | None = None, run_storage
         raise RuntimeError("train: Ray Train finished without a checkpoint")
     with result.checkpoint.as_directory() as folder:
         state = load_state(Path(folder) / "state.pt")
-    _finish(cfg, run_storage, tracking_uri, run_id, state)
+    _finish(cfg, run_storage, tracking_uri, run_id, state, start)
     return run_storage.uri_of(STAGE)
 
 
-def _finish(cfg: PipelineConfig, run_storage: Storage, tracking_uri: str, run_id: str, state: dict) -> None:
+def _init_bytes(cfg: PipelineConfig, tracking_uri: str) -> bytes | None:
+    """The weights ``regressor.init`` names (None when unset); a ``models:/`` URI from the registry."""
+    init = cfg.regressor.init
+    if not init.startswith("models:/"):
+        return read_init_bytes(init, cfg) if init else None
+    with tempfile.TemporaryDirectory() as tmp:
+        return registry.resolve_regressor(init, tracking_uri, Path(tmp), setting="regressor.init").read_bytes()
+
+
+def _finish(cfg: PipelineConfig, run_storage: Storage, tracking_uri: str, run_id: str, state: dict,
+            start: TrainingStart) -> None:
     """Final model, report artifacts, registry entry, then ``train/_SUCCESS``."""
     tcfg = cfg.train
     model = MarepoRegressor(cfg.regressor)
@@ -243,7 +263,8 @@ def _finish(cfg: PipelineConfig, run_storage: Storage, tracking_uri: str, run_id
     model.eval()
     buf = io.BytesIO()
     save_marepo_regressor(model, buf, meta={"mlflow_run_id": run_id, "global_step": state["global_step"],
-                                            "epochs": state["epoch"]})
+                                            "epochs": state["epoch"], "started_from": start.started_from,
+                                            "fingerprint": start.fingerprint})
     outputs = [("model", markers.put(run_storage, model_key(tcfg), buf.getvalue()))]
     tracking.log_artifact_bytes(tracking_uri, run_id, buf.getvalue(), "checkpoint/regressor.pt")
     mlc = tracking.client(tracking_uri)
@@ -278,7 +299,8 @@ def _finish(cfg: PipelineConfig, run_storage: Storage, tracking_uri: str, run_id
     summary = {"stage": STAGE, "name": tcfg.name, "model": model_key(tcfg), "mlflow_run_id": run_id,
                "registered_model": cfg.mlflow.registered_model_name, "model_version": version,
                "global_step": state["global_step"], "epochs": state["epoch"],
-               "validation": validation.get("average", {}), "created": time.time()}
+               "validation": validation.get("average", {}), "started_from": start.started_from,
+               "init_sha256": start.init_sha256, "fingerprint": start.fingerprint, "created": time.time()}
     manifest_lib.write_outputs_manifest(run_storage, STAGE, outputs, summary)
     tracking.finish_run(tracking_uri, run_id, "FINISHED")
     log.info("train: done, model %s (registered %s v%s, alias %s)", run_storage.uri_of(model_key(tcfg)),

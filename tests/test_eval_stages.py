@@ -105,6 +105,9 @@ def test_evaluate_report_table_and_pose_files_agree(world):
         assert f"{scene['median_t_m'] * 100:.1f} / {scene['median_r_deg']:.2f}" in table
     for name in ("error_cdf.png", "trajectories_ace.png", "trajectories_marepo.png", "trajectories_marepo_s.png"):
         assert storage.read_bytes(f"eval/plots/{name}")[:4] == b"\x89PNG"
+    # The world's regressor.pt was saved without a start record: the report and the table say so.
+    assert report["marepo_started_from"].startswith("not recorded")
+    assert f"- marepo's training started from: {report['marepo_started_from']}" in table.splitlines()
 
 
 def test_constant_pose_is_the_mean_mapping_pose_for_every_frame(world):

@@ -3,6 +3,7 @@ whether the node types can place every stage's request; bad input fails in secon
 
 from __future__ import annotations
 
+import io
 import os
 import subprocess
 import sys
@@ -11,6 +12,8 @@ from pathlib import Path
 import pytest
 
 from marepo.ace.encoder import EncoderConfig
+from marepo.regressor import MarepoRegressor
+from marepo.regressor.checkpoint import save_marepo_regressor
 from orchestration.cli import main
 from orchestration.preflight import NodeType, check_mlflow, cluster_node_types, placement_problems, stage_requests
 from pipelines.config import load_config
@@ -65,6 +68,21 @@ def test_good_inputs_list_scene_counts(tmp_path):
     assert any(line.startswith("encoder.path: ") and "ACE encoder" in line for line in report.lines)
     cfg.run.train_scenes = ["s00099"]
     assert any("['s00099'] not found" in p for p in check_inputs(cfg).problems)
+
+
+def test_regressor_init_must_exist_and_fit_the_configured_architecture(tmp_path):
+    cfg = load_config("demo", _tiny(tmp_path, f"regressor.init={tmp_path / 'missing.pt'}"))
+    assert check_inputs(cfg).problems == [f"regressor.init: {tmp_path / 'missing.pt'}: no such file"]
+    for d_model, problems in ((cfg.regressor.d_model, 0), (2 * cfg.regressor.d_model, 1)):
+        buf = io.BytesIO()
+        save_marepo_regressor(MarepoRegressor(load_config("demo", [f"regressor.d_model={d_model}"]).regressor), buf)
+        (tmp_path / "init.pt").write_bytes(buf.getvalue())
+        cfg.regressor.init = str(tmp_path / "init.pt")
+        report = check_inputs(cfg)
+        assert len(report.problems) == problems, report.problems
+    assert "init.pt: regressor.init was trained with d_model=" in report.problems[0]
+    cfg.regressor.init = "models:/marepo-regressor@candidate"  # the train stage's to fetch, with MLflow
+    assert check_inputs(cfg).problems == []
 
 
 def test_placement_by_node_type():

@@ -7,7 +7,6 @@ Layer names equal the official ``ace_encoder_pretrained.pt`` keys, so that file 
 
 from __future__ import annotations
 
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -15,9 +14,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
-# Where a wheel install puts the repository's weights/ folder (pyproject's data-files).
-INSTALLED_DATA = Path(sys.prefix) / "share" / "marepo-scale"
+from marepo.weights_path import resolve_weights_path, weights_location
+
 FEATURE_DIM = 512
 OUTPUT_SUBSAMPLE = 8
 
@@ -37,15 +35,10 @@ class EncoderConfig:
     def location(self) -> str:
         """Where the weights are: an ``s3://`` URI as given (fetched by the pipeline's storage layer),
         otherwise :meth:`resolved_path`."""
-        return self.path if self.path.startswith("s3://") else str(self.resolved_path())
+        return weights_location(self.path)
 
     def resolved_path(self) -> Path:
-        path = Path(self.path).expanduser()
-        if path.is_absolute():
-            return path
-        in_source = REPO_ROOT / path
-        installed = INSTALLED_DATA / path
-        return installed if not in_source.exists() and installed.exists() else in_source
+        return resolve_weights_path(self.path)
 
     def validate(self) -> None:
         if not self.path:

@@ -28,6 +28,8 @@ from marepo.regressor.model import MarepoRegressor, RegressorConfig
 
 FORMAT = "marepo-scale/regressor"
 VERSION = 1
+# The RegressorConfig fields that shape the network (the rest are how it runs and trains).
+ARCHITECTURE = ("d_model", "nhead", "nlayers", "groups", "nerf_bands", "num_resconv_blocks", "rotation")
 _SCHEDULER_METHODS = ("_annealing_cos", "_annealing_linear")
 
 
@@ -95,7 +97,7 @@ def _build(state_dict: dict, cfg: RegressorConfig, where: str) -> MarepoRegresso
     try:
         model.load_state_dict(state_dict, strict=True)
     except RuntimeError as exc:
-        arch = {k: v for k, v in to_dict(cfg).items() if k != "optim"}
+        arch = {k: getattr(cfg, k) for k in ARCHITECTURE}
         raise ValueError(f"{where}: weights do not match the regressor architecture {arch}: {exc}") from None
     return model.eval()
 
@@ -123,6 +125,44 @@ def load_marepo_regressor(source: str | os.PathLike | BinaryIO, map_location="cp
         return _build(data["state_dict"], cfg, where)
     raise ValueError(f"{where}: expected a released marepo file (key 'aceformer_head') or a "
                      f"'{FORMAT}' checkpoint; found keys {sorted(map(str, data))}")
+
+
+def init_state_dict(source: str | os.PathLike | BinaryIO, cfg: RegressorConfig) -> dict[str, torch.Tensor]:
+    """The weights of a released ``marepo*.pt`` or a project checkpoint to start training ``cfg``'s
+    architecture from (``regressor.init``). A file that does not fit is a ValueError naming the file and
+    the first differing setting (a project checkpoint's config) or key and shape."""
+    where = _describe(source)
+    data = load_checkpoint_dict(source)
+    if "aceformer_head" in data:
+        state_dict = data["aceformer_head"]
+    elif data.get("format") == FORMAT:
+        state_dict = data["state_dict"]
+        stored = data.get("config", {})
+        for key in ARCHITECTURE:
+            if key in stored and stored[key] != getattr(cfg, key):
+                raise ValueError(f"{where}: regressor.init was trained with {key}={stored[key]!r}, the config "
+                                 f"has regressor.{key}={getattr(cfg, key)!r}")
+    else:
+        raise ValueError(f"{where}: regressor.init: expected a released marepo file (key 'aceformer_head') or a "
+                         f"'{FORMAT}' checkpoint; found keys {sorted(map(str, data))}")
+    expected = MarepoRegressor(cfg).state_dict()
+    arch = ", ".join(f"{k}={getattr(cfg, k)}" for k in ARCHITECTURE)
+    for key, tensor in expected.items():
+        if key not in state_dict:
+            raise ValueError(f"{where}: regressor.init has no {key!r}, which the configured regressor ({arch}) has")
+        if tuple(state_dict[key].shape) != tuple(tensor.shape):
+            raise ValueError(f"{where}: regressor.init's {key!r} has shape {tuple(state_dict[key].shape)}, the "
+                             f"configured regressor ({arch}) {tuple(tensor.shape)}")
+    extra = sorted(set(state_dict) - set(expected))
+    if extra:
+        raise ValueError(f"{where}: regressor.init holds {extra[:3]}, which the configured regressor ({arch}) "
+                         f"does not have")
+    return {k: v.to(expected[k].dtype) for k, v in state_dict.items()}
+
+
+def checkpoint_meta(source: str | os.PathLike | BinaryIO) -> dict:
+    """The ``meta`` of a project checkpoint (``{}`` for a released file)."""
+    return dict(load_checkpoint_dict(source).get("meta") or {})
 
 
 def save_marepo_regressor(model: MarepoRegressor, target: str | os.PathLike | BinaryIO,

@@ -49,6 +49,12 @@ class RegressorConfig:
     # Autocast for embedding, transformer and pose MLP (marepo.device): fp32 exact; bf16 on CPU or CUDA;
     # fp16 on CUDA only. Training keeps fp32 master weights (and a GradScaler for fp16).
     precision: Precision = "fp32"
+    # Where training starts (read by the train stage, not by the model): '' = a fresh initialisation
+    # seeded by train.seed; else the weights of a checkpoint, a released marepo.pt or this project's
+    # regressor.pt (a path, relative ones against the repository root, an s3:// object or a
+    # models:/<name>/<version> or models:/<name>@<alias> of the run's MLflow registry). Weights only: a
+    # new optimiser and schedule; the file's architecture must equal this section's (docs/architecture.md).
+    init: str = ""
     optim: RegressorOptimConfig = field(default_factory=RegressorOptimConfig)
 
     def validate(self) -> None:

@@ -49,7 +49,7 @@ from marepo.logs import progress
 from marepo.ace.quality import reprojection_inliers
 from marepo.mapfree_metrics import METRIC_NAMES, leaderboard, scene_frames
 from marepo.metrics import THRESHOLDS, SceneMetrics, average_over_scenes, pose_errors, scene_metrics
-from marepo.regressor.checkpoint import load_marepo_regressor
+from marepo.regressor.checkpoint import checkpoint_meta, load_marepo_regressor
 from pipelines.stages import plots
 from pipelines.stages.generate import ENCODER_KEY, head_key, require_depth
 from pipelines.store import manifest as manifest_lib
@@ -287,6 +287,8 @@ def table_markdown(report: dict) -> str:
         lines.append(f"| {METHOD_NAMES[m]} | " + " | ".join(f"{numbers[n]:.3f}" for n in METRIC_NAMES) + " |")
     lines += ["", "Rows (each method localises the scored query frames of the held-out scenes):"]
     lines += [f"- {METHOD_NAMES[m]}: {METHOD_MEANINGS[m]}" for m in methods]
+    if report.get("marepo_started_from"):
+        lines.append(f"- marepo's training started from: {report['marepo_started_from']}")
     lines += ["- columns: median camera-position (cm) / orientation (deg) error; % of query frames within "
               "both thresholds; fps = encoder + head + the method's solver on this device",
               f"How to read these numbers (what each row is, and what the small demo world can and cannot "
@@ -309,10 +311,12 @@ def run(cfg, run_storage) -> dict:
     precision_note = describe_precision(cfg.evaluate.precision, device, cuda_auto="fp32")
     log.info("evaluate: precision %s", precision_note)
     encoder = load_ace_encoder(_load(run_storage, ENCODER_KEY)).to(device).eval()
-    marepo = None
+    marepo, started_from = None, ""
     if "marepo" in cfg.evaluate.methods:
         marepo = load_marepo_regressor(_load(run_storage, regressor_key(cfg.train.name))).to(device).eval()
         marepo.set_precision(precision)
+        started_from = checkpoint_meta(_load(run_storage, regressor_key(cfg.train.name))).get(
+            "started_from", "not recorded (trained before trainings recorded their start)")
     results: list[SceneResult] = []
     for scene_id in eval_scenes:
         head = load_ace_head(_load(run_storage, head_key(scene_id, "orig"))).to(device).eval()
@@ -326,7 +330,7 @@ def run(cfg, run_storage) -> dict:
     datasets = {d.name: d.scenes for d in cfg.run.eval_datasets}
     if cfg.run.eval_scenes:
         datasets = {Path(cfg.run.dataset).name or "dataset": list(cfg.run.eval_scenes), **datasets}
-    report = write_outputs(run_storage, results, datasets, precision_note)
+    report = write_outputs(run_storage, results, datasets, precision_note, started_from)
     outputs = [(_output_unit(key, eval_scenes), manifest_lib.object_record(run_storage, key))
                for key in output_keys(run_storage)]
     manifest_lib.write_outputs_manifest(run_storage, "evaluate", outputs, {
@@ -348,13 +352,16 @@ def _output_unit(key: str, scenes: list[str]) -> str:
 
 
 def write_outputs(run_storage, results: list[SceneResult], datasets: dict[str, list[str]] | None = None,
-                  precision: str = "fp32") -> dict:
+                  precision: str = "fp32", marepo_started_from: str = "") -> dict:
     """Write ``eval/`` from the scene results; ``datasets`` (name -> scenes) adds each dataset's own
     mean over its scenes (``by_dataset``), as the paper reports 7-Scenes and Wayspots apart; ``precision``
-    says what the networks ran in."""
+    says what the networks ran in; ``marepo_started_from`` where the evaluated regressor's training started
+    (its checkpoint's ``meta.started_from``)."""
     methods = [m for m in METHOD_NAMES if any(m in r.poses_c2w for r in results)]
     report: dict = {"scenes": [r.scene for r in results], "datasets": datasets or {}, "precision": precision,
                     "methods": {}}
+    if marepo_started_from:
+        report["marepo_started_from"] = marepo_started_from
     cdfs: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     for m in methods:
         per_scene, t_all, r_all, mapfree = [], [], [], {}

@@ -1,6 +1,6 @@
 """Checks of a run's inputs and storage that need neither Ray nor MLflow (the first half of ``marepo
 preflight``): every dataset lists and holds the scenes the config names, the encoder exists and loads,
-the storage root is writable. Each problem is one line naming the setting and the root cause; nothing
+so does the regressor's ``regressor.init`` (in the configured architecture), the storage root is writable. Each problem is one line naming the setting and the root cause; nothing
 is written anywhere except one probe object on object storage, deleted again.
 """
 
@@ -11,8 +11,10 @@ import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from marepo.checkpoints import CheckpointError, load_ace_encoder
+from marepo.checkpoints import load_ace_encoder
 from marepo.datasets import DatasetError
+from marepo.regressor.checkpoint import init_state_dict
+from marepo.weights_path import weights_location
 from pipelines.store.dataset_source import DatasetSource, RunDatasets
 from pipelines.store.input_files import InputFileError, is_remote, open_input_file
 from pipelines.store.storage import LocalStorage, Storage
@@ -78,20 +80,32 @@ def check_datasets(run_cfg, report: InputReport) -> None:
         report.problems.append(_shown(exc))
 
 
-def check_encoder(cfg, report: InputReport) -> None:
-    """``encoder.path`` exists (fetched if on S3) and loads as an ACE encoder in the official format."""
-    location = cfg.encoder.location()
+def _check_weights_file(setting: str, location: str, cfg, load, what: str, report: InputReport) -> None:
+    """The weights file of ``setting`` at ``location`` exists (fetched if on S3) and ``load(path)`` takes it."""
     try:
         with open_input_file(location, cfg.run.dataset_cache, cfg.run.dataset_cache_gb) as path:
-            load_ace_encoder(path)
+            load(path)
             size = path.stat().st_size
-    except (InputFileError, CheckpointError) as exc:
-        report.problems.append(f"encoder.path: {_shown(exc)}")
+    except (InputFileError, ValueError) as exc:  # CheckpointError is a ValueError
+        report.problems.append(f"{setting}: {_shown(exc)}")
         return
     except Exception as exc:  # noqa: BLE001 - endpoint and credential errors of the S3 client
-        report.problems.append(f"encoder.path: {location}: cannot read ({type(exc).__name__}: {_shown(exc)})")
+        report.problems.append(f"{setting}: {location}: cannot read ({type(exc).__name__}: {_shown(exc)})")
         return
-    report.lines.append(f"encoder.path: {location}: ACE encoder, {size / 1e6:.1f} MB")
+    report.lines.append(f"{setting}: {location}: {what}, {size / 1e6:.1f} MB")
+
+
+def check_encoder(cfg, report: InputReport) -> None:
+    """``encoder.path`` exists (fetched if on S3) and loads as an ACE encoder in the official format."""
+    _check_weights_file("encoder.path", cfg.encoder.location(), cfg, load_ace_encoder, "ACE encoder", report)
+
+
+def check_regressor_init(cfg, report: InputReport) -> None:
+    """``regressor.init`` (a file or an ``s3://`` object; a ``models:/`` entry is the train stage's to
+    fetch) exists and holds weights of the configured architecture."""
+    _check_weights_file("regressor.init", weights_location(cfg.regressor.init), cfg,
+                        lambda path: init_state_dict(path, cfg.regressor),
+                        "regressor weights of the configured architecture", report)
 
 
 def _writable_folder(root: Path) -> str:
@@ -138,4 +152,7 @@ def check_inputs(cfg, *, local_paths: bool = True) -> InputReport:
         check_datasets(cfg.run, report)
     if local_paths or is_remote(cfg.encoder.location()):
         check_encoder(cfg, report)
+    init = cfg.regressor.init
+    if init and not init.startswith("models:/") and (local_paths or is_remote(weights_location(init))):
+        check_regressor_init(cfg, report)
     return report
