@@ -1,6 +1,7 @@
 """Figures for training and evaluation reports, as PNG bytes (matplotlib's Agg backend, no display).
 
-* :func:`loss_curves_png`: metric curves over steps (training losses, learning rate, validation).
+* :func:`loss_curves_png`: metric curves over steps (training losses, learning rate, validation);
+  :func:`compare_curves_png` the same with one labelled line per setting (benchmarks' learning curves).
 * :func:`error_cdf_png`: cumulative distributions of translation and rotation errors per method.
 * :func:`histograms_png`: one histogram per quantity (e.g. the quality of the map stage's heads).
 * :func:`trajectory_png`: top-down view (world x-z plane; OpenCV's y axis points down, so for upright
@@ -27,15 +28,29 @@ def _png(fig) -> bytes:
 
 def loss_curves_png(series: dict[str, list[tuple[int, float]]], title: str) -> bytes:
     """One panel per metric: ``series[name] = [(step, value), ...]``."""
-    names = sorted(series)
-    if not names:
+    if not series:
         raise ValueError("loss_curves_png: no series to plot")
+    return compare_curves_png({name: {"": points} for name, points in series.items()}, title)
+
+
+def compare_curves_png(panels: dict[str, dict[str, list[tuple[float, float]]]], title: str,
+                       references: dict[str, float] | None = None) -> bytes:
+    """One panel per quantity, one labelled line per setting: ``panels[quantity][setting] = [(step,
+    value), ...]``; ``references[quantity]`` draws a dashed horizontal line (a target, the constant pose)."""
+    names = sorted(panels)
+    if not names:
+        raise ValueError("compare_curves_png: no panels to plot")
     cols = min(3, len(names))
     rows = -(-len(names) // cols)
     fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.0 * rows), squeeze=False)
     for ax, name in zip(axes.flat, names):
-        points = sorted(series[name])
-        ax.plot([p[0] for p in points], [p[1] for p in points], lw=1.2)
+        for label, points in panels[name].items():
+            points = sorted(points)
+            ax.plot([p[0] for p in points], [p[1] for p in points], lw=1.2, label=label or None)
+        if references and name in references:
+            ax.axhline(references[name], color="0.4", ls="--", lw=0.8)
+        if any(panels[name]):
+            ax.legend(fontsize=7)
         ax.set_title(name, fontsize=9)
         ax.set_xlabel("step", fontsize=8)
         ax.grid(alpha=0.3)
