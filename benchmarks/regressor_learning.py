@@ -254,7 +254,7 @@ def parse_row(text: str) -> tuple[str, list[str]]:
 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("config", help="preset name or YAML path of the run (its shards and heads must exist)")
+    parser.add_argument("config", nargs="?", help="preset name or YAML path of the run (its shards and heads must exist)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     parser.add_argument("--storage", help="root of all runs (overrides run.storage)")
     parser.add_argument("--scene", help="held-out scene (default: the first of run.eval_scenes)")
@@ -279,7 +279,20 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--out", default=str(REPO / "bench_out" / "regressor_learning.json"))
     parser.add_argument("--plot", type=Path, help="also write the curves of every row as a PNG")
     parser.add_argument("--csv", type=Path, help="also write every curve point as CSV (one line per row and step)")
+    parser.add_argument("--combine", type=Path, nargs="+", metavar="JSON",
+                        help="train nothing: write --plot / --csv of the rows of these reports (of one held-out "
+                             "scene) together, each row named '<train coordinates>: <row>'")
     return parser
+
+
+def combine_reports(reports: list[dict]) -> dict:
+    """One report of the rows of several (one held-out scene), rows named by their training coordinates."""
+    scenes = {r["scene"] for r in reports}
+    if len(scenes) != 1:
+        raise SystemExit(f"--combine: the reports hold different held-out scenes {sorted(scenes)}")
+    rows = {f"{r['train_coordinates']}: {name}": row for r in reports for name, row in r["rows"].items()}
+    return {"scene": scenes.pop(), "train_coordinates": " + ".join(dict.fromkeys(r["train_coordinates"] for r in reports)),
+            "rows": rows}
 
 
 def _training_data(args, cfg) -> tuple[dict, dict, str]:
@@ -307,6 +320,12 @@ def data_digest(*arrays) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    if args.combine:
+        report = combine_reports([json.loads(path.read_text()) for path in args.combine])
+        _write_figures(report, args)
+        return 0
+    if not args.config:
+        raise SystemExit("config: required unless --combine")
     if args.checkpoint_every < 1 or args.session_steps < 0:
         raise SystemExit("--checkpoint-every: expected >= 1; --session-steps: expected >= 0")
     if args.session_steps and args.checkpoint_dir is None:
@@ -358,6 +377,10 @@ def _write(report: dict, args, argv: list[str] | None, complete: bool) -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(report, indent=2) + "\n")
     print(f"wrote {out}")
+    _write_figures(report, args)
+
+
+def _write_figures(report: dict, args) -> None:
     if args.csv and report["rows"]:
         args.csv.parent.mkdir(parents=True, exist_ok=True)
         args.csv.write_text(curves_csv(report))

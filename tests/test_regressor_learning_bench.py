@@ -126,6 +126,11 @@ def test_csv_and_plot_of_a_report(tiny):
     assert lines[3].startswith('"b, other",2,')
     assert float(lines[1].split(",")[6]) == pytest.approx(rows["a"]["curve"][0]["held_head"][0], rel=1e-5)
     assert regressor_learning.curves_png(report)[:4] == b"\x89PNG"
+    both = regressor_learning.combine_reports([report, {**report, "train_coordinates": "depth"}])
+    assert list(both["rows"]) == ["head: a", "head: b, other", "depth: a", "depth: b, other"]
+    assert both["train_coordinates"] == "head + depth"
+    with pytest.raises(SystemExit, match="different held-out scenes"):
+        regressor_learning.combine_reports([report, {**report, "scene": "s00009"}])
 
 
 def test_rows_are_names_with_optim_overrides():

@@ -30,19 +30,20 @@ def loss_curves_png(series: dict[str, list[tuple[int, float]]], title: str) -> b
     """One panel per metric: ``series[name] = [(step, value), ...]``."""
     if not series:
         raise ValueError("loss_curves_png: no series to plot")
-    return compare_curves_png({name: {"": points} for name, points in series.items()}, title)
+    return compare_curves_png({name: {"": series[name]} for name in sorted(series)}, title)
 
 
 def compare_curves_png(panels: dict[str, dict[str, list[tuple[float, float]]]], title: str,
                        references: dict[str, float] | None = None) -> bytes:
     """One panel per quantity, one labelled line per setting: ``panels[quantity][setting] = [(step,
-    value), ...]``; ``references[quantity]`` draws a dashed horizontal line (a target, the constant pose)."""
-    names = sorted(panels)
+    value), ...]``, panels in that order; ``references[quantity]`` draws a dashed horizontal line (a target,
+    the constant pose)."""
+    names = list(panels)
     if not names:
         raise ValueError("compare_curves_png: no panels to plot")
     cols = min(3, len(names))
     rows = -(-len(names) // cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.0 * rows), squeeze=False)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.0 * rows), squeeze=False, layout="constrained")
     for ax, name in zip(axes.flat, names):
         for label, points in panels[name].items():
             points = sorted(points)
