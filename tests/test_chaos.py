@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import os
 import random
+import re
 import signal
 import subprocess
 import sys
@@ -61,6 +62,17 @@ def reference(tmp_path_factory, ray_cluster):
             "--mlflow-uri", f"sqlite:///{root / 'mlflow.db'}"]
     assert main(argv) == 0
     return {"dataset": dataset, "rows": _dataset_table(Storage.from_uri(root / "runs").child("demo"))}
+
+
+def _assert_a_quiet_console(output: str) -> None:
+    """A default (not ``--verbose``) driver's output in a file: marepo's lines only, no ANSI codes, and the
+    train stage's own final progress line (issue 32 item 5; the unit tests are in tests/test_console.py)."""
+    assert not [line for line in output.splitlines() if line.startswith(("(RayTrainWorker", "(TrainController"))]
+    assert "\x1b[" not in output
+    for noise in ("Reporting training result", "UserWarning", "Successfully registered model", "mlflow.pyfunc"):
+        assert noise not in output, noise
+    assert re.search(r"^.*\[train regressor\] (\d+)/\1 \(100%\) [0-9.]+ steps/s ETA 0s, epoch (\d+)/\2, "
+                     r"loss [0-9.e+-]+, [0-9.]+ samples/s$", output, re.MULTILINE), output[-4000:]
 
 
 class Driver:
@@ -133,6 +145,7 @@ def test_three_crash_cycles_end_row_identical_with_one_history_per_stage(referen
     proc = driver.start()
     assert proc.wait(timeout=400) == 0, driver.tail()
     assert "ran: " in driver.tail() and "PIPELINE INCOMPLETE" not in driver.tail()
+    _assert_a_quiet_console(driver.log.read_text(errors="replace"))
 
     assert _dataset_table(run).equals(reference["rows"])
     assert not run.list("_running/")

@@ -1,9 +1,12 @@
 """The console (orchestration.console, orchestration.train_follow): only marepo's lines by default, Ray's
 and MLflow's with ``--verbose``, no ANSI codes off a terminal, and the train stage's own progress line.
 
-The slow tests run ``marepo run --stages train`` in a subprocess on a real local Ray (2 workers, DDP over
-gloo) with its stdout and stderr in a pipe, as a user's log file or CI would see them, on a tiny
-correspondence dataset written straight into shards (tests/train_helpers.py). ``--verbose`` is checked
+The slow test runs ``marepo run --stages train`` in a subprocess joined to the session's Ray (2 workers,
+DDP over gloo) with its stdout and stderr in a pipe, as a user's log file or CI would see them, on a tiny
+correspondence dataset written straight into shards (tests/train_helpers.py), and a worker's error must
+still reach that console. A quiet run's whole console (no Ray or MLflow lines, no ANSI codes, the train
+stage's progress line) is asserted on the last driver of ``tests/test_chaos.py``, which already runs the
+pipeline to the end in a subprocess: one Ray Train start-up fewer for the suite. ``--verbose`` is checked
 where it acts (``ray.init``'s ``log_to_driver``, MLflow's settings, the ANSI-free streams): a verbose run
 too would cost one more Ray Train start-up (~80 s here).
 """
@@ -14,7 +17,6 @@ import importlib.util
 import io
 import logging
 import os
-import re
 import subprocess
 import sys
 import warnings
@@ -36,15 +38,12 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 CONSOLE_ENV = (console.VERBOSE_ENV, "RAY_COLOR_PREFIX", "NO_COLOR", "MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR",
                "MLFLOW_LOGGING_LEVEL")
 RAY_PREFIXES = ("(RayTrainWorker", "(TrainController")
-# 2 scenes x 16 frames over 2 workers, 8 a step per worker: 2 steps an epoch, 4 in all.
-SCENES, FRAMES, EPOCHS, TOTAL_STEPS = ["s00000", "s00001"], 16, 2, 4
+# 2 scenes x 16 frames over 2 workers, 8 a step per worker: 2 steps an epoch.
+SCENES, FRAMES, EPOCHS = ["s00000", "s00001"], 16, 2
 TRAIN = ["regressor.d_model=32", "regressor.nhead=4", "regressor.nlayers=3", "regressor.groups=3",
          f"regressor.optim.epochs={EPOCHS}", "regressor.optim.batch_size=16", "train.log_every_steps=1",
          "train.health_check_interval_s=0.2", "train.system_metrics_interval_s=0", "train.max_failures=0",
          "train.shuffle_window=64"]
-FINAL_LINE = re.compile(rf"\[train regressor\] {TOTAL_STEPS}/{TOTAL_STEPS} \(100%\) [0-9.]+ steps/s ETA 0s, "
-                        rf"epoch {EPOCHS}/{EPOCHS}, loss [0-9.e+-]+, [0-9.]+ samples/s$", re.MULTILINE)
-
 
 @pytest.fixture
 def console_state():
@@ -166,8 +165,9 @@ def test_training_progress_line_counts_steps_epochs_and_loss(caplog):
 
 # --- marepo run --stages train, in a subprocess on a real local Ray -----------------------------------
 
-def _train_run(tmp_path: Path, break_a_shard: bool = False) -> tuple[int, str]:
-    """``marepo run demo --stages train`` on the tiny dataset; returns (exit code, stdout + stderr)."""
+def _train_run(tmp_path: Path, ray_address: str, break_a_shard: bool = False) -> tuple[int, str]:
+    """``marepo run demo --stages train`` on the tiny dataset, joined to the session's Ray; returns (exit
+    code, stdout + stderr)."""
     run_storage = Storage.from_uri(str(tmp_path / "runs")).child("console")
     write_dataset(run_storage, SCENES, FRAMES, 1, seed=0)
     if break_a_shard:
@@ -177,26 +177,14 @@ def _train_run(tmp_path: Path, break_a_shard: bool = False) -> tuple[int, str]:
     env = {name: value for name, value in os.environ.items()
            if name not in (*CONSOLE_ENV, "RAY_ADDRESS", "PYTHONWARNINGS")}
     done = subprocess.run([sys.executable, "-m", "orchestration.cli", "run", "demo", *set_args(overrides),
-                           "--stages", "train"], cwd=tmp_path, env={**env, "PYTHONPATH": str(REPO_ROOT)},
+                           "--stages", "train", "--ray-address", ray_address], cwd=tmp_path, env={**env, "PYTHONPATH": str(REPO_ROOT)},
                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, timeout=600)
     return done.returncode, done.stdout
 
 
 @pytest.mark.slow
-def test_a_quiet_train_stage_prints_marepos_lines_and_its_progress(tmp_path):
-    code, output = _train_run(tmp_path)
-    assert code == 0, output[-4000:]
-    assert not [line for line in output.splitlines() if line.startswith(RAY_PREFIXES)], output[-4000:]
-    assert "\x1b[" not in output
-    for noise in ("Reporting training result", "UserWarning", "Successfully registered model", "mlflow.pyfunc"):
-        assert noise not in output, noise
-    assert FINAL_LINE.search(output), output[-4000:]
-    assert "worker output in " in output  # where the workers' lines went instead
-
-
-@pytest.mark.slow
-def test_a_failing_train_worker_is_shown_with_worker_output_off(tmp_path):
-    code, output = _train_run(tmp_path, break_a_shard=True)
+def test_a_failing_train_worker_is_shown_with_worker_output_off(ray_cluster, tmp_path):
+    code, output = _train_run(tmp_path, ray_cluster.get_runtime_context().gcs_address, break_a_shard=True)
     assert code != 0
     assert not [line for line in output.splitlines() if line.startswith(RAY_PREFIXES)], output[-4000:]
     # The worker's own error (pipelines.stages.train_data.ShardUnreadable), raised again on the driver.
