@@ -2,8 +2,8 @@
 
 The workers' own output stays in their Ray log files unless ``--verbose`` (:mod:`orchestration.console`),
 so the driver prints the line itself (:class:`pipelines.stages.train_progress.TrainProgress`) from what
-rank 0 already logs to MLflow every ``train.log_every_steps``: a thread reads the run's ``train_loss``
-and ``samples_per_s`` points every ``poll_s`` seconds. MLflow is the channel because it already receives
+rank 0 already logs to MLflow every ``train.log_every_steps``: a thread reads the run's latest ``global_step``,
+``train_loss`` and ``samples_per_s`` every ``poll_s`` seconds. MLflow is the channel because it already receives
 exactly these points, a driver on another machine than the workers reads it the same way, and a
 restarted worker group continues its history (no step is logged twice); a Ray queue or actor would be a
 second channel for the same numbers, one more thing to start, and lost with the worker group.
@@ -35,15 +35,17 @@ class MetricFollower:
 
     def poll(self) -> None:
         """Observe the newest point (only it: a resumed run's history would otherwise arrive as a burst
-        that the rate would count as progress made now)."""
-        loss = self._client.get_metric_history(self._run_id, "train_loss")
-        if not loss:
+        that the rate would count as progress made now). Reads the run's latest values, one small request
+        whatever the run's length: rank 0 logs ``global_step``, ``train_loss`` and ``samples_per_s`` in
+        one batch, so their latest values belong to the same point."""
+        latest = self._client.get_run(self._run_id).data.metrics
+        if "global_step" not in latest or "train_loss" not in latest:
             return
-        newest = max(loss, key=lambda m: m.step)
-        if newest.step <= self._progress.step:
+        step = int(latest["global_step"])
+        if step <= self._progress.step:
             return
-        rate = {m.step: m.value for m in self._client.get_metric_history(self._run_id, "samples_per_s")}
-        self._progress.observe({"train_loss": newest.value, "samples_per_s": rate.get(newest.step)}, newest.step)
+        self._progress.observe({"train_loss": latest["train_loss"], "samples_per_s": latest.get("samples_per_s")},
+                               step)
 
     def _poll_quietly(self) -> None:
         try:

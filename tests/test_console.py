@@ -25,9 +25,10 @@ from types import SimpleNamespace
 
 import pytest
 
-from orchestration import console, jobs
+from orchestration import console, jobs, tracking
 from orchestration.cli import build_parser
 from orchestration.runtime import init_ray
+from orchestration.train_follow import MetricFollower
 from pipelines.config import RayConfig
 from pipelines.stages.train_progress import TrainProgress
 from pipelines.store.storage import Storage
@@ -161,6 +162,34 @@ def test_training_progress_line_counts_steps_epochs_and_loss(caplog):
     for step in range(1, 9):
         steady.observe({"train_loss": 1.0}, step)
     assert [r.getMessage().split(" (")[0] for r in caplog.records] == ["[train t] 8/8"]
+
+
+def test_the_follower_shows_the_newest_training_point_from_the_runs_latest_values(caplog, tmp_path, monkeypatch):
+    # A real SQLite MLflow run, written the way rank 0 writes it (MetricLogger, one batch per point).
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    mlc = tracking.client(uri)
+    run_id = mlc.create_run(tracking.experiment_id(uri, "follow")).info.run_id
+    rank0 = tracking.MetricLogger(uri, run_id)
+    for step in (5, 10):
+        rank0.log({"train_loss": 1.0 / step, "samples_per_s": 2.0 * step, "global_step": step}, step)
+    log = logging.getLogger("test.follow")
+    caplog.set_level(logging.INFO, logger=log.name)
+    progress = TrainProgress("train f", steps_per_epoch=10, epochs=2, logger=log, interval_s=0)
+    follower = MetricFollower(uri, run_id, progress)
+    # The history is never read: its size grows with the run, the latest values do not.
+    monkeypatch.setattr(follower._client, "get_metric_history", lambda *a, **k: pytest.fail("read a whole history"))
+
+    def lines() -> list[str]:
+        return [r.getMessage() for r in caplog.records if r.name == log.name]
+
+    follower.poll()
+    assert progress.step == 10 and lines()[-1].endswith("epoch 1/2, loss 0.1, 20.0 samples/s")
+    rank0.log({"val_median_t_m": 0.4}, 12)  # a validation point: no new training step
+    follower.poll()
+    assert progress.step == 10 and len(lines()) == 1
+    rank0.log({"train_loss": 0.05, "samples_per_s": 30.0, "global_step": 20}, 20)
+    follower.poll()
+    assert progress.step == 20 and lines()[-1].endswith("epoch 2/2, loss 0.05, 30.0 samples/s")
 
 
 # --- marepo run --stages train, in a subprocess on a real local Ray -----------------------------------

@@ -315,6 +315,9 @@ def _train_epoch(run: _Run, storage, train_index: train_data.DatasetIndex, batch
             metrics = {f"train_{k}": v / k_log for k, v in sums.items() if k != "lr"}
             metrics["lr"] = terms["lr"]
             metrics["samples_per_s"] = n_log * env.world_size / max(time.perf_counter() - t_log, 1e-9)
+            # The step as a value too: a follower reads the newest point from the run's latest values
+            # alone (orchestration.train_follow), never the growing history.
+            metrics["global_step"] = global_step + 1
             env.log_metrics(metrics, global_step + 1)
             t_log, n_log, k_log, sums = time.perf_counter(), 0, 0, {}
         if cfg.checkpoint_every_steps and (global_step + 1) % cfg.checkpoint_every_steps == 0 and done < steps:
