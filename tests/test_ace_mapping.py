@@ -30,13 +30,15 @@ from pipelines.config import load_config
 pytestmark = pytest.mark.slow
 
 CPU = torch.device("cpu")
-# Measured with the committed encoder (benchmarks/ace_demo.py, demo scene s00000 of the indoor world,
-# 2,048 mapping iterations, every 2nd query frame, 2 threads; docs/benchmarks/ace.md): the demo head
-# reaches 0.16 m / 4.5 deg median with a 0.39 mapping inlier ratio (on the courtyard scene before:
-# 0.81 m / 12.5 deg); an untrained head fails by far. The gate keeps a ~1.3x margin on each. It is far
-# from ACE's published accuracy: the encoder is the project's own, pretrained for ~2 CPU-hours on 16
-# synthetic scenes (the official one is not available).
-THRESHOLDS = QualityThresholds(max_median_t_m=0.2, max_median_r_deg=6.0, min_inlier_ratio=0.3)
+# Measured with the default encoder (benchmarks/ace_demo.py, demo scene s00000 of the indoor world,
+# 2,048 mapping iterations in bf16 on a CPU with native bf16, every 2nd query frame; docs/benchmarks/ace.md):
+# the demo head reaches 8.0 cm / 1.62 deg median with a 0.68 mapping inlier ratio (the courtyard-only
+# encoder before it: 18.9 cm / 5.4 deg, 0.38); an untrained head fails by far. The gate keeps a
+# ~1.5x margin on each, room for fp32 heads on a CPU without native bf16 (a different training run:
+# up to 20 % apart on one scene). It is far from ACE's published accuracy: the encoder is the
+# project's own, pretrained on one CPU core for 7,300 + 22,000 steps on 16 + 48 synthetic scenes (the
+# official one is not available).
+THRESHOLDS = QualityThresholds(max_median_t_m=0.12, max_median_r_deg=2.5, min_inlier_ratio=0.45)
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,7 @@
 # or as a Ray Job on the compose Ray head (the dataset from MAREPO_DATA_DIR, mounted at /data):
 #   export MAREPO_RAY_TOKEN=$(openssl rand -hex 32); echo "$MAREPO_RAY_TOKEN" > ~/.ray/auth_token
 #   marepo submit configs/demo.yaml --address http://127.0.0.1:8265 --storage s3://marepo/runs \
-#     --mlflow-uri http://mlflow:5000 --set run.dataset=/data/demo --set encoder.path=/home/ray/anaconda3/share/marepo-scale/weights/ace_encoder_synth.pt
+#     --mlflow-uri http://mlflow:5000 --set run.dataset=/data/demo --set encoder.path=/home/ray/anaconda3/share/marepo-scale/weights/ace_encoder_indoor.pt
 # Third-party images are by tag until digests are filled in (infra/images.yaml lists them).
 name: marepo
 

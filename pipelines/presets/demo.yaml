@@ -13,8 +13,8 @@ synth:  # 5 furnished rooms x 2 scans x 40 frames at 180x240: about a minute on 
   objects: 7
 preprocess:
   short_side: 180  # the frames' own short side: no resize
-  # The synthetic encoder was pretrained on these portrait frames as stored; turned to landscape its demo
-  # head measured 1.08 m / 16.4 deg median on s00000 (tests/test_ace_mapping.py) against 0.81 m / 12.5 deg.
+  # The synthetic encoders were pretrained on these portrait frames as stored; turned to landscape the
+  # courtyard encoder's demo head measured 1.08 m / 16.4 deg median on s00000 (tests/test_ace_mapping.py) against 0.81 m / 12.5 deg.
   orientation: native
 regressor:  # a small model that trains in minutes on 2 CPU cores (see docs/benchmarks/regressor.md)
   d_model: 64
@@ -45,7 +45,10 @@ mapping:
   head_formulation: auto  # flat or the ACE code's fake-image convs, whichever is faster here beyond the spread
 ransac:
   max_tries: 1000  # per hypothesis; bounds the time spent on a hopeless map
-pretrain:  # weights/ace_encoder_synth.pt: this, then 1800 and 4000 more steps (docs/benchmarks/ace.md has the commands)
+# The encoder is the default, weights/ace_encoder_indoor.pt: weights/ace_encoder_synth.pt (made by this
+# pretrain section, then 1800 and 4000 more steps) continued for 22,000 steps on 48 indoor rooms of their
+# own world (seed 3000); docs/benchmarks/ace.md has the commands.
+pretrain:  # weights/ace_encoder_synth.pt's first 1500 steps
   synth:  # 16 scenes of their own world (seed 1000), disjoint from every benchmark scene (seed 0)
     scenes: 16
     frames_per_scan: 40

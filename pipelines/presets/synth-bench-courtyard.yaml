@@ -6,3 +6,5 @@ run:
   dataset: ./data/synth-bench  # the folder synth-bench used before the indoor family: its scenes stay valid
 synth:
   world: courtyard
+encoder:  # the encoder of those rows (pretrained on courtyards only; the default continued it indoors)
+  path: weights/ace_encoder_synth.pt
