@@ -158,8 +158,12 @@ def test_image_installs_the_wheel_with_everything_it_needs():
     packages = {p.rstrip("*") for p in _pyproject()["tool"]["setuptools"]["packages"]["find"]["include"]}
     encoder_dir = Path(EncoderConfig().path).parts[0]
     assert packages | {encoder_dir} <= copied, copied
-    data_files = _pyproject()["tool"]["setuptools"]["data-files"]
-    assert [EncoderConfig().path] in data_files.values()
+    shipped = {f for files in _pyproject()["tool"]["setuptools"]["data-files"].values() for f in files}
+    # The default encoder and every committed one a preset names (the released encoder is not committed).
+    presets = sorted((REPO_ROOT / "pipelines" / "presets").glob("*.yaml"))
+    committed = {load_config(p.stem).encoder.path for p in presets} | {EncoderConfig().path}
+    committed = {path for path in committed if (REPO_ROOT / path).is_file()}
+    assert EncoderConfig().path in committed and committed <= shipped, (committed, shipped)
     assert re.search(r"^RUN pip install -c /tmp/constraints.txt /tmp/dist/\*\.whl ", text, flags=re.MULTILINE)
     assert "marepo config show mapfree-paper" in text  # the installed wheel resolves the preset
     ignored = {line.strip() for line in (INFRA / "docker" / "Dockerfile.dockerignore").read_text().splitlines()}
