@@ -26,9 +26,11 @@ class EncoderConfig:
 
     The default is the project's own encoder, pretrained on the synthetic world
     (``marepo pretrain-encoder``): ``weights/ace_encoder_indoor.pt``, the courtyard-pretrained
-    ``weights/ace_encoder_synth.pt`` continued on indoor rooms (docs/benchmarks/ace.md); point ``path`` at the official ``ace_encoder_pretrained.pt``
-    to use the released one, or at an ``s3://bucket/key`` object (``marepo datasets upload``). A relative path is resolved against the repository root, or, for an
-    installed wheel, against the data folder it installs (``<prefix>/share/marepo-scale``).
+    ``weights/ace_encoder_synth.pt`` continued on indoor rooms (docs/benchmarks/ace.md). Point
+    ``path`` at the official ``ace_encoder_pretrained.pt`` to use the released one, or at an
+    ``s3://bucket/key`` object (``marepo datasets upload``). A relative path is resolved against the
+    repository root, or, for an installed wheel, against the data folder it installs
+    (``<prefix>/share/marepo-scale``).
     """
 
     path: str = "weights/ace_encoder_indoor.pt"
