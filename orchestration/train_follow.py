@@ -4,9 +4,10 @@ The workers' own output stays in their Ray log files unless ``--verbose`` (:mod:
 so the driver prints the line itself (:class:`pipelines.stages.train_progress.TrainProgress`) from what
 rank 0 already logs to MLflow every ``train.log_every_steps``: a thread reads the run's latest
 ``global_step``, ``train_loss`` and ``samples_per_s`` every ``poll_s`` seconds. MLflow is the channel
-because it already receives exactly these points, a driver on another machine than the workers reads it the same way, and a
-restarted worker group continues its history (no step is logged twice); a Ray queue or actor would be a
-second channel for the same numbers, one more thing to start, and lost with the worker group.
+because it already receives exactly these points, a driver on another machine than the workers reads
+it the same way, and a restarted worker group continues its history (no step is logged twice); a Ray
+queue or actor would be a second channel for the same numbers, one more thing to start, and lost with
+the worker group.
 """
 
 from __future__ import annotations
