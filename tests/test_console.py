@@ -206,7 +206,8 @@ def _train_run(tmp_path: Path, ray_address: str, break_a_shard: bool = False) ->
     env = {name: value for name, value in os.environ.items()
            if name not in (*CONSOLE_ENV, "RAY_ADDRESS", "PYTHONWARNINGS")}
     done = subprocess.run([sys.executable, "-m", "orchestration.cli", "run", "demo", *set_args(overrides),
-                           "--stages", "train", "--ray-address", ray_address], cwd=tmp_path, env={**env, "PYTHONPATH": str(REPO_ROOT)},
+                           "--stages", "train", "--ray-address", ray_address],
+                          cwd=tmp_path, env={**env, "PYTHONPATH": str(REPO_ROOT)},
                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, timeout=600)
     return done.returncode, done.stdout
 

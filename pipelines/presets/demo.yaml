@@ -14,7 +14,8 @@ synth:  # 5 furnished rooms x 2 scans x 40 frames at 180x240: about a minute on 
 preprocess:
   short_side: 180  # the frames' own short side: no resize
   # The synthetic encoders were pretrained on these portrait frames as stored; turned to landscape the
-  # courtyard encoder's demo head measured 1.08 m / 16.4 deg median on s00000 (tests/test_ace_mapping.py) against 0.81 m / 12.5 deg.
+  # courtyard encoder's demo head measured 1.08 m / 16.4 deg median on s00000 (tests/test_ace_mapping.py)
+  # against 0.81 m / 12.5 deg.
   orientation: native
 regressor:  # a small model that trains in minutes on 2 CPU cores (see docs/benchmarks/regressor.md)
   d_model: 64
