@@ -97,7 +97,9 @@ def check_and_write_config(run_storage, cfg: PipelineConfig, force: bool, notes:
                 f"run '{cfg.run.name}' at {run_storage.uri_of('')} was made with a different config "
                 f"({where}); changed output-determining settings:\n  " + "\n  ".join(changed) +
                 "\nUse a new run name (--set run.name=...) or pass --force to continue this run with the "
-                "new settings (stale units are then detected by their fingerprints).")
+                "new settings: every unit of the stages run whose fingerprint differs (settings, inputs or "
+                "code) is then redone, so name only the stages the change is for (e.g. --stages "
+                "train,finetune,evaluate) to keep the others' results as they are.")
         if changed:
             log.warning("--force: continuing run '%s' with changed settings: %s", cfg.run.name, "; ".join(changed))
     header = "".join(f"# {name}: {text}\n" for name, text in (notes or {}).items())

@@ -14,6 +14,7 @@ A fingerprint is the hash of everything that determines a unit's output. It is k
 
 from __future__ import annotations
 
+import ast
 import functools
 import hashlib
 import json
@@ -64,16 +65,32 @@ def config_digest(*sections: Any) -> str:
     return digest([to_dict(s) for s in sections])
 
 
-def file_sha256(path: Path | str, chunk: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
+_DOCSTRING_OWNERS = (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)
+
+
+def source_digest(path: Path | str) -> str:
+    """sha256 of a Python file's code: its syntax tree without docstrings, written back as source
+    (``ast.unparse``), so without comments or layout either.
+
+    What a unit computes is in the code, not in its prose: a rewrapped docstring, a comment or a
+    reformat must not mark 900 finished heads as made by other code, while every executable change
+    still changes the digest. (A new Python minor version may unparse differently: that counts as a
+    code change, as Ray requires one Python version across a cluster anyway.)"""
+    path = Path(path)
+    tree = ast.parse(path.read_bytes(), filename=str(path))
+    for node in ast.walk(tree):
+        if isinstance(node, _DOCSTRING_OWNERS) and node.body and _is_docstring(node.body[0]):
+            node.body = node.body[1:] or [ast.Pass()]
+    return hashlib.sha256(ast.unparse(tree).encode()).hexdigest()
+
+
+def _is_docstring(statement: ast.stmt) -> bool:
+    return (isinstance(statement, ast.Expr) and isinstance(statement.value, ast.Constant)
+            and isinstance(statement.value.value, str))
 
 
 def code_version(modules: list[str]) -> str:
-    """Package version + sha256 of the source files of ``modules`` (dotted names, e.g.
+    """Package version + the :func:`source_digest` of the files of ``modules`` (dotted names, e.g.
     ``marepo.ace.mapping``); any edit to code that shapes a unit's output changes it. Computed once
     per process: it describes the code this process runs, even if the files are edited meanwhile."""
     return _code_version(tuple(modules))
@@ -90,7 +107,7 @@ def _code_version(modules: tuple[str, ...]) -> str:
         spec = importlib.util.find_spec(module)
         if spec is None or spec.origin is None or not Path(spec.origin).is_file():
             raise FileNotFoundError(f"code_version: no source file for module {module!r}")
-        hashes[module] = file_sha256(spec.origin)
+        hashes[module] = source_digest(spec.origin)
     return f"{version}+{digest(hashes)[:16]}"
 
 
