@@ -12,6 +12,10 @@ from orchestration.cli import main
 # The demo preset shrunk to what two CPU cores finish in seconds per stage: one training scene (two
 # heads), one evaluation scene, 8 frames per scan at 120x160; sizes only, never the method (and
 # the head formulation fixed).
+# How Ray prefixes the lines it forwards from train workers and the train controller: none may reach a
+# default (not --verbose) driver console (tests/test_console.py, tests/test_chaos.py).
+RAY_WORKER_LINE_PREFIXES = ("(RayTrainWorker", "(TrainController")
+
 TINY: list[str] = [
     "synth.scenes=2", "synth.frames_per_scan=8", "synth.width=120", "synth.height=160",
     "run.eval_scenes=[s00001]", "preprocess.short_side=120",

@@ -33,7 +33,7 @@ from orchestration.cli import main
 from orchestration.pipeline import open_failures
 from orchestration.tracking import PIPELINE_RECORD_KEY
 from orchestration.services import SeaweedS3Server
-from pipeline_helpers import TINY, set_args, tiny_world, wait_for
+from pipeline_helpers import RAY_WORKER_LINE_PREFIXES, TINY, set_args, tiny_world, wait_for
 from pipelines.store import faults, verify
 from pipelines.store.manifest import read_manifest
 from pipelines.store.storage import Storage
@@ -67,7 +67,7 @@ def reference(tmp_path_factory, ray_cluster):
 def _assert_a_quiet_console(output: str) -> None:
     """A default (not ``--verbose``) driver's output in a file: marepo's lines only, no ANSI codes, and the
     train stage's own final progress line (issue 32 item 5; the unit tests are in tests/test_console.py)."""
-    assert not [line for line in output.splitlines() if line.startswith(("(RayTrainWorker", "(TrainController"))]
+    assert not [line for line in output.splitlines() if line.startswith(RAY_WORKER_LINE_PREFIXES)]
     assert "\x1b[" not in output
     for noise in ("Reporting training result", "UserWarning", "Successfully registered model", "mlflow.pyfunc"):
         assert noise not in output, noise

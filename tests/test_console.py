@@ -32,13 +32,12 @@ from orchestration.train_follow import MetricFollower
 from pipelines.config import RayConfig
 from pipelines.stages.train_progress import TrainProgress
 from pipelines.store.storage import Storage
-from pipeline_helpers import TINY, set_args, tiny_world
+from pipeline_helpers import RAY_WORKER_LINE_PREFIXES, TINY, set_args, tiny_world
 from train_helpers import write_dataset
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 CONSOLE_ENV = (console.VERBOSE_ENV, "RAY_COLOR_PREFIX", "NO_COLOR", "MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR",
                "MLFLOW_LOGGING_LEVEL")
-RAY_PREFIXES = ("(RayTrainWorker", "(TrainController")
 # 2 scenes x 16 frames over 2 workers, 8 a step per worker: 2 steps an epoch.
 SCENES, FRAMES, EPOCHS = ["s00000", "s00001"], 16, 2
 TRAIN = ["regressor.d_model=32", "regressor.nhead=4", "regressor.nlayers=3", "regressor.groups=3",
@@ -216,6 +215,6 @@ def _train_run(tmp_path: Path, ray_address: str, break_a_shard: bool = False) ->
 def test_a_failing_train_worker_is_shown_with_worker_output_off(ray_cluster, tmp_path):
     code, output = _train_run(tmp_path, ray_cluster.get_runtime_context().gcs_address, break_a_shard=True)
     assert code != 0
-    assert not [line for line in output.splitlines() if line.startswith(RAY_PREFIXES)], output[-4000:]
+    assert not [line for line in output.splitlines() if line.startswith(RAY_WORKER_LINE_PREFIXES)], output[-4000:]
     # The worker's own error (pipelines.stages.train_data.ShardUnreadable), raised again on the driver.
     assert f"shards/{SCENES[1]}/orig/part-00000.parquet: cannot read this Parquet shard" in output, output[-4000:]
