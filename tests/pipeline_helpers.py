@@ -23,6 +23,7 @@ TINY: list[str] = [
     "mapping.head_formulation=flat",  # not auto: a measured choice could differ between a run and its rerun
     "ransac.hypotheses=16",
     "generate.variants=1", "generate.crop_height=120", "generate.crop_width=160",
+    "regressor.init=''",  # a fresh regressor: the preset's shipped start is tested on its own (test_infra)
     "regressor.optim.epochs=1", "regressor.optim.finetune_epochs=1",
     "evaluate.max_frames=4",
 ]

@@ -32,8 +32,9 @@ pytestmark = pytest.mark.slow
 CPU = torch.device("cpu")
 # Measured with the default encoder (benchmarks/ace_demo.py, demo scene s00000 of the indoor world,
 # 2,048 mapping iterations in bf16 on a CPU with native bf16, every 2nd query frame; docs/benchmarks/ace.md):
-# the demo head reaches 8.0 cm / 1.62 deg median with a 0.68 mapping inlier ratio (the courtyard-only
-# encoder before it: 18.9 cm / 5.4 deg, 0.38); an untrained head fails by far. The gate keeps a
+# the demo head reaches 8.0 cm / 1.62 deg median with a 0.68 mapping inlier ratio on seed 0's room and
+# 7.8 cm / 1.87 deg, 0.70 on the demo's own seed-2000 room (the courtyard-only encoder before it: 18.9
+# cm / 5.4 deg, 0.38); an untrained head fails by far. The gate keeps a
 # ~1.5x margin on each, room for fp32 heads on a CPU without native bf16 (a different training run:
 # up to 20 % apart on one scene). It is far from ACE's published accuracy: the encoder is the
 # project's own, pretrained on one CPU core for 7,300 + 22,000 steps on 16 + 48 synthetic scenes (the

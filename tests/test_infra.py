@@ -159,11 +159,13 @@ def test_image_installs_the_wheel_with_everything_it_needs():
     encoder_dir = Path(EncoderConfig().path).parts[0]
     assert packages | {encoder_dir} <= copied, copied
     shipped = {f for files in _pyproject()["tool"]["setuptools"]["data-files"].values() for f in files}
-    # The default encoder and every committed one a preset names (the released encoder is not committed).
-    presets = sorted((REPO_ROOT / "pipelines" / "presets").glob("*.yaml"))
-    committed = {load_config(p.stem).encoder.path for p in presets} | {EncoderConfig().path}
-    committed = {path for path in committed if (REPO_ROOT / path).is_file()}
-    assert EncoderConfig().path in committed and committed <= shipped, (committed, shipped)
+    # The default encoder and every committed encoder or regressor a preset names (the released encoder
+    # is not committed).
+    presets = [load_config(p.stem) for p in sorted((REPO_ROOT / "pipelines" / "presets").glob("*.yaml"))]
+    named = {cfg.encoder.path for cfg in presets} | {cfg.regressor.init for cfg in presets} | {EncoderConfig().path}
+    committed = {path for path in named if path and (REPO_ROOT / path).is_file()}
+    assert EncoderConfig().path in committed and load_config("demo").regressor.init in committed, committed
+    assert committed <= shipped, (committed, shipped)
     assert re.search(r"^RUN pip install -c /tmp/constraints.txt /tmp/dist/\*\.whl ", text, flags=re.MULTILINE)
     assert "marepo config show mapfree-paper" in text  # the installed wheel resolves the preset
     ignored = {line.strip() for line in (INFRA / "docker" / "Dockerfile.dockerignore").read_text().splitlines()}

@@ -11,13 +11,15 @@ import pytest
 import torch
 
 from marepo.regressor import MarepoRegressor, build_optimizer, build_scheduler
-from marepo.regressor.checkpoint import init_state_dict, save_marepo_regressor
+from marepo.regressor.checkpoint import checkpoint_meta, init_state_dict, save_marepo_regressor
+from marepo.weights_path import resolve_weights_path
 from marepo.regressor.synthetic import random_correspondences
 from pipelines.config import load_config
 from pipelines.stages import train, train_init
 from pipelines.store.storage import Storage
 
-SMALL = ["regressor.d_model=32", "regressor.nhead=4", "regressor.nlayers=3", "regressor.groups=3"]
+SMALL = ["regressor.init=''", "regressor.d_model=32", "regressor.nhead=4", "regressor.nlayers=3",
+         "regressor.groups=3"]
 
 
 def config(tmp_path, *extra):
@@ -148,3 +150,17 @@ def test_success_written_before_fingerprints_counts_only_for_a_fresh_training_of
     assert not train_init.is_trained(storage, init_cfg, start)
     with pytest.raises(train_init.TrainingSettingsChanged, match="holds checkpoints of a training from a fresh"):
         train_init.claim_training(storage, init_cfg, start, path.read_bytes())
+
+
+def test_the_demo_starts_from_the_shipped_synth_bench_regressor():
+    """The demo preset's ``regressor.init`` is a committed, trained project checkpoint that fits the
+    demo's architecture, and says what it was trained on (docs/benchmarks/accuracy.md)."""
+    cfg = load_config("demo")
+    path = resolve_weights_path(cfg.regressor.init)
+    state = init_state_dict(path, cfg.regressor)  # raises on another architecture
+    MarepoRegressor(cfg.regressor).load_state_dict(state, strict=True)
+    meta = checkpoint_meta(path)
+    assert meta["global_step"] >= 10_000 and meta["trained_on"].startswith("synth-bench"), meta
+    torch.manual_seed(0)
+    fresh = MarepoRegressor(cfg.regressor).state_dict()
+    assert any(not torch.equal(fresh[k], v) for k, v in state.items())  # trained, not an initialisation

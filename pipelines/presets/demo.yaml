@@ -11,6 +11,9 @@ synth:  # 5 furnished rooms x 2 scans x 40 frames at 180x240: about a minute on 
   width: 180
   height: 240
   objects: 7
+  # Its own rooms: scene i comes from (seed, i) alone, so seed 0 would rebuild synth-bench's training
+  # rooms s00000-s00004, on which the regressor the demo starts from was trained (regressor.init).
+  seed: 2000
 preprocess:
   short_side: 180  # the frames' own short side: no resize
   # The synthetic encoders were pretrained on these portrait frames as stored; turned to landscape the
@@ -22,10 +25,14 @@ regressor:  # a small model that trains in minutes on 2 CPU cores (see docs/benc
   nhead: 4
   nlayers: 6
   groups: 3
+  # Continues the regressor trained on synth-bench's 26 training rooms (13,000 steps; its data, metrics and
+  # sha256: docs/benchmarks/accuracy.md): the demo's 4 rooms alone teach rotation but not position
+  # (the 20,000-step curves there). A tenth of the paper's peak lr: continue it, do not restart it.
+  init: weights/marepo_synth.pt
   optim:
     batch_size: 8
     epochs: 20
-    max_lr: 2.0e-3
+    max_lr: 2.0e-4
 map:  # one head per scene direction on each CPU core
   num_cpus: 1
 generate:  # 2 variants of every query frame, cropped to the frames' own 180x240 size (23x30 maps)
