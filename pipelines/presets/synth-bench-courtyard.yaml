@@ -8,3 +8,8 @@ synth:
   world: courtyard
 encoder:  # the encoder of those rows (pretrained on courtyards only; the default continued it indoors)
   path: weights/ace_encoder_synth.pt
+regressor:  # the training budget of those rows (synth-bench's is 100 epochs since 2026-12-21)
+  optim:
+    epochs: 25
+train:
+  val_every_epochs: 1

@@ -1,4 +1,4 @@
-# synth-bench: the synthetic benchmark on indoor scenes (CPU, about an hour end to end). See BENCHMARKS.md.
+# synth-bench: the synthetic benchmark on indoor scenes (CPU, about 1.5 h end to end). See BENCHMARKS.md.
 # Sizes only differ from the paper's; the method is the same. The estimate per stage is in
 # docs/benchmarks/accuracy.md; `benchmarks/accuracy.py synth-bench` runs it and prints the tables.
 run:
@@ -34,7 +34,9 @@ regressor:  # the demo's small model (the paper's 256/12/8 needs a GPU)
   groups: 3
   optim:
     batch_size: 16
-    epochs: 25
+    # 13,000 steps (~57 min on 2 cores): the first budget at which marepo beats the constant pose here;
+    # 25 epochs (3,250 steps) answered near the constant (docs/benchmarks/accuracy.md).
+    epochs: 100
     max_lr: 2.0e-3
 train:  # DDP over both CPU cores (gloo)
   num_workers: 2
@@ -43,7 +45,7 @@ train:  # DDP over both CPU cores (gloo)
   # 2 of the 28 training scenes held out of training and validated after every epoch: the validation
   # curves beside the training loss in MLflow (their heads and shards are made as for the others).
   val_scenes: [s00026, s00027]
-  val_every_epochs: 1
+  val_every_epochs: 4
   health_check_interval_s: 1.0  # each epoch's report waits for a poll (docs/benchmarks/train.md)
 finetune:
   device: cpu
