@@ -180,7 +180,8 @@ def test_presets_with_scenes_to_spare_validate_on_held_out_training_scenes():
     bench = load_config("synth-bench")
     synth_ids = {f"s{i:05d}" for i in range(bench.synth.scenes)}
     assert len(bench.train.val_scenes) >= 2 and set(bench.train.val_scenes) <= synth_ids - set(bench.run.eval_scenes)
-    assert bench.train.val_every_epochs == 1  # a validation point per epoch beside the training loss
+    # Validation points along the whole training beside the training loss (MLflow's curves).
+    assert bench.regressor.optim.epochs // bench.train.val_every_epochs >= 20
     paper = load_config("mapfree-paper")  # the paper's validation scenes
     assert paper.train.val_scenes == [f"s{i:05d}" for i in range(200, 210)]
     assert set(paper.train.val_scenes) <= set(paper.run.train_scenes)  # mapped, so they have shards

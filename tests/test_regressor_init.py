@@ -12,8 +12,8 @@ import torch
 
 from marepo.regressor import MarepoRegressor, build_optimizer, build_scheduler
 from marepo.regressor.checkpoint import checkpoint_meta, init_state_dict, save_marepo_regressor
-from marepo.weights_path import resolve_weights_path
 from marepo.regressor.synthetic import random_correspondences
+from marepo.weights_path import resolve_weights_path
 from pipelines.config import load_config
 from pipelines.stages import train, train_init
 from pipelines.store.storage import Storage

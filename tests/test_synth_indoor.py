@@ -118,8 +118,11 @@ def test_presets_pick_the_families():
     assert load_config("demo").synth.world == "indoor"
     bench, courtyard = load_config("synth-bench"), load_config("synth-bench-courtyard")
     assert bench.synth.world == "indoor"
-    # The courtyard table's settings are synth-bench's in all but the world, in their own folders.
+    # The courtyard table's settings are synth-bench's in all but the world, in their own folders, and
+    # the training budget of its rows (25 epochs; synth-bench's is longer since 2026-12-21).
     assert courtyard.synth == dataclasses.replace(bench.synth, world="courtyard")
     assert courtyard.run.dataset != bench.run.dataset and courtyard.run.name != bench.run.name
-    assert (courtyard.mapping, courtyard.regressor, courtyard.pretrain) == (bench.mapping, bench.regressor,
-                                                                            bench.pretrain)
+    assert (courtyard.mapping, courtyard.pretrain) == (bench.mapping, bench.pretrain)
+    assert courtyard.regressor.optim.epochs == 25 < bench.regressor.optim.epochs
+    budget = dataclasses.replace(courtyard.regressor.optim, epochs=bench.regressor.optim.epochs)
+    assert dataclasses.replace(courtyard.regressor, optim=budget) == bench.regressor
