@@ -40,7 +40,8 @@ CONSOLE_ENV = (console.VERBOSE_ENV, "RAY_COLOR_PREFIX", "NO_COLOR", "MLFLOW_ENAB
                "MLFLOW_LOGGING_LEVEL")
 # 2 scenes x 16 frames over 2 workers, 8 a step per worker: 2 steps an epoch.
 SCENES, FRAMES, EPOCHS = ["s00000", "s00001"], 16, 2
-TRAIN = ["regressor.init=''", "regressor.d_model=32", "regressor.nhead=4", "regressor.nlayers=3", "regressor.groups=3",
+TRAIN = ["regressor.init=''", "regressor.d_model=32", "regressor.nhead=4", "regressor.nlayers=3",
+         "regressor.groups=3",
          f"regressor.optim.epochs={EPOCHS}", "regressor.optim.batch_size=16", "train.log_every_steps=1",
          "train.health_check_interval_s=0.2", "train.system_metrics_interval_s=0", "train.max_failures=0",
          "train.shuffle_window=64"]
