@@ -153,8 +153,10 @@ def log_params(mlc: MlflowClient, run_id: str, params: dict[str, str]) -> None:
         log.info("run %s continues with new placement settings %s", run_id, sorted(moved))
     if changed:
         lines = ", ".join(f"{k}: {old!r} -> {new!r}" for k, (old, new) in sorted(changed.items()))
+        # A stage's run and outputs describe the settings it was started with (finetune and evaluate are
+        # not kept per training name): new settings go to a new run folder.
         raise ValueError(f"MLflow run {run_id} was started with a different config ({lines}); "
-                         f"use a new run name to train with the new settings")
+                         f"use a new run name for the new settings (--set run.name=...)")
     todo = [Param(k, v) for k, v in sorted(params.items()) if k not in existing]
     for i in range(0, len(todo), _BATCH):
         mlc.log_batch(run_id, params=todo[i:i + _BATCH])

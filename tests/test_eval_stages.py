@@ -20,12 +20,14 @@ from marepo.geometry import invert_pose, mean_pose_c2w, pose_w2c_from_quat_t
 from marepo.mapfree_score import score_submission
 from marepo.mapfree_metrics import AVG_MEDIAN_T, ESTIMATES_PCT, METRIC_NAMES, VCRE_AUC, VCRE_PRECISION
 from marepo.metrics import THRESHOLDS, pose_errors
-from marepo.regressor.checkpoint import load_marepo_regressor
+from marepo.regressor import MarepoRegressor
+from marepo.regressor.checkpoint import load_marepo_regressor, save_marepo_regressor
 from orchestration import registry, tracking
 from orchestration.cli import main as cli_main
 from orchestration.eval_runner import run_evaluate, run_finetune
 from orchestration.run_status import pipeline_status
 from pipelines.stages import evaluate, finetune
+from pipelines.stages.train_init import init_key
 from pipelines.store import shards, verify
 from pipelines.store.storage import Storage
 
@@ -108,6 +110,37 @@ def test_evaluate_report_table_and_pose_files_agree(world):
     # The world's regressor.pt was saved without a start record: the report and the table say so.
     assert report["marepo_started_from"].startswith("not recorded")
     assert f"- marepo's training started from: {report['marepo_started_from']}" in table.splitlines()
+
+
+def _evaluate_with_start(world, root: Path, start_bytes: bytes) -> dict:
+    """Evaluate a copy of the world's run whose training started from ``start_bytes`` (regressor.init)."""
+    shutil.copytree(world.root / "runs" / "e", root / "runs" / "e")
+    cfg = dataclasses.replace(world.cfg, run=dataclasses.replace(world.cfg.run, storage=str(root / "runs")),
+                              regressor=dataclasses.replace(world.cfg.regressor, init="start.pt"))
+    storage = Storage.from_uri(cfg.run.storage).child("e")
+    storage.write_bytes(init_key(cfg.train), start_bytes)  # the train stage's copy of the init
+    for key in storage.list("eval/"):
+        storage.delete(key)
+    return evaluate.run(cfg, storage)
+
+
+def test_evaluate_scores_where_the_training_started_beside_marepo(world, tmp_path):
+    # The start's own row says what the training on the run's scenes added: the trained weights as the
+    # start give marepo's poses exactly; other weights give other poses.
+    trained = world.storage.read_bytes(evaluate.regressor_key("regressor"))
+    same = _evaluate_with_start(world, tmp_path / "same", trained)
+    assert list(same["methods"]) == ["ace", "marepo", "marepo_s", "marepo_init", "constant"]
+    poses = tmp_path / "same" / "runs" / "e" / "eval" / "poses"
+    assert (poses / "marepo_init" / f"{SCENE}.txt").read_text() == (poses / "marepo" / f"{SCENE}.txt").read_text()
+    torch.manual_seed(7)
+    buf = io.BytesIO()
+    save_marepo_regressor(MarepoRegressor(world.cfg.regressor), buf)
+    other = _evaluate_with_start(world, tmp_path / "other", buf.getvalue())
+    marepo, start = (other["methods"][m]["average"] for m in ("marepo", "marepo_init"))
+    assert marepo["median_t_m"] == same["methods"]["marepo"]["average"]["median_t_m"]
+    assert (start["median_t_m"], start["median_r_deg"]) != (marepo["median_t_m"], marepo["median_r_deg"])
+    table = (tmp_path / "other" / "runs" / "e" / "eval" / "table.md").read_text()
+    assert f"- {evaluate.METHOD_NAMES['marepo_init']}: {evaluate.METHOD_MEANINGS['marepo_init']}" in table.splitlines()
 
 
 def test_constant_pose_is_the_mean_mapping_pose_for_every_frame(world):

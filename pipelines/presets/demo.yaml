@@ -27,12 +27,15 @@ regressor:  # a small model that trains in minutes on 2 CPU cores (see docs/benc
   groups: 3
   # Continues the regressor trained on synth-bench's 26 training rooms (13,000 steps; its data, metrics and
   # sha256: docs/benchmarks/accuracy.md): the demo's 4 rooms alone teach rotation but not position
-  # (the 20,000-step curves there). A tenth of the paper's peak lr: continue it, do not restart it.
+  # (the 20,000-step curves there). Gently: on these 4 rooms every step moved the held-out room away from
+  # the start's 44 cm, the more the larger the lr and the longer (800 steps at peak lr 2e-4: 61-64 cm;
+  # at 1e-5: 51-53; 200 steps at 1e-5: 47), so 200 steps at marepo_S's fine-tuning lr (docs/benchmarks/
+  # accuracy.md, "The demo's continuation, swept"). The table's "marepo's start" row is the start itself.
   init: weights/marepo_synth.pt
   optim:
     batch_size: 8
-    epochs: 20
-    max_lr: 2.0e-4
+    epochs: 5
+    max_lr: 1.0e-5
 map:  # one head per scene direction on each CPU core
   num_cpus: 1
 generate:  # 2 variants of every query frame, cropped to the frames' own 180x240 size (23x30 maps)

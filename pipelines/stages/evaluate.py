@@ -6,6 +6,8 @@ by each method from the same scene coordinates (encoder + head computed once per
 * ``ace``: RANSAC + refinement on the scene coordinates (:func:`marepo.ace.ransac.relocalize`);
 * ``marepo``: the trained regressor (``train/<name>/regressor.pt``), given the head's mean;
 * ``marepo_s``: the scene's fine-tuned regressor (``finetune/<scene>/regressor.pt``) where one exists;
+* ``marepo_init``: where the training started from ``regressor.init``, those weights as they were
+  (``train/<name>/init.pt``): what the training on this run's scenes added, measured on the same frames;
 * ``constant``: one pose for every frame, the mean of the mapping scan's poses (the floor a regressor
   must beat: a network that ignores the image scores this).
 
@@ -49,24 +51,29 @@ from marepo.logs import progress
 from marepo.ace.quality import reprojection_inliers
 from marepo.mapfree_metrics import METRIC_NAMES, leaderboard, scene_frames
 from marepo.metrics import THRESHOLDS, SceneMetrics, average_over_scenes, pose_errors, scene_metrics
+from marepo.regressor import MarepoRegressor
 from marepo.regressor.checkpoint import checkpoint_meta, load_marepo_regressor
 from pipelines.stages import plots
 from pipelines.stages.generate import ENCODER_KEY, head_key, require_depth
 from pipelines.store import manifest as manifest_lib
 from pipelines.store.dataset_source import RunDatasets, open_scene
 from pipelines.stages.pose_files import ace_pose_lines, marepo_pose_lines
+from pipelines.stages.train_init import init_key, load_init
 from pipelines.store.units import map_scan_index, query_scan_index, resolve_scenes
 from pipelines.stages.variants import original
 
 log = logging.getLogger(__name__)
 
 STAGE_FOLDER = "eval"
-METHOD_NAMES = {"ace": "ACE + RANSAC", "marepo": "marepo", "marepo_s": "marepo_S", "constant": "constant pose"}
+METHOD_NAMES = {"ace": "ACE + RANSAC", "marepo": "marepo", "marepo_s": "marepo_S",
+                "marepo_init": "marepo's start (regressor.init)", "constant": "constant pose"}
 # One line per table row, printed under the table so that it reads without the docs.
 METHOD_MEANINGS = {
     "ace": "the scene's own ACE head, pose by RANSAC + P3P on its coordinates: the per-scene baseline",
     "marepo": "the regressor trained on the training scenes' heads, on this unseen scene's head, no fine-tuning",
     "marepo_s": "marepo fine-tuned on this scene's mapping scan (stage finetune), then the same query scan",
+    "marepo_init": "the weights marepo's training started from (regressor.init), untrained here: what the "
+                   "training on this run's scenes added",
     "constant": "the mean of the mapping scan's poses (which the map knows) for every query frame: the floor",
 }
 INTERPRETING_DOC = "docs/benchmarks/accuracy.md"
@@ -76,7 +83,8 @@ INTERPRETING_DOC = "docs/benchmarks/accuracy.md"
 class EvaluateConfig:
     """What the evaluation runs and on what device."""
 
-    methods: list[str] = field(default_factory=lambda: ["ace", "marepo", "marepo_s", "constant"])
+    # marepo_init is evaluated only where the training started from regressor.init.
+    methods: list[str] = field(default_factory=lambda: ["ace", "marepo", "marepo_s", "marepo_init", "constant"])
     batch_size: int = 8
     device: str = "auto"
     # Encoder, head and regressors (marepo.device): auto = bf16 on a CPU with native bf16, fp32 on other
@@ -311,16 +319,11 @@ def run(cfg, run_storage) -> dict:
     precision_note = describe_precision(cfg.evaluate.precision, device, cuda_auto="fp32")
     log.info("evaluate: precision %s", precision_note)
     encoder = load_ace_encoder(_load(run_storage, ENCODER_KEY)).to(device).eval()
-    marepo, started_from = None, ""
-    if "marepo" in cfg.evaluate.methods:
-        marepo = load_marepo_regressor(_load(run_storage, regressor_key(cfg.train.name))).to(device).eval()
-        marepo.set_precision(precision)
-        started_from = checkpoint_meta(_load(run_storage, regressor_key(cfg.train.name))).get(
-            "started_from", "not recorded (trained before trainings recorded their start)")
+    trained, started_from = trained_regressors(cfg, run_storage, device, precision)
     results: list[SceneResult] = []
     for scene_id in eval_scenes:
         head = load_ace_head(_load(run_storage, head_key(scene_id, "orig"))).to(device).eval()
-        regressors = {"marepo": marepo} if marepo is not None else {}
+        regressors = dict(trained)
         if "marepo_s" in cfg.evaluate.methods and run_storage.exists(finetuned_key(scene_id)):
             regressors["marepo_s"] = load_marepo_regressor(_load(run_storage, finetuned_key(scene_id))).to(device).eval()
             regressors["marepo_s"].set_precision(precision)
@@ -337,6 +340,25 @@ def run(cfg, run_storage) -> dict:
         "stage": "evaluate", "scenes": eval_scenes, "methods": list(report["methods"]), "precision": precision_note,
         "created": time.time()})
     return report
+
+
+def trained_regressors(cfg, run_storage, device: torch.device, precision: Precision) -> tuple[dict, str]:
+    """The train stage's regressors the configured methods ask for (``marepo``; ``marepo_init`` where the
+    training started from ``regressor.init``), on ``device`` at ``precision``, and the line saying where
+    marepo's training started ('' without marepo)."""
+    regressors, started_from = {}, ""
+    if "marepo" in cfg.evaluate.methods:
+        trained_bytes = run_storage.read_bytes(regressor_key(cfg.train.name))
+        regressors["marepo"] = load_marepo_regressor(io.BytesIO(trained_bytes))
+        started_from = checkpoint_meta(io.BytesIO(trained_bytes)).get(
+            "started_from", "not recorded (trained before trainings recorded their start)")
+    if "marepo_init" in cfg.evaluate.methods and cfg.regressor.init and run_storage.exists(init_key(cfg.train)):
+        start = MarepoRegressor(cfg.regressor)
+        start.load_state_dict(load_init(run_storage, cfg))
+        regressors["marepo_init"] = start
+    for model in regressors.values():
+        model.to(device).eval().set_precision(precision)
+    return regressors, started_from
 
 
 def output_keys(run_storage) -> list[str]:
