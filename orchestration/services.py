@@ -20,7 +20,7 @@ import sys
 import time
 import urllib.error
 import urllib.request
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from pathlib import Path
 
 import boto3
@@ -64,11 +64,12 @@ def free_ports(count: int, *, offset_free: int = 0) -> list[int]:
     return ports
 
 
-def free_port_range(size: int) -> tuple[int, int]:
-    """A run of ``size`` consecutive free ports on 127.0.0.1 (e.g. for Ray's worker ports)."""
+def free_port_range(size: int, avoid: Collection[int] = ()) -> tuple[int, int]:
+    """A run of ``size`` consecutive free ports on 127.0.0.1 (e.g. for Ray's worker ports) holding none
+    of ``avoid``: ports already chosen for other components, free now because nothing has bound them yet."""
     for _ in range(200):
         start = free_ports(1)[0]
-        if start + size > 65535:
+        if start + size > 65535 or any(start <= port < start + size for port in avoid):
             continue
         held = []
         try:
@@ -417,7 +418,7 @@ class RayHead(_Service):
         env = {**ray_node_env(self.node_ip, self.auth_token_path),
                "AUTOSCALER_METRIC_PORT": str(metric_ports[0]), "DASHBOARD_METRIC_PORT": str(metric_ports[1]),
                **self.extra_env}
-        self._process.spawn(ray_start_argv(argv, self.node_ip) + self.extra_args, env)
+        self._process.spawn(ray_start_argv(argv, self.node_ip, chosen) + self.extra_args, env)
         self.gcs_port, self.dashboard_port = ports["port"], ports["dashboard-port"]
         try:
             # The Jobs API answering 200 with our token means the dashboard, GCS and auth are all up.
@@ -443,10 +444,11 @@ def ray_node_env(node_ip: str, auth_token_path: Path) -> dict[str, str]:
     return env
 
 
-def ray_start_argv(argv: list[str], node_ip: str) -> list[str]:
+def ray_start_argv(argv: list[str], node_ip: str, taken: Collection[int]) -> list[str]:
     """``argv`` plus what every node started here needs: blocking (stopped through its own process),
-    no usage stats, its own address and a free worker port range."""
-    min_worker, max_worker = free_port_range(100)
+    no usage stats, its own address and a free worker port range apart from the node's other ports
+    (``taken``; Ray refuses to start when the range holds one of them)."""
+    min_worker, max_worker = free_port_range(100, avoid=taken)
     return argv + ["--block", "--disable-usage-stats", f"--node-ip-address={node_ip}",
                    f"--min-worker-port={min_worker}", f"--max-worker-port={max_worker}"]
 
@@ -471,9 +473,10 @@ class RayWorkerNode(_Service):
         names = ["node-manager-port", "object-manager-port", "dashboard-agent-listen-port",
                  "dashboard-agent-grpc-port", "runtime-env-agent-port", "metrics-export-port"]
         argv = [venv_bin("ray"), "start", f"--address={self.head.address}", f"--num-cpus={self.num_cpus}"]
-        argv += [f"--{name}={port}" for name, port in zip(names, free_ports(len(names)))]
+        chosen = free_ports(len(names))
+        argv += [f"--{name}={port}" for name, port in zip(names, chosen)]
         before = self._alive_nodes()
-        self._process.spawn(ray_start_argv(argv, self.node_ip) + self.extra_args,
+        self._process.spawn(ray_start_argv(argv, self.node_ip, chosen) + self.extra_args,
                             {**ray_node_env(self.node_ip, self.head.auth_token_path), **self.head.extra_env})
         try:
             self._process.wait_until(lambda: bool(self._alive_nodes() - before), self.start_timeout_s,

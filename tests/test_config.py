@@ -155,7 +155,7 @@ def test_mapfree_paper_names_the_papers_split_evaluation_and_released_encoder(tm
     assert by_name["7scenes"].scenes == [f"7scenes_{s}" for s in
                                          ("chess", "fire", "heads", "office", "pumpkin", "redkitchen", "stairs")]
     assert len(by_name["wayspots"].scenes) == 10 and all(d.layout == "dsac" for d in by_name.values())
-    assert set(cfg.evaluate.methods) == {"ace", "marepo", "marepo_s", "marepo_init", "constant"}
+    assert set(cfg.evaluate.methods) == {"ace", "marepo", "marepo_s", "constant"}
     # The released encoder, never the synthetic one; missing, it is an error naming the file.
     assert Path(cfg.encoder.path).name == "ace_encoder_pretrained.pt"
     missing = load_config("mapfree-paper", [f"encoder.path={tmp_path / 'ace_encoder_pretrained.pt'}"])

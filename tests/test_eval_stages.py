@@ -112,11 +112,13 @@ def test_evaluate_report_table_and_pose_files_agree(world):
     assert f"- marepo's training started from: {report['marepo_started_from']}" in table.splitlines()
 
 
-def _evaluate_with_start(world, root: Path, start_bytes: bytes) -> dict:
-    """Evaluate a copy of the world's run whose training started from ``start_bytes`` (regressor.init)."""
+def _evaluate_with_start(world, root: Path, start_bytes: bytes, methods: list[str]) -> dict:
+    """Evaluate ``methods`` on a copy of the world's run whose training started from ``start_bytes``
+    (regressor.init)."""
     shutil.copytree(world.root / "runs" / "e", root / "runs" / "e")
     cfg = dataclasses.replace(world.cfg, run=dataclasses.replace(world.cfg.run, storage=str(root / "runs")),
-                              regressor=dataclasses.replace(world.cfg.regressor, init="start.pt"))
+                              regressor=dataclasses.replace(world.cfg.regressor, init="start.pt"),
+                              evaluate=dataclasses.replace(world.cfg.evaluate, methods=methods))
     storage = Storage.from_uri(cfg.run.storage).child("e")
     storage.write_bytes(init_key(cfg.train), start_bytes)  # the train stage's copy of the init
     for key in storage.list("eval/"):
@@ -125,22 +127,26 @@ def _evaluate_with_start(world, root: Path, start_bytes: bytes) -> dict:
 
 
 def test_evaluate_scores_where_the_training_started_beside_marepo(world, tmp_path):
-    # The start's own row says what the training on the run's scenes added: the trained weights as the
-    # start give marepo's poses exactly; other weights give other poses.
+    # The start's own row (method marepo_init) says what the training on the run's scenes added: the
+    # trained weights as the start give marepo's poses exactly; other weights give other poses.
     trained = world.storage.read_bytes(evaluate.regressor_key("regressor"))
-    same = _evaluate_with_start(world, tmp_path / "same", trained)
+    with_start = ["ace", "marepo", "marepo_s", "marepo_init", "constant"]
+    same = _evaluate_with_start(world, tmp_path / "same", trained, with_start)
     assert list(same["methods"]) == ["ace", "marepo", "marepo_s", "marepo_init", "constant"]
     poses = tmp_path / "same" / "runs" / "e" / "eval" / "poses"
     assert (poses / "marepo_init" / f"{SCENE}.txt").read_text() == (poses / "marepo" / f"{SCENE}.txt").read_text()
     torch.manual_seed(7)
     buf = io.BytesIO()
     save_marepo_regressor(MarepoRegressor(world.cfg.regressor), buf)
-    other = _evaluate_with_start(world, tmp_path / "other", buf.getvalue())
+    other = _evaluate_with_start(world, tmp_path / "other", buf.getvalue(), with_start)
     marepo, start = (other["methods"][m]["average"] for m in ("marepo", "marepo_init"))
     assert marepo["median_t_m"] == same["methods"]["marepo"]["average"]["median_t_m"]
     assert (start["median_t_m"], start["median_r_deg"]) != (marepo["median_t_m"], marepo["median_r_deg"])
     table = (tmp_path / "other" / "runs" / "e" / "eval" / "table.md").read_text()
     assert f"- {evaluate.METHOD_NAMES['marepo_init']}: {evaluate.METHOD_MEANINGS['marepo_init']}" in table.splitlines()
+    # Not asked for (the default methods): no start row, though the training has one.
+    default = _evaluate_with_start(world, tmp_path / "default", buf.getvalue(), evaluate.EvaluateConfig().methods)
+    assert "marepo_init" not in default["methods"] and "marepo" in default["methods"]
 
 
 def test_constant_pose_is_the_mean_mapping_pose_for_every_frame(world):

@@ -25,7 +25,7 @@ from botocore.exceptions import ClientError
 from mlflow import MlflowClient
 from ray.job_submission import JobSubmissionClient
 
-from orchestration import tracking
+from orchestration import services, tracking
 from orchestration.runtime import (apply_mlflow_env, default_artifact_location, forward_s3_env, resolve_mlflow_uri,
                                    tracking_uri_for)
 from orchestration.services import MlflowServer, SeaweedS3Server, http_status
@@ -217,6 +217,25 @@ def test_mlflow_server_tracks_and_proxies_artifacts(mlflow_server, tmp_path):
     fetched = client.download_artifacts(run.info.run_id, "note.txt", str(tmp_path / "dl"))
     assert Path(fetched).read_text() == "artifact body"
     assert client.get_run(run.info.run_id).data.params == {"lr": "0.0003"}
+
+
+def test_a_nodes_worker_port_range_holds_none_of_its_other_ports(monkeypatch):
+    # Ray refuses to start a node whose worker range holds a component's port ("used by other
+    # components"); the components' ports are chosen free but not yet bound, so the range must skip them.
+    start, _ = services.free_port_range(100)
+    calls = []
+
+    def first_this_range(count, **kwargs):
+        calls.append(count)
+        return [start] if len(calls) == 1 else real_free_ports(count, **kwargs)
+
+    real_free_ports = services.free_ports
+    monkeypatch.setattr(services, "free_ports", first_this_range)
+    lo, hi = services.free_port_range(100, avoid=[start + 5])
+    assert len(calls) >= 2 and not lo <= start + 5 <= hi and hi - lo == 99
+    argv = services.ray_start_argv(["ray", "start"], "127.0.0.1", taken=[start + 5])
+    low = int(next(a for a in argv if a.startswith("--min-worker-port=")).split("=")[1])
+    assert not low <= start + 5 <= low + 99
 
 
 @pytest.mark.slow

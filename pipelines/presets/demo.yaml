@@ -1,4 +1,4 @@
-# demo: the whole pipeline on a 2-core CPU in 10-13 min (docs/benchmarks/pipeline.md; small world and networks).
+# demo: the whole pipeline on a 2-core CPU in 5-15 min (docs/benchmarks/pipeline.md; small world and networks).
 run:
   name: demo
   dataset: ./data/demo
@@ -89,3 +89,4 @@ finetune:
 evaluate:
   device: cpu
   all_frames: true  # every query frame: the synthetic world is no leaderboard (its subset: every 5th)
+  methods: [ace, marepo, marepo_s, marepo_init, constant]  # marepo_init: regressor.init's weights as they are

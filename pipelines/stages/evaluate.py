@@ -83,8 +83,9 @@ INTERPRETING_DOC = "docs/benchmarks/accuracy.md"
 class EvaluateConfig:
     """What the evaluation runs and on what device."""
 
-    # marepo_init is evaluated only where the training started from regressor.init.
-    methods: list[str] = field(default_factory=lambda: ["ace", "marepo", "marepo_s", "marepo_init", "constant"])
+    # Also "marepo_init" (evaluated where the training started from regressor.init; not a default, so that
+    # runs made before it existed keep their config).
+    methods: list[str] = field(default_factory=lambda: ["ace", "marepo", "marepo_s", "constant"])
     batch_size: int = 8
     device: str = "auto"
     # Encoder, head and regressors (marepo.device): auto = bf16 on a CPU with native bf16, fp32 on other
