@@ -42,7 +42,10 @@ pytestmark = pytest.mark.slow
 
 SEED = 23
 REPO = Path(__file__).resolve().parents[1]
-TRAIN_EPOCHS = 3
+# Many short epochs (2 steps each, ~0.15 s on a fast host): the driver is killed after an early epoch's
+# checkpoint, and its Ray Train workers run on until Ray sees the driver gone; with 3 epochs they once
+# finished the training first (all three checkpoints within 0.3 s), leaving nothing to resume.
+TRAIN_EPOCHS = 30
 
 
 def _overrides(dataset: Path) -> list[str]:
@@ -126,7 +129,7 @@ def test_three_crash_cycles_end_row_identical_with_one_history_per_stage(referen
     driver.kill_when(proc, lambda: run.list("_markers/generate/"), "a generate marker")
 
     # 3. train: the driver dies once a seeded epoch's checkpoint is on storage.
-    epoch = rng.randint(1, TRAIN_EPOCHS - 1)
+    epoch = rng.randint(1, 3)
 
     def checkpoint_of_epoch() -> bool:
         for key in run.list("train/regressor/checkpoint_"):
