@@ -27,10 +27,11 @@ regressor:  # a small model that trains in minutes on 2 CPU cores (see docs/benc
   groups: 3
   # Continues the regressor trained on synth-bench's 26 training rooms (13,000 steps; its data, metrics and
   # sha256: docs/benchmarks/accuracy.md): the demo's 4 rooms alone teach rotation but not position
-  # (the 20,000-step curves there). Gently: on these 4 rooms every step moved the held-out room away from
-  # the start's 44 cm, the more the larger the lr and the longer (800 steps at peak lr 2e-4: 61-64 cm;
-  # at 1e-5: 51-53; 200 steps at 1e-5: 47), so 200 steps at marepo_S's fine-tuning lr (docs/benchmarks/
-  # accuracy.md, "The demo's continuation, swept"). The table's "marepo's start" row is the start itself.
+  # (the 20,000-step curves there). Gently: training on these 4 rooms added nothing held out; on this room
+  # it moved the start's 44 cm away, the more the larger the lr and the longer (800 steps at peak lr 2e-4:
+  # 61-64 cm; at 1e-5: 51-53; 200 at 1e-5: 47), on a second world (seed 2001) by under 1.5 cm either way.
+  # So 200 steps at marepo_S's fine-tuning lr (docs/benchmarks/accuracy.md, "The demo's continuation,
+  # swept"). The table's "marepo's start" row is the start itself.
   init: weights/marepo_synth.pt
   optim:
     batch_size: 8
