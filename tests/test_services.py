@@ -223,16 +223,17 @@ def test_a_nodes_worker_port_range_holds_none_of_its_other_ports(monkeypatch):
     # Ray refuses to start a node whose worker range holds a component's port ("used by other
     # components"); the components' ports are chosen free but not yet bound, so the range must skip them.
     start, _ = services.free_port_range(100)
+    real_free_ports = services.free_ports
     calls = []
 
-    def first_this_range(count, **kwargs):
+    def first_this_range(count, **kwargs):  # the first candidate drawn is the run holding start + 5
         calls.append(count)
         return [start] if len(calls) == 1 else real_free_ports(count, **kwargs)
 
-    real_free_ports = services.free_ports
     monkeypatch.setattr(services, "free_ports", first_this_range)
     lo, hi = services.free_port_range(100, avoid=[start + 5])
     assert len(calls) >= 2 and not lo <= start + 5 <= hi and hi - lo == 99
+    calls.clear()  # the same first candidate for a node's argv
     argv = services.ray_start_argv(["ray", "start"], "127.0.0.1", taken=[start + 5])
     low = int(next(a for a in argv if a.startswith("--min-worker-port=")).split("=")[1])
     assert not low <= start + 5 <= low + 99

@@ -326,8 +326,8 @@ def run(cfg, run_storage) -> dict:
         head = load_ace_head(_load(run_storage, head_key(scene_id, "orig"))).to(device).eval()
         regressors = dict(trained)
         if "marepo_s" in cfg.evaluate.methods and run_storage.exists(finetuned_key(scene_id)):
-            regressors["marepo_s"] = load_marepo_regressor(_load(run_storage, finetuned_key(scene_id))).to(device).eval()
-            regressors["marepo_s"].set_precision(precision)
+            regressors["marepo_s"] = ready(load_marepo_regressor(_load(run_storage, finetuned_key(scene_id))),
+                                           device, precision)
         payload = source.unit_payload(cfg.run, scene_id)
         with open_scene(payload) as (scene_dir, _):
             results.append(evaluate_scene(scene_dir, payload["layout"], head, encoder, regressors, cfg, device))
@@ -357,9 +357,13 @@ def trained_regressors(cfg, run_storage, device: torch.device, precision: Precis
         start = MarepoRegressor(cfg.regressor)
         start.load_state_dict(load_init(run_storage, cfg))
         regressors["marepo_init"] = start
-    for model in regressors.values():
-        model.to(device).eval().set_precision(precision)
-    return regressors, started_from
+    return {name: ready(model, device, precision) for name, model in regressors.items()}, started_from
+
+
+def ready(model: torch.nn.Module, device: torch.device, precision: Precision) -> torch.nn.Module:
+    """``model`` for inference: on ``device``, eval mode, forward passes at ``precision``."""
+    model.to(device).eval().set_precision(precision)
+    return model
 
 
 def output_keys(run_storage) -> list[str]:
