@@ -86,10 +86,12 @@ def test_size_per_sample_meets_target_and_uses_the_measured_encoding():
     table, *_ = _table(rng, b=32, noise_m=0.02)
     data = shards.table_to_parquet_bytes(table)
     assert len(data) / 32 <= 16 * 1024
-    plain = io.BytesIO()
-    pq.write_table(table, plain, compression="zstd")
+    plain = io.BytesIO()  # the same layout, a row group per sample, with Parquet's defaults
+    pq.write_table(table, plain, compression="zstd", row_group_size=1)
     assert len(data) < 0.8 * plain.tell()
-    column = pq.ParquetFile(io.BytesIO(data)).metadata.row_group(0).column(7)
+    meta = pq.ParquetFile(io.BytesIO(data)).metadata
+    assert meta.num_row_groups == 32  # a reader reads one sample's row group alone
+    column = meta.row_group(0).column(7)
     assert column.path_in_schema.startswith("sc_residual") and "BYTE_STREAM_SPLIT" in column.encodings
 
 

@@ -70,15 +70,22 @@ def write_dataset(storage, scenes: list[str], n_frames: int, n_variants: int, se
     """Shards of ``scenes`` (direction ``orig``) under ``shards/<scene>/orig/part-<k>.parquet``, each
     holding ``frames_per_part`` whole frames (0 = all), and their manifest at
     ``generate/manifest.parquet`` as the generate stage writes it. Returns the manifest table."""
+    tables = {scene: scene_rows(scene, n_frames, n_variants, seed=seed * 1000 + k) for k, scene in enumerate(scenes)}
+    return write_tables(storage, tables, 1 + n_variants, frames_per_part, f"synthetic-{seed}")
+
+
+def write_tables(storage, tables: dict, versions: int, frames_per_part: int = 0, fingerprint: str = "synthetic",
+                 to_bytes=shards.table_to_parquet_bytes):
+    """Write each scene's shard table (``versions`` rows per frame, frame after frame) as shards of
+    ``frames_per_part`` frames (0 = all) serialised by ``to_bytes``, and their generate manifest."""
     rows: dict[str, list] = {name: [] for name in manifest.MANIFEST_SCHEMA.names}
-    versions = 1 + n_variants
-    for k, scene in enumerate(scenes):
-        table = scene_rows(scene, n_frames, n_variants, seed=seed * 1000 + k)
+    for scene, table in tables.items():
+        n_frames = table.num_rows // versions
         step = (frames_per_part or n_frames) * versions
         for part, start in enumerate(range(0, table.num_rows, step)):
             key = f"shards/{scene}/orig/part-{part:05d}.parquet"
             piece = table.slice(start, step)
-            data = shards.table_to_parquet_bytes(piece)
+            data = to_bytes(piece)
             storage.write_bytes(key, data)
             frame_ids = piece.column("frame").to_pylist()
             rows["unit"].append(f"generate/{scene}.orig")
@@ -88,7 +95,7 @@ def write_dataset(storage, scenes: list[str], n_frames: int, n_variants: int, se
             rows["rows"].append(piece.num_rows)
             rows["bytes"].append(len(data))
             rows["sha256"].append(hashlib.sha256(data).hexdigest())
-            rows["fingerprint"].append(f"synthetic-{seed}")
+            rows["fingerprint"].append(fingerprint)
             rows["frames"].append(frame_ids[::versions])
             rows["frame_row_start"].append(list(range(0, piece.num_rows, versions)))
             rows["variants_per_frame"].append(versions)

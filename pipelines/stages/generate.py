@@ -50,7 +50,6 @@ log = logging.getLogger(__name__)
 
 STAGE = "generate"
 ENCODER_KEY = "encoder/encoder.pt"
-ROW_GROUP_TARGET_ROWS = 128
 # Source files whose edits change generated rows (part of every unit's fingerprint).
 CODE_MODULES = ["pipelines.stages.generate", "pipelines.stages.variants", "pipelines.store.shards", "marepo.image", "marepo.ace.buffer",
                 "marepo.ace.encoder", "marepo.ace.head", "marepo.checkpoints"]
@@ -346,8 +345,6 @@ class _ShardWriter:
         self.gen_cfg, self.unit, self.mean_3, self.source_fingerprint = gen_cfg, unit, mean_3, source_fingerprint
         self.out, self.attempt = out, attempt
         self.frames_per_shard = max(1, gen_cfg.rows_per_shard // (1 + gen_cfg.variants))
-        # Row groups of whole frames, ~128 rows (~1.5 MB at 60x80): a reader's unit of random access.
-        self.rows_per_group = (1 + gen_cfg.variants) * max(1, ROW_GROUP_TARGET_ROWS // (1 + gen_cfg.variants))
         self.objects: list[dict] = []
         self.busy_s = 0.0
 
@@ -380,7 +377,7 @@ class _ShardWriter:
             np.stack([it.sample.K_33 for it in items]), np.stack([it.sample.pose_c2w_44 for it in items]),
             self.mean_3, self.source_fingerprint, _pngs(items) if self.gen_cfg.store_images else None)
         record = markers.put(self.out, shard_key(unit.scene, unit.direction, shard_index),
-                             shards.table_to_parquet_bytes(table, self.rows_per_group))
+                             shards.table_to_parquet_bytes(table))  # a row group per sample (shards.py)
         starts = [i for i, it in enumerate(items) if i == 0 or items[i - 1].frame_index != it.frame_index]
         record.update(rows=len(rows), variants_per_frame=1 + self.gen_cfg.variants,
                       frames=[[items[i].frame_id, i] for i in starts])

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -34,6 +35,7 @@ from marepo.regressor import (MarepoRegressor, RegressorConfig, RegressorOptimCo
                               build_scheduler, train_step)
 from marepo.regressor.optim import batch_to_tensors
 from pipelines.stages import train_data
+from pipelines.store.shard_cache import ShardCache
 from pipelines.store.units import check_custom_resources
 
 log = logging.getLogger(__name__)
@@ -62,6 +64,13 @@ class TrainConfig:
     # Samples shuffled together within a rank's part of an epoch (memory ~ window x decoded sample).
     shuffle_window: int = 2048
     prefetch_batches: int = 4
+    # Node-local cache of whole shards in GB (0 = off), so that epochs after the first read local disk
+    # instead of storage; checked against the manifest's sha256 (pipelines/store/shard_cache.py). The
+    # paper's dataset is ~97 GB: give it the node's NVMe (shard_cache_dir) and room for all of it. The
+    # ranks of a node share it; a dataset larger than the cache is read by version beyond it.
+    shard_cache_gb: float = 0.0
+    # Where the cache lives ("" = <system temp dir>/marepo-shard-cache); on the cluster a local NVMe path.
+    shard_cache_dir: str = ""
     checkpoint_every_epochs: int = 1
     # Also checkpoint every N steps inside an epoch (0 = only at epoch ends).
     checkpoint_every_steps: int = 0
@@ -83,10 +92,21 @@ class TrainConfig:
                          "log_every_steps")
         require_at_least(self, 0, "checkpoint_every_steps", "max_failures")
         check_custom_resources(self.resources)
+        if self.shard_cache_gb < 0:
+            raise ValueError(f"shard_cache_gb: expected >= 0 (0 = no cache), got {self.shard_cache_gb}")
         if self.system_metrics_interval_s < 0:
             raise ValueError(f"system_metrics_interval_s: expected >= 0, got {self.system_metrics_interval_s}")
         if self.health_check_interval_s <= 0:
             raise ValueError(f"health_check_interval_s: expected > 0, got {self.health_check_interval_s}")
+
+
+def shard_cache(cfg: TrainConfig, index: train_data.DatasetIndex) -> ShardCache | None:
+    """The node-local shard cache of ``cfg`` (None when ``shard_cache_gb`` is 0); entries of shards
+    outside ``index`` may be evicted to make room."""
+    if cfg.shard_cache_gb <= 0:
+        return None
+    root = cfg.shard_cache_dir or f"{tempfile.gettempdir()}/marepo-shard-cache"
+    return ShardCache(root, int(cfg.shard_cache_gb * 1e9), keep=[h for h in index.shard_sha256 if h])
 
 
 def per_worker_batch(global_batch: int, num_workers: int) -> int:
@@ -151,7 +171,7 @@ def _unwrap(model: nn.Module) -> nn.Module:
 
 
 def validate(model: nn.Module, storage, index: train_data.DatasetIndex, env: WorkerEnv,
-             batch_size: int) -> dict:
+             batch_size: int, cache: ShardCache | None = None) -> dict:
     """Pose errors of the originals of the held-out scenes (each rank a share, gathered): per-scene
     metrics, their mean over scenes (:mod:`marepo.metrics`), and per frame the errors and the
     estimated and true camera centres (mean-relative). Every rank gets the same result."""
@@ -160,7 +180,7 @@ def validate(model: nn.Module, storage, index: train_data.DatasetIndex, env: Wor
     plan = train_data.originals_plan(index, env.world_size, env.rank)
     rows: list[dict] = []
     with torch.no_grad():
-        for batch in train_data.iterate_batches(storage, index, plan, batch_size):
+        for batch in train_data.iterate_batches(storage, index, plan, batch_size, cache=cache):
             data = batch_to_tensors(batch, env.device)
             zero_mean = torch.zeros(len(batch["frame"]), 3, device=env.device)
             pose = net(data["sc_b3hw"], data["K_b33"], None, zero_mean).double().cpu().numpy()
@@ -217,6 +237,7 @@ def train_worker(regressor_cfg: RegressorConfig, train_cfg: TrainConfig, storage
     if steps == 0:
         raise ValueError(f"{train_index.n_frames} training frames are fewer than the {env.world_size} workers")
     run = _start(regressor_cfg, train_cfg, env, steps, extra_state, init_weights)
+    run.cache = shard_cache(train_cfg, index)
     for epoch in range(run.start_epoch, regressor_cfg.optim.epochs):
         _train_epoch(run, storage, train_index, batch_size, epoch, run.start_step if epoch == run.start_epoch else 0)
         _end_epoch(run, storage, val_index, epoch)
@@ -251,6 +272,7 @@ class _Run:
     last_val: dict
     start_epoch: int = 0
     start_step: int = 0
+    cache: ShardCache | None = None  # node-local shard cache (train.shard_cache_gb)
 
     def state(self, epoch: int, step_in_epoch: int) -> dict | None:
         """The checkpoint at this position (rank 0 only; None elsewhere)."""
@@ -300,7 +322,8 @@ def _train_epoch(run: _Run, storage, train_index: train_data.DatasetIndex, batch
     plan = train_data.epoch_plan(train_index, cfg.seed, epoch, env.world_size, env.rank, cfg.shuffle_window)
     t_log, n_log, k_log = time.perf_counter(), 0, 0
     sums: dict[str, float] = {}
-    batches = train_data.iterate_batches(storage, train_index, plan, batch_size, start_step, cfg.prefetch_batches)
+    batches = train_data.iterate_batches(storage, train_index, plan, batch_size, start_step, cfg.prefetch_batches,
+                                         window=cfg.shuffle_window, cache=run.cache)
     for step_in_epoch, batch in enumerate(batches, start=start_step):
         global_step = epoch * steps + step_in_epoch
         run.generator.manual_seed(step_seed(cfg.seed, env.rank, global_step))
@@ -331,7 +354,7 @@ def _end_epoch(run: _Run, storage, val_index: train_data.DatasetIndex, epoch: in
     epoch_metrics: dict[str, float] = {"epoch": epoch + 1, "global_step": (epoch + 1) * steps}
     last_epoch = epoch + 1 == run.optim_cfg.epochs
     if val_index.n_frames and ((epoch + 1) % cfg.val_every_epochs == 0 or last_epoch):
-        run.last_val = validate(run.net, storage, val_index, env, cfg.val_batch_size)
+        run.last_val = validate(run.net, storage, val_index, env, cfg.val_batch_size, run.cache)
         run.extra["validation"] = run.last_val  # the latest checkpoint carries it to the driver's report
         epoch_metrics.update(validation_metrics(run.last_val))
         if env.log_metrics is not None:

@@ -12,14 +12,26 @@ to the others, and a resumed run replays an epoch from any step exactly:
 2. each rank shuffles its part within windows of ``shuffle_window`` samples: a window spans a few
    shards, so batches mix scenes while only the window's samples are held in memory.
 
-Reading is by Parquet row group through :meth:`Storage.open_input_file` (random access, works on S3),
-selecting the planned rows before decoding them (:func:`pipelines.store.shards.decode_batch`), with the next
-window read by a background thread while the trainer computes on the current one.
+Reading (:func:`iterate_batches`) goes by read windows of ``window`` samples: when the trainer starts on
+window k, the shards of window k+1 are requested from a pool of ``fetch_threads`` threads (S3 latency,
+not bandwidth, bounds one read, so reads run side by side), and a batch waits only for the shards it
+holds. Memory: the decoded samples of two windows (at 60x80 ~62 KB each: ~250 MB for two windows of
+2,048) plus one shard object per fetch thread in flight when the cache fetches whole objects.
+
+A sample reads only its own version: shards hold a row group per sample (format version 2,
+:mod:`pipelines.store.shards`), and a shard's planned rows are read as their row groups alone
+through :meth:`Storage.open_input_file` (one range request each on S3, issued together). Shards of
+format version 1 (row groups of whole frames) are still read, whole row groups at a time; other
+versions are refused by name. With a node-local cache (:mod:`pipelines.store.shard_cache`,
+``train.shard_cache_gb``) a shard is fetched whole once (checked against the manifest's sha256) and
+later epochs read it from local disk; a shard that does not fit is read by version from storage.
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -27,7 +39,12 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from pipelines.stages.prefetch import prefetch
-from pipelines.store.shards import decode_batch
+from pipelines.store.shard_cache import ShardCache
+from pipelines.store.shards import ShardFormatError, check_shard_version, decode_batch
+
+# Shards one rank reads at once: 8 x ~0.6 s per shard at S3 latency keeps ahead of a GPU (train.md).
+FETCH_THREADS = 8
+READ_WINDOW = 2048  # samples per read window (the trainer's shuffle window by default)
 
 
 class ShardUnreadable(RuntimeError):
@@ -53,6 +70,8 @@ class DatasetIndex:
     group_names: list[str]  # "<scene>.<direction>"
     frames: list[list[np.ndarray]]
     shard_units: list[str] = field(default_factory=list)  # unit key that wrote each shard (for errors)
+    shard_sha256: list[str] = field(default_factory=list)  # as the manifest records them ("" = unknown)
+    shard_bytes: list[int] = field(default_factory=list)
 
     @property
     def n_frames(self) -> int:
@@ -72,11 +91,15 @@ def index_from_manifest(manifest: pa.Table, where: str = "manifest") -> DatasetI
         raise ValueError(f"{where}: not a generate manifest (missing columns {missing})")
     keys: list[str] = []
     units: list[str] = []
+    hashes: list[str] = []
+    sizes: list[int] = []
     groups: dict[str, list[np.ndarray]] = {}
     for row in manifest.to_pylist():
         pos = len(keys)
         keys.append(row["key"])
         units.append(row.get("unit") or f"generate/{row['scene']}.{row['direction']}")
+        hashes.append(row.get("sha256") or "")
+        sizes.append(int(row.get("bytes") or 0))
         n_versions = int(row["variants_per_frame"])
         starts = row["frame_row_start"] or []
         if n_versions < 1 or len(starts) * n_versions != row["rows"]:
@@ -86,14 +109,15 @@ def index_from_manifest(manifest: pa.Table, where: str = "manifest") -> DatasetI
         group = groups.setdefault(f"{row['scene']}.{row['direction']}", [])
         for start in starts:
             group.append(np.stack([np.full(n_versions, pos), start + versions, versions - 1], axis=1))
-    return DatasetIndex(shard_keys=keys, group_names=list(groups), frames=list(groups.values()), shard_units=units)
+    return DatasetIndex(shard_keys=keys, group_names=list(groups), frames=list(groups.values()), shard_units=units,
+                        shard_sha256=hashes, shard_bytes=sizes)
 
 
 def subset(index: DatasetIndex, scenes: set[str], keep: bool) -> DatasetIndex:
     """The groups whose scene is (``keep=True``) or is not (``keep=False``) in ``scenes``."""
     chosen = [g for g, name in enumerate(index.group_names) if (name.rsplit(".", 1)[0] in scenes) == keep]
     return DatasetIndex(index.shard_keys, [index.group_names[g] for g in chosen], [index.frames[g] for g in chosen],
-                        index.shard_units)
+                        index.shard_units, index.shard_sha256, index.shard_bytes)
 
 
 def epoch_plan(index: DatasetIndex, seed: int, epoch: int, world_size: int, rank: int,
@@ -138,51 +162,83 @@ def steps_per_epoch(index: DatasetIndex, world_size: int, batch_size: int) -> in
     return -(-per_rank // batch_size)
 
 
-class _ShardReader:
-    """Holds the decoded planned rows of the shards a window touches; drops a shard after its last use."""
+def _row_groups(pf: pq.ParquetFile, rows: np.ndarray) -> tuple[list[int], np.ndarray]:
+    """The row groups holding ``rows`` (sorted, unique) and the rows' positions in their concatenation."""
+    meta = pf.metadata
+    offsets = np.cumsum([0] + [meta.row_group(i).num_rows for i in range(meta.num_row_groups)])
+    if rows[-1] >= offsets[-1]:
+        raise ValueError(f"has {offsets[-1]} rows, the manifest lists row {rows[-1]}")
+    groups = np.searchsorted(offsets, rows, side="right") - 1
+    chosen = np.unique(groups)
+    starts = np.cumsum([0] + [offsets[g + 1] - offsets[g] for g in chosen[:-1]])  # of each chosen group
+    return [int(g) for g in chosen], starts[np.searchsorted(chosen, groups)] + rows - offsets[groups]
 
-    def __init__(self, storage, index: DatasetIndex, plan: list[tuple[int, int]]):
-        self.storage, self.index = storage, index
-        self.last_use: dict[int, int] = {}  # shard -> position of its last sample in the plan
-        by_shard: dict[int, list[int]] = {}
-        for pos, (s, row) in enumerate(plan):
-            self.last_use[s] = pos
-            by_shard.setdefault(s, []).append(row)
-        self.needed = {s: np.unique(rows) for s, rows in by_shard.items()}
-        self.loaded: dict[int, dict[int, dict]] = {}
 
-    def _load(self, s: int) -> None:
-        key, rows = self.index.shard_keys[s], self.needed[s]
+class _Shards:
+    """Reads the planned rows of one shard at a time, from the node cache or from storage."""
+
+    def __init__(self, storage, index: DatasetIndex, cache: ShardCache | None):
+        self.storage, self.index, self.cache = storage, index, cache
+
+    def read(self, s: int, rows: np.ndarray) -> dict[int, dict]:
+        """Row -> decoded sample of the (sorted, unique) ``rows`` of shard ``s``."""
+        key = self.index.shard_keys[s]
+        uri = self.storage.uri_of(key)
         try:
-            pieces = self._read_rows(key, rows)
+            with self._open(s) as f:
+                pf = pq.ParquetFile(f, pre_buffer=True)  # the row groups' ranges requested together
+                check_shard_version(pf.schema_arrow, uri)
+                groups, local = _row_groups(pf, rows)
+                table = pf.read_row_groups(groups).take(pa.array(local))
+        except ShardFormatError:
+            raise
         except (pa.ArrowException, OSError, ValueError) as exc:
             unit = self.index.shard_units[s] if self.index.shard_units else "generate/<unknown>"
-            raise shard_unreadable(self.storage.uri_of(key), unit, exc) from exc
-        batch = decode_batch(pa.concat_tables(pieces))
-        self.loaded[s] = {int(r): {k: v[i] for k, v in batch.items()} for i, r in enumerate(rows)}
+            raise shard_unreadable(uri, unit, exc) from exc
+        batch = decode_batch(table)
+        return {int(r): {k: v[i] for k, v in batch.items()} for i, r in enumerate(rows)}
 
-    def _read_rows(self, key: str, rows: np.ndarray) -> list[pa.Table]:
-        pieces = []
-        with self.storage.open_input_file(key) as f:
-            pf = pq.ParquetFile(f)
-            meta = pf.metadata
-            offsets = np.cumsum([0] + [meta.row_group(i).num_rows for i in range(meta.num_row_groups)])
-            if rows[-1] >= offsets[-1]:
-                raise ValueError(f"has {offsets[-1]} rows, the manifest lists row {rows[-1]}")
-            groups = np.searchsorted(offsets, rows, side="right") - 1
-            for g in np.unique(groups):
-                table = pf.read_row_group(int(g))
-                local = rows[groups == g] - offsets[g]
-                pieces.append(table.take(pa.array(local)))
-        return pieces
+    @contextmanager
+    def _open(self, s: int):
+        data = self._cached(s)
+        if data is not None:
+            yield pa.BufferReader(data)
+            return
+        with self.storage.open_input_file(self.index.shard_keys[s]) as f:
+            yield f
 
-    def sample(self, s: int, row: int, pos: int) -> dict:
-        if s not in self.loaded:
-            self._load(s)
-        out = self.loaded[s][row]
-        if self.last_use[s] <= pos:
-            del self.loaded[s]
-        return out
+    def _cached(self, s: int) -> bytes | None:
+        """The whole shard from the cache, fetched into it first if it fits; None: read from storage."""
+        sha = self.index.shard_sha256[s] if self.index.shard_sha256 else ""
+        if self.cache is None or not sha:
+            return None
+        data = self.cache.get(sha)
+        if data is not None:
+            return data
+        size = self.index.shard_bytes[s]
+        if not self.cache.reserve(sha, size):
+            return None
+        try:
+            key = self.index.shard_keys[s]
+            data = self.storage.read_bytes(key)
+            self.cache.put(sha, data, self.storage.uri_of(key))
+        finally:
+            self.cache.release(size)
+        return data
+
+
+class _Window:
+    """The planned samples of one read window, their shards requested from a thread pool."""
+
+    def __init__(self, pool: ThreadPoolExecutor, shards: _Shards, plan: list[tuple[int, int]]):
+        by_shard: dict[int, list[int]] = {}
+        for s, row in plan:
+            by_shard.setdefault(s, []).append(row)
+        # Shards in the order the window first uses them: the pool serves them in that order.
+        self.loads: dict[int, Future] = {s: pool.submit(shards.read, s, np.unique(rows)) for s, rows in by_shard.items()}
+
+    def sample(self, s: int, row: int) -> dict:
+        return self.loads[s].result()[row]
 
 
 SAMPLE_KEYS = ("sc_b3hw", "mask_b1hw", "K_b33", "pose_c2w_b44", "mean_b3")
@@ -196,17 +252,30 @@ def _collate(samples: list[dict]) -> dict:
 
 
 def iterate_batches(storage, index: DatasetIndex, plan: list[tuple[int, int]], batch_size: int,
-                    start_step: int = 0, prefetch_batches: int = 4) -> Iterator[dict]:
+                    start_step: int = 0, prefetch_batches: int = 4, window: int = READ_WINDOW,
+                    fetch_threads: int = FETCH_THREADS, cache: ShardCache | None = None) -> Iterator[dict]:
     """Batches (numpy dicts as from :func:`decode_batch`) of ``plan`` from step ``start_step`` on.
 
-    A background thread reads and decodes ahead (up to ``prefetch_batches``); the skipped steps of a
-    resumed epoch are never read.
+    Read windows of ``window`` samples (rounded up to whole batches): the next window's shards are
+    read by ``fetch_threads`` threads while this one is consumed; a background thread collates up to
+    ``prefetch_batches`` batches ahead. The skipped steps of a resumed epoch are never read.
     """
     todo = plan[start_step * batch_size:]
+    span = -(-max(1, window) // batch_size) * batch_size
 
     def read() -> Iterator[dict]:
-        reader = _ShardReader(storage, index, todo)
-        for start in range(0, len(todo), batch_size):
-            yield _collate([reader.sample(s, row, start + i) for i, (s, row) in enumerate(todo[start:start + batch_size])])
+        chunks = [todo[i:i + span] for i in range(0, len(todo), span)]
+        shards = _Shards(storage, index, cache)
+        pool = ThreadPoolExecutor(max(1, fetch_threads), thread_name_prefix="shard-fetch")
+        try:
+            upcoming = _Window(pool, shards, chunks[0]) if chunks else None
+            for k, chunk in enumerate(chunks):
+                current = upcoming
+                # Requested now, read while this window trains.
+                upcoming = _Window(pool, shards, chunks[k + 1]) if k + 1 < len(chunks) else None
+                for start in range(0, len(chunk), batch_size):
+                    yield _collate([current.sample(s, row) for s, row in chunk[start:start + batch_size]])
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
 
     yield from prefetch(read(), max(1, prefetch_batches), "shard-reader")

@@ -22,6 +22,20 @@ Encodings, chosen by measurement (``benchmarks/generate.py`` and ``docs/benchmar
 * K (3x3), c2w pose (4x4, translation minus the mean) and the mean: float64 lists; ~220 bytes a row,
   kept exact because they are tiny next to the map.
 * Identity columns (scene, direction, head fingerprint) are dictionary-encoded strings.
+
+Layout (``marepo.shard_schema_version`` in the file's schema metadata; :func:`check_shard_version`):
+
+* **version 2** (written now): **one row group per sample** (per stored version of a frame). Training
+  draws one of a frame's 17 versions per epoch, and a Parquet reader's unit of random access is the
+  row group, so a reader that needs one version reads exactly its row group (one range request per
+  sample on S3) and the footer. Chosen over a column per version (a row per frame) because every
+  reader of shards keeps its row-per-sample view (:func:`decode_batch`, ``Storage.read_parquet``).
+  Costs, measured at 60x80 with 16 variants (``benchmarks/train_data.py``, docs/benchmarks/train.md):
+  compressing each map alone makes a sample ~6 % larger than in 119-row groups; the footer holds
+  14 column chunks of ~60 bytes per sample (statistics are not written: they tripled it), ~0.85 KB
+  per stored sample, read once per shard a reader opens.
+* **version 1** (before): row groups of whole frames (~7 frames x 17 versions). Still readable: a
+  reader then reads the whole row group of a frame to use one version.
 """
 
 from __future__ import annotations
@@ -32,7 +46,10 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+# Versions this code reads (1: row groups of whole frames; 2: a row group per sample).
+READABLE_VERSIONS = (1, 2)
+VERSION_KEY = b"marepo.shard_schema_version"
 SC_STEP_M = 2.0 ** -9
 # |q| must stay well inside int32 for the two-level delta (differences of differences).
 _MAX_ABS_SC_M = 2.0 ** 27 * SC_STEP_M
@@ -55,7 +72,7 @@ SCHEMA = pa.schema([
 ], metadata={"marepo.shard_schema_version": str(SCHEMA_VERSION)})
 
 PARQUET_WRITE_OPTIONS = dict(
-    compression="zstd", compression_level=9,
+    compression="zstd", compression_level=9, write_statistics=False,
     use_dictionary=["scene", "direction", "head_fingerprint"],
     column_encoding={"sc_residual.list.element": "BYTE_STREAM_SPLIT"},
 )
@@ -213,12 +230,25 @@ def decode_batch(table: pa.Table | pa.RecordBatch) -> dict[str, np.ndarray]:
     }
 
 
-def table_to_parquet_bytes(table: pa.Table, row_group_rows: int | None = None) -> bytes:
-    """Serialise a shard table with the measured encodings; ``row_group_rows`` rows per row group
-    (the unit of random access for readers), default the whole table."""
+def table_to_parquet_bytes(table: pa.Table) -> bytes:
+    """Serialise a shard table in the current layout (version :data:`SCHEMA_VERSION`: a row group per
+    sample) with the measured encodings."""
     sink = io.BytesIO()
-    pq.write_table(table, sink, row_group_size=max(row_group_rows or table.num_rows, 1), **PARQUET_WRITE_OPTIONS)
+    pq.write_table(table, sink, row_group_size=1, **PARQUET_WRITE_OPTIONS)  # SCHEMA carries the version
     return sink.getvalue()
+
+
+def check_shard_version(schema: pa.Schema, where: str) -> int:
+    """The layout version of a shard file (its Arrow schema); :class:`ShardFormatError` naming ``where``
+    and the version if this code cannot read it."""
+    raw = (schema.metadata or {}).get(VERSION_KEY)
+    version = int(raw) if raw is not None and raw.isdigit() else None
+    if version not in READABLE_VERSIONS:
+        found = "none" if raw is None else raw.decode(errors="replace")
+        raise ShardFormatError(f"{where}: shard format version {found} (metadata {VERSION_KEY.decode()!r}); this "
+                               f"code reads versions {list(READABLE_VERSIONS)}. Regenerate it with this code "
+                               "(`marepo run CONFIG --stages generate`).")
+    return version
 
 
 def parquet_bytes_to_table(data: bytes) -> pa.Table:
