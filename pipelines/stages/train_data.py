@@ -29,6 +29,8 @@ later epochs read it from local disk; a shard that does not fit is read by versi
 
 from __future__ import annotations
 
+import threading
+from collections import OrderedDict
 from collections.abc import Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager
@@ -45,6 +47,7 @@ from pipelines.store.shards import ShardFormatError, check_shard_version, decode
 # Shards one rank reads at once: 8 x ~0.6 s per shard at S3 latency keeps ahead of a GPU (train.md).
 FETCH_THREADS = 8
 READ_WINDOW = 2048  # samples per read window (the trainer's shuffle window by default)
+FOOTERS_KEPT = 16  # parsed shard footers kept per reader (~1 MB each at the paper's 1,020 rows)
 
 
 class ShardUnreadable(RuntimeError):
@@ -175,10 +178,25 @@ def _row_groups(pf: pq.ParquetFile, rows: np.ndarray) -> tuple[list[int], np.nda
 
 
 class _Shards:
-    """Reads the planned rows of one shard at a time, from the node cache or from storage."""
+    """Reads the planned rows of one shard at a time, from the node cache or from storage. The footers
+    of the last :data:`FOOTERS_KEPT` shards are kept: a shard at a window boundary is read by both
+    windows, and its footer (~0.85 KB per stored sample) is as large as the samples a window uses."""
 
     def __init__(self, storage, index: DatasetIndex, cache: ShardCache | None):
         self.storage, self.index, self.cache = storage, index, cache
+        self._footers: OrderedDict[int, pq.FileMetaData] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def _footer(self, s: int) -> pq.FileMetaData | None:
+        with self._lock:
+            return self._footers.get(s)
+
+    def _keep_footer(self, s: int, meta: pq.FileMetaData) -> None:
+        with self._lock:
+            self._footers[s] = meta
+            self._footers.move_to_end(s)
+            while len(self._footers) > FOOTERS_KEPT:
+                self._footers.popitem(last=False)
 
     def read(self, s: int, rows: np.ndarray) -> dict[int, dict]:
         """Row -> decoded sample of the (sorted, unique) ``rows`` of shard ``s``."""
@@ -186,8 +204,10 @@ class _Shards:
         uri = self.storage.uri_of(key)
         try:
             with self._open(s) as f:
-                pf = pq.ParquetFile(f, pre_buffer=True)  # the row groups' ranges requested together
+                # pre_buffer: the row groups' ranges are requested together.
+                pf = pq.ParquetFile(f, metadata=self._footer(s), pre_buffer=True)
                 check_shard_version(pf.schema_arrow, uri)
+                self._keep_footer(s, pf.metadata)
                 groups, local = _row_groups(pf, rows)
                 table = pf.read_row_groups(groups).take(pa.array(local))
         except ShardFormatError:
