@@ -176,7 +176,7 @@ def test_a_sample_reads_only_its_own_version(tmp_path):
         # The footer is read with the file's tail (a reader's first, speculative read); the rest are samples.
         tail = [(start, n) for start, n in recording.ranges[key] if start + n == len(data)]
         assert len(tail) == 1 and tail[0][0] <= footer_start
-        read = sum(n for start, n in recording.ranges[key] if start + n < len(data))
+        read = sum(n for start, n in recording.ranges[key] if start + n < len(data) and start < footer_start)
         assert read == sum(group_bytes[row] for row in used)  # nothing of the other 16 versions
         assert read <= 1.2 * len(used) * (footer_start / meta.num_rows)
 
@@ -198,6 +198,12 @@ def test_epoch_two_reads_only_the_cache(dataset, tmp_path):
     uncached = [_samples(train_data.iterate_batches(storage, index, train_data.epoch_plan(
         index, seed=3, epoch=e, world_size=1, rank=0, shuffle_window=32), 4, window=32)) for e in (0, 1)]
     assert epochs == uncached
+    # The same arrays from the cache (whole files) as from storage (only the planned row groups).
+    plan = train_data.epoch_plan(index, seed=3, epoch=1, world_size=1, rank=0, shuffle_window=32)
+    for a, b in zip(train_data.iterate_batches(storage, index, plan, 4, window=32, cache=cache),
+                    train_data.iterate_batches(storage, index, plan, 4, window=32)):
+        for k in train_data.SAMPLE_KEYS:
+            np.testing.assert_array_equal(a[k], b[k])
 
 
 def test_a_corrupt_cache_entry_is_fetched_again(dataset, tmp_path):

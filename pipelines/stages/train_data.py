@@ -46,6 +46,9 @@ from pipelines.store.shards import ShardFormatError, check_shard_version, decode
 
 # Shards one rank reads at once: 8 x ~0.6 s per shard at S3 latency keeps ahead of a GPU (train.md).
 FETCH_THREADS = 8
+# Row-group range requests one rank has in flight (over all its shards): Arrow's own pre-buffering
+# issued them one after another here (4.3 s for 60 at 50 ms, against 0.7 s with 16 threads).
+RANGE_THREADS = 16
 READ_WINDOW = 2048  # samples per read window (the trainer's shuffle window by default)
 FOOTERS_KEPT = 16  # parsed shard footers kept per reader (~1 MB each at the paper's 1,020 rows)
 
@@ -165,9 +168,8 @@ def steps_per_epoch(index: DatasetIndex, world_size: int, batch_size: int) -> in
     return -(-per_rank // batch_size)
 
 
-def _row_groups(pf: pq.ParquetFile, rows: np.ndarray) -> tuple[list[int], np.ndarray]:
+def _row_groups(meta: pq.FileMetaData, rows: np.ndarray) -> tuple[list[int], np.ndarray]:
     """The row groups holding ``rows`` (sorted, unique) and the rows' positions in their concatenation."""
-    meta = pf.metadata
     offsets = np.cumsum([0] + [meta.row_group(i).num_rows for i in range(meta.num_row_groups)])
     if rows[-1] >= offsets[-1]:
         raise ValueError(f"has {offsets[-1]} rows, the manifest lists row {rows[-1]}")
@@ -177,13 +179,22 @@ def _row_groups(pf: pq.ParquetFile, rows: np.ndarray) -> tuple[list[int], np.nda
     return [int(g) for g in chosen], starts[np.searchsorted(chosen, groups)] + rows - offsets[groups]
 
 
+def _span(meta: pq.FileMetaData, g: int) -> tuple[int, int]:
+    """``(offset, length)`` of row group ``g`` in the file (its column chunks are contiguous)."""
+    rg = meta.row_group(g)
+    chunks = [rg.column(c) for c in range(rg.num_columns)]
+    starts = [c.dictionary_page_offset if c.has_dictionary_page else c.data_page_offset for c in chunks]
+    start = min(starts)
+    return start, max(st + c.total_compressed_size for st, c in zip(starts, chunks)) - start
+
+
 class _Shards:
     """Reads the planned rows of one shard at a time, from the node cache or from storage. The footers
     of the last :data:`FOOTERS_KEPT` shards are kept: a shard at a window boundary is read by both
     windows, and its footer (~0.85 KB per stored sample) is as large as the samples a window uses."""
 
-    def __init__(self, storage, index: DatasetIndex, cache: ShardCache | None):
-        self.storage, self.index, self.cache = storage, index, cache
+    def __init__(self, storage, index: DatasetIndex, cache: ShardCache | None, ranges: ThreadPoolExecutor):
+        self.storage, self.index, self.cache, self.ranges = storage, index, cache, ranges
         self._footers: OrderedDict[int, pq.FileMetaData] = OrderedDict()
         self._lock = threading.Lock()
 
@@ -203,13 +214,14 @@ class _Shards:
         key = self.index.shard_keys[s]
         uri = self.storage.uri_of(key)
         try:
-            with self._open(s) as f:
-                # pre_buffer: the row groups' ranges are requested together.
-                pf = pq.ParquetFile(f, metadata=self._footer(s), pre_buffer=True)
-                check_shard_version(pf.schema_arrow, uri)
-                self._keep_footer(s, pf.metadata)
-                groups, local = _row_groups(pf, rows)
-                table = pf.read_row_groups(groups).take(pa.array(local))
+            with self._open(s) as (f, local):
+                meta = self._footer(s) or pq.read_metadata(f)
+                check_shard_version(meta.metadata, uri)
+                self._keep_footer(s, meta)
+                groups, positions = _row_groups(meta, rows)
+                if not local:  # only the row groups' bytes, fetched side by side (latency-bound)
+                    f = self._fetch(f, [_span(meta, g) for g in groups])
+                table = pq.ParquetFile(f, metadata=meta).read_row_groups(groups).take(pa.array(positions))
         except ShardFormatError:
             raise
         except (pa.ArrowException, OSError, ValueError) as exc:
@@ -218,14 +230,24 @@ class _Shards:
         batch = decode_batch(table)
         return {int(r): {k: v[i] for k, v in batch.items()} for i, r in enumerate(rows)}
 
+    def _fetch(self, f, spans: list[tuple[int, int]]) -> pa.BufferReader:
+        """A file of ``f``'s size holding only the ``(offset, length)`` spans of ``f`` (zeros elsewhere:
+        Arrow reads ahead past a column chunk but decodes only the chunk), read by the range threads
+        (``read_at`` is thread-safe; one range request each on S3)."""
+        buffer = bytearray(f.size())
+        for (start, length), blob in zip(spans, self.ranges.map(lambda span: f.read_at(span[1], span[0]), spans)):
+            buffer[start:start + length] = blob
+        return pa.BufferReader(pa.py_buffer(buffer))
+
     @contextmanager
     def _open(self, s: int):
+        """(file, whether it is in memory): the cached shard, else the object on storage."""
         data = self._cached(s)
         if data is not None:
-            yield pa.BufferReader(data)
+            yield pa.BufferReader(data), True
             return
         with self.storage.open_input_file(self.index.shard_keys[s]) as f:
-            yield f
+            yield f, False
 
     def _cached(self, s: int) -> bytes | None:
         """The whole shard from the cache, fetched into it first if it fits; None: read from storage."""
@@ -285,7 +307,8 @@ def iterate_batches(storage, index: DatasetIndex, plan: list[tuple[int, int]], b
 
     def read() -> Iterator[dict]:
         chunks = [todo[i:i + span] for i in range(0, len(todo), span)]
-        shards = _Shards(storage, index, cache)
+        ranges = ThreadPoolExecutor(RANGE_THREADS, thread_name_prefix="shard-range")
+        shards = _Shards(storage, index, cache, ranges)
         pool = ThreadPoolExecutor(max(1, fetch_threads), thread_name_prefix="shard-fetch")
         try:
             upcoming = _Window(pool, shards, chunks[0]) if chunks else None
@@ -297,5 +320,6 @@ def iterate_batches(storage, index: DatasetIndex, plan: list[tuple[int, int]], b
                     yield _collate([current.sample(s, row) for s, row in chunk[start:start + batch_size]])
         finally:
             pool.shutdown(wait=True, cancel_futures=True)
+            ranges.shutdown(wait=True, cancel_futures=True)
 
     yield from prefetch(read(), max(1, prefetch_batches), "shard-reader")

@@ -238,10 +238,10 @@ def table_to_parquet_bytes(table: pa.Table) -> bytes:
     return sink.getvalue()
 
 
-def check_shard_version(schema: pa.Schema, where: str) -> int:
-    """The layout version of a shard file (its Arrow schema); :class:`ShardFormatError` naming ``where``
-    and the version if this code cannot read it."""
-    raw = (schema.metadata or {}).get(VERSION_KEY)
+def check_shard_version(metadata: dict | None, where: str) -> int:
+    """The layout version of a shard file (the key-value metadata of its footer); :class:`ShardFormatError`
+    naming ``where`` and the version if this code cannot read it."""
+    raw = (metadata or {}).get(VERSION_KEY)
     version = int(raw) if raw is not None and raw.isdigit() else None
     if version not in READABLE_VERSIONS:
         found = "none" if raw is None else raw.decode(errors="replace")
