@@ -279,3 +279,25 @@ def test_shard_cache_gb_is_checked():
     TrainConfig(shard_cache_gb=2.5).validate()
     with pytest.raises(ValueError, match="shard_cache_gb: expected >= 0"):
         TrainConfig(shard_cache_gb=-1).validate()
+
+
+@pytest.mark.slow  # two epochs of a small regressor: ~25 s on the loaded 2-core machine
+def test_train_worker_reads_later_epochs_from_the_cache(dataset, tmp_path):
+    """The training loop with ``train.shard_cache_gb``: epoch 1 fetches each shard once, epoch 2 reads none."""
+    from marepo.regressor import RegressorConfig
+    from marepo.regressor.optim import RegressorOptimConfig
+    from pipelines.stages.train import WorkerEnv, train_worker
+    storage, index = dataset
+    regressor = RegressorConfig(d_model=32, nhead=4, nlayers=3, groups=3,
+                                optim=RegressorOptimConfig(epochs=2, batch_size=32))
+    cfg = TrainConfig(shard_cache_gb=1.0, shard_cache_dir=str(tmp_path / "cache"), shuffle_window=32,
+                      log_every_steps=100)
+    recording = RecordingStorage(storage)
+    epochs_seen = []
+
+    def after_step(step: int) -> None:
+        if step == 1:  # the last step of epoch 1 (64 samples / 32)
+            epochs_seen.append(list(recording.opened))
+    train_worker(regressor, cfg, recording, index, WorkerEnv(after_step=after_step))
+    assert sorted(epochs_seen[0]) == sorted(index.shard_keys)  # epoch 1: each shard fetched once
+    assert recording.opened == epochs_seen[0]  # epoch 2: nothing more from storage

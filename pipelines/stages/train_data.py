@@ -16,11 +16,13 @@ Reading (:func:`iterate_batches`) goes by read windows of ``window`` samples: wh
 window k, the shards of window k+1 are requested from a pool of ``fetch_threads`` threads (S3 latency,
 not bandwidth, bounds one read, so reads run side by side), and a batch waits only for the shards it
 holds. Memory: the decoded samples of two windows (at 60x80 ~62 KB each: ~250 MB for two windows of
-2,048) plus one shard object per fetch thread in flight when the cache fetches whole objects.
+2,048) plus a shard-sized buffer per fetch thread at work (~21 MB each: the whole object the cache
+fetches, or a buffer holding only the fetched row groups).
 
 A sample reads only its own version: shards hold a row group per sample (format version 2,
 :mod:`pipelines.store.shards`), and a shard's planned rows are read as their row groups alone
-through :meth:`Storage.open_input_file` (one range request each on S3, issued together). Shards of
+through :meth:`Storage.open_input_file` (one range request each on S3, ``RANGE_THREADS`` at a time),
+with its footer, which is kept for the next window. Shards of
 format version 1 (row groups of whole frames) are still read, whole row groups at a time; other
 versions are refused by name. With a node-local cache (:mod:`pipelines.store.shard_cache`,
 ``train.shard_cache_gb``) a shard is fetched whole once (checked against the manifest's sha256) and
@@ -236,6 +238,8 @@ class _Shards:
         (``read_at`` is thread-safe; one range request each on S3)."""
         buffer = bytearray(f.size())
         for (start, length), blob in zip(spans, self.ranges.map(lambda span: f.read_at(span[1], span[0]), spans)):
+            if len(blob) != length:
+                raise OSError(f"read {len(blob)} of the {length} bytes of a row group at byte {start}")
             buffer[start:start + length] = blob
         return pa.BufferReader(pa.py_buffer(buffer))
 
