@@ -13,9 +13,8 @@ import logging
 import os
 from dataclasses import dataclass, field
 
-import requests
-
-from orchestration.runtime import RayTokenMissing, TRACKING_URI_ENV, init_ray
+from orchestration.mlflow_check import check_mlflow
+from orchestration.runtime import RayTokenMissing, init_ray
 from pipelines.config import PipelineConfig
 from pipelines.store import markers
 from pipelines.store.input_checks import InputReport, check_inputs
@@ -23,7 +22,6 @@ from pipelines.store.storage import Storage
 
 log = logging.getLogger(__name__)
 
-MLFLOW_TIMEOUT_S = 10.0
 # Where the driver runs the stage itself (no Ray request to place).
 DRIVER_STAGES = ("finetune", "evaluate")
 
@@ -147,21 +145,6 @@ def cluster_node_types() -> list[NodeType]:
         if group.max_count != 0:
             types.append(NodeType(f"autoscaler {group.name}", dict(group.resources), group.max_count))
     return types
-
-
-def check_mlflow(cfg: PipelineConfig) -> tuple[list[str], str]:
-    """``(problems, plan line)``: a tracking server must answer its health check; a local SQLite store is
-    made on first use (its folder's permissions are those of ``run.storage``)."""
-    uri = cfg.mlflow.tracking_uri or os.environ.get(TRACKING_URI_ENV, "")
-    if not uri.startswith(("http://", "https://")):
-        return [], f"mlflow: {uri or 'local SQLite store beside the runs'}"
-    try:
-        answer = requests.get(f"{uri.rstrip('/')}/health", timeout=MLFLOW_TIMEOUT_S)
-    except requests.RequestException as exc:
-        return [f"mlflow.tracking_uri: {uri} does not answer ({type(exc).__name__})"], ""
-    if answer.status_code != 200:
-        return [f"mlflow.tracking_uri: {uri}/health answered HTTP {answer.status_code}"], ""
-    return [], f"mlflow: {uri}: answers"
 
 
 def measured_unit_seconds(run_storage, stage: str) -> float | None:

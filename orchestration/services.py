@@ -299,9 +299,10 @@ class MlflowServer(_Service):
 
     def __init__(self, backend_uri: str, artifacts_destination: str, port: int | None = None,
                  log_dir: str | os.PathLike | None = None, start_timeout_s: float = 120.0,
-                 extra_args: tuple[str, ...] = ()):
+                 extra_args: tuple[str, ...] = (), env: dict[str, str] | None = None):
         self.backend_uri = backend_uri
         self.extra_args = tuple(extra_args)  # further `mlflow server` flags, e.g. --allowed-hosts=...
+        self.extra_env = dict(env or {})  # over this process's environment, e.g. the server's own credentials
         self.artifacts_destination = artifacts_destination
         self.port = port
         self.start_timeout_s = start_timeout_s
@@ -323,6 +324,18 @@ class MlflowServer(_Service):
         return {"MLFLOW_TRACKING_URI": self.tracking_uri}
 
     def start(self) -> MlflowServer:
+        self.launch()
+        try:
+            self._process.wait_until(lambda: http_status(self.tracking_uri + "/health") == 200,
+                                     self.start_timeout_s, "healthy")
+        except BaseException:
+            self.stop()
+            raise
+        log.info("MLflow server ready at %s", self.tracking_uri)
+        return self
+
+    def launch(self) -> MlflowServer:
+        """Start the server process and return at once, before it answers (:meth:`start` waits)."""
         if self.backend_uri.startswith("sqlite:///"):
             Path(self.backend_uri.removeprefix("sqlite:///")).parent.mkdir(parents=True, exist_ok=True)
         if "://" not in self.artifacts_destination:
@@ -332,15 +345,9 @@ class MlflowServer(_Service):
                 "--backend-store-uri", self.backend_uri, "--artifacts-destination", self.artifacts_destination,
                 "--serve-artifacts", *self.extra_args]
         # The job runner is an extra ~270 MiB process we never use.
-        env = {**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false", "MLFLOW_DISABLE_TELEMETRY": "true"}
+        env = {**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false", "MLFLOW_DISABLE_TELEMETRY": "true",
+               **self.extra_env}
         self._process.spawn(argv, env)
-        try:
-            self._process.wait_until(lambda: http_status(self.tracking_uri + "/health") == 200,
-                                     self.start_timeout_s, "healthy")
-        except BaseException:
-            self.stop()
-            raise
-        log.info("MLflow server ready at %s", self.tracking_uri)
         return self
 
 

@@ -15,7 +15,7 @@ from pathlib import Path
 import torch
 import yaml
 
-from marepo.config import ConfigError, apply_overrides, from_dict, load_yaml, merge
+from marepo.config import ConfigError, apply_overrides, from_dict, load_yaml, merge, require_at_least
 from marepo.ace.encoder import EncoderConfig
 from marepo.ace.head import HeadConfig
 from marepo.ace.mapping import MappingConfig
@@ -118,6 +118,11 @@ class TrackingConfig:
     tracking_uri: str = ""
     experiment: str = "marepo-scale"
     registered_model_name: str = "marepo-regressor"
+    # How long preflight waits for a tracking server that does not answer yet (a pod still starting).
+    wait_s: float = 60.0
+
+    def validate(self) -> None:
+        require_at_least(self, 0, "wait_s")
 
 
 @dataclass

@@ -116,7 +116,7 @@ def test_placement_on_a_live_cluster(ray_cluster):
 def test_mlflow_must_answer(mlflow_server):
     cfg = load_config("demo", [f"mlflow.tracking_uri={mlflow_server.tracking_uri}"])
     assert check_mlflow(cfg)[0] == []
-    cfg.mlflow.tracking_uri = "http://127.0.0.1:9"
+    cfg.mlflow.tracking_uri, cfg.mlflow.wait_s = "http://127.0.0.1:9", 0  # no waiting: tests/test_mlflow_check.py
     problems, _ = check_mlflow(cfg)
     assert problems and "http://127.0.0.1:9 does not answer" in problems[0]
 
