@@ -150,7 +150,9 @@ def to_dict(obj: Any) -> Any:
 
 
 def apply_overrides(data: dict, overrides: list[str]) -> dict:
-    """Apply ``section.key=value`` overrides (value parsed as YAML) to a nested dict, in place."""
+    """Apply ``section.key=value`` overrides (value parsed as YAML) to a nested dict, in place. A number
+    names an entry of a list (``run.eval_datasets.0.path=/data/ace``): one field of it changes, so a
+    command line without spaces can move a list entry (a RayJob entrypoint cannot quote)."""
     for item in overrides:
         if "=" not in item:
             raise ConfigError(f"--set {item}: expected KEY=VALUE, e.g. regressor.optim.epochs=3")
@@ -158,12 +160,25 @@ def apply_overrides(data: dict, overrides: list[str]) -> dict:
         parts = key.strip().split(".")
         node = data
         for part in parts[:-1]:
-            child = node.setdefault(part, {})
-            if not isinstance(child, dict):
-                raise ConfigError(f"--set {item}: '{part}' is a value, not a section")
-            node = child
-        node[parts[-1]] = load_yaml(raw)
+            node = _override_child(node, part, item)
+        if isinstance(node, list):
+            node[_list_index(node, parts[-1], item)] = load_yaml(raw)
+        else:
+            node[parts[-1]] = load_yaml(raw)
     return data
+
+
+def _list_index(node: list, part: str, item: str) -> int:
+    if not part.isdigit() or int(part) >= len(node):
+        raise ConfigError(f"--set {item}: '{part}' is not an entry of a list of {len(node)}")
+    return int(part)
+
+
+def _override_child(node, part: str, item: str):
+    child = node[_list_index(node, part, item)] if isinstance(node, list) else node.setdefault(part, {})
+    if not isinstance(child, (dict, list)):
+        raise ConfigError(f"--set {item}: '{part}' is a value, not a section")
+    return child
 
 
 def merge(base: dict, update: dict) -> dict:

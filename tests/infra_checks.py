@@ -9,10 +9,12 @@ import infra_checks_ray as ray_checks
 from infra_model import Manifests
 
 PER_SET = (k8s.check_schemas, k8s.check_references, k8s.check_service_accounts, k8s.check_pod_security,
-           k8s.check_volumes, ray_checks.check_groups, ray_checks.check_object_store,
-           ray_checks.check_long_lived, ray_checks.check_network_policies, ray_checks.check_entrypoint)
+           k8s.check_volumes, ray_checks.check_groups, ray_checks.check_object_store, ray_checks.check_local_disk,
+           ray_checks.check_long_lived, ray_checks.check_network_policies, ray_checks.check_redis_policy,
+           ray_checks.check_entrypoint, ray_checks.check_fill_before_run)
 GLOBAL = (files.check_launcher_schema, files.check_gpu_build, files.check_images, files.check_mlflow_hosts,
-          files.check_launcher, files.check_compose, files.check_constraints)
+          files.check_launcher, files.check_compose, files.check_constraints, files.check_pull_secrets,
+          files.check_launcher_login, files.check_build_platform)
 
 
 def problems(m: Manifests) -> list[str]:

@@ -255,3 +255,42 @@ def check_launcher_schema(m: Manifests) -> list[str]:
     schema = json.loads((Path(ray.__file__).parent / "autoscaler" / "ray-schema.json").read_text())
     return [f"infra/aws/ray-cluster.yaml: {'.'.join(map(str, e.absolute_path)) or '(top)'}: {e.message}"
             for e in jsonschema.Draft7Validator(schema).iter_errors(m.launcher)]
+
+
+PULL_SECRET_LINE = re.compile(r"^#\s*imagePullSecrets:\s*\[\{name:\s*[\w.-]+\}\]\s*$", re.MULTILINE)
+
+
+def check_pull_secrets(m: Manifests) -> list[str]:
+    """Each service account whose pods pull the project's image carries the (commented) imagePullSecrets
+    line a private registry needs, in infra/k8s/namespace.yaml."""
+    own = set(m.images["own"])
+    accounts = {pod.spec.get("serviceAccountName") for pod in pods(m.k8s)
+                if any(_image_name(c["image"]) in own for c in pod.spec.get("initContainers", []) + pod.spec["containers"])}
+    docs = {}
+    for text in m.text["namespace.yaml"].split("\n---"):
+        match = re.search(r"^kind: ServiceAccount\nmetadata:\n  name: (\S+)", text.strip(), re.MULTILINE)
+        if match:
+            docs[match.group(1)] = text
+    return [f"infra/k8s/namespace.yaml: ServiceAccount/{a}: no commented `imagePullSecrets: [{{name: ...}}]` line "
+            f"for a private registry" for a in sorted(map(str, accounts)) if not PULL_SECRET_LINE.search(docs.get(a, ""))]
+
+
+def check_launcher_login(m: Manifests) -> list[str]:
+    """The launcher's initialization_commands (run on the host before docker pulls) show the registry
+    login, commented, right below the key."""
+    block = m.text["ray-cluster.yaml"].partition("\ninitialization_commands:")[2].split("\n\n")[0]
+    if not re.search(r"^#\s*- .*\| docker login .*--password-stdin", block, re.MULTILINE):
+        return ["infra/aws/ray-cluster.yaml: initialization_commands: no (commented) registry login "
+                "(`... | docker login ... --password-stdin`)"]
+    return []
+
+
+def check_build_platform(m: Manifests) -> list[str]:
+    """Every `docker build` written down for operators builds for the x86 nodes (an ARM laptop would
+    otherwise build an image that does not start there)."""
+    out = []
+    for name, text in m.text.items():
+        for line in re.findall(r"^.*\bdocker (?:buildx )?build\b.*$", text, flags=re.MULTILINE):
+            if "--platform linux/amd64" not in line:
+                out.append(f"{name}: `{line.strip()[:70]}` without --platform linux/amd64")
+    return out

@@ -24,6 +24,9 @@ CLUSTER_SCOPED = {"Namespace", "PersistentVolume", "StorageClass"}
 SHM_USABLE = 0.95
 ON_DEMAND = {"karpenter.sh/capacity-type": "on-demand", "eks.amazonaws.com/capacityType": "ON_DEMAND"}
 DO_NOT_DISRUPT = "karpenter.sh/do-not-disrupt"
+# StorageClasses a fresh EKS cluster has (gp2: EBS, through the EBS CSI driver add-on); any other must be
+# created by the manifests themselves.
+CLUSTER_STORAGE_CLASSES = {"gp2"}
 
 
 @functools.lru_cache(maxsize=1)
@@ -193,6 +196,9 @@ def check_volumes(docs: list[dict]) -> list[str]:
             out.append(f"{where}: ReadOnlyMany cannot be provisioned (EBS offers ReadWriteOnce, EFS/FSx reject it)")
         if not spec.get("volumeName") and not spec.get("storageClassName"):
             out.append(f"{where}: neither volumeName nor storageClassName: nothing can provision it")
+        elif not spec.get("volumeName") and spec["storageClassName"] not in classes | CLUSTER_STORAGE_CLASSES:
+            out.append(f"{where}: storageClassName {spec['storageClassName']!r} is neither created here nor one "
+                       f"EKS creates ({sorted(CLUSTER_STORAGE_CLASSES)}): the claim would stay Pending")
         if spec.get("volumeName"):
             volume = volumes.get(spec["volumeName"])
             if volume is None:

@@ -17,6 +17,8 @@ from pipelines.config import REPO_ROOT
 
 INFRA = REPO_ROOT / "infra"
 OVERLAYS = ("dataset-volume", "gcs-ft")
+# Where image build commands are written down for operators.
+BUILD_DOCS = (REPO_ROOT / "docs" / "cluster.md", INFRA / "README.md", *sorted((REPO_ROOT / "scripts").glob("*.sh")))
 # Labels KubeRay puts on the pods it creates (besides the template's own).
 RAY_CLUSTER_LABEL = "ray.io/cluster"
 
@@ -76,7 +78,10 @@ def _load() -> Manifests:
         images=_yaml(INFRA / "images.yaml"),
         text={"Dockerfile": (INFRA / "docker" / "Dockerfile").read_text(),
               "bootstrap.sh": (REPO_ROOT / "scripts" / "bootstrap.sh").read_text(),
-              "constraints.txt": (REPO_ROOT / "constraints.txt").read_text()},
+              "constraints.txt": (REPO_ROOT / "constraints.txt").read_text(),
+              "namespace.yaml": (INFRA / "k8s" / "namespace.yaml").read_text(),
+              "ray-cluster.yaml": (INFRA / "aws" / "ray-cluster.yaml").read_text(),
+              **{str(p.relative_to(REPO_ROOT)): p.read_text() for p in BUILD_DOCS}},
     )
 
 

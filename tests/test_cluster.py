@@ -89,11 +89,15 @@ def _write_config(folder: Path, name: str, experiment: str, encoder: Path | None
 
 def _entrypoint(config: Path, mlflow_uri: str) -> str:
     """The RayJob's entrypoint with the config path and the MLflow URI replaced (the in-cluster Service
-    name does not resolve here); the storage URI (``s3://marepo/runs``) is used as written."""
+    name does not resolve here) and its released encoder dropped (the config names the test's); the
+    storage URI (``s3://marepo/runs``) is used as written."""
     argv = shlex.split(yaml.safe_load(RAYJOB.read_text())["spec"]["entrypoint"])
     assert argv[:3] == ["marepo", "run", "configs/mapfree-paper.yaml"], argv
     argv[2] = str(config)
     argv[argv.index("--mlflow-uri") + 1] = mlflow_uri
+    encoder = next(i for i, a in enumerate(argv) if a.startswith("encoder.path=s3://")) - 1
+    assert argv[encoder] == "--set", argv
+    del argv[encoder:encoder + 2]
     return shlex.join(argv)
 
 

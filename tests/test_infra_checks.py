@@ -16,6 +16,7 @@ from infra_checks import problems
 from infra_checks_files import mlflow_allowed_hosts, mlflow_commands, mlflow_hosts_used
 from infra_model import Manifests, load
 from orchestration.services import MlflowServer
+from pipelines.config import load_config
 
 
 def test_every_check_passes_on_the_manifests():
@@ -73,6 +74,15 @@ def _old_dataset_claim(m: Manifests):
 def _dataset_mount(m: Manifests, group: int) -> dict:
     spec = _cluster(m, "dataset-volume")["workerGroupSpecs"][group]["template"]["spec"]
     return next(v for v in spec["containers"][0]["volumeMounts"] if v["name"] == "dataset")
+
+
+def _volume(group: dict, name: str) -> dict:
+    return next(v for v in group["template"]["spec"]["volumes"] if v["name"] == name)
+
+
+def _unmount(group: dict, name: str):
+    container = _ray_container(group)
+    container["volumeMounts"] = [v for v in container["volumeMounts"] if v["name"] != name]
 
 
 def _allowed_hosts(m: Manifests, drop: str):
@@ -232,6 +242,42 @@ MUTATIONS = [
     ("a range in the constraints", lambda m: _replace_text(m, "constraints.txt", "\nnumpy==", "\nnumpy>="), "not pinned with =="),
     ("torch pinned to the CPU build", lambda m: _replace_text(m, "constraints.txt", "torch==2.13.0\n", "torch==2.13.0+cpu\n"),
      "is not the image's torch"),
+    # 11. First contact on a fresh cluster: local disk, Redis cleanup, storage class, fill before run, pulls.
+    ("head without an ephemeral-storage request",
+     lambda m: _ray_container(_cluster(m)["headGroupSpec"])["resources"]["requests"].pop("ephemeral-storage"),
+     "headGroupSpec: requests ephemeral-storage 0 <"),
+    ("the dataset cache in the container's layer",
+     lambda m: _ray_container(_group(m, "map-workers"))["env"].pop(), "is not on a disk emptyDir"),
+    ("a dataset cache volume below run.dataset_cache_gb",
+     lambda m: _set(_volume(_group(m, "train-workers"), "dataset-cache")["emptyDir"], "sizeLimit", "10Gi"),
+     "< run.dataset_cache_gb"),
+    ("Ray's spill on the container's layer", lambda m: _unmount(_group(m, "map-workers"), "ray-logs"), "/tmp/ray"),
+    ("an emptyDir without a sizeLimit",
+     lambda m: _volume(_cluster(m)["headGroupSpec"], "ray-logs")["emptyDir"].pop("sizeLimit"), "has no sizeLimit"),
+    ("Redis refusing KubeRay's cleanup Job",
+     lambda m: _doc(m, "NetworkPolicy", "marepo-redis", "gcs-ft")["spec"]["ingress"][0]["from"].pop(),
+     "does not admit the Redis cleanup Job"),
+    ("Redis open to the workers",
+     lambda m: _doc(m, "NetworkPolicy", "marepo-redis", "gcs-ft")["spec"]["ingress"][0]["from"].append(
+         {"podSelector": {"matchLabels": {"ray.io/cluster": "marepo-ray"}}}), "admits {'podSelector'"),
+    ("the Redis claim on a class EKS does not have",
+     lambda m: _set(_doc(m, "PersistentVolumeClaim", "marepo-redis", "gcs-ft")["spec"], "storageClassName", "gp3"),
+     "'gp3' is neither created here nor one EKS creates"),
+    ("the run not waiting for the fill",
+     lambda m: _doc(m, "RayJob", "marepo-mapfree-paper", "dataset-volume")["spec"]["submitterPodTemplate"]["spec"].pop(
+         "initContainers"), "starts without waiting for Job/marepo-dataset-fill"),
+    ("a fill without its marker",
+     lambda m: _set(_doc(m, "Job", "marepo-dataset-fill", "dataset-volume")["spec"]["template"]["spec"]["containers"][0],
+                    "args", ["aws s3 sync s3://marepo/datasets/ /data/"]), "does not remove a marker first"),
+    ("no pull secret for the Ray pods",
+     lambda m: _set(m.text, "namespace.yaml",  # the first one is marepo-ray's
+                    m.text["namespace.yaml"].replace("# imagePullSecrets: [{name: marepo-registry}]\n", "", 1)),
+     "ServiceAccount/marepo-ray: no commented `imagePullSecrets"),
+    ("no registry login for the launcher",
+     lambda m: _replace_text(m, "ray-cluster.yaml", "| docker login", "| true"), "no (commented) registry login"),
+    ("an image built for the laptop's platform",
+     lambda m: _replace_text(m, "docs/cluster.md", "docker build --platform linux/amd64 -f", "docker build -f"),
+     "docs/cluster.md: `docker build -f"),
 ]
 
 
@@ -254,7 +300,12 @@ def test_overlays_build_on_the_base():
     m = load()
     base_job, volume_job = _job(m), _doc(m, "RayJob", "marepo-mapfree-paper", "dataset-volume")["spec"]
     mount = _dataset_mount(m, 0)["mountPath"]
-    assert volume_job["entrypoint"] == f"{base_job['entrypoint']} --set run.dataset={mount}/mapfree/train"
+    # The volume's copies in place of the bucket's (fill-job.yaml copies s3://marepo/datasets/ to the
+    # mount): the dataset and every evaluation dataset of the preset.
+    eval_paths = [f"--set run.eval_datasets.{i}.path={mount}/ace"
+                  for i in range(len(load_config("mapfree-paper").run.eval_datasets))]
+    assert volume_job["entrypoint"] == " ".join([base_job["entrypoint"], f"--set run.dataset={mount}/mapfree/train",
+                                                 *eval_paths])
     redis = _doc(m, "Service", "marepo-redis", "gcs-ft")
     address = _cluster(m, "gcs-ft")["gcsFaultToleranceOptions"]["redisAddress"]
     assert address == f"redis://{redis['metadata']['name']}.marepo.svc.cluster.local:{redis['spec']['ports'][0]['port']}"

@@ -40,7 +40,7 @@ def test_paper_preset_names_the_missing_encoder(capsys):
     out = capsys.readouterr().out
     assert "encoder.path: " in out and "ace_encoder_pretrained.pt: no such file" in out
     assert "run.dataset: s3://marepo/datasets/mapfree/train" in out  # the preset reads the bucket
-    assert "run.eval_datasets 7scenes: /data/ace/datasets: no such folder" in out
+    assert "run.eval_datasets 7scenes: s3://marepo/datasets/ace" in out  # so do the evaluation datasets
 
 
 def test_each_bad_input_is_named_and_nothing_is_written(tmp_path):

@@ -100,7 +100,11 @@ file_mounts_sync_continuously: false
 rsync_exclude: [".git", ".venv", "data", "runs", "mlruns", "bench_out"]
 rsync_filter: [".gitignore"]
 
+# On each node before the container starts: the registry login a private image needs (the nodes'
+# instance profile may read ECR: ecr:GetAuthorizationToken plus ecr:BatchGetImage/GetDownloadUrlForLayer
+# on the repository). Uncomment and set the registry; a public image needs none.
 initialization_commands: []
+#  - aws ecr get-login-password --region us-east-1 | docker login --username AWS --password-stdin ACCOUNT_ID.dkr.ecr.us-east-1.amazonaws.com
 setup_commands: []
 head_setup_commands: []
 worker_setup_commands: []

@@ -4,8 +4,8 @@
 # (the same file scripts/bootstrap.sh installs from), for the KubeRay pods, the launcher's docker
 # nodes and the compose Ray head and MLflow server.
 #
-#   docker build -f infra/docker/Dockerfile -t ghcr.io/marepo-scale/marepo-cuda:0.1.0 .
-#   docker build -f infra/docker/Dockerfile --build-arg VARIANT=cpu -t ghcr.io/marepo-scale/marepo-cpu:0.1.0 .
+#   docker build --platform linux/amd64 -f infra/docker/Dockerfile -t ghcr.io/marepo-scale/marepo-cuda:0.1.0 .
+#   docker build --platform linux/amd64 -f infra/docker/Dockerfile --build-arg VARIANT=cpu -t ghcr.io/marepo-scale/marepo-cpu:0.1.0 .
 #
 # CUDA build: torch 2.13.0 from PyPI, built with CUDA 13.0 for sm_75 sm_80 sm_86 sm_90 sm_100 sm_120
 # (T4, A100, A10G, H100, B200, RTX 50xx and the like; no V100). infra/gpu-support.yaml lists the builds

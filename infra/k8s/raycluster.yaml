@@ -15,6 +15,14 @@
 # (disruption.yaml, karpenter.sh/do-not-disrupt); overlays/gcs-ft makes the head restartable.
 # Object store: set explicitly per group (object-store-memory, bytes) and /dev/shm sized above it, so
 # plasma is in shared memory, never on /tmp (tests/test_infra.py checks the numbers).
+# Local disk: nothing is written into the container's layer. Each pod has two disk emptyDirs with a
+# sizeLimit: the dataset cache (MAREPO_DATASET_CACHE, at least run.dataset_cache_gb: the training data
+# and the evaluation datasets fetched from the bucket) and /tmp/ray (Ray's session: logs and spilled
+# objects; named ray-logs, the volume KubeRay shares with its autoscaler sidecar), and requests the
+# ephemeral-storage they and the logs need, so the scheduler places it on a node whose disk holds
+# them and kubelet's DiskPressure eviction (which a PodDisruptionBudget does not stop) never comes.
+# Node groups need root volumes of at least 150 GiB (head, map) and 300 GiB (train), docs/cluster.md.
+# Private registry: uncomment imagePullSecrets on the service accounts in namespace.yaml.
 apiVersion: ray.io/v1
 kind: RayCluster
 metadata:
@@ -68,8 +76,8 @@ spec:
             image: ghcr.io/marepo-scale/marepo-cuda:0.1.0
             securityContext: *container-security
             resources:
-              requests: {cpu: "4", memory: 16Gi, nvidia.com/gpu: "1"}
-              limits: {cpu: "4", memory: 16Gi, nvidia.com/gpu: "1"}
+              requests: {cpu: "4", memory: 16Gi, nvidia.com/gpu: "1", ephemeral-storage: 100Gi}
+              limits: {cpu: "4", memory: 16Gi, nvidia.com/gpu: "1", ephemeral-storage: 100Gi}
             ports:
               - {containerPort: 6379, name: gcs-server}
               - {containerPort: 8265, name: dashboard}
@@ -78,11 +86,18 @@ spec:
               - {name: MLFLOW_TRACKING_URI, value: "http://marepo-mlflow.marepo.svc.cluster.local:5000"}
               - {name: MLFLOW_DISABLE_TELEMETRY, value: "true"}
               - {name: RAY_USAGE_STATS_ENABLED, value: "0"}
+              - {name: MAREPO_DATASET_CACHE, value: /cache/datasets}   # on the dataset-cache volume
             volumeMounts:
               - {name: dshm, mountPath: /dev/shm}
+              - {name: dataset-cache, mountPath: /cache}
+              - {name: ray-logs, mountPath: /tmp/ray}
         volumes:
           - name: dshm   # Ray's object store lives here (the container default is 64 MiB)
             emptyDir: {medium: Memory, sizeLimit: 3Gi}
+          - name: dataset-cache   # the evaluation datasets and the encoder, for the driver's own stages
+            emptyDir: {sizeLimit: 60Gi}
+          - name: ray-logs   # Ray's session: logs and spilled objects of the driver's 2 GB store
+            emptyDir: {sizeLimit: 30Gi}
   workerGroupSpecs:
     - groupName: map-workers
       replicas: 0
@@ -113,14 +128,20 @@ spec:
               image: ghcr.io/marepo-scale/marepo-cuda:0.1.0
               securityContext: *container-security
               resources:
-                requests: {cpu: "7", memory: 28Gi, nvidia.com/gpu: "1"}
-                limits: {cpu: "7", memory: 28Gi, nvidia.com/gpu: "1"}
+                requests: {cpu: "7", memory: 28Gi, nvidia.com/gpu: "1", ephemeral-storage: 120Gi}
+                limits: {cpu: "7", memory: 28Gi, nvidia.com/gpu: "1", ephemeral-storage: 120Gi}
               env: *marepo-env
               volumeMounts:
                 - {name: dshm, mountPath: /dev/shm}
+                - {name: dataset-cache, mountPath: /cache}
+                - {name: ray-logs, mountPath: /tmp/ray}
           volumes:
             - name: dshm   # Ray's object store needs more shared memory than the 64 MiB default
               emptyDir: {medium: Memory, sizeLimit: 9Gi}
+            - name: dataset-cache   # the scenes its map and generate units read
+              emptyDir: {sizeLimit: 60Gi}
+            - name: ray-logs   # logs and objects spilled from the 8 GB store
+              emptyDir: {sizeLimit: 50Gi}
     - groupName: train-workers
       replicas: 0
       minReplicas: 0
@@ -146,11 +167,17 @@ spec:
               image: ghcr.io/marepo-scale/marepo-cuda:0.1.0
               securityContext: *container-security
               resources:
-                requests: {cpu: "90", memory: 700Gi, nvidia.com/gpu: "8"}
-                limits: {cpu: "90", memory: 700Gi, nvidia.com/gpu: "8"}
+                requests: {cpu: "90", memory: 700Gi, nvidia.com/gpu: "8", ephemeral-storage: 270Gi}
+                limits: {cpu: "90", memory: 700Gi, nvidia.com/gpu: "8", ephemeral-storage: 270Gi}
               env: *marepo-env
               volumeMounts:
                 - {name: dshm, mountPath: /dev/shm}
+                - {name: dataset-cache, mountPath: /cache}
+                - {name: ray-logs, mountPath: /tmp/ray}
           volumes:
             - name: dshm   # NCCL between the 8 DDP workers and Ray's object store use shared memory
               emptyDir: {medium: Memory, sizeLimit: 64Gi}
+            - name: dataset-cache   # the encoder and whatever the trainers fetch
+              emptyDir: {sizeLimit: 60Gi}
+            - name: ray-logs   # logs, objects spilled from the 48 GB store, checkpoints staged for upload
+              emptyDir: {sizeLimit: 200Gi}

@@ -5,7 +5,10 @@
 # package installed and the preset name `configs/mapfree-paper.yaml` resolves from any directory. The
 # driver joins this cluster through the RAY_ADDRESS that Ray Jobs set. No backoffLimit: on a shared
 # cluster (clusterSelector) KubeRay >= 1.6 rejects it; rerunning (delete + apply) resumes the run,
-# every stage skips what is on storage.
+# every stage skips what is on storage. Its inputs are where docs/cluster.md uploads them: the dataset
+# and the evaluation datasets where the preset reads them (s3://marepo/datasets/), the released encoder
+# (not in the image) at s3://marepo/weights/, each fetched once into the node's dataset cache
+# (tests/test_infra_inputs.py runs the preflight of this very command on objects laid out that way).
 #   kubectl apply -k infra/k8s && kubectl -n marepo logs -f job/marepo-mapfree-paper
 apiVersion: ray.io/v1
 kind: RayJob
@@ -19,6 +22,7 @@ spec:
     marepo run configs/mapfree-paper.yaml
     --storage s3://marepo/runs
     --mlflow-uri http://marepo-mlflow.marepo.svc.cluster.local:5000
+    --set encoder.path=s3://marepo/weights/ace_encoder_pretrained.pt
   submissionMode: K8sJobMode
   shutdownAfterJobFinishes: false   # the cluster is shared; it scales its GPU workers to zero when idle
   submitterPodTemplate:

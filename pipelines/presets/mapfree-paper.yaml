@@ -60,20 +60,22 @@ run:
     s00440, s00441, s00442, s00443, s00444, s00445, s00446, s00447, s00448, s00449,
     s00450, s00451, s00452, s00453, s00454, s00455, s00456, s00457, s00458, s00459
   ]
-  # The paper's evaluation: 7-Scenes and Wayspots as ACE's setup scripts prepare them (DSAC* layout),
-  # each scene mapped with its own ACE head from the same encoder, then marepo and marepo_S.
+  # The paper's evaluation: 7-Scenes and Wayspots as ACE's setup scripts prepare them (DSAC* layout:
+  # their datasets/ folder uploaded to s3://marepo/datasets/ace, docs/cluster.md), each scene mapped with
+  # its own ACE head from the same encoder, then marepo and marepo_S. Read through each node's dataset
+  # cache; infra/overlays/dataset-volume reads the EFS copy at /data/ace instead.
   eval_datasets:
     - name: 7scenes
-      path: /data/ace/datasets
+      path: s3://marepo/datasets/ace
       layout: dsac
       scenes: [7scenes_chess, 7scenes_fire, 7scenes_heads, 7scenes_office, 7scenes_pumpkin, 7scenes_redkitchen,
                7scenes_stairs]
     - name: wayspots
-      path: /data/ace/datasets
+      path: s3://marepo/datasets/ace
       layout: dsac
       scenes: [wayspots_bears, wayspots_cubes, wayspots_inscription, wayspots_lawn, wayspots_map,
                wayspots_squarebench, wayspots_statue, wayspots_tendrils, wayspots_therock, wayspots_wintersign]
-encoder:  # the released ACE encoder; a missing file is an error naming it (no synthetic fallback)
+encoder:  # the released ACE encoder (not committed; the RayJob reads s3://marepo/weights/ace_encoder_pretrained.pt); a missing file is an error naming it (no synthetic fallback)
   path: weights/ace_encoder_pretrained.pt
 synth:  # only for a synthetic stand-in of the same size (marepo synth mapfree-paper --set run.dataset=...)
   scenes: 460  # Map-free training scenes

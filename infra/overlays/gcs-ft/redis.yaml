@@ -1,5 +1,9 @@
-# Redis for the GCS: append-only file on a ReadWriteOnce volume (EBS gp3), one replica, reachable
-# only from the Ray head.
+# Redis for the GCS: append-only file on a ReadWriteOnce volume, one replica, reachable only from the
+# Ray head and from KubeRay's Redis cleanup Job (which deletes the cluster's keys when the RayCluster
+# is deleted; without it the deletion waits out the Job's deadline and leaves the keys behind).
+# The claim names gp2, the StorageClass every EKS cluster has (EBS through the EBS CSI driver, an EKS
+# add-on, needed for any EBS volume since Kubernetes 1.23). For gp3 (cheaper, faster) create that
+# class (docs/cluster.md) and change storageClassName below.
 apiVersion: v1
 kind: ServiceAccount
 metadata:
@@ -14,7 +18,7 @@ metadata:
   namespace: marepo
 spec:
   accessModes: [ReadWriteOnce]
-  storageClassName: gp3
+  storageClassName: gp2
   resources:
     requests: {storage: 10Gi}
 ---
@@ -95,5 +99,7 @@ spec:
     - from:
         - podSelector:
             matchLabels: {ray.io/cluster: marepo-ray, ray.io/node-type: head}
+        - podSelector:   # KubeRay's cleanup Job pod: the head's template, labelled node-type redis-cleanup
+            matchLabels: {ray.io/cluster: marepo-ray, ray.io/node-type: redis-cleanup}
       ports:
         - {protocol: TCP, port: 6379}
