@@ -22,15 +22,22 @@ def register(subparsers) -> None:
     parser.add_argument("--ray-address", metavar="ADDR", default=None,
                         help="the cluster to check placement on (default: $RAY_ADDRESS, else ray.address, else "
                              "this machine as a local Ray)")
+    parser.add_argument("--plan-only", action="store_true",
+                        help="check the inputs and storage and print each stage's units and request, without "
+                             "contacting MLflow or Ray (e.g. before the cluster exists)")
     parser.set_defaults(func=_preflight)
 
 
 def _preflight(args) -> int:
     from orchestration.commands.run_cmd import parse_stages
-    from orchestration.preflight import preflight
+    from orchestration.preflight import plan_lines, preflight, stage_requests
     from pipelines.config import load_config
     cfg = load_config(args.config, args.overrides)
     apply_service_args(cfg, args)
-    report = preflight(cfg, parse_stages(args.stages))
+    stages = parse_stages(args.stages)
+    report = preflight(cfg, stages, cluster=not args.plan_only)
+    if args.plan_only and report.ok:
+        requests = stage_requests(cfg, len(report.inputs.train_scenes), len(report.inputs.eval_scenes), stages)
+        report.plan += plan_lines(cfg, requests, nodes=[])
     sys.stdout.write(report.text())
     return 0 if report.ok else 1
