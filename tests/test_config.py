@@ -193,3 +193,15 @@ def test_every_preset_names_held_out_evaluation_scenes():
     for name in ("demo", "synth-bench"):
         cfg = load_config(name)
         assert cfg.run.eval_scenes and not set(cfg.run.eval_scenes) & set(cfg.run.train_scenes), name
+
+
+def test_set_changes_one_field_of_a_list_entry():
+    """A RayJob entrypoint cannot quote a YAML list, so an index names the entry to change."""
+    paper = load_config("mapfree-paper")
+    cfg = load_config("mapfree-paper", ["run.eval_datasets.1.path=/data/ace"])
+    assert [d.path for d in cfg.run.eval_datasets] == [paper.run.eval_datasets[0].path, "/data/ace"]
+    assert cfg.run.eval_datasets[1].scenes == paper.run.eval_datasets[1].scenes  # the rest kept
+    with pytest.raises(ConfigError, match=r"--set run.eval_datasets.2.path=x: '2' is not an entry of a list of 2"):
+        load_config("mapfree-paper", ["run.eval_datasets.2.path=x"])
+    with pytest.raises(ConfigError, match=r"'name' is a value, not a section"):
+        load_config("mapfree-paper", ["run.name.x=1"])
