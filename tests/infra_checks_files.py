@@ -290,7 +290,8 @@ def check_build_platform(m: Manifests) -> list[str]:
     otherwise build an image that does not start there)."""
     out = []
     for name, text in m.text.items():
-        for line in re.findall(r"^.*\bdocker (?:buildx )?build\b.*$", text, flags=re.MULTILINE):
+        # Command lines (also as comments), not prose that names the command.
+        for line in re.findall(r"^[#\s]*docker (?:buildx )?build\b.*$", text, flags=re.MULTILINE):
             if "--platform linux/amd64" not in line:
                 out.append(f"{name}: `{line.strip()[:70]}` without --platform linux/amd64")
     return out
