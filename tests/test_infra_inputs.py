@@ -22,6 +22,8 @@ from pipelines.store.dataset_cache import CACHE_ENV
 from pipelines.store.dataset_source import list_objects
 from pipelines.store.storage import Storage
 
+pytestmark = pytest.mark.slow  # about 460 objects uploaded, three preflights: ~1 min on the 2-core machine
+
 CLUSTER_DOC = REPO_ROOT / "docs" / "cluster.md"
 PAPER = load_config("mapfree-paper")
 DSAC_FILES = ("train/rgb/frame-000000.color.png", "train/poses/frame-000000.pose.txt",
