@@ -40,7 +40,7 @@ def test_paper_preset_names_the_missing_encoder(capsys):
     out = capsys.readouterr().out
     assert "encoder.path: " in out and "ace_encoder_pretrained.pt: no such file" in out
     assert "run.dataset: s3://marepo/datasets/mapfree/train" in out  # the preset reads the bucket
-    assert "run.eval_datasets 7scenes: /data/ace/datasets: no such folder" in out
+    assert "run.eval_datasets 7scenes: s3://marepo/datasets/ace" in out  # so do the evaluation datasets
 
 
 def test_each_bad_input_is_named_and_nothing_is_written(tmp_path):
@@ -116,7 +116,7 @@ def test_placement_on_a_live_cluster(ray_cluster):
 def test_mlflow_must_answer(mlflow_server):
     cfg = load_config("demo", [f"mlflow.tracking_uri={mlflow_server.tracking_uri}"])
     assert check_mlflow(cfg)[0] == []
-    cfg.mlflow.tracking_uri = "http://127.0.0.1:9"
+    cfg.mlflow.tracking_uri, cfg.mlflow.wait_s = "http://127.0.0.1:9", 0  # no waiting: tests/test_mlflow_check.py
     problems, _ = check_mlflow(cfg)
     assert problems and "http://127.0.0.1:9 does not answer" in problems[0]
 
