@@ -3,7 +3,9 @@
 * Params are the resolved config flattened to dotted keys, with anything that looks like a credential
   removed (:func:`flatten_params`): secret-named keys are dropped and user-info / secret query
   parameters are stripped from URIs. S3 credentials never live in configs anyway (they come from the
-  AWS environment variables); this is the second line of defence.
+  AWS environment variables); this is the second line of defence. A value longer than MLflow keeps
+  (a list of 2,000 scenes) is logged as its sha256 with the full value as an artifact
+  (:func:`log_params`), so that a rerun compares it whole.
 * Metrics always carry explicit steps. :class:`MetricLogger` only logs a step greater than the last step
   already stored for that key, so a stage resumed from a checkpoint (which replays the steps after
   the checkpoint) continues its curves without forks or duplicated points.
@@ -18,6 +20,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import hashlib
 import importlib.metadata
 import json
 import logging
@@ -41,6 +44,7 @@ from mlflow.system_metrics.system_metrics_monitor import SystemMetricsMonitor
 from mlflow.tracking import MlflowClient
 from mlflow.tracking._tracking_service import utils as tracking_utils
 from mlflow.tracking.context.registry import resolve_tags
+from mlflow.utils.validation import MAX_PARAM_VAL_LENGTH
 from mlflow.utils.mlflow_tags import (MLFLOW_DATASET_CONTEXT, MLFLOW_GIT_BRANCH, MLFLOW_GIT_COMMIT, MLFLOW_GIT_DIRTY,
                                       MLFLOW_GIT_REPO_URL, MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME)
 
@@ -58,6 +62,8 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 RUN_TAG = "marepo.run"
 PIPELINE_RECORD_KEY = "_pipeline/mlflow_run.json"  # the pipeline's parent run, in the run folder
 _BATCH = 100  # MLflow's per-request cap on params (and a sensible one for metrics)
+LONG_PARAM_PREFIX = "sha256:"  # the value of a param too long for MLflow; the value is an artifact
+LONG_PARAM_DIR = "params"
 _SECRET_KEY = re.compile(r"(secret|password|passwd|token|credential|api_?key|access_?key|session_?key|private)",
                          re.IGNORECASE)
 _URI = re.compile(r"^[a-zA-Z][a-zA-Z0-9+.-]*://")
@@ -143,9 +149,27 @@ def experiment_id(tracking_uri: str, name: str) -> str:
     return exp.experiment_id
 
 
+def long_param_artifact(key: str) -> str:
+    """Where the full value of param ``key`` lies when it is too long for MLflow (:func:`log_params`)."""
+    return f"{LONG_PARAM_DIR}/{key}.txt"
+
+
+def _stored_value(value: str) -> str:
+    """``value`` as MLflow can keep it whole: itself, or ``sha256:<hex>`` when MLflow would cut it
+    (it truncates values past :data:`MAX_PARAM_VAL_LENGTH` characters, and a rerun would then see a
+    different config)."""
+    if len(value) <= MAX_PARAM_VAL_LENGTH:
+        return value
+    return LONG_PARAM_PREFIX + hashlib.sha256(value.encode()).hexdigest()
+
+
 def log_params(mlc: MlflowClient, run_id: str, params: dict[str, str]) -> None:
     """Log params once; on a resumed run only the missing ones. A value that differs from what the run
-    already holds means the config changed under a resumed run: refuse rather than fork its meaning."""
+    already holds means the config changed under a resumed run: refuse rather than fork its meaning.
+    A value too long for MLflow is logged as its sha256, the value itself as the artifact
+    :func:`long_param_artifact`."""
+    full = params
+    params = {k: _stored_value(v) for k, v in full.items()}
     existing = mlc.get_run(run_id).data.params
     changed = {k: (existing[k], v) for k, v in params.items() if k in existing and existing[k] != v}
     moved = {k: changed.pop(k) for k in list(changed) if placement.is_placement(k)}
@@ -158,6 +182,9 @@ def log_params(mlc: MlflowClient, run_id: str, params: dict[str, str]) -> None:
         raise ValueError(f"MLflow run {run_id} was started with a different config ({lines}); "
                          f"use a new run name for the new settings (--set run.name=...)")
     todo = [Param(k, v) for k, v in sorted(params.items()) if k not in existing]
+    for p in todo:
+        if p.value != full[p.key]:  # the full value first: a param never points at a missing artifact
+            mlc.log_text(run_id, full[p.key], long_param_artifact(p.key))
     for i in range(0, len(todo), _BATCH):
         mlc.log_batch(run_id, params=todo[i:i + _BATCH])
 

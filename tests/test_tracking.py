@@ -1,5 +1,6 @@
 """MLflow tracking: stage runs under a parent, credential-free params, resumable metric curves."""
 
+import hashlib
 import subprocess
 
 import pyarrow as pa
@@ -105,6 +106,44 @@ def test_resume_or_start_reopens_the_recorded_run(sqlite_uri, tmp_path):
     storage.write_json("train/y/mlflow_run.json", {"mlflow_run_id": "0" * 32})
     with pytest.raises(ValueError, match=r"y/mlflow_run.json: records MLflow run 0+, which the tracking server"):
         tracking.resume_or_start(storage, "train/y/mlflow_run.json", sqlite_uri, "exp", None, "train", cfg)
+
+
+def _listed_scenes_config(n: int) -> dict:
+    """A config the size of a paper run's that lists its scenes (no world behind it)."""
+    return {"run": {"name": "paper", "train_scenes": [f"s{i:05d}" for i in range(n)],
+                    "eval_scenes": ["e00000", "e00001"]}, "train": {"epochs": 150}}
+
+
+def _rerun_resumes_a_config_of_2000_listed_scenes(uri: str, tmp_path) -> None:
+    storage = Storage.from_uri(tmp_path / "run")
+    cfg = _listed_scenes_config(2000)
+    listed = ",".join(cfg["run"]["train_scenes"])
+    assert len(listed) > 6000  # past what MLflow keeps of a param value
+    run_id, resumed = tracking.resume_or_start(storage, "_pipeline/mlflow_run.json", uri, "exp-long", None,
+                                               "pipeline", cfg)
+    assert not resumed
+    tracking.finish_run(uri, run_id, "FAILED")
+    assert tracking.resume_or_start(storage, "_pipeline/mlflow_run.json", uri, "exp-long", None, "pipeline",
+                                    cfg) == (run_id, True)
+    mlc = tracking.client(uri)
+    params = mlc.get_run(run_id).data.params
+    assert params["run.train_scenes"] == "sha256:" + hashlib.sha256(listed.encode()).hexdigest()
+    assert params["run.eval_scenes"] == "e00000,e00001"  # short values stay readable
+    path = mlc.download_artifacts(run_id, tracking.long_param_artifact("run.train_scenes"), str(tmp_path))
+    assert open(path).read() == listed
+    # One scene more or less is a different config, found although the value is a digest.
+    fewer = _listed_scenes_config(1999)
+    with pytest.raises(ValueError, match=r"different config \(run.train_scenes: 'sha256:"):
+        tracking.resume_or_start(storage, "_pipeline/mlflow_run.json", uri, "exp-long", None, "pipeline", fewer)
+
+
+def test_rerun_resumes_with_2000_listed_scenes(sqlite_uri, tmp_path):
+    _rerun_resumes_a_config_of_2000_listed_scenes(sqlite_uri, tmp_path)
+
+
+@pytest.mark.slow
+def test_rerun_resumes_with_2000_listed_scenes_on_a_tracking_server(mlflow_server, tmp_path):
+    _rerun_resumes_a_config_of_2000_listed_scenes(mlflow_server.tracking_uri, tmp_path)
 
 
 def test_manifest_is_logged_as_the_run_input_with_its_digest(sqlite_uri):
