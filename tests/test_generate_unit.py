@@ -1,9 +1,11 @@
 """One ``generate`` unit end to end without Ray: row layout, geometry of the variants, determinism."""
 
 import dataclasses
+import gc
 import hashlib
 import io
 import shutil
+import weakref
 from types import SimpleNamespace
 
 import cv2
@@ -233,6 +235,36 @@ def test_max_view_distance_keeps_only_query_frames_near_the_mapping_scan(unit_wo
         generate.unit_frames(far, w.scene, unit)
     with pytest.raises(ValueError, match="max_view_distance_m"):
         dataclasses.replace(GEN, max_view_distance_m=-1.0).validate()
+
+
+def test_writer_keeps_only_what_it_writes(unit_world, tmp_path, monkeypatch):
+    """Rows wait in the writer until their shard is full; the float images (1.2 MB each at the paper's
+    480x640) are not written and must not wait with them."""
+    w = unit_world
+    cfg = dataclasses.replace(GEN, store_images=False, batch_size=2, prefetch_batches=1, rows_per_shard=1000)
+    images, alive_at_flush = [], []
+    items = generate._items
+
+    def watched_items(*args):
+        for item in items(*args):
+            images.append(weakref.ref(item.sample.image_hw))
+            yield item
+
+    flush = generate._ShardWriter._flush
+
+    def counting_flush(self, rows):
+        gc.collect()
+        alive_at_flush.append(sum(ref() is not None for ref in images))
+        flush(self, rows)
+
+    monkeypatch.setattr(generate, "_items", watched_items)
+    monkeypatch.setattr(generate._ShardWriter, "_flush", counting_flush)
+    unit = Unit("generate", "s00000", "orig", Fingerprint({"coordinates": "depth"}),
+                {k: w.unit.payload[k] for k in ("dataset", "scene_prefix", "layout", "seed")})
+    result = generate.run_depth_unit(cfg, PRE, unit, Storage.from_uri(tmp_path / "run"), 1)
+    assert result.rows == len(images) == 24 and len(alive_at_flush) == 1  # one shard: every row waited
+    # At most the batches still in the compute loop and its read-ahead: not the 24 waiting rows'.
+    assert alive_at_flush[0] <= cfg.batch_size * (cfg.prefetch_batches + 2), alive_at_flush
 
 
 def test_rerun_produces_identical_objects(unit_world):

@@ -159,6 +159,27 @@ class _Item:
     sample: Variant
 
 
+@dataclass
+class _Row:
+    """What the writer keeps of an item until its shard is written: only what the shard holds (the
+    1.2 MB float image of a 480x640 crop only with ``store_images``, as a PNG)."""
+
+    frame_index: int
+    frame_id: str
+    variant: int
+    sc_3hw: np.ndarray
+    mask_hw: np.ndarray
+    K_33: np.ndarray
+    pose_c2w_44: np.ndarray
+    png: bytes | None
+
+
+def _row(item: _Item, sc_3hw: np.ndarray, store_images: bool) -> _Row:
+    s = item.sample
+    return _Row(item.frame_index, item.frame_id, item.variant, sc_3hw, s.mask_hw, s.K_33, s.pose_c2w_44,
+                _png(item) if store_images else None)
+
+
 def _items(frames, gen_cfg: GenerateConfig, preprocess_cfg, seed: int, scene: str, direction: str):
     spec = gen_cfg.variant_spec
     for index, frame in enumerate(frames):
@@ -304,7 +325,7 @@ def write_unit(gen_cfg: GenerateConfig, preprocess_cfg, unit: Unit, frames, coor
             sc_b3hw = _masked_coordinates(coordinates, batch)
             timings["compute_s"] += time.perf_counter() - t
             n_samples += len(batch)
-            write(list(zip(batch, sc_b3hw)))
+            write([_row(it, sc, gen_cfg.store_images) for it, sc in zip(batch, sc_b3hw)])
             t = time.perf_counter()
         timings["compute_wait_s"] += time.perf_counter() - t
     timings["encode_write_s"] = writer.busy_s
@@ -339,7 +360,7 @@ def _masked_coordinates(coordinates, batch: list[_Item]) -> np.ndarray:
 
 
 class _ShardWriter:
-    """Cuts the stream of (item, coordinates) rows into shards of whole frames and writes them."""
+    """Cuts the stream of rows into shards of whole frames and writes them."""
 
     def __init__(self, gen_cfg: GenerateConfig, unit: Unit, mean_3: np.ndarray, source_fingerprint: str,
                  out, attempt: int):
@@ -352,17 +373,17 @@ class _ShardWriter:
         self.busy_s = 0.0
 
     def write_all(self, results) -> None:
-        """Write every shard of ``results`` (lists of (item, sc_3hw) in frame order)."""
-        pending: list[tuple[_Item, np.ndarray]] = []
+        """Write every shard of ``results`` (lists of :class:`_Row` in frame order)."""
+        pending: list[_Row] = []
         for got in results:
             t = time.perf_counter()
             pending.extend(got)
-            done_frames = sorted({it.frame_index for it, _ in pending})
+            done_frames = sorted({r.frame_index for r in pending})
             # Whole frames only: a frame is complete when a later frame has started.
             while len(done_frames) > self.frames_per_shard:
                 cut = done_frames[self.frames_per_shard]
-                rows = [r for r in pending if r[0].frame_index < cut]
-                pending = [r for r in pending if r[0].frame_index >= cut]
+                rows = [r for r in pending if r.frame_index < cut]
+                pending = [r for r in pending if r.frame_index >= cut]
                 self._flush(rows)
                 done_frames = done_frames[self.frames_per_shard:]
             self.busy_s += time.perf_counter() - t
@@ -371,31 +392,27 @@ class _ShardWriter:
             self._flush(pending)
         self.busy_s += time.perf_counter() - t
 
-    def _flush(self, rows: list[tuple[_Item, np.ndarray]]) -> None:
+    def _flush(self, rows: list[_Row]) -> None:
         unit, shard_index = self.unit, len(self.objects)
-        items = [it for it, _ in rows]
         table = shards.encode_rows(
-            unit.scene, unit.direction, [it.frame_id for it in items], [it.variant for it in items],
-            np.stack([sc for _, sc in rows]), np.stack([it.sample.mask_hw[None] for it in items]),
-            np.stack([it.sample.K_33 for it in items]), np.stack([it.sample.pose_c2w_44 for it in items]),
-            self.mean_3, self.source_fingerprint, _pngs(items) if self.gen_cfg.store_images else None)
+            unit.scene, unit.direction, [r.frame_id for r in rows], [r.variant for r in rows],
+            np.stack([r.sc_3hw for r in rows]), np.stack([r.mask_hw[None] for r in rows]),
+            np.stack([r.K_33 for r in rows]), np.stack([r.pose_c2w_44 for r in rows]),
+            self.mean_3, self.source_fingerprint, [r.png for r in rows] if self.gen_cfg.store_images else None)
         record = markers.put(self.out, shard_key(unit.scene, unit.direction, shard_index),
                              shards.table_to_parquet_bytes(table, self.rows_per_group))
-        starts = [i for i, it in enumerate(items) if i == 0 or items[i - 1].frame_index != it.frame_index]
+        starts = [i for i, r in enumerate(rows) if i == 0 or rows[i - 1].frame_index != r.frame_index]
         record.update(rows=len(rows), variants_per_frame=1 + self.gen_cfg.variants,
-                      frames=[[items[i].frame_id, i] for i in starts])
+                      frames=[[rows[i].frame_id, i] for i in starts])
         self.objects.append(record)
         faults.unit_point(unit, self.attempt, f"after_shard_{shard_index}")
 
 
-def _pngs(items: list[_Item]) -> list[bytes]:
-    out = []
-    for item in items:
-        ok, data = cv2.imencode(".png", to_uint8(item.sample.image_hw))
-        if not ok:
-            raise RuntimeError(f"PNG encoding failed for {item.frame_id} variant {item.variant}")
-        out.append(data.tobytes())
-    return out
+def _png(item: _Item) -> bytes:
+    ok, data = cv2.imencode(".png", to_uint8(item.sample.image_hw))
+    if not ok:
+        raise RuntimeError(f"PNG encoding failed for {item.frame_id} variant {item.variant}")
+    return data.tobytes()
 
 
 # --- planning ---------------------------------------------------------------------------------------
