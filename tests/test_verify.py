@@ -4,6 +4,8 @@ unit and the repair instead of a bare Arrow error."""
 
 from __future__ import annotations
 
+import threading
+
 import pytest
 
 from orchestration.cli import main
@@ -53,6 +55,38 @@ def test_deep_check_finds_same_size_corruption(storage):
     assert verify.check_stage(storage, "generate").ok  # sizes agree
     deep = verify.check_stage(storage, "generate", deep=True)
     assert [d.key for d in deep.damage] == [shard] and "sha256" in deep.damage[0].problem
+
+
+def test_deep_check_reads_in_parallel_and_bounded(local_uri):
+    """Each read waits until as many reads as the check may run are in flight (the first to wait gives
+    up after a deadline): a serial check never has a second one in flight, an unbounded one more."""
+    storage = Storage.from_uri(local_uri)
+    table = write_dataset(storage, SCENES, n_frames=12, n_variants=1, seed=1, frames_per_part=1)
+    storage.write_json(success_key("generate"), {"stage": "generate"})
+    for scene in SCENES:
+        storage.write_json(markers.marker_key("generate", f"{scene}.orig"), {"unit": f"generate/{scene}.orig"})
+    assert table.num_rows > 2 * verify.DEEP_READ_THREADS
+    read, lock = storage.read_bytes, threading.Condition()
+    state = {"in_flight": 0, "most": 0, "reads": 0, "go": False}
+
+    def counted_read(key):
+        with lock:
+            state["in_flight"] += 1
+            state["reads"] += 1
+            state["most"] = max(state["most"], state["in_flight"])
+            state["go"] |= state["in_flight"] >= verify.DEEP_READ_THREADS
+            lock.notify_all()
+            state["go"] |= not lock.wait_for(lambda: state["go"], timeout=10)
+        try:
+            return read(key)
+        finally:
+            with lock:
+                state["in_flight"] -= 1
+
+    storage.read_bytes = counted_read
+    check = verify.check_stage(storage, "generate", deep=True)
+    assert check.ok and state["reads"] == table.num_rows
+    assert state["most"] == verify.DEEP_READ_THREADS, state
 
 
 def test_verify_command_prints_units_and_exit_code(local_uri, capsys):

@@ -10,7 +10,8 @@ damage to the next one. :func:`check_stage` compares the manifest with storage:
 * every unit of a unit stage's manifest still has its completion marker (``_markers/<stage>/<unit>.json``);
 * every object exists with the recorded size, from one listing per top-level folder (cheap on S3:
   one request per 1,000 keys, no per-object HEAD);
-* with ``deep=True`` also every object's sha256 (reads every byte);
+* with ``deep=True`` also every object's sha256 (reads every byte, :data:`DEEP_READ_THREADS` objects at a
+  time: on S3 one stream is far from the link's rate, and at most that many objects are in memory);
 * an entry outside storage (a URI key, e.g. ``models:/<name>/<version>``) by the ``external``
   check the caller passes (the registry's, :func:`orchestration.registry.entry_problem`); without one
   it is counted as not checked.
@@ -30,6 +31,7 @@ import hashlib
 import logging
 from collections import defaultdict
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 from pipelines.store import markers
@@ -43,6 +45,7 @@ MANIFEST_STAGES: tuple[str, ...] = STAGES
 UNIT_STAGES: tuple[str, ...] = ("map", "generate")
 # A check of a manifest row naming something outside storage: its problem, or "" when it is intact.
 ExternalCheck = Callable[[dict], str]
+DEEP_READ_THREADS = 8  # objects read at once by a deep check (a generate shard is ~12 MB at paper size)
 
 
 @dataclass(frozen=True)
@@ -91,10 +94,10 @@ def check_stage(storage, stage: str, deep: bool = False, external: ExternalCheck
             key = markers.marker_key(stage, unit.split("/", 1)[1])
             if key not in present_markers:
                 check.damage.append(Damage(unit, key, "completion marker missing"))
-    sizes = _listed_sizes(storage, [row["key"] for row in manifest if not is_external(row["key"])])
+    problems = _object_problems(storage, [row for row in manifest if not is_external(row["key"])], deep)
     for row in manifest:
         if not is_external(row["key"]):
-            problem = _object_problem(storage, row, sizes, deep)
+            problem = problems[row["key"]]
         elif external is not None:
             problem = external(row)
         else:
@@ -116,13 +119,29 @@ def _listed_sizes(storage, keys: list[str]) -> dict[str, int]:
     return sizes
 
 
-def _object_problem(storage, row: dict, sizes: dict[str, int], deep: bool) -> str:
-    size = sizes.get(row["key"])
+def _object_problems(storage, rows: list[dict], deep: bool) -> dict[str, str]:
+    """Each row's problem ("" when intact): its size from the listings, with ``deep`` its sha256 (the
+    objects of the right size read in parallel)."""
+    sizes = _listed_sizes(storage, [row["key"] for row in rows])
+    problems = {row["key"]: _size_problem(row, sizes.get(row["key"])) for row in rows}
+    if deep:
+        todo = [row for row in rows if not problems[row["key"]]]
+        with ThreadPoolExecutor(DEEP_READ_THREADS, thread_name_prefix="verify-deep") as pool:
+            for row, problem in zip(todo, pool.map(lambda row: _sha256_problem(storage, row), todo)):
+                problems[row["key"]] = problem
+    return problems
+
+
+def _size_problem(row: dict, size: int | None) -> str:
     if size is None:
         return "missing"
     if size != row["bytes"]:
         return f"{size} bytes, the manifest says {row['bytes']}"
-    if deep and hashlib.sha256(storage.read_bytes(row["key"])).hexdigest() != row["sha256"]:
+    return ""
+
+
+def _sha256_problem(storage, row: dict) -> str:
+    if hashlib.sha256(storage.read_bytes(row["key"])).hexdigest() != row["sha256"]:
         return "sha256 differs from the manifest's (same size, other bytes)"
     return ""
 
