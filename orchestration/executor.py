@@ -6,6 +6,10 @@ stage functions know nothing of Ray (datatrove style). One Ray task per unit run
 (SIGKILL, OOM, node loss) and, with ``retry_exceptions=True``, one that raised, up to
 ``max_retries`` times; exceptions meaning "bad input" are quarantined by ``run_unit`` without retry.
 
+At most :data:`MAX_IN_FLIGHT` tasks are submitted at a time, the next one as each returns: waiting on a
+bounded window keeps the scheduling loop O(units) (a wait on every pending task after each completion
+is O(units^2)), and a window larger than any cluster's slots keeps every slot busy.
+
 Task workers are reused between tasks (``max_calls=0``, also for GPU tasks, where Ray's default is 1),
 so per-process caches in the stage functions (e.g. the encoder of ``generate``) are loaded once per
 worker.
@@ -13,6 +17,7 @@ worker.
 
 from __future__ import annotations
 
+import itertools
 import logging
 import os
 import time
@@ -31,6 +36,8 @@ from pipelines.store.storage import Storage
 from pipelines.store.units import StageDef, Unit, resolve_scenes
 
 log = logging.getLogger(__name__)
+
+MAX_IN_FLIGHT = 1024  # tasks submitted and not yet returned (the paper's run: 920 units per stage)
 
 
 class StageFailed(RuntimeError):
@@ -138,35 +145,45 @@ def run_stage(stage: StageDef, units: list[Unit], storage, force: bool = False, 
     task = ray.remote(max_calls=0)(_run_unit_task).options(**options)
     t0 = time.monotonic()
     first_attempt = _first_attempts(storage, stage.name, pending)
-    inflight = {task.remote(stage, unit, storage): unit for unit in pending}
+    queue = iter(pending)
+    inflight: dict = {}
     with Progress(f"{stage.name} units", total=len(units), logger=log, initial=len(report.skipped)) as bar:
-        while inflight:
+        while True:
+            for unit in itertools.islice(queue, MAX_IN_FLIGHT - len(inflight)):
+                inflight[task.remote(stage, unit, storage)] = unit
+            if not inflight:
+                break
             ready, _ = ray.wait(list(inflight), num_returns=1)
             unit = inflight.pop(ready[0])
-            try:
-                result = ray.get(ready[0])
-            except Exception as exc:  # the task failed after all its retries
-                reason = _reason(exc)
-                report.failed[unit.key] = reason
-                _count_retries(report, unit.key, markers.previous_attempts(storage, unit), first_attempt)
-                # A killed worker could not write its own record; the driver writes the final one.
-                markers.record_failure(storage, unit, markers.previous_attempts(storage, unit),
-                                       f"{type(exc).__name__}: {exc}", quarantined=False)
-                log.error("[%s] %s failed: %s", stage.name, unit.key, reason)
-            else:
-                report.attempts[unit.key] = result["attempt"]
-                _count_retries(report, unit.key, result["attempt"], first_attempt)
-                if result["status"] == "quarantined":
-                    report.quarantined[unit.key] = result["reason"]
-                    log.error("[%s] %s quarantined: %s", stage.name, unit.key, result["reason"])
-                else:
-                    report.done_now.append(unit.key)
-                    report.rows += result["rows"]
-                    report.bytes += result["bytes"]
+            _record_result(report, storage, unit, ready[0], first_attempt)
             bar.update()
     report.seconds = time.monotonic() - t0
     log.info("%s", report.summary())
     return report
+
+
+def _record_result(report: StageReport, storage, unit: Unit, ref, first_attempt: dict[str, int]) -> None:
+    """Add the outcome of ``unit``'s returned task ``ref`` to ``report``."""
+    try:
+        result = ray.get(ref)
+    except Exception as exc:  # the task failed after all its retries
+        reason = _reason(exc)
+        report.failed[unit.key] = reason
+        _count_retries(report, unit.key, markers.previous_attempts(storage, unit), first_attempt)
+        # A killed worker could not write its own record; the driver writes the final one.
+        markers.record_failure(storage, unit, markers.previous_attempts(storage, unit),
+                               f"{type(exc).__name__}: {exc}", quarantined=False)
+        log.error("[%s] %s failed: %s", report.stage, unit.key, reason)
+        return
+    report.attempts[unit.key] = result["attempt"]
+    _count_retries(report, unit.key, result["attempt"], first_attempt)
+    if result["status"] == "quarantined":
+        report.quarantined[unit.key] = result["reason"]
+        log.error("[%s] %s quarantined: %s", report.stage, unit.key, result["reason"])
+    else:
+        report.done_now.append(unit.key)
+        report.rows += result["rows"]
+        report.bytes += result["bytes"]
 
 
 # --- the dataset stages ------------------------------------------------------------------------------
