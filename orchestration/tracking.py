@@ -8,7 +8,9 @@
   (:func:`log_params`), so that a rerun compares it whole.
 * Metrics always carry explicit steps. :class:`MetricLogger` only logs a step greater than the last step
   already stored for that key, so a stage resumed from a checkpoint (which replays the steps after
-  the checkpoint) continues its curves without forks or duplicated points.
+  the checkpoint) continues its curves without forks or duplicated points. The last steps come from
+  one read of the run (:func:`latest_metrics`), and report plots read sampled curves
+  (:func:`metric_curves`): no metric's whole history is read, whatever the run's length.
 * :func:`resume_or_start` keeps a stage's run id in a small record on storage, so rerunning the same
   command after the driver died reopens the same MLflow run instead of starting another one.
 * Every run carries the ``mlflow.source.*`` tags MLflow sets for ``mlflow.start_run`` (user, entry
@@ -40,10 +42,12 @@ import numpy
 import torch
 import yaml
 from mlflow.entities import DatasetInput, InputTag, Metric, Param, RunStatus
+from mlflow.store.tracking.rest_store import RestStore
 from mlflow.system_metrics.system_metrics_monitor import SystemMetricsMonitor
 from mlflow.tracking import MlflowClient
 from mlflow.tracking._tracking_service import utils as tracking_utils
 from mlflow.tracking.context.registry import resolve_tags
+from mlflow.utils.rest_utils import http_request_safe
 from mlflow.utils.validation import MAX_PARAM_VAL_LENGTH
 from mlflow.utils.mlflow_tags import (MLFLOW_DATASET_CONTEXT, MLFLOW_GIT_BRANCH, MLFLOW_GIT_COMMIT, MLFLOW_GIT_DIRTY,
                                       MLFLOW_GIT_REPO_URL, MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME)
@@ -64,6 +68,8 @@ PIPELINE_RECORD_KEY = "_pipeline/mlflow_run.json"  # the pipeline's parent run, 
 _BATCH = 100  # MLflow's per-request cap on params (and a sensible one for metrics)
 LONG_PARAM_PREFIX = "sha256:"  # the value of a param too long for MLflow; the value is an artifact
 LONG_PARAM_DIR = "params"
+CURVE_POINTS = 1000  # points per curve a report plot reads (MLflow's server allows up to 2,500)
+_SAMPLED_HISTORY_ENDPOINT = "/ajax-api/2.0/mlflow/metrics/get-history-bulk-interval"  # what MLflow's UI reads
 _SECRET_KEY = re.compile(r"(secret|password|passwd|token|credential|api_?key|access_?key|session_?key|private)",
                          re.IGNORECASE)
 _URI = re.compile(r"^[a-zA-Z][a-zA-Z0-9+.-]*://")
@@ -304,6 +310,36 @@ def open_pipeline_run(cfg, run_storage, fingerprint: str, force: bool) -> tuple[
     return tracking_uri, run_id
 
 
+def latest_metrics(mlc: MlflowClient, run_id: str) -> list[Metric]:
+    """The latest point (highest step) of each of the run's metrics, from one request whatever the
+    run's length: the run's own record, not the metric histories."""
+    return [Metric.from_proto(m) for m in mlc.get_run(run_id).data.to_proto().metrics]  # with their steps
+
+
+def metric_curves(tracking_uri: str, run_id: str, keys: list[str],
+                  max_points: int = CURVE_POINTS) -> dict[str, list[tuple[int, float]]]:
+    """``key -> [(step, value)]`` of at most ``max_points`` points spread evenly over each curve, first and
+    last included, sampled by the tracking store (in SQL, as MLflow's UI draws its charts): a plot of a
+    million-step run reads a thousand points per curve, not the whole history."""
+    store = client(tracking_uri)._tracking_client.store
+    curves = {}
+    for key in keys:
+        if isinstance(store, RestStore):  # the client's store would fetch the whole history and sample it
+            response = http_request_safe(store.get_host_creds(), _SAMPLED_HISTORY_ENDPOINT, "GET",
+                                         params={"run_ids": run_id, "metric_key": key, "max_results": max_points})
+            points = [(int(m.get("step", 0)), float(m["value"])) for m in response.json().get("metrics", [])]
+        else:
+            points = [(m.step, m.value) for m in store.get_metric_history_bulk_interval([run_id], key, max_points,
+                                                                                        None, None)]
+        curves[key] = sorted(points)
+    return curves
+
+
+def latest_steps(mlc: MlflowClient, run_id: str) -> dict[str, int]:
+    """``metric key -> highest step stored`` (:func:`latest_metrics`)."""
+    return {m.key: m.step for m in latest_metrics(mlc, run_id)}
+
+
 class MetricLogger:
     """Logs metrics with explicit steps, skipping any ``(key, step)`` at or below the last step already
     stored for that key; safe to recreate after a restart, which is what resumed training does.
@@ -317,14 +353,14 @@ class MetricLogger:
         self.run_id = run_id
         self.synchronous = synchronous
         self._client = client(tracking_uri)
-        self._last_step: dict[str, int] = {}
+        self._last_step: dict[str, int] | None = None  # read on first use
         self._pending: list = []
 
     def last_step(self, key: str) -> int:
-        if key not in self._last_step:
-            history = self._client.get_metric_history(self.run_id, key)
-            self._last_step[key] = max((m.step for m in history), default=-1)
-        return self._last_step[key]
+        """The last step stored for ``key`` (-1 for none); every key's from one read of the run."""
+        if self._last_step is None:
+            self._last_step = latest_steps(self._client, self.run_id)
+        return self._last_step.get(key, -1)
 
     def log(self, metrics: Mapping[str, float], step: int) -> int:
         """Log the finite values of ``metrics`` at ``step``; returns how many were new."""
@@ -336,7 +372,7 @@ class MetricLogger:
             if operation is not None and not self.synchronous:
                 self._pending.append(operation)
         for m in todo:
-            self._last_step[m.key] = m.step
+            self._last_step[m.key] = m.step  # last_step() above has read the run
         return len(todo)
 
     def flush(self) -> None:

@@ -1,10 +1,14 @@
 """MLflow tracking: stage runs under a parent, credential-free params, resumable metric curves."""
 
+import collections
 import hashlib
 import subprocess
 
 import pyarrow as pa
 import pytest
+from mlflow.entities import Metric
+from mlflow.store.tracking.rest_store import RestStore
+from mlflow.store.tracking.sqlalchemy_store import SqlAlchemyStore
 
 from orchestration import tracking
 from pipelines.store.storage import Storage
@@ -85,6 +89,59 @@ def test_metric_logger_continues_curves_after_a_restart(mlflow_server):
     assert sorted(m.step for m in history) == list(range(1, 9))
     assert {m.step: m.value for m in history}[5] == 5.0  # the first attempt's point is kept
     assert second.log({"loss": float("nan")}, 9) == 0
+
+
+class _CountingClient:
+    """An MlflowClient whose calls are counted by method name."""
+
+    def __init__(self, inner):
+        self.inner, self.calls = inner, collections.Counter()
+
+    def __getattr__(self, name):
+        self.calls[name] += 1
+        return getattr(self.inner, name)
+
+
+def _long_run(uri: str, steps: int, keys=("loss", "lr", "val_median_t_m")) -> str:
+    run_id = tracking.start_stage_run(uri, "exp-long-run", None, "train", {})
+    mlc = tracking.client(uri)
+    points = [Metric(key, 1.0 / step, 0, step) for step in range(1, steps + 1) for key in keys]
+    for i in range(0, len(points), 1000):  # MLflow's cap per batch
+        mlc.log_batch(run_id, metrics=points[i:i + 1000])
+    return run_id
+
+
+def test_a_restarted_logger_reads_one_run_record_not_the_histories(sqlite_uri, monkeypatch):
+    run_id = _long_run(sqlite_uri, steps=500)
+    monkeypatch.setattr(SqlAlchemyStore, "get_metric_history", _no_history)
+    logger = tracking.MetricLogger(sqlite_uri, run_id)
+    logger._client = counting = _CountingClient(logger._client)
+    assert [logger.last_step(k) for k in ("loss", "lr", "val_median_t_m", "never_logged")] == [500, 500, 500, -1]
+    assert logger.log({"loss": 0.5, "lr": 0.1}, 500) == 0 and logger.log({"loss": 0.5}, 501) == 1
+    assert counting.calls["get_run"] == 1 and counting.calls["get_metric_history"] == 0, counting.calls
+
+
+def _no_history(*args, **kwargs):
+    raise AssertionError("a metric's whole history was read")
+
+
+def _sampled_curves_of_a_long_run(uri: str) -> None:
+    run_id = _long_run(uri, steps=2000, keys=("loss",))
+    curves = tracking.metric_curves(uri, run_id, ["loss"], max_points=100)
+    steps = [step for step, _ in curves["loss"]]
+    assert len(steps) <= 100 and steps[0] == 1 and steps[-1] == 2000 and steps == sorted(steps)
+    assert dict(curves["loss"])[2000] == 1.0 / 2000
+
+
+def test_report_curves_are_sampled_by_the_store(sqlite_uri, monkeypatch):
+    monkeypatch.setattr(SqlAlchemyStore, "get_metric_history", _no_history)
+    _sampled_curves_of_a_long_run(sqlite_uri)
+
+
+@pytest.mark.slow
+def test_report_curves_are_sampled_by_the_tracking_server(mlflow_server, monkeypatch):
+    monkeypatch.setattr(RestStore, "get_metric_history", _no_history)
+    _sampled_curves_of_a_long_run(mlflow_server.tracking_uri)
 
 
 def test_resume_or_start_reopens_the_recorded_run(sqlite_uri, tmp_path):
