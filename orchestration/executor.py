@@ -118,9 +118,11 @@ def run_stage(stage: StageDef, units: list[Unit], storage, force: bool = False, 
     report = StageReport(stage.name)
     pending: list[Unit] = []
     mismatches: list[tuple[str, list[str]]] = []
+    listing = markers.StageListing.read(storage, stage.name, [unit.name for unit in units])
     for unit in units:
         try:
-            state, why = markers.inspect_unit(storage, unit, stage.outputs(unit), verify=verify, force=force)
+            state, why = markers.inspect_unit(storage, unit, stage.outputs(unit), verify=verify, force=force,
+                                              listing=listing)
         except markers.FingerprintMismatch as exc:
             mismatches.extend(exc.mismatches)
             continue
@@ -252,10 +254,12 @@ def finished_map_markers(cfg, storage, source=None) -> dict[str, dict]:
     source = source or RunDatasets(cfg.run)
     train, _ = resolve_scenes(cfg.run, source)
     encoder_sha = map_stage.ensure_run_encoder(cfg, storage, force=False)
+    units = map_stage.plan(cfg, train, [], encoder_sha, source)
+    listing = markers.StageListing.read(storage, map_stage.STAGE, [unit.name for unit in units])
     done = {}
-    for unit in map_stage.plan(cfg, train, [], encoder_sha, source):
-        if markers.is_done(storage, unit.stage, unit.name, unit.fingerprint):
-            done[unit.name] = markers.read_marker(storage, unit.stage, unit.name)
+    for unit in units:
+        if markers.is_done(storage, unit.stage, unit.name, unit.fingerprint, listing=listing):
+            done[unit.name] = listing.markers[unit.name]
     if not done:
         raise StageFailed(f"stage generate: no finished heads under {storage.uri_of('heads')}; run `map` first")
     return done

@@ -1,24 +1,30 @@
-"""The executor's scheduling loop: a bounded window of tasks in flight, linear work in the units.
+"""The executor: a bounded window of tasks in flight (linear work in the units); a complete rerun reads
+each marker once and lists the objects instead of a HEAD per object.
 
 Ray runs here, but not 20,000 tasks in a test's time: the loop is driven by a stand-in for Ray's task
 API (submit, wait, get) that counts what each wait is handed; the units' markers are on real storage."""
 
 from __future__ import annotations
 
+import collections
+import functools
+import threading
 from types import SimpleNamespace
 
-import pytest
-
 from orchestration import executor
-from pipelines.store.storage import Storage
-from pipelines.store.units import Fingerprint, StageDef, Unit
+from pipelines.store import markers
+from pipelines.store.storage import LocalStorage, Storage
+from pipelines.store.units import Fingerprint, StageDef, Unit, UnitResult
 
 
 class _FakeRay:
-    """Tasks that finish in submission order; counts the refs every wait scans and those in flight."""
+    """Tasks that finish in submission order; with ``run_units`` each runs (here, with the real marker
+    protocol) when its result is fetched. Counts the refs every wait scans and those in flight."""
 
-    def __init__(self):
+    def __init__(self, run_units: bool):
+        self.run_units = run_units
         self.scanned = self.submitted = self.in_flight = self.most_in_flight = 0
+        self.calls = {}
 
     def remote(self, **_):
         return lambda fn: SimpleNamespace(options=lambda **_: SimpleNamespace(remote=self._submit))
@@ -27,7 +33,9 @@ class _FakeRay:
         self.submitted += 1
         self.in_flight += 1
         self.most_in_flight = max(self.most_in_flight, self.in_flight)
-        return (self.submitted, unit.key)
+        ref = (self.submitted, unit.key)
+        self.calls[ref] = (stage, unit, storage)
+        return ref
 
     def wait(self, refs, num_returns):
         self.scanned += len(refs)
@@ -36,15 +44,30 @@ class _FakeRay:
 
     def get(self, ref):
         self.in_flight -= 1
-        return {"attempt": 1, "status": "done", "rows": 1, "bytes": 1}
+        call = self.calls.pop(ref)
+        return markers.run_unit(*call) if self.run_units else {"attempt": 1, "status": "done", "rows": 0, "bytes": 0}
+
+
+def _write_parts(unit: Unit, storage, attempt: int, parts: int = 0) -> UnitResult:
+    objects = [markers.put(storage, f"shards/{unit.scene}/{unit.direction}/part-{k:05d}.parquet", b"x" * (k + 1))
+               for k in range(parts)]
+    return UnitResult(objects=objects, rows=parts)
+
+
+def _stage(parts: int) -> StageDef:
+    return StageDef("generate", run=functools.partial(_write_parts, parts=parts),
+                    outputs=lambda unit: [f"shards/{unit.scene}/{unit.direction}/"], num_cpus=1, num_gpus=0,
+                    max_retries=0)
+
+
+def _units(n: int) -> list[Unit]:
+    return [Unit("generate", f"s{i:05d}", "orig", Fingerprint({"config": "x"}), {}) for i in range(n)]
 
 
 def _scheduled(tmp_path, monkeypatch, n_units: int) -> _FakeRay:
-    fake = _FakeRay()
+    fake = _FakeRay(run_units=False)
     monkeypatch.setattr(executor, "ray", fake)
-    stage = StageDef("map", run=None, outputs=lambda unit: [], num_cpus=1, num_gpus=0, max_retries=0)
-    units = [Unit("map", f"s{i:05d}", "orig", Fingerprint({"config": "x"}), {}) for i in range(n_units)]
-    report = executor.run_stage(stage, units, Storage.from_uri(tmp_path / f"run-{n_units}"))
+    report = executor.run_stage(_stage(parts=0), _units(n_units), Storage.from_uri(tmp_path / f"run-{n_units}"))
     assert len(report.done_now) == n_units and fake.submitted == n_units
     return fake
 
@@ -57,3 +80,49 @@ def test_scheduling_loop_is_linear_in_the_units(tmp_path, monkeypatch):
     assert small.most_in_flight == large.most_in_flight == 16
     assert small.scanned <= 16 * 1000 and large.scanned <= 16 * 2000
     assert large.scanned <= 2.05 * small.scanned
+
+
+class _CountingStorage(LocalStorage):
+    """Local storage that counts its requests by kind, as S3 would bill them (``sizes`` and ``list`` are
+    one LIST; a call made inside another, such as ``sizes`` listing, is not counted again)."""
+
+    KINDS = {"read_bytes": "GET", "exists": "HEAD", "size": "HEAD", "list": "LIST", "sizes": "LIST",
+             "write_bytes": "PUT", "create_only": "PUT", "delete": "DELETE"}
+
+    def __init__(self, root):
+        super().__init__(root)
+        self.requests, self.reads, self._inside = collections.Counter(), collections.Counter(), threading.local()
+
+    def _request(self, name, *args):
+        outer = not getattr(self._inside, "active", False)
+        if outer:
+            self.requests[self.KINDS[name]] += 1
+            if name == "read_bytes":
+                self.reads[args[0]] += 1
+        self._inside.active = True
+        try:
+            return getattr(LocalStorage, name)(self, *args)
+        finally:
+            self._inside.active = not outer
+
+
+for _name in _CountingStorage.KINDS:
+    setattr(_CountingStorage, _name, lambda self, *args, _name=_name: self._request(_name, *args))
+
+
+def test_a_complete_rerun_costs_at_most_two_requests_per_unit(tmp_path, monkeypatch):
+    fake = _FakeRay(run_units=True)
+    monkeypatch.setattr(executor, "ray", fake)
+    units = _units(40)
+    first = executor.run_stage(_stage(parts=3), units, Storage.from_uri(tmp_path / "run"))
+    assert len(first.done_now) == 40
+    counting = _CountingStorage(tmp_path / "run")
+    again = executor.run_stage(_stage(parts=3), units, counting)
+    assert len(again.skipped) == 40 and not again.done_now and fake.submitted == 40  # nothing ran again
+    # Each marker read once; the objects' sizes from listings, not a HEAD per object (3 per unit here).
+    assert set(counting.reads.values()) == {1} and len(counting.reads) == 40
+    assert sum(counting.requests.values()) <= 2 * 40 and counting.requests["HEAD"] == 0, counting.requests
+    # Damage is still found from the listing: a truncated part redoes its unit only.
+    (tmp_path / "run" / "shards/s00007/orig/part-00002.parquet").write_bytes(b"x")
+    redo = executor.run_stage(_stage(parts=3), units, Storage.from_uri(tmp_path / "run"))
+    assert redo.done_now == ["generate/s00007.orig"] and "1 bytes, marker says 3" in redo.redone["generate/s00007.orig"]

@@ -19,6 +19,10 @@ never leaves a marker pointing at missing data). A fingerprint mismatch raises
 are never silently reused or overwritten. A new run name starts a new dataset version.
 
 Failures go to ``_failures/<stage>/<unit>.json`` (every attempt's traceback, the quarantine flag).
+
+A stage checks all of its units from one :class:`StageListing`: a listing of its markers, the markers
+read in parallel, and the recorded objects' sizes from listings of their folders, so a rerun with
+nothing to do costs about one request per unit (the marker's GET), not a GET plus a HEAD per object.
 """
 
 from __future__ import annotations
@@ -32,6 +36,8 @@ import threading
 import time
 import traceback
 from collections.abc import Callable, Iterable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from typing import Literal
 
 from pipelines.store.units import Fingerprint, StageDef, Unit, UnitResult
@@ -43,6 +49,7 @@ FAILURES = "_failures"
 RUNNING = "_running"
 HEARTBEAT_S = 10.0
 _MAX_TRACEBACKS = 5
+MARKER_READ_THREADS = 16  # markers read at once when a stage reads all of its units' (small JSON GETs)
 
 
 class FingerprintMismatch(RuntimeError):
@@ -90,11 +97,39 @@ def read_marker(storage, stage: str, name: str) -> dict | None:
         return {"corrupt": f"{storage.uri_of(key)}: unreadable marker ({exc})"}
 
 
-def _object_problem(storage, record: dict, verify: str) -> str | None:
+def read_markers(storage, stage: str, names: list[str]) -> dict[str, dict | None]:
+    """:func:`read_marker` of every unit ``names`` of ``stage``: one listing of the stage's markers, then
+    the markers that exist read :data:`MARKER_READ_THREADS` at a time (one GET each, none for a unit
+    that has none)."""
+    present = set(storage.list(f"{MARKERS}/{stage}/"))
+    todo = [name for name in names if marker_key(stage, name) in present]
+    with ThreadPoolExecutor(MARKER_READ_THREADS, thread_name_prefix=f"markers-{stage}") as pool:
+        found = dict(zip(todo, pool.map(lambda name: read_marker(storage, stage, name), todo)))
+    return {name: found.get(name) for name in names}
+
+
+def listed_sizes(storage, keys: Iterable[str]) -> dict[str, int]:
+    """Sizes of ``keys`` from one listing per top-level folder they live in (one request per 1,000
+    objects on S3, instead of a HEAD per object); a key absent from the result does not exist."""
+    folders = sorted({key.split("/", 1)[0] + "/" if "/" in key else key for key in keys})
+    sizes: dict[str, int] = {}
+    for folder in folders:
+        sizes.update(storage.sizes(folder))
+    return sizes
+
+
+def marker_object_sizes(storage, found: Iterable[dict | None]) -> dict[str, int]:
+    """:func:`listed_sizes` of every object the valid markers among ``found`` record."""
+    return listed_sizes(storage, [r["key"] for m in found if m and "corrupt" not in m for r in m["objects"]])
+
+
+def _object_problem(storage, record: dict, verify: str, sizes: dict[str, int] | None = None) -> str | None:
+    """What is wrong with a recorded object (None: intact); its size from ``sizes`` (a listing) when
+    given, else from storage."""
     key = record["key"]
     try:
-        size = storage.size(key)
-    except FileNotFoundError:
+        size = storage.size(key) if sizes is None else sizes[key]
+    except (FileNotFoundError, KeyError):
         return f"{key}: missing"
     if size != record["bytes"]:
         return f"{key}: {size} bytes, marker says {record['bytes']}"
@@ -106,15 +141,36 @@ def _object_problem(storage, record: dict, verify: str) -> str | None:
 UnitState = Literal["done", "pending"]
 
 
+@dataclass
+class StageListing:
+    """What :func:`inspect_unit` needs of storage for many units, read once for all of them: their
+    markers (:func:`read_markers`), the sizes of the objects they record and the heartbeat records."""
+
+    markers: dict[str, dict | None]
+    sizes: dict[str, int]
+    running: set[str]
+
+    @classmethod
+    def read(cls, storage, stage: str, names: list[str]) -> StageListing:
+        found = read_markers(storage, stage, names)
+        return cls(found, marker_object_sizes(storage, found.values()), set(storage.list(f"{RUNNING}/{stage}/")))
+
+
 def inspect_unit(storage, unit: Unit, outputs: list[str], verify: str = "size",
-                 force: bool = False) -> tuple[UnitState, str]:
-    """``("done", "")`` or ``("pending", why)``; cleans stale results of pending units.
+                 force: bool = False, listing: StageListing | None = None) -> tuple[UnitState, str]:
+    """``("done", "")`` or ``("pending", why)``; cleans stale results of pending units. ``listing``: the
+    stage's markers and sizes read beforehand (else this unit's are read now).
 
     Raises :class:`FingerprintMismatch` when a valid marker has another fingerprint and not ``force``.
     """
-    marker = read_marker(storage, unit.stage, unit.name)
+    if listing is None:
+        marker = read_marker(storage, unit.stage, unit.name)
+        interrupted = marker is None and storage.exists(running_key(unit.stage, unit.name))
+    else:
+        marker = listing.markers[unit.name]
+        interrupted = running_key(unit.stage, unit.name) in listing.running
     if marker is None:
-        return "pending", "not started" if not storage.exists(running_key(unit.stage, unit.name)) else "interrupted"
+        return "pending", "interrupted" if interrupted else "not started"
     if "corrupt" in marker:
         reason = marker["corrupt"]
     elif marker["fingerprint"] != unit.fingerprint.value:
@@ -122,7 +178,8 @@ def inspect_unit(storage, unit: Unit, outputs: list[str], verify: str = "size",
             raise FingerprintMismatch([(unit.key, unit.fingerprint.changed(marker["parts"]))])
         reason = "forced: " + ", ".join(unit.fingerprint.changed(marker["parts"])) + " changed"
     else:
-        problems = [p for p in (_object_problem(storage, r, verify) for r in marker["objects"]) if p]
+        sizes = None if listing is None else listing.sizes
+        problems = [p for p in (_object_problem(storage, r, verify, sizes) for r in marker["objects"]) if p]
         if not problems:
             return "done", ""
         reason = "; ".join(problems)
@@ -131,17 +188,20 @@ def inspect_unit(storage, unit: Unit, outputs: list[str], verify: str = "size",
     return "pending", reason
 
 
-def is_done(storage, stage: str, name: str, fingerprint: Fingerprint, verify: str = "size") -> bool:
-    """Whether ``<stage>/<name>`` has a valid marker for ``fingerprint`` whose objects are intact.
+def is_done(storage, stage: str, name: str, fingerprint: Fingerprint, verify: str = "size",
+            listing: StageListing | None = None) -> bool:
+    """Whether ``<stage>/<name>`` has a valid marker for ``fingerprint`` whose objects are intact
+    (``listing`` as for :func:`inspect_unit`).
 
     Read-only (no cleanup); raises :class:`FingerprintMismatch` on a different fingerprint.
     """
-    marker = read_marker(storage, stage, name)
+    marker = read_marker(storage, stage, name) if listing is None else listing.markers[name]
     if marker is None or "corrupt" in marker:
         return False
     if marker["fingerprint"] != fingerprint.value:
         raise FingerprintMismatch([(f"{stage}/{name}", fingerprint.changed(marker["parts"]))])
-    return not any(_object_problem(storage, r, verify) for r in marker["objects"])
+    sizes = None if listing is None else listing.sizes
+    return not any(_object_problem(storage, r, verify, sizes) for r in marker["objects"])
 
 
 def clean_unit(storage, unit: Unit, outputs: list[str]) -> None:

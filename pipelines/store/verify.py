@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import hashlib
 import logging
-from collections import defaultdict
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -108,21 +107,10 @@ def check_stage(storage, stage: str, deep: bool = False, external: ExternalCheck
     return check
 
 
-def _listed_sizes(storage, keys: list[str]) -> dict[str, int]:
-    """Sizes of ``keys`` from one listing per top-level folder they live in."""
-    folders = defaultdict(list)
-    for key in keys:
-        folders[key.split("/", 1)[0] + "/" if "/" in key else key].append(key)
-    sizes: dict[str, int] = {}
-    for folder in sorted(folders):
-        sizes.update(storage.sizes(folder))
-    return sizes
-
-
 def _object_problems(storage, rows: list[dict], deep: bool) -> dict[str, str]:
     """Each row's problem ("" when intact): its size from the listings, with ``deep`` its sha256 (the
     objects of the right size read in parallel)."""
-    sizes = _listed_sizes(storage, [row["key"] for row in rows])
+    sizes = markers.listed_sizes(storage, [row["key"] for row in rows])
     problems = {row["key"]: _size_problem(row, sizes.get(row["key"])) for row in rows}
     if deep:
         todo = [row for row in rows if not problems[row["key"]]]
