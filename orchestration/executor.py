@@ -63,6 +63,8 @@ class StageReport:
     # unit key -> attempts Ray made beyond the first in this invocation (a worker died, or the unit
     # raised and was retried): the number a stage's MLflow run logs and the run summary shows.
     retried: dict[str, int] = field(default_factory=dict)
+    # unit key -> marker of every done unit (skipped or done now), read or returned once per stage
+    markers: dict[str, dict] = field(default_factory=dict)
 
     @property
     def units_per_s(self) -> float:
@@ -128,6 +130,7 @@ def run_stage(stage: StageDef, units: list[Unit], storage, force: bool = False, 
             continue
         if state == "done":
             report.skipped.append(unit.key)
+            report.markers[unit.key] = listing.markers[unit.name]
         else:
             pending.append(unit)
             if why != "not started":
@@ -184,6 +187,7 @@ def _record_result(report: StageReport, storage, unit: Unit, ref, first_attempt:
         log.error("[%s] %s quarantined: %s", report.stage, unit.key, result["reason"])
     else:
         report.done_now.append(unit.key)
+        report.markers[unit.key] = result["marker"]
         report.rows += result["rows"]
         report.bytes += result["bytes"]
 
@@ -220,7 +224,7 @@ def _finish(storage, stage: str, units: list[Unit], report: StageReport, made: s
         where = (f"record {records[0]}" if len(records) == 1
                  else f"records under {storage.uri_of(f'{markers.FAILURES}/{stage}')}")
         raise AllQuarantined(f"stage {stage}: 0 {made}, {len(records)} quarantined ({where})")
-    write_manifest(storage, stage, units, report.quarantined, retried=report.retried)
+    write_manifest(storage, stage, units, report.quarantined, retried=report.retried, found=report.markers)
 
 
 def _with_ray(cfg, fn):

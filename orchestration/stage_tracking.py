@@ -27,7 +27,6 @@ import numpy as np
 
 from orchestration import tracking
 from orchestration.executor import StageReport
-from pipelines.store import markers
 from pipelines.stages import plots
 
 log = logging.getLogger(__name__)
@@ -64,15 +63,10 @@ def spread(prefix: str, values: list[float]) -> dict[str, float]:
             f"{prefix}_max": float(finite.max())}
 
 
-def _finished_markers(run_storage, report: StageReport) -> list[dict]:
-    """Markers of the units that are done now (this invocation or an earlier one), in key order."""
-    out = []
-    for key in sorted(report.done_now + report.skipped):
-        stage, _, name = key.partition("/")
-        marker = markers.read_marker(run_storage, stage, name)
-        if marker and "corrupt" not in marker:
-            out.append(marker)
-    return out
+def _finished_markers(report: StageReport) -> list[dict]:
+    """Markers of the units that are done now (this invocation or an earlier one), in key order: the
+    ones the executor read or got back (:attr:`StageReport.markers`), not read again."""
+    return [report.markers[key] for key in sorted(report.done_now + report.skipped) if key in report.markers]
 
 
 def _counts(report: StageReport) -> dict[str, float]:
@@ -103,7 +97,7 @@ def _log_common(cfg, run_storage, tracking_uri: str, run_id: str, report: StageR
 
 def log_map_summary(cfg, run_storage, tracking_uri: str, run_id: str, report: StageReport) -> None:
     """The quality distribution of every finished head, the problem units, the detail URIs."""
-    finished = _finished_markers(run_storage, report)
+    finished = _finished_markers(report)
     quality = [m["info"].get("quality", {}) for m in finished]
     values = {"inlier_ratio": [q.get("inlier_ratio") for q in quality],
               "own_scan_median_t_m": [q.get("median_t_m") for q in quality],
@@ -120,7 +114,7 @@ def log_map_summary(cfg, run_storage, tracking_uri: str, run_id: str, report: St
 
 def log_generate_summary(cfg, run_storage, tracking_uri: str, run_id: str, report: StageReport) -> None:
     """Dataset size and throughput of every finished unit, the problem units, the detail URIs."""
-    finished = _finished_markers(run_storage, report)
+    finished = _finished_markers(report)
     samples = sum(int(m["rows"]) for m in finished)
     total_bytes = sum(int(m["bytes"]) for m in finished)
     shard_rows = [float(o["rows"]) for m in finished for o in m["objects"] if "rows" in o]

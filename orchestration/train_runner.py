@@ -272,8 +272,9 @@ def _finish(cfg: PipelineConfig, run_storage: Storage, tracking_uri: str, run_id
     outputs = [("model", markers.put(run_storage, model_key(tcfg), buf.getvalue()))]
     tracking.log_artifact_bytes(tracking_uri, run_id, buf.getvalue(), "checkpoint/regressor.pt")
     mlc = tracking.client(tracking_uri)
-    series = tracking.metric_curves(tracking_uri, run_id, [key for key in mlc.get_run(run_id).data.metrics
-                                                          if key != "resumed_from_step" and not key.startswith("system/")])
+    keys = [key for key in mlc.get_run(run_id).data.metrics
+            if key != "resumed_from_step" and not key.startswith("system/")]
+    series = tracking.metric_curves(tracking_uri, run_id, keys)
     if series:
         tracking.log_artifact_bytes(tracking_uri, run_id, plots.loss_curves_png(series, f"train {tcfg.name}"),
                                     "plots/curves.png")

@@ -45,7 +45,9 @@ class _FakeRay:
     def get(self, ref):
         self.in_flight -= 1
         call = self.calls.pop(ref)
-        return markers.run_unit(*call) if self.run_units else {"attempt": 1, "status": "done", "rows": 0, "bytes": 0}
+        if self.run_units:
+            return markers.run_unit(*call)
+        return {"attempt": 1, "status": "done", "rows": 0, "bytes": 0, "marker": {}}
 
 
 def _write_parts(unit: Unit, storage, attempt: int, parts: int = 0) -> UnitResult:
@@ -119,9 +121,13 @@ def test_a_complete_rerun_costs_at_most_two_requests_per_unit(tmp_path, monkeypa
     counting = _CountingStorage(tmp_path / "run")
     again = executor.run_stage(_stage(parts=3), units, counting)
     assert len(again.skipped) == 40 and not again.done_now and fake.submitted == 40  # nothing ran again
-    # Each marker read once; the objects' sizes from listings, not a HEAD per object (3 per unit here).
-    assert set(counting.reads.values()) == {1} and len(counting.reads) == 40
+    # The objects' sizes from listings, not a HEAD per object (3 per unit here).
     assert sum(counting.requests.values()) <= 2 * 40 and counting.requests["HEAD"] == 0, counting.requests
+    # The manifest and _SUCCESS written from the markers the check read: each read once in the stage.
+    executor._finish(counting, "generate", units, again, "units of shards")
+    assert set(counting.reads.values()) == {1} and len(counting.reads) == 40
+    table = counting.read_parquet("generate/manifest.parquet")
+    assert table.num_rows == 3 * 40 and counting.read_json("generate/_SUCCESS")["units"] == 40
     # Damage is still found from the listing: a truncated part redoes its unit only.
     (tmp_path / "run" / "shards/s00007/orig/part-00002.parquet").write_bytes(b"x")
     redo = executor.run_stage(_stage(parts=3), units, Storage.from_uri(tmp_path / "run"))

@@ -46,11 +46,15 @@ def success_key(stage: str) -> str:
     return f"{STAGE_FOLDER.get(stage, stage)}/_SUCCESS"
 
 
-def build_manifest(storage, stage: str, units: list[Unit]) -> pa.Table:
-    """Manifest rows of the units of ``stage`` that have a valid marker (others are left out)."""
+def build_manifest(storage, stage: str, units: list[Unit], found: dict[str, dict] | None = None) -> pa.Table:
+    """Manifest rows of the units of ``stage`` that have a valid marker (others are left out). ``found``:
+    unit key -> marker, already read (by the executor); without it the markers are read."""
     rows: dict[str, list] = {name: [] for name in MANIFEST_SCHEMA.names}
+    if found is None:
+        read = markers.read_markers(storage, stage, [unit.name for unit in units])
+        found = {f"{stage}/{name}": marker for name, marker in read.items()}
     for unit in sorted(units, key=lambda u: u.key):
-        marker = markers.read_marker(storage, stage, unit.name)
+        marker = found.get(unit.key)
         if marker is None or "corrupt" in marker or marker["fingerprint"] != unit.fingerprint.value:
             continue
         add_object_rows(rows, unit, marker["fingerprint"], marker["objects"])
@@ -80,10 +84,11 @@ def _append_rows(rows: dict[str, list], unit_key: str, scene: str, direction: st
 
 
 def write_manifest(storage, stage: str, units: list[Unit], quarantined: dict[str, str],
-                   retried: dict[str, int] | None = None) -> dict:
+                   retried: dict[str, int] | None = None, found: dict[str, dict] | None = None) -> dict:
     """Write ``<stage>/manifest.parquet`` then ``<stage>/_SUCCESS``; returns the summary written.
-    ``retried``: unit key -> retries Ray needed in the invocation that completed the stage."""
-    table = build_manifest(storage, stage, units)
+    ``retried``: unit key -> retries Ray needed in the invocation that completed the stage; ``found``
+    as for :func:`build_manifest`."""
+    table = build_manifest(storage, stage, units, found)
     storage.write_parquet(manifest_key(stage), table, compression="zstd")
     summary = {
         "stage": stage,

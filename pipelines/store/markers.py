@@ -306,8 +306,9 @@ def run_unit(stage: StageDef, unit: Unit, storage, heartbeat_s: float = HEARTBEA
     says where it runs (``where``, e.g. the Ray node id), recorded in the marker with the host name.
 
     Returns a summary ``{"unit", "status": "done"|"quarantined", "rows", "bytes", "seconds",
-    "attempt"}``. Exceptions of ``stage.quarantine_on`` (bad input data) are recorded as quarantined
-    and returned, not raised, so they are not retried; others are recorded and re-raised.
+    "attempt", "marker"}`` (the marker only when done: the stage's manifest and tracking take it from
+    there instead of reading it back). Exceptions of ``stage.quarantine_on`` (bad input data) are
+    recorded as quarantined and returned, not raised, so they are not retried; others are recorded and re-raised.
     """
     attempt = previous_attempts(storage, unit) + 1
     started = time.time()
@@ -323,6 +324,7 @@ def run_unit(stage: StageDef, unit: Unit, storage, heartbeat_s: float = HEARTBEA
                       "timings": {"started": started, "finished": finished, "seconds": finished - started}}
             if not storage.create_json(marker_key(unit.stage, unit.name), marker):
                 log.warning("%s: marker already written by a concurrent attempt; keeping it", unit.key)
+                marker = read_marker(storage, unit.stage, unit.name)
     except stage.quarantine_on as exc:
         reason = root_reason(exc)
         record_failure(storage, unit, attempt, "".join(traceback.format_exception(exc)), quarantined=True,
@@ -335,7 +337,7 @@ def run_unit(stage: StageDef, unit: Unit, storage, heartbeat_s: float = HEARTBEA
         raise
     storage.delete(running_key(unit.stage, unit.name))
     return {"unit": unit.key, "status": "done", "rows": marker["rows"], "bytes": marker["bytes"],
-            "seconds": marker["timings"]["seconds"], "attempt": attempt}
+            "seconds": marker["timings"]["seconds"], "attempt": attempt, "marker": marker}
 
 
 def list_records(storage, root: str, stage: str) -> Iterable[tuple[str, str]]:
