@@ -6,6 +6,10 @@ stage functions know nothing of Ray (datatrove style). One Ray task per unit run
 (SIGKILL, OOM, node loss) and, with ``retry_exceptions=True``, one that raised, up to
 ``max_retries`` times; exceptions meaning "bad input" are quarantined by ``run_unit`` without retry.
 
+At most :data:`MAX_IN_FLIGHT` tasks are submitted at a time, the next one as each returns: waiting on a
+bounded window keeps the scheduling loop O(units) (a wait on every pending task after each completion
+is O(units^2)), and a window larger than any cluster's slots keeps every slot busy.
+
 Task workers are reused between tasks (``max_calls=0``, also for GPU tasks, where Ray's default is 1),
 so per-process caches in the stage functions (e.g. the encoder of ``generate``) are loaded once per
 worker.
@@ -13,6 +17,7 @@ worker.
 
 from __future__ import annotations
 
+import itertools
 import logging
 import os
 import time
@@ -31,6 +36,8 @@ from pipelines.store.storage import Storage
 from pipelines.store.units import StageDef, Unit, resolve_scenes
 
 log = logging.getLogger(__name__)
+
+MAX_IN_FLIGHT = 1024  # tasks submitted and not yet returned (the paper's run: 920 units per stage)
 
 
 class StageFailed(RuntimeError):
@@ -56,6 +63,8 @@ class StageReport:
     # unit key -> attempts Ray made beyond the first in this invocation (a worker died, or the unit
     # raised and was retried): the number a stage's MLflow run logs and the run summary shows.
     retried: dict[str, int] = field(default_factory=dict)
+    # unit key -> marker of every done unit (skipped or done now), read or returned once per stage
+    markers: dict[str, dict] = field(default_factory=dict)
 
     @property
     def units_per_s(self) -> float:
@@ -111,14 +120,17 @@ def run_stage(stage: StageDef, units: list[Unit], storage, force: bool = False, 
     report = StageReport(stage.name)
     pending: list[Unit] = []
     mismatches: list[tuple[str, list[str]]] = []
+    listing = markers.StageListing.read(storage, stage.name, [unit.name for unit in units])
     for unit in units:
         try:
-            state, why = markers.inspect_unit(storage, unit, stage.outputs(unit), verify=verify, force=force)
+            state, why = markers.inspect_unit(storage, unit, stage.outputs(unit), verify=verify, force=force,
+                                              listing=listing)
         except markers.FingerprintMismatch as exc:
             mismatches.extend(exc.mismatches)
             continue
         if state == "done":
             report.skipped.append(unit.key)
+            report.markers[unit.key] = listing.markers[unit.name]
         else:
             pending.append(unit)
             if why != "not started":
@@ -138,35 +150,46 @@ def run_stage(stage: StageDef, units: list[Unit], storage, force: bool = False, 
     task = ray.remote(max_calls=0)(_run_unit_task).options(**options)
     t0 = time.monotonic()
     first_attempt = _first_attempts(storage, stage.name, pending)
-    inflight = {task.remote(stage, unit, storage): unit for unit in pending}
+    queue = iter(pending)
+    inflight: dict = {}
     with Progress(f"{stage.name} units", total=len(units), logger=log, initial=len(report.skipped)) as bar:
-        while inflight:
+        while True:
+            for unit in itertools.islice(queue, MAX_IN_FLIGHT - len(inflight)):
+                inflight[task.remote(stage, unit, storage)] = unit
+            if not inflight:
+                break
             ready, _ = ray.wait(list(inflight), num_returns=1)
             unit = inflight.pop(ready[0])
-            try:
-                result = ray.get(ready[0])
-            except Exception as exc:  # the task failed after all its retries
-                reason = _reason(exc)
-                report.failed[unit.key] = reason
-                _count_retries(report, unit.key, markers.previous_attempts(storage, unit), first_attempt)
-                # A killed worker could not write its own record; the driver writes the final one.
-                markers.record_failure(storage, unit, markers.previous_attempts(storage, unit),
-                                       f"{type(exc).__name__}: {exc}", quarantined=False)
-                log.error("[%s] %s failed: %s", stage.name, unit.key, reason)
-            else:
-                report.attempts[unit.key] = result["attempt"]
-                _count_retries(report, unit.key, result["attempt"], first_attempt)
-                if result["status"] == "quarantined":
-                    report.quarantined[unit.key] = result["reason"]
-                    log.error("[%s] %s quarantined: %s", stage.name, unit.key, result["reason"])
-                else:
-                    report.done_now.append(unit.key)
-                    report.rows += result["rows"]
-                    report.bytes += result["bytes"]
+            _record_result(report, storage, unit, ready[0], first_attempt)
             bar.update()
     report.seconds = time.monotonic() - t0
     log.info("%s", report.summary())
     return report
+
+
+def _record_result(report: StageReport, storage, unit: Unit, ref, first_attempt: dict[str, int]) -> None:
+    """Add the outcome of ``unit``'s returned task ``ref`` to ``report``."""
+    try:
+        result = ray.get(ref)
+    except Exception as exc:  # the task failed after all its retries
+        reason = _reason(exc)
+        report.failed[unit.key] = reason
+        _count_retries(report, unit.key, markers.previous_attempts(storage, unit), first_attempt)
+        # A killed worker could not write its own record; the driver writes the final one.
+        markers.record_failure(storage, unit, markers.previous_attempts(storage, unit),
+                               f"{type(exc).__name__}: {exc}", quarantined=False)
+        log.error("[%s] %s failed: %s", report.stage, unit.key, reason)
+        return
+    report.attempts[unit.key] = result["attempt"]
+    _count_retries(report, unit.key, result["attempt"], first_attempt)
+    if result["status"] == "quarantined":
+        report.quarantined[unit.key] = result["reason"]
+        log.error("[%s] %s quarantined: %s", report.stage, unit.key, result["reason"])
+    else:
+        report.done_now.append(unit.key)
+        report.markers[unit.key] = result["marker"]
+        report.rows += result["rows"]
+        report.bytes += result["bytes"]
 
 
 # --- the dataset stages ------------------------------------------------------------------------------
@@ -201,7 +224,7 @@ def _finish(storage, stage: str, units: list[Unit], report: StageReport, made: s
         where = (f"record {records[0]}" if len(records) == 1
                  else f"records under {storage.uri_of(f'{markers.FAILURES}/{stage}')}")
         raise AllQuarantined(f"stage {stage}: 0 {made}, {len(records)} quarantined ({where})")
-    write_manifest(storage, stage, units, report.quarantined, retried=report.retried)
+    write_manifest(storage, stage, units, report.quarantined, retried=report.retried, found=report.markers)
 
 
 def _with_ray(cfg, fn):
@@ -235,10 +258,12 @@ def finished_map_markers(cfg, storage, source=None) -> dict[str, dict]:
     source = source or RunDatasets(cfg.run)
     train, _ = resolve_scenes(cfg.run, source)
     encoder_sha = map_stage.ensure_run_encoder(cfg, storage, force=False)
+    units = map_stage.plan(cfg, train, [], encoder_sha, source)
+    listing = markers.StageListing.read(storage, map_stage.STAGE, [unit.name for unit in units])
     done = {}
-    for unit in map_stage.plan(cfg, train, [], encoder_sha, source):
-        if markers.is_done(storage, unit.stage, unit.name, unit.fingerprint):
-            done[unit.name] = markers.read_marker(storage, unit.stage, unit.name)
+    for unit in units:
+        if markers.is_done(storage, unit.stage, unit.name, unit.fingerprint, listing=listing):
+            done[unit.name] = listing.markers[unit.name]
     if not done:
         raise StageFailed(f"stage generate: no finished heads under {storage.uri_of('heads')}; run `map` first")
     return done

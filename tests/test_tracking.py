@@ -1,9 +1,14 @@
 """MLflow tracking: stage runs under a parent, credential-free params, resumable metric curves."""
 
+import collections
+import hashlib
 import subprocess
 
 import pyarrow as pa
 import pytest
+from mlflow.entities import Metric
+from mlflow.store.tracking.rest_store import RestStore
+from mlflow.store.tracking.sqlalchemy_store import SqlAlchemyStore
 
 from orchestration import tracking
 from pipelines.store.storage import Storage
@@ -86,6 +91,59 @@ def test_metric_logger_continues_curves_after_a_restart(mlflow_server):
     assert second.log({"loss": float("nan")}, 9) == 0
 
 
+class _CountingClient:
+    """An MlflowClient whose calls are counted by method name."""
+
+    def __init__(self, inner):
+        self.inner, self.calls = inner, collections.Counter()
+
+    def __getattr__(self, name):
+        self.calls[name] += 1
+        return getattr(self.inner, name)
+
+
+def _long_run(uri: str, steps: int, keys=("loss", "lr", "val_median_t_m")) -> str:
+    run_id = tracking.start_stage_run(uri, "exp-long-run", None, "train", {})
+    mlc = tracking.client(uri)
+    points = [Metric(key, 1.0 / step, 0, step) for step in range(1, steps + 1) for key in keys]
+    for i in range(0, len(points), 1000):  # MLflow's cap per batch
+        mlc.log_batch(run_id, metrics=points[i:i + 1000])
+    return run_id
+
+
+def test_a_restarted_logger_reads_one_run_record_not_the_histories(sqlite_uri, monkeypatch):
+    run_id = _long_run(sqlite_uri, steps=500)
+    monkeypatch.setattr(SqlAlchemyStore, "get_metric_history", _no_history)
+    logger = tracking.MetricLogger(sqlite_uri, run_id)
+    logger._client = counting = _CountingClient(logger._client)
+    assert [logger.last_step(k) for k in ("loss", "lr", "val_median_t_m", "never_logged")] == [500, 500, 500, -1]
+    assert logger.log({"loss": 0.5, "lr": 0.1}, 500) == 0 and logger.log({"loss": 0.5}, 501) == 1
+    assert counting.calls["get_run"] == 1 and counting.calls["get_metric_history"] == 0, counting.calls
+
+
+def _no_history(*args, **kwargs):
+    raise AssertionError("a metric's whole history was read")
+
+
+def _sampled_curves_of_a_long_run(uri: str) -> None:
+    run_id = _long_run(uri, steps=2000, keys=("loss",))
+    curves = tracking.metric_curves(uri, run_id, ["loss"], max_points=100)
+    steps = [step for step, _ in curves["loss"]]
+    assert len(steps) <= 100 and steps[0] == 1 and steps[-1] == 2000 and steps == sorted(steps)
+    assert dict(curves["loss"])[2000] == 1.0 / 2000
+
+
+def test_report_curves_are_sampled_by_the_store(sqlite_uri, monkeypatch):
+    monkeypatch.setattr(SqlAlchemyStore, "get_metric_history", _no_history)
+    _sampled_curves_of_a_long_run(sqlite_uri)
+
+
+@pytest.mark.slow
+def test_report_curves_are_sampled_by_the_tracking_server(mlflow_server, monkeypatch):
+    monkeypatch.setattr(RestStore, "get_metric_history", _no_history)
+    _sampled_curves_of_a_long_run(mlflow_server.tracking_uri)
+
+
 def test_resume_or_start_reopens_the_recorded_run(sqlite_uri, tmp_path):
     storage = Storage.from_uri(tmp_path / "run")
     cfg = {"train": {"epochs": 3, "cpus_per_worker": 1}, "map": {"num_cpus": 1}, "ray": {"address": ""}}
@@ -105,6 +163,44 @@ def test_resume_or_start_reopens_the_recorded_run(sqlite_uri, tmp_path):
     storage.write_json("train/y/mlflow_run.json", {"mlflow_run_id": "0" * 32})
     with pytest.raises(ValueError, match=r"y/mlflow_run.json: records MLflow run 0+, which the tracking server"):
         tracking.resume_or_start(storage, "train/y/mlflow_run.json", sqlite_uri, "exp", None, "train", cfg)
+
+
+def _listed_scenes_config(n: int) -> dict:
+    """A config the size of a paper run's that lists its scenes (no world behind it)."""
+    return {"run": {"name": "paper", "train_scenes": [f"s{i:05d}" for i in range(n)],
+                    "eval_scenes": ["e00000", "e00001"]}, "train": {"epochs": 150}}
+
+
+def _rerun_resumes_a_config_of_2000_listed_scenes(uri: str, tmp_path) -> None:
+    storage = Storage.from_uri(tmp_path / "run")
+    cfg = _listed_scenes_config(2000)
+    listed = ",".join(cfg["run"]["train_scenes"])
+    assert len(listed) > 6000  # past what MLflow keeps of a param value
+    run_id, resumed = tracking.resume_or_start(storage, "_pipeline/mlflow_run.json", uri, "exp-long", None,
+                                               "pipeline", cfg)
+    assert not resumed
+    tracking.finish_run(uri, run_id, "FAILED")
+    assert tracking.resume_or_start(storage, "_pipeline/mlflow_run.json", uri, "exp-long", None, "pipeline",
+                                    cfg) == (run_id, True)
+    mlc = tracking.client(uri)
+    params = mlc.get_run(run_id).data.params
+    assert params["run.train_scenes"] == "sha256:" + hashlib.sha256(listed.encode()).hexdigest()
+    assert params["run.eval_scenes"] == "e00000,e00001"  # short values stay readable
+    path = mlc.download_artifacts(run_id, tracking.long_param_artifact("run.train_scenes"), str(tmp_path))
+    assert open(path).read() == listed
+    # One scene more or less is a different config, found although the value is a digest.
+    fewer = _listed_scenes_config(1999)
+    with pytest.raises(ValueError, match=r"different config \(run.train_scenes: 'sha256:"):
+        tracking.resume_or_start(storage, "_pipeline/mlflow_run.json", uri, "exp-long", None, "pipeline", fewer)
+
+
+def test_rerun_resumes_with_2000_listed_scenes(sqlite_uri, tmp_path):
+    _rerun_resumes_a_config_of_2000_listed_scenes(sqlite_uri, tmp_path)
+
+
+@pytest.mark.slow
+def test_rerun_resumes_with_2000_listed_scenes_on_a_tracking_server(mlflow_server, tmp_path):
+    _rerun_resumes_a_config_of_2000_listed_scenes(mlflow_server.tracking_uri, tmp_path)
 
 
 def test_manifest_is_logged_as_the_run_input_with_its_digest(sqlite_uri):
