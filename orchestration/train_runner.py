@@ -11,6 +11,12 @@ every DDP rank (gloo on CPU, NCCL on GPU), tracked in MLflow, resumable at two l
   between an upload and the list update) and the same MLflow run (its id is recorded under
   ``train/<name>/mlflow_run.json`` before training starts and carried in every checkpoint).
 
+The trained model is the checkpoint ``train.select`` picks (:func:`selected_checkpoint`): with
+``best_val`` Ray Train keeps checkpoints by their validation score (``CheckpointConfig`` with
+``checkpoint_score_attribute``: the ``num_to_keep`` best and the latest) and the best complete one on
+storage is registered; with ``last``, the final one. Both a finished fit and a finish redone without Ray
+read the choice from the checkpoints' ``meta.json`` (each holds its score), so they agree.
+
 The layout under ``<run>/train/`` is in docs/architecture.md ("Run layout on storage").
 """
 
@@ -20,6 +26,7 @@ import hashlib
 import io
 import json
 import logging
+import math
 import os
 import tempfile
 import time
@@ -41,7 +48,7 @@ from orchestration.runtime import init_ray, tracking_uri_for
 from orchestration.train_follow import MetricFollower
 from pipelines.config import PipelineConfig, config_from_dict
 from pipelines.stages import plots
-from pipelines.stages.train import TrainConfig, WorkerEnv, load_state, per_worker_batch, train_worker
+from pipelines.stages.train import SCORE, TrainConfig, WorkerEnv, load_state, per_worker_batch, train_worker
 from pipelines.stages.train_init import (TrainingStart, claim_training, is_trained, load_init, read_init_bytes,
                                          training_start)
 from pipelines.stages.train_data import index_from_manifest, steps_per_epoch, subset
@@ -70,25 +77,46 @@ def checkpoint_dir_name(global_step: int) -> str:
     return f"checkpoint_{global_step:09d}"
 
 
-def latest_checkpoint(run_storage: Storage, train_cfg: TrainConfig, verify: bool = False) -> dict | None:
-    """``meta.json`` of the newest checkpoint on storage (its folder as ``key``), or None. With
-    ``verify``, only one whose ``state.pt`` is complete (its sha256 is in ``meta.json``) counts: a
-    driver or worker killed during an upload leaves a partial folder behind."""
+def _stored_checkpoints(run_storage: Storage, train_cfg: TrainConfig) -> list[dict]:
+    """``meta.json`` of every checkpoint on storage with a ``state.pt`` (its folder as ``key``), newest first."""
     metas = [k for k in run_storage.list(f"{train_prefix(train_cfg)}/checkpoint_") if k.endswith("/meta.json")]
+    out = []
     for key in sorted(metas, reverse=True):
         folder = key.rsplit("/", 1)[0]
         try:
             meta = run_storage.read_json(key)
         except ValueError:
             continue
-        state_key = f"{folder}/state.pt"
-        if not run_storage.exists(state_key):
-            continue
-        if verify and hashlib.sha256(run_storage.read_bytes(state_key)).hexdigest() != meta.get("state_sha256"):
-            log.warning("%s: incomplete checkpoint, skipped", run_storage.uri_of(folder))
-            continue
-        return {**meta, "key": folder}
-    return None
+        if run_storage.exists(f"{folder}/state.pt"):
+            out.append({**meta, "key": folder})
+    return out
+
+
+def _complete(run_storage: Storage, meta: dict) -> bool:
+    """Whether the checkpoint's ``state.pt`` is whole (its sha256 is in ``meta.json``): a driver or worker
+    killed during an upload leaves a partial folder behind."""
+    if hashlib.sha256(run_storage.read_bytes(f"{meta['key']}/state.pt")).hexdigest() == meta.get("state_sha256"):
+        return True
+    log.warning("%s: incomplete checkpoint, skipped", run_storage.uri_of(meta["key"]))
+    return False
+
+
+def latest_checkpoint(run_storage: Storage, train_cfg: TrainConfig, verify: bool = False) -> dict | None:
+    """``meta.json`` of the newest checkpoint on storage (its folder as ``key``), or None. With
+    ``verify``, only one whose ``state.pt`` is complete counts."""
+    return next((m for m in _stored_checkpoints(run_storage, train_cfg) if not verify or _complete(run_storage, m)),
+                None)
+
+
+def selected_checkpoint(run_storage: Storage, train_cfg: TrainConfig) -> dict | None:
+    """``meta.json`` of the complete checkpoint that becomes the trained model: with ``select`` best_val the
+    one of the lowest validation score (:data:`SCORE`; the later of equal ones, as Ray Train ranks them;
+    one without a finite score never), else the newest."""
+    if train_cfg.selection() == "last":
+        return latest_checkpoint(run_storage, train_cfg, verify=True)
+    scored = [m for m in _stored_checkpoints(run_storage, train_cfg) if m.get(SCORE) is not None]
+    ranked = sorted(scored, key=lambda m: (m[SCORE], -m["global_step"]))
+    return next((m for m in ranked if _complete(run_storage, m)), None)
 
 
 # --- what runs on every Ray Train worker -------------------------------------------------------------
@@ -118,6 +146,9 @@ def _train_loop(config: dict) -> None:
 
     def report(metrics: dict, state: dict | None) -> None:
         name = checkpoint_dir_name(int(metrics["global_step"]))
+        # Ray Train's run snapshot stores NaN and inf as null, which it cannot rank after a restart: a
+        # diverged validation reports no score (Ray ranks such a checkpoint worst, and so does selection).
+        metrics = {k: v for k, v in metrics.items() if math.isfinite(v)}
         if state is None:  # every rank reports; only rank 0 holds the state
             ray.train.report(metrics, checkpoint=None, checkpoint_dir_name=name)
             return
@@ -129,7 +160,7 @@ def _train_loop(config: dict) -> None:
             meta = {"state_sha256": hashlib.sha256((Path(tmp) / "state.pt").read_bytes()).hexdigest(),
                     "global_step": state["global_step"], "epoch": state["epoch"],
                     "step_in_epoch": state["step_in_epoch"], "mlflow_run_id": config["mlflow_run_id"],
-                    "world_size": state["world_size"], "time": time.time()}
+                    "world_size": state["world_size"], "time": time.time(), SCORE: metrics.get(SCORE)}
             (Path(tmp) / "meta.json").write_text(json.dumps(meta))
             ray.train.report(metrics, checkpoint=ray.train.Checkpoint.from_directory(tmp),
                              checkpoint_dir_name=name)
@@ -145,7 +176,9 @@ def _train_loop(config: dict) -> None:
                     wrap_model=lambda m: ray.train.torch.prepare_model(m, move_to_device=False),
                     report=report, log_metrics=logger.log if logger is not None else None,
                     all_gather=all_gather,
-                    after_step=lambda step: faults.train_step_point(config.get("fault_injection"), rank, step))
+                    after_step=lambda step: faults.train_step_point(config.get("fault_injection"), rank, step),
+                    after_validation=lambda step, result: faults.validation_point(config.get("fault_injection"),
+                                                                                  step, result))
     index = index_from_manifest(manifest_lib.read_manifest(storage, "generate"), where=config["manifest_uri"])
     monitor = (tracking.system_metrics_monitor(config["tracking_uri"], config["mlflow_run_id"],
                                                cfg.train.system_metrics_interval_s)
@@ -175,8 +208,17 @@ def _trainer(cfg: PipelineConfig, run_storage: Storage, loop_config: dict):
                                      placement_strategy=tcfg.placement_strategy),
         run_config=RunConfig(name=tcfg.name, storage_path=run_storage.arrow_path(STAGE),
                              storage_filesystem=run_storage.arrow_fs,
-                             checkpoint_config=CheckpointConfig(num_to_keep=tcfg.num_to_keep),
+                             checkpoint_config=_checkpoint_config(tcfg),
                              failure_config=FailureConfig(max_failures=tcfg.max_failures)))
+
+
+def _checkpoint_config(tcfg: TrainConfig) -> CheckpointConfig:
+    """Ray Train keeps the ``num_to_keep`` best checkpoints by validation score (best_val) or the newest
+    (last); the latest is always kept, for resume."""
+    if tcfg.selection() == "best_val":
+        return CheckpointConfig(num_to_keep=tcfg.num_to_keep, checkpoint_score_attribute=SCORE,
+                                checkpoint_score_order="min")
+    return CheckpointConfig(num_to_keep=tcfg.num_to_keep)
 
 
 def run_train(cfg: PipelineConfig, parent_run_id: str | None = None, run_storage: Storage | None = None,
@@ -185,7 +227,8 @@ def run_train(cfg: PipelineConfig, parent_run_id: str | None = None, run_storage
 
     Idempotent: a finished stage (``train/_SUCCESS``) returns at once, an interrupted one resumes.
     ``fault_injection`` (tests only): ``{"rank", "step", "flag"}`` makes that rank exit at that step
-    once (while the ``flag`` file does not exist).
+    once (while the ``flag`` file does not exist); ``{"val_t_m": {step: metres}}`` sets the validation
+    score at those steps (:func:`pipelines.store.faults.validation_point`).
     """
     run_storage = run_storage or Storage.from_uri(cfg.run.storage).child(cfg.run.name)
     tcfg = cfg.train
@@ -216,9 +259,9 @@ def run_train(cfg: PipelineConfig, parent_run_id: str | None = None, run_storage
     if latest is not None and latest["epoch"] >= cfg.regressor.optim.epochs:
         # Trained to the end before (a driver lost after fit(), or the final model or registry entry
         # damaged since): only the finish is redone, from the final checkpoint, without Ray.
-        log.info("train: finishing from the final checkpoint %s", run_storage.uri_of(latest["key"]))
-        _finish(cfg, run_storage, tracking_uri, run_id, load_state(io.BytesIO(
-            run_storage.read_bytes(f"{latest['key']}/state.pt"))), start)
+        log.info("train: trained to the end before (%s); finishing from the selected checkpoint",
+                 run_storage.uri_of(latest["key"]))
+        _finish(cfg, run_storage, tracking_uri, run_id, start)
         return run_storage.uri_of(STAGE)
     if not resumed:
         digest = tracking.log_manifest_input(tracking_uri, run_id, manifest, manifest_uri, name="generate-manifest")
@@ -243,9 +286,7 @@ def run_train(cfg: PipelineConfig, parent_run_id: str | None = None, run_storage
         raise
     if result.checkpoint is None:
         raise RuntimeError("train: Ray Train finished without a checkpoint")
-    with result.checkpoint.as_directory() as folder:
-        state = load_state(Path(folder) / "state.pt")
-    _finish(cfg, run_storage, tracking_uri, run_id, state, start)
+    _finish(cfg, run_storage, tracking_uri, run_id, start)
     return run_storage.uri_of(STAGE)
 
 
@@ -258,20 +299,50 @@ def _init_bytes(cfg: PipelineConfig, tracking_uri: str) -> bytes | None:
         return registry.resolve_regressor(init, tracking_uri, Path(tmp), setting="regressor.init").read_bytes()
 
 
-def _finish(cfg: PipelineConfig, run_storage: Storage, tracking_uri: str, run_id: str, state: dict,
-            start: TrainingStart) -> None:
-    """Final model, report artifacts, registry entry, then ``train/_SUCCESS``."""
+def _selection(run_storage: Storage, tcfg: TrainConfig) -> tuple[dict, dict]:
+    """The selected checkpoint's state and the record of the choice: ``select``, its step and epoch, its
+    validation medians where it was validated, and the last step trained."""
+    last = latest_checkpoint(run_storage, tcfg, verify=True)
+    chosen = selected_checkpoint(run_storage, tcfg)
+    if last is None or chosen is None:
+        raise RuntimeError(f"train: no complete {'scored ' if last else ''}checkpoint under "
+                           f"{run_storage.uri_of(train_prefix(tcfg))} to select (select {tcfg.selection()})")
+    state = load_state(io.BytesIO(run_storage.read_bytes(f"{chosen['key']}/state.pt")))
+    record = {"select": tcfg.selection(), "global_step": state["global_step"], "epoch": state["epoch"],
+              "last_step": last["global_step"]}
+    validation = state.get("validation") or {}
+    if validation.get("global_step") == state["global_step"]:  # validated at this very step
+        record.update(val_median_t_m=validation["average"]["median_t_m"],
+                      val_median_r_deg=validation["average"]["median_r_deg"])
+    log.info("train: selected the checkpoint of step %d of %d (select %s%s)", record["global_step"],
+             record["last_step"], record["select"],
+             f", validation median {record['val_median_t_m']:.3f} m" if "val_median_t_m" in record else "")
+    return state, record
+
+
+def selection_tags(record: dict) -> dict[str, str]:
+    """MLflow tags of the selection record (run and registered version)."""
+    return {"marepo.select": record["select"], "marepo.selected_step": str(record["global_step"]),
+            **{f"marepo.selected_{k}": f"{record[k]:.6g}" for k in ("val_median_t_m", "val_median_r_deg")
+               if k in record}}
+
+
+def _finish(cfg: PipelineConfig, run_storage: Storage, tracking_uri: str, run_id: str, start: TrainingStart) -> None:
+    """The selected checkpoint as the model, report artifacts, registry entry, then ``train/_SUCCESS``."""
     tcfg = cfg.train
+    state, selection = _selection(run_storage, tcfg)
     model = MarepoRegressor(cfg.regressor)
     model.load_state_dict(state["model"])
     model.eval()
     buf = io.BytesIO()
     save_marepo_regressor(model, buf, meta={"mlflow_run_id": run_id, "global_step": state["global_step"],
                                             "epochs": state["epoch"], "started_from": start.started_from,
-                                            "fingerprint": start.fingerprint})
+                                            "fingerprint": start.fingerprint, "selection": selection})
     outputs = [("model", markers.put(run_storage, model_key(tcfg), buf.getvalue()))]
     tracking.log_artifact_bytes(tracking_uri, run_id, buf.getvalue(), "checkpoint/regressor.pt")
     mlc = tracking.client(tracking_uri)
+    for key, value in selection_tags(selection).items():
+        mlc.set_tag(run_id, key, value)
     series = {key: [(m.step, m.value) for m in mlc.get_metric_history(run_id, key)]
               for key in mlc.get_run(run_id).data.metrics
               if key != "resumed_from_step" and not key.startswith("system/")}
@@ -297,12 +368,12 @@ def _finish(cfg: PipelineConfig, run_storage: Storage, tracking_uri: str, run_id
         tracking.log_artifact_bytes(tracking_uri, run_id, plots.trajectory_png(
             {k: (np.array(e), np.array(g)) for k, (e, g) in tracks.items()}, "validation scans: estimated vs true"),
             "plots/trajectories.png")
-    version = _register(cfg, run_storage, tracking_uri, run_id, buf.getvalue())
+    version = _register(cfg, run_storage, tracking_uri, run_id, buf.getvalue(), selection_tags(selection))
     outputs += [("model", {**outputs[0][1], "key": registry.entry_uri(cfg.mlflow.registered_model_name, version)}),
                 ("checkpoint", _final_checkpoint_record(run_storage, tcfg, state["global_step"]))]
     summary = {"stage": STAGE, "name": tcfg.name, "model": model_key(tcfg), "mlflow_run_id": run_id,
                "registered_model": cfg.mlflow.registered_model_name, "model_version": version,
-               "global_step": state["global_step"], "epochs": state["epoch"],
+               "global_step": selection["last_step"], "epochs": cfg.regressor.optim.epochs, "selection": selection,
                "validation": validation.get("average", {}), "started_from": start.started_from,
                "init_sha256": start.init_sha256, "fingerprint": start.fingerprint, "created": time.time()}
     manifest_lib.write_outputs_manifest(run_storage, STAGE, outputs, summary)
@@ -319,13 +390,15 @@ def _final_checkpoint_record(run_storage: Storage, train_cfg: TrainConfig, globa
             "sha256": run_storage.read_json(f"{folder}/meta.json")["state_sha256"]}
 
 
-def _register(cfg: PipelineConfig, run_storage: Storage, tracking_uri: str, run_id: str, checkpoint: bytes) -> str:
-    """Register the final checkpoint (alias ``candidate``), its input example one sample of the dataset."""
+def _register(cfg: PipelineConfig, run_storage: Storage, tracking_uri: str, run_id: str, checkpoint: bytes,
+              extra_tags: dict[str, str]) -> str:
+    """Register the selected checkpoint (alias ``candidate``), its input example one sample of the dataset."""
     first_shard = manifest_lib.read_manifest(run_storage, "generate").column("key")[0].as_py()
     example = registry.input_example(decode_batch(run_storage.read_parquet(first_shard).slice(0, 1)))
     tags = {"marepo.run": cfg.run.name, "marepo.train": cfg.train.name,
             registry.CHECKPOINT_SHA_TAG: hashlib.sha256(checkpoint).hexdigest(),
-            "marepo.dataset_digest": tracking.client(tracking_uri).get_run(run_id).data.tags.get("marepo.dataset_digest", "")}
+            "marepo.dataset_digest": tracking.client(tracking_uri).get_run(run_id).data.tags.get("marepo.dataset_digest", ""),
+            **extra_tags}
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "regressor.pt"
         path.write_bytes(checkpoint)

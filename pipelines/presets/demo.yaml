@@ -4,9 +4,10 @@ run:
   dataset: ./data/demo
   layout: mapfree
   eval_scenes: [s00004]  # held out: mapped (orig head) and evaluated only, never seen by training
-synth:  # 5 furnished rooms x 2 scans x 40 frames at 180x240: about a minute on 2 cores (docs/synthetic_world.md)
+  # (s00005 is train.val_scenes: mapped like the training rooms, its shards validate the training)
+synth:  # 6 furnished rooms x 2 scans x 40 frames at 180x240: about a minute on 2 cores (docs/synthetic_world.md)
   world: indoor  # the regime where ACE works (the hard courtyard family: synth-bench-courtyard)
-  scenes: 5  # 4 training scenes (8 heads) + 1 held out
+  scenes: 6  # 4 training rooms + 1 validation room (10 heads) + 1 evaluated (scene i depends on i alone)
   frames_per_scan: 40
   width: 180
   height: 240
@@ -80,7 +81,10 @@ train:  # DDP over both CPU cores (gloo); the global batch regressor.optim.batch
   use_gpu: false
   cpus_per_worker: 1
   shuffle_window: 512
-  val_every_epochs: 5
+  # A validation room of its own, never the evaluated one: every epoch's checkpoint and the start (step 0)
+  # are validated on it, and the lowest median error is the trained model (train.select: best_val, the
+  # default with val_scenes), so the model is never worse than its start on this room.
+  val_scenes: [s00005]
   log_every_steps: 5
   # Each report (one per epoch) waits for Ray Train's poll (2 s by default); 0.2 s and 1.0 s gave the
   # same step times within this machine's noise (docs/benchmarks/train.md).

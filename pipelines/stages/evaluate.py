@@ -298,11 +298,24 @@ def table_markdown(report: dict) -> str:
     lines += [f"- {METHOD_NAMES[m]}: {METHOD_MEANINGS[m]}" for m in methods]
     if report.get("marepo_started_from"):
         lines.append(f"- marepo's training started from: {report['marepo_started_from']}")
+    if report.get("marepo_selection"):
+        lines.append(f"- marepo's checkpoint: {selection_line(report['marepo_selection'])}")
     lines += ["- columns: median camera-position (cm) / orientation (deg) error; % of query frames within "
               "both thresholds; fps = encoder + head + the method's solver on this device",
               f"How to read these numbers (what each row is, and what the small demo world can and cannot "
               f"show): {INTERPRETING_DOC}"]
     return "\n".join(lines) + "\n"
+
+
+def selection_line(selection: dict) -> str:
+    """Which checkpoint of its training the evaluated marepo is (``train.select``), in one line."""
+    where = f"step {selection['global_step']} of {selection['last_step']}"
+    if selection["global_step"] == 0:
+        where += " (the start)"
+    if selection["select"] != "best_val":
+        return f"{where}, the last"
+    return (f"{where}, the lowest validation error (train.val_scenes: median "
+            f"{selection['val_median_t_m'] * 100:.1f} cm / {selection['val_median_r_deg']:.2f} deg)")
 
 
 def run(cfg, run_storage) -> dict:
@@ -320,7 +333,7 @@ def run(cfg, run_storage) -> dict:
     precision_note = describe_precision(cfg.evaluate.precision, device, cuda_auto="fp32")
     log.info("evaluate: precision %s", precision_note)
     encoder = load_ace_encoder(_load(run_storage, ENCODER_KEY)).to(device).eval()
-    trained, started_from = trained_regressors(cfg, run_storage, device, precision)
+    trained, provenance = trained_regressors(cfg, run_storage, device, precision)
     results: list[SceneResult] = []
     for scene_id in eval_scenes:
         head = load_ace_head(_load(run_storage, head_key(scene_id, "orig"))).to(device).eval()
@@ -334,7 +347,7 @@ def run(cfg, run_storage) -> dict:
     datasets = {d.name: d.scenes for d in cfg.run.eval_datasets}
     if cfg.run.eval_scenes:
         datasets = {Path(cfg.run.dataset).name or "dataset": list(cfg.run.eval_scenes), **datasets}
-    report = write_outputs(run_storage, results, datasets, precision_note, started_from)
+    report = write_outputs(run_storage, results, datasets, precision_note, provenance)
     outputs = [(_output_unit(key, eval_scenes), manifest_lib.object_record(run_storage, key))
                for key in output_keys(run_storage)]
     manifest_lib.write_outputs_manifest(run_storage, "evaluate", outputs, {
@@ -343,21 +356,25 @@ def run(cfg, run_storage) -> dict:
     return report
 
 
-def trained_regressors(cfg, run_storage, device: torch.device, precision: Precision) -> tuple[dict, str]:
+def trained_regressors(cfg, run_storage, device: torch.device, precision: Precision) -> tuple[dict, dict]:
     """The train stage's regressors the configured methods ask for (``marepo``; ``marepo_init`` where the
-    training started from ``regressor.init``), on ``device`` at ``precision``, and the line saying where
-    marepo's training started ('' without marepo)."""
-    regressors, started_from = {}, ""
+    training started from ``regressor.init``), on ``device`` at ``precision``, and marepo's provenance
+    for the report (empty without marepo): ``marepo_started_from``, the line saying where its training
+    started, and ``marepo_selection``, which checkpoint it is (``train.select``), where recorded."""
+    regressors, provenance = {}, {}
     if "marepo" in cfg.evaluate.methods:
         trained_bytes = run_storage.read_bytes(regressor_key(cfg.train.name))
         regressors["marepo"] = load_marepo_regressor(io.BytesIO(trained_bytes))
-        started_from = checkpoint_meta(io.BytesIO(trained_bytes)).get(
+        meta = checkpoint_meta(io.BytesIO(trained_bytes))
+        provenance["marepo_started_from"] = meta.get(
             "started_from", "not recorded (trained before trainings recorded their start)")
+        if meta.get("selection"):
+            provenance["marepo_selection"] = meta["selection"]
     if "marepo_init" in cfg.evaluate.methods and cfg.regressor.init and run_storage.exists(init_key(cfg.train)):
         start = MarepoRegressor(cfg.regressor)
         start.load_state_dict(load_init(run_storage, cfg))
         regressors["marepo_init"] = start
-    return {name: ready(model, device, precision) for name, model in regressors.items()}, started_from
+    return {name: ready(model, device, precision) for name, model in regressors.items()}, provenance
 
 
 def ready(model: torch.nn.Module, device: torch.device, precision: Precision) -> torch.nn.Module:
@@ -379,16 +396,14 @@ def _output_unit(key: str, scenes: list[str]) -> str:
 
 
 def write_outputs(run_storage, results: list[SceneResult], datasets: dict[str, list[str]] | None = None,
-                  precision: str = "fp32", marepo_started_from: str = "") -> dict:
+                  precision: str = "fp32", provenance: dict | None = None) -> dict:
     """Write ``eval/`` from the scene results; ``datasets`` (name -> scenes) adds each dataset's own
     mean over its scenes (``by_dataset``), as the paper reports 7-Scenes and Wayspots apart; ``precision``
-    says what the networks ran in; ``marepo_started_from`` where the evaluated regressor's training started
-    (its checkpoint's ``meta.started_from``)."""
+    says what the networks ran in; ``provenance`` (:func:`trained_regressors`) where the evaluated
+    regressor's training started and which of its checkpoints it is."""
     methods = [m for m in METHOD_NAMES if any(m in r.poses_c2w for r in results)]
     report: dict = {"scenes": [r.scene for r in results], "datasets": datasets or {}, "precision": precision,
-                    "methods": {}}
-    if marepo_started_from:
-        report["marepo_started_from"] = marepo_started_from
+                    "methods": {}, **(provenance or {})}
     cdfs: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     for m in methods:
         per_scene, t_all, r_all, mapfree = [], [], [], {}

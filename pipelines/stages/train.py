@@ -8,6 +8,11 @@ gathering validation results), so the same loop runs inside Ray Train
 Hyper-parameters of the method (epochs, global batch, one-cycle max lr, weight decay, jitter) are the
 regressor's ``regressor.optim`` section; this section holds how the training job runs.
 
+Checkpoint selection (``select``): with ``best_val`` (the default where ``val_scenes`` is set) every
+checkpoint is validated and scored by :data:`SCORE` (the validation rooms' median translation error,
+lower is better), the start (``regressor.init``, or the fresh initialisation) is validated and
+checkpointed as step 0, and the driver makes the best one the trained model; with ``last``, the last.
+
 Resume is exact: the epoch's data order is a pure function of (seed, epoch, world size) (see
 :mod:`pipelines.stages.train_data`) and the jitter generator is re-seeded from (seed, rank, global step) at
 every step, so a checkpoint only needs the model, optimizer and scheduler states and the position
@@ -39,6 +44,9 @@ from pipelines.store.units import check_custom_resources
 log = logging.getLogger(__name__)
 
 CHECKPOINT_FORMAT = 1
+# What best_val checkpoints are scored by (lower is better): the mean over the validation scenes of their
+# median camera-position error (marepo.metrics.average_over_scenes).
+SCORE = "val_median_t_m"
 
 
 @dataclass
@@ -71,6 +79,10 @@ class TrainConfig:
     val_scenes: list[str] = field(default_factory=list)
     val_every_epochs: int = 5
     val_batch_size: int = 8
+    # Which checkpoint becomes the trained model: best_val (the lowest validation error, the start
+    # counted as step 0; every checkpoint is then validated), last, or auto (best_val where val_scenes
+    # is set, else last).
+    select: Literal["auto", "best_val", "last"] = "auto"
     log_every_steps: int = 10
     # Ray Train polls its workers this often; each report waits for a poll (Ray's default is 2 s).
     health_check_interval_s: float = 2.0
@@ -87,6 +99,15 @@ class TrainConfig:
             raise ValueError(f"system_metrics_interval_s: expected >= 0, got {self.system_metrics_interval_s}")
         if self.health_check_interval_s <= 0:
             raise ValueError(f"health_check_interval_s: expected > 0, got {self.health_check_interval_s}")
+        if self.select == "best_val" and not self.val_scenes:
+            raise ValueError("select: best_val scores checkpoints on train.val_scenes, which is empty "
+                             "(name held-out training scenes, or select: last)")
+
+    def selection(self) -> str:
+        """``best_val`` or ``last``: what ``select`` means with these ``val_scenes``."""
+        if self.select == "auto":
+            return "best_val" if self.val_scenes else "last"
+        return self.select
 
 
 def per_worker_batch(global_batch: int, num_workers: int) -> int:
@@ -116,6 +137,8 @@ class WorkerEnv:
     all_gather: Callable[[Any], list] = lambda obj: [obj]
     # Called after every step with the global step (fault injection in tests).
     after_step: Callable[[int], None] = lambda step: None
+    # (global step, validation result) -> the result to use (injected scores in tests).
+    after_validation: Callable[[int, dict], dict] = lambda step, result: result
 
 
 def step_seed(seed: int, rank: int, global_step: int) -> int:
@@ -217,8 +240,12 @@ def train_worker(regressor_cfg: RegressorConfig, train_cfg: TrainConfig, storage
     if steps == 0:
         raise ValueError(f"{train_index.n_frames} training frames are fewer than the {env.world_size} workers")
     run = _start(regressor_cfg, train_cfg, env, steps, extra_state, init_weights)
+    run.scored = train_cfg.selection() == "best_val"
+    if run.scored and env.resume is None:
+        _checkpoint_start(run, storage, val_index)
     for epoch in range(run.start_epoch, regressor_cfg.optim.epochs):
-        _train_epoch(run, storage, train_index, batch_size, epoch, run.start_step if epoch == run.start_epoch else 0)
+        _train_epoch(run, storage, train_index, val_index, batch_size, epoch,
+                     run.start_step if epoch == run.start_epoch else 0)
         _end_epoch(run, storage, val_index, epoch)
     return _unwrap(run.net), run.last_val
 
@@ -251,6 +278,7 @@ class _Run:
     last_val: dict
     start_epoch: int = 0
     start_step: int = 0
+    scored: bool = False  # select best_val: every checkpoint is validated (its score is reported with it)
 
     def state(self, epoch: int, step_in_epoch: int) -> dict | None:
         """The checkpoint at this position (rank 0 only; None elsewhere)."""
@@ -292,10 +320,32 @@ def _start(regressor_cfg: RegressorConfig, train_cfg: TrainConfig, env: WorkerEn
                 last_val, start_epoch, start_step)
 
 
-def _train_epoch(run: _Run, storage, train_index: train_data.DatasetIndex, batch_size: int, epoch: int,
-                 start_step: int) -> None:
+def _validate(run: _Run, storage, val_index: train_data.DatasetIndex, global_step: int) -> dict[str, float]:
+    """Validate the weights after ``global_step`` steps: the result (with its step) goes into the following
+    checkpoints and rank 0's MLflow metrics; returns its metrics (:func:`validation_metrics`)."""
+    result = validate(run.net, storage, val_index, run.env, run.cfg.val_batch_size)
+    run.last_val = {**run.env.after_validation(global_step, result), "global_step": global_step}
+    run.extra["validation"] = run.last_val  # the checkpoints carry it to the driver's report
+    metrics = validation_metrics(run.last_val)
+    if run.env.log_metrics is not None:
+        run.env.log_metrics(metrics, global_step)
+    return metrics
+
+
+def _checkpoint_start(run: _Run, storage, val_index: train_data.DatasetIndex) -> None:
+    """The start (``regressor.init`` or the fresh initialisation), validated and checkpointed as step 0:
+    a candidate like every later checkpoint, so training never makes the selected model worse than its
+    start on the validation scenes."""
+    metrics = {"epoch": 0, "global_step": 0, **_validate(run, storage, val_index, 0)}
+    run.extra["replica_digests"] = check_replicas(_unwrap(run.net), run.env)
+    run.env.report(metrics, run.state(0, 0))
+
+
+def _train_epoch(run: _Run, storage, train_index: train_data.DatasetIndex, val_index: train_data.DatasetIndex,
+                 batch_size: int, epoch: int, start_step: int) -> None:
     """The steps of ``epoch`` from ``start_step`` on: one optimiser step per batch of this rank's plan,
-    rank 0's losses logged every ``log_every_steps``, checkpoints every ``checkpoint_every_steps``."""
+    rank 0's losses logged every ``log_every_steps``, checkpoints every ``checkpoint_every_steps``
+    (validated first where checkpoints are scored)."""
     cfg, env, steps = run.cfg, run.env, run.steps
     plan = train_data.epoch_plan(train_index, cfg.seed, epoch, env.world_size, env.rank, cfg.shuffle_window)
     t_log, n_log, k_log = time.perf_counter(), 0, 0
@@ -321,22 +371,23 @@ def _train_epoch(run: _Run, storage, train_index: train_data.DatasetIndex, batch
             env.log_metrics(metrics, global_step + 1)
             t_log, n_log, k_log, sums = time.perf_counter(), 0, 0, {}
         if cfg.checkpoint_every_steps and (global_step + 1) % cfg.checkpoint_every_steps == 0 and done < steps:
-            env.report({"epoch": epoch, "global_step": global_step + 1}, run.state(epoch, done))
+            metrics = {"epoch": epoch, "global_step": global_step + 1}
+            if run.scored:
+                metrics.update(_validate(run, storage, val_index, global_step + 1))
+            env.report(metrics, run.state(epoch, done))
 
 
 def _end_epoch(run: _Run, storage, val_index: train_data.DatasetIndex, epoch: int) -> None:
-    """After ``epoch``: validation every ``val_every_epochs`` (and after the last), the replica check and
-    a checkpoint every ``checkpoint_every_epochs`` (and after the last), the epoch's report."""
+    """After ``epoch``: validation every ``val_every_epochs``, after the last and, where checkpoints are
+    scored, at every checkpoint; the replica check and a checkpoint every ``checkpoint_every_epochs`` (and
+    after the last), the epoch's report."""
     cfg, env, steps = run.cfg, run.env, run.steps
     epoch_metrics: dict[str, float] = {"epoch": epoch + 1, "global_step": (epoch + 1) * steps}
     last_epoch = epoch + 1 == run.optim_cfg.epochs
-    if val_index.n_frames and ((epoch + 1) % cfg.val_every_epochs == 0 or last_epoch):
-        run.last_val = validate(run.net, storage, val_index, env, cfg.val_batch_size)
-        run.extra["validation"] = run.last_val  # the latest checkpoint carries it to the driver's report
-        epoch_metrics.update(validation_metrics(run.last_val))
-        if env.log_metrics is not None:
-            env.log_metrics(validation_metrics(run.last_val), (epoch + 1) * steps)
     checkpoint = (epoch + 1) % cfg.checkpoint_every_epochs == 0 or last_epoch
+    due = (epoch + 1) % cfg.val_every_epochs == 0 or last_epoch or (checkpoint and run.scored)
+    if val_index.n_frames and due:
+        epoch_metrics.update(_validate(run, storage, val_index, (epoch + 1) * steps))
     if checkpoint:
         run.extra["replica_digests"] = check_replicas(_unwrap(run.net), env)
     env.report(epoch_metrics, run.state(epoch + 1, 0) if checkpoint else None)

@@ -11,6 +11,9 @@ lost machine or a hung worker does to the pipeline.
 - Training (:func:`train_step_point`): the ``fault_injection`` dict of the training job's config,
   ``{"rank", "step", "flag"}``, makes that rank exit after that global step once, on the first attempt
   that reaches it (while the ``flag`` file does not exist): Ray Train then restarts the workers.
+- Validation (:func:`validation_point`): ``fault_injection["val_t_m"]``, ``{global step: metres}``, makes
+  the validation at those steps report that median translation error: a known score sequence for the
+  tests of checkpoint selection, through the real training, checkpointing and selection.
 """
 
 from __future__ import annotations
@@ -40,6 +43,18 @@ def unit_point(unit: Unit, attempt: int, point: str) -> None:
 def train_step_point(crash: dict | None, rank: int, global_step: int) -> None:
     """Exit this worker process like a lost machine if ``crash`` names this rank and step and its flag
     file does not exist yet (the file is written first, so the restarted attempt runs through)."""
-    if crash and rank == crash["rank"] and global_step == crash["step"] and not Path(crash["flag"]).exists():
+    if (crash and "rank" in crash and rank == crash["rank"] and global_step == crash["step"]
+            and not Path(crash["flag"]).exists()):
         Path(crash["flag"]).write_text(f"rank {rank} exited at step {global_step}\n")
         os._exit(1)
+
+
+def validation_point(injection: dict | None, global_step: int, result: dict) -> dict:
+    """``result`` (:func:`pipelines.stages.train.validate`), its mean median translation error replaced by
+    the one ``injection["val_t_m"]`` names for this step, if any."""
+    scores = (injection or {}).get("val_t_m", {})
+    if global_step not in scores:
+        return result
+    log.warning("fault injection: validation at step %d reports median translation %s m", global_step,
+                scores[global_step])
+    return {**result, "average": {**result["average"], "median_t_m": float(scores[global_step])}}
