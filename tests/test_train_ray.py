@@ -1,11 +1,14 @@
 """Stage ``train`` on a real local Ray (2 CPU workers, DDP over gloo), the real S3 server and MLflow.
 
-Two fits in all (Ray Train start-up costs ~10 s each):
+Three fits in all (Ray Train start-up costs ~10 s each):
 
 * ``crashed_fit``: shards on S3; a worker exits (``os._exit``) in the middle of an epoch on the first
   attempt. Checks: training converged (validation error far below an untrained model's), the replicas
   stayed bit-identical, it resumed from a checkpoint, one continuous MLflow history, the artifacts and
-  the registered model, no credentials in params or artifacts.
+  the registered model, no credentials in params or artifacts, the model is the checkpoint of the lowest
+  validation error (``train.select`` best_val, the default with validation scenes).
+* ``test_best_validation_checkpoint_survives_a_crash``: injected validation scores (best in the middle),
+  one checkpoint kept, a worker crash after a worse one: the best is still the model.
 * ``test_killed_driver_rerun_resumes``: a driver process is SIGKILLed after the first checkpoint; the
   same call again finishes the same MLflow run from that checkpoint.
 """
@@ -28,11 +31,11 @@ from marepo.config import from_dict, to_dict
 from marepo.regressor import MarepoRegressor
 from marepo.regressor.checkpoint import load_marepo_regressor
 from orchestration import registry, tracking
-from orchestration.train_runner import latest_checkpoint, mlflow_record_key, run_train
+from orchestration.train_runner import checkpoint_dir_name, latest_checkpoint, mlflow_record_key, run_train
 from pipelines.stages import train_data
 from pipelines.config import PipelineConfig
 from pipelines.store.storage import Storage
-from pipelines.stages.train import WorkerEnv, parameter_digest, validate
+from pipelines.stages.train import SCORE, WorkerEnv, parameter_digest, validate
 from tests.train_helpers import write_dataset
 
 pytestmark = pytest.mark.slow
@@ -140,19 +143,45 @@ def test_worker_crash_resumes_from_checkpoint_with_one_mlflow_history(crashed_fi
     for key in ("train_loss", "lr", "samples_per_s", "train_t_2", "train_r_2"):
         steps = [m.step for m in mlc.get_metric_history(run.info.run_id, key)]
         assert sorted(steps) == expected, key  # every step once: no gap, no duplicate after the replay
+    # select best_val: the start (step 0) and every checkpoint (each epoch end) validated, once each.
     val_steps = [m.step for m in mlc.get_metric_history(run.info.run_id, "val_median_r_deg")]
-    assert sorted(val_steps) == [4 * STEPS_PER_EPOCH, 8 * STEPS_PER_EPOCH, 12 * STEPS_PER_EPOCH]
+    assert sorted(val_steps) == [e * STEPS_PER_EPOCH for e in range(EPOCHS + 1)]
 
 
 def test_checkpoints_carry_the_run_and_num_to_keep_holds(crashed_fit):
     storage, tcfg = crashed_fit["storage"], crashed_fit["cfg"].train
     run_id = storage.read_json(mlflow_record_key(tcfg))["mlflow_run_id"]
     folders = {k.rsplit("/", 1)[0] for k in storage.list("train/regressor/checkpoint_") if k.endswith("meta.json")}
-    # num_to_keep=2; Ray Train may leave one uncommitted checkpoint of the crashed attempt behind.
-    assert 2 <= len(folders) <= 3
+    # num_to_keep=2 best by validation and the latest; Ray Train may leave one uncommitted checkpoint of
+    # the crashed attempt behind.
+    assert 2 <= len(folders) <= 4
     meta = latest_checkpoint(storage, tcfg)
     assert meta["global_step"] == EPOCHS * STEPS_PER_EPOCH and meta["epoch"] == EPOCHS
     assert meta["mlflow_run_id"] == run_id
+
+
+def _selected(run_storage: Storage, mlc, run_id: str) -> int:
+    """The selected step, checked to agree everywhere it is recorded; the model is that checkpoint's."""
+    summary = run_storage.read_json("train/_SUCCESS")["selection"]
+    run = mlc.get_run(run_id)
+    assert run.data.tags["marepo.select"] == summary["select"] == "best_val"
+    assert int(run.data.tags["marepo.selected_step"]) == summary["global_step"]
+    assert float(run.data.tags["marepo.selected_val_median_t_m"]) == pytest.approx(summary["val_median_t_m"], rel=1e-5)
+    state = torch.load(io_bytes(run_storage.read_bytes(
+        f"train/regressor/{checkpoint_dir_name(summary['global_step'])}/state.pt")), weights_only=True)
+    model = load_marepo_regressor(io_bytes(run_storage.read_bytes("train/regressor/regressor.pt")))
+    chosen = MarepoRegressor(model.cfg)
+    chosen.load_state_dict(state["model"])
+    assert parameter_digest(model) == parameter_digest(chosen)
+    return summary["global_step"]
+
+
+def test_the_model_is_the_checkpoint_of_the_lowest_validation_error(crashed_fit):
+    mlc = tracking.client(crashed_fit["tracking_uri"])
+    run_id = _train_runs(mlc, crashed_fit["parent"])[0].info.run_id
+    history = {m.step: m.value for m in mlc.get_metric_history(run_id, SCORE)}
+    best = min(history.values())
+    assert _selected(crashed_fit["storage"], mlc, run_id) == max(s for s, v in history.items() if v == best)
 
 
 def test_artifacts_registry_and_no_credentials(crashed_fit, s3_server):
@@ -192,6 +221,30 @@ def test_artifacts_registry_and_no_credentials(crashed_fit, s3_server):
     config_text = Path(mlc.download_artifacts(run.info.run_id, "config.yaml", str(crashed_fit["flag"].parent))).read_text()
     for value in list(run.data.params.values()) + [config_text]:
         assert secret not in value and key_id not in value
+
+
+def test_best_validation_checkpoint_survives_a_crash(ray_cluster, tmp_path, tracking_uri):
+    cfg = _config(str(tmp_path / "runs"), tracking_uri, num_to_keep=1)
+    cfg.ray.address = ray_cluster.get_runtime_context().gcs_address
+    cfg.regressor.optim.epochs = 4
+    run_storage = Storage.from_uri(cfg.run.storage).child(cfg.run.name)
+    write_dataset(run_storage, SCENES, 30, 1, seed=2)
+    steps = STEPS_PER_EPOCH
+    # The best after epoch 2; epoch 3 worse (the latest when the worker dies in epoch 4), epoch 4 worse still.
+    scores = {0: 0.9, steps: 0.5, 2 * steps: 0.3, 3 * steps: 0.6, 4 * steps: 0.7}
+    flag = tmp_path / "crashed.flag"
+    parent = _parent(tracking_uri)
+    run_train(cfg, parent_run_id=parent, tracking_uri=tracking_uri,
+              fault_injection={"rank": 0, "step": 3 * steps + 2, "flag": str(flag), "val_t_m": scores})
+    assert flag.exists(), "the injected worker exit did not happen"
+    mlc = tracking.client(tracking_uri)
+    run_id = _train_runs(mlc, parent)[0].info.run_id
+    assert _selected(run_storage, mlc, run_id) == 2 * steps
+    assert run_storage.read_json("train/_SUCCESS")["selection"]["val_median_t_m"] == 0.3
+    # Ray Train kept the best (one) and the latest: the others were deleted by score, not by age.
+    kept = {run_storage.read_json(k)["global_step"] for k in run_storage.list("train/regressor/checkpoint_")
+            if k.endswith("/meta.json")}
+    assert {2 * steps, 4 * steps} <= kept and not {0, steps} & kept
 
 
 def _driver_script(cfg: PipelineConfig, parent: str, tracking_uri: str, tmp: Path) -> Path:
