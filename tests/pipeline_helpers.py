@@ -10,7 +10,7 @@ from conftest import SESSION_DIR
 from orchestration.cli import main
 
 # The demo preset shrunk to what two CPU cores finish in seconds per stage: one training scene (two
-# heads), one evaluation scene, 8 frames per scan at 120x160; sizes only, never the method (and
+# heads), no validation scene, one evaluation scene, 8 frames per scan at 120x160; sizes only, never the method (and
 # the head formulation fixed).
 # How Ray prefixes the lines it forwards from train workers and the train controller: none may reach a
 # default (not --verbose) driver console (tests/test_console.py, tests/test_chaos.py).
@@ -24,6 +24,7 @@ TINY: list[str] = [
     "ransac.hypotheses=16",
     "generate.variants=1", "generate.crop_height=120", "generate.crop_width=160",
     "regressor.init=''",  # a fresh regressor: the preset's shipped start is tested on its own (test_infra)
+    "train.val_scenes=[]",  # no validation room (the demo's s00005 is not rendered here)
     "regressor.optim.epochs=1", "regressor.optim.finetune_epochs=1",
     "evaluate.max_frames=4",
 ]

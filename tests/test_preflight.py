@@ -66,6 +66,10 @@ def test_good_inputs_list_scene_counts(tmp_path):
     assert any(line.startswith("run.dataset: ") and line.endswith(": 2 scenes") for line in report.lines)
     assert report.train_scenes == ["s00000"] and report.eval_scenes == ["s00001"]
     assert any(line.startswith("encoder.path: ") and "ACE encoder" in line for line in report.lines)
+    cfg.train.val_scenes = ["s00005"]  # the demo's validation room, not rendered in the tiny world
+    assert check_inputs(cfg).problems == [f"train.val_scenes: ['s00005'] are not training scenes of "
+                                          f"{cfg.run.dataset} (its training scenes: s00000); render them "
+                                          "(marepo synth) or name others"]
     cfg.run.train_scenes = ["s00099"]
     assert any("['s00099'] not found" in p for p in check_inputs(cfg).problems)
 

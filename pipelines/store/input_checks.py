@@ -80,6 +80,16 @@ def check_datasets(run_cfg, report: InputReport) -> None:
         report.problems.append(_shown(exc))
 
 
+def check_val_scenes(cfg, report: InputReport) -> None:
+    """``train.val_scenes`` are training scenes of the run (mapped and generated like them: their shards
+    are what validates), refused here rather than at the train stage after the mapping."""
+    absent = sorted(set(cfg.train.val_scenes) - set(report.train_scenes))
+    if report.train_scenes and absent:
+        report.problems.append(f"train.val_scenes: {absent} are not training scenes of {cfg.run.dataset} (its "
+                               f"training scenes: {', '.join(report.train_scenes)}); render them (marepo synth) "
+                               "or name others")
+
+
 def _check_weights_file(setting: str, location: str, cfg, load, what: str, report: InputReport) -> None:
     """The weights file of ``setting`` at ``location`` exists (fetched if on S3) and ``load(path)`` takes it."""
     try:
@@ -150,6 +160,7 @@ def check_inputs(cfg, *, local_paths: bool = True) -> InputReport:
     paths = [cfg.run.dataset] + [d.path for d in cfg.run.eval_datasets]
     if local_paths or all(is_remote(p) for p in paths):
         check_datasets(cfg.run, report)
+        check_val_scenes(cfg, report)
     if local_paths or is_remote(cfg.encoder.location()):
         check_encoder(cfg, report)
     init = cfg.regressor.init
