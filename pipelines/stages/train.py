@@ -232,8 +232,9 @@ def train_worker(regressor_cfg: RegressorConfig, train_cfg: TrainConfig, storage
                  init_weights: dict | None = None) -> tuple[nn.Module, dict]:
     """Train on the shards of ``index`` (all ranks call this with the same arguments but their own
     ``env``); ``extra_state`` is stored in every checkpoint; ``init_weights`` (a state dict) starts from
-    trained weights instead of a fresh initialisation (fine-tuning). Returns the trained model
-    (unwrapped) and the last validation result (``{}`` without validation scenes)."""
+    trained weights instead of a fresh initialisation (fine-tuning). Returns the model as trained to the
+    end (unwrapped; which checkpoint becomes the model is the driver's choice, ``select``) and the last
+    validation result (``{}`` without validation scenes)."""
     batch_size = per_worker_batch(regressor_cfg.optim.batch_size, env.world_size)
     train_index, val_index = _split_held_out(index, train_cfg.val_scenes)
     steps = train_data.steps_per_epoch(train_index, env.world_size, batch_size)
