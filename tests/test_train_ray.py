@@ -101,14 +101,21 @@ def test_training_converges_below_an_untrained_model(crashed_fit):
     val_index = train_data.subset(crashed_fit["index"], set(VAL_SCENES), keep=True)
     torch.manual_seed(0)
     untrained = validate(MarepoRegressor(cfg.regressor), storage, val_index, WorkerEnv(), 8)["average"]
-    model = load_marepo_regressor(io_bytes(storage.read_bytes("train/regressor/regressor.pt")))
-    trained = validate(model, storage, val_index, WorkerEnv(), 8)["average"]
+    # What the training learned: its last checkpoint (the model is the best-validated one, which scores
+    # translation only and may be an earlier step).
+    last = latest_checkpoint(storage, cfg.train)
+    end = MarepoRegressor(cfg.regressor)
+    end.load_state_dict(torch.load(io_bytes(storage.read_bytes(f"{last['key']}/state.pt")), weights_only=True)["model"])
     assert untrained["median_r_deg"] > UNTRAINED_MIN_R_DEG
-    assert trained["median_r_deg"] < TRAINED_MAX_R_DEG
+    assert validate(end, storage, val_index, WorkerEnv(), 8)["average"]["median_r_deg"] < TRAINED_MAX_R_DEG
     summary = storage.read_json("train/_SUCCESS")
     assert summary["epochs"] == EPOCHS and summary["global_step"] == EPOCHS * STEPS_PER_EPOCH
-    # The job validated in DDP batches of its own: float sums may differ in the last digits.
+    # The model validated here gives the numbers recorded for it (the job validated in DDP batches of its
+    # own: float sums may differ in the last digits).
+    model = load_marepo_regressor(io_bytes(storage.read_bytes("train/regressor/regressor.pt")))
+    trained = validate(model, storage, val_index, WorkerEnv(), 8)["average"]
     assert summary["validation"]["median_r_deg"] == pytest.approx(trained["median_r_deg"], abs=1e-3)
+    assert summary["selection"]["val_median_t_m"] == pytest.approx(trained["median_t_m"], abs=1e-4)
 
 
 def io_bytes(data: bytes):
