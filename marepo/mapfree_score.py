@@ -4,8 +4,9 @@
 Scored frames per scene: the leaderboard's subset (every 5th query line of ``poses.txt``,
 :func:`marepo.datasets.mapfree.scored_query_frames`) or, with ``all_frames``, every query frame with a
 ground-truth pose. A scored frame without a line in the zip is a failure, and so is every scored frame
-of a scene that has no pose file; lines of frames that are not scored are ignored (and counted). The
-numbers are :func:`marepo.mapfree_metrics.leaderboard`'s, the evaluate stage's own code.
+of a scene that has no pose file (the leaderboard's pooling), unless ``scenes_in_zip`` limits the
+scoring to the scenes the zip holds (e.g. a check of one scene); lines of frames that are not scored are
+ignored (and counted). The numbers are :func:`marepo.mapfree_metrics.leaderboard`'s, the evaluate stage's own code.
 """
 
 from __future__ import annotations
@@ -42,9 +43,10 @@ def _scene_frames(scene_dir: Path, estimates: dict[int, Estimate],
 
 
 def score_submission(zip_path: Path | str, dataset_dir: Path | str, split: str = "val",
-                     all_frames: bool = False) -> dict:
+                     all_frames: bool = False, scenes_in_zip: bool = False) -> dict:
     """The leaderboard's numbers (``metrics``, official names) and what was scored: scenes, scored
-    frames, failures, scenes without a pose file, submitted lines not scored, and per-scene numbers."""
+    frames, failures, scenes without a pose file (left out of the scoring with ``scenes_in_zip``),
+    submitted lines not scored, and per-scene numbers."""
     root = Path(dataset_dir)
     extraction_root = any((root / name).is_dir() for name in MAPFREE_SPLITS)
     found = discover_local(root, LAYOUT, split if extraction_root else "")
@@ -53,7 +55,8 @@ def score_submission(zip_path: Path | str, dataset_dir: Path | str, split: str =
     check_scenes(zip_path, submitted, set(found.scenes), where)
     per_scene: list[MapfreeFrames] = []
     not_scored = 0
-    for scene_id, prefix in found.scenes.items():
+    scenes = {s: p for s, p in found.scenes.items() if s in submitted} if scenes_in_zip else found.scenes
+    for scene_id, prefix in scenes.items():
         frames, extra = _scene_frames(root / prefix, submitted.get(scene_id, {}), all_frames)
         per_scene += [frames] if frames is not None else []
         not_scored += extra
@@ -65,5 +68,6 @@ def score_submission(zip_path: Path | str, dataset_dir: Path | str, split: str =
             "scenes": len(per_scene), "scored_frames": n_scored,
             "failures": sum(f.n_failures for f in per_scene),
             "scenes_without_pose_file": sorted(set(found.scenes) - set(submitted)),
+            "scenes_in_zip_only": scenes_in_zip,
             "lines_not_scored": not_scored,
             "per_scene": {f.scene: leaderboard([f]) for f in per_scene}}

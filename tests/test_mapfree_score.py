@@ -96,6 +96,18 @@ def test_score_cli_prints_the_table_and_json(val_root, submission, capsys):
     assert result["metrics"][ESTIMATES_PCT] == 50.0 and result["failures"] == 2
 
 
+def test_scenes_in_zip_scores_only_the_zips_scenes(val_root, submission, capsys):
+    """A one-scene check: s00461 (no pose file) is left out instead of counting its scored frame as failed."""
+    result = score_submission(submission[0], val_root, "val", scenes_in_zip=True)
+    assert (result["scenes"], result["scored_frames"], result["failures"]) == (1, 3, 1)
+    assert result["metrics"][ESTIMATES_PCT] == pytest.approx(200 / 3)
+    assert result["scenes_without_pose_file"] == ["s00461"] and list(result["per_scene"]) == ["s00460"]
+    assert cli_main(["mapfree", "score", str(submission[0]), "--dataset", str(val_root), "--scenes-in-zip",
+                     "--all-frames"]) == 0
+    out = capsys.readouterr().out
+    assert "1 scenes, 12 scored frames (all query frames)" in out and "(left out: --scenes-in-zip)" in out
+
+
 @pytest.mark.parametrize("edit, message", [
     (lambda lines: lines[:1] + [lines[1] + " 7"] + lines[2:], r"pose_s00460\.txt:2: expected 9 fields"),
     (lambda lines: [lines[0].replace("seq1/frame_00000.jpg", "seq1/img_0.jpg")] + lines[1:],
