@@ -53,6 +53,19 @@ def main(argv: list[str] | None = None) -> int:
     except (UserError, ConfigError) as exc:  # one place turns a user's mistake into a clear message and exit code 2
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except Exception as exc:  # noqa: BLE001 - only S3 credential and endpoint errors are the user's to fix
+        if (message := _s3_error(exc)) is None:
+            raise
+        print(f"error: {message}", file=sys.stderr)
+        return 2
+
+
+def _s3_error(exc: Exception) -> str | None:
+    """The message for an S3 client error the user fixes by setting ``AWS_*`` variables (None: another error)."""
+    if "botocore" not in type(exc).__module__:
+        return None
+    from pipelines.store.storage import describe_error, s3_hint  # only on an S3 error: it loads pyarrow
+    return describe_error(exc) if s3_hint(exc) else None
 
 
 if __name__ == "__main__":

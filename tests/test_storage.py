@@ -12,6 +12,10 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
+from orchestration.cli import main as cli_main
+from orchestration.services import free_ports
+from pipelines.config import load_config
+from pipelines.store.input_checks import InputReport, check_storage
 from pipelines.store.storage import TMP_PREFIX, LocalStorage, S3Storage, Storage
 
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -194,3 +198,37 @@ def test_large_objects_round_trip_exactly(storage):
     storage.write_bytes("big.bin", data)
     assert storage.size("big.bin") == len(data)
     assert storage.read_bytes("big.bin") == data
+
+
+@pytest.fixture
+def s3_env(monkeypatch, tmp_path):
+    """An S3 client environment with no credentials anywhere (no profile files, no instance metadata) and
+    an endpoint on a closed loopback port; a test adds what it needs."""
+    for name in ("AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY", "AWS_SESSION_TOKEN", "AWS_PROFILE",
+                 "AWS_ENDPOINT_URL_S3"):
+        monkeypatch.delenv(name, raising=False)
+    monkeypatch.setenv("AWS_SHARED_CREDENTIALS_FILE", str(tmp_path / "no-credentials"))
+    monkeypatch.setenv("AWS_CONFIG_FILE", str(tmp_path / "no-config"))
+    monkeypatch.setenv("AWS_EC2_METADATA_DISABLED", "true")
+    monkeypatch.setenv("AWS_ENDPOINT_URL", f"http://127.0.0.1:{free_ports(1)[0]}")  # nothing listens there
+    return monkeypatch
+
+
+@pytest.mark.parametrize("credentials, names", [
+    (False, ["AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY"]),
+    (True, ["AWS_ENDPOINT_URL is http://127.0.0.1:", "set AWS_ENDPOINT_URL"]),
+])
+def test_s3_errors_name_the_variables_to_set(s3_env, tmp_path, capsys, credentials, names):
+    """No credentials, or an endpoint nobody listens on: the CLI says which AWS_* variable to set (exit 2,
+    no traceback), and so does preflight's problem line; nothing is written locally."""
+    if credentials:
+        s3_env.setenv("AWS_ACCESS_KEY_ID", "marepo-test")
+        s3_env.setenv("AWS_SECRET_ACCESS_KEY", "marepo-test-secret")
+    assert cli_main(["status", "demo", "--storage", "s3://bucket/runs"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and all(name in err for name in names) and "Traceback" not in err
+    cfg = load_config("demo", ["run.storage=s3://bucket/runs", f"run.dataset={tmp_path}"])
+    report = InputReport()
+    check_storage(cfg.run, report)
+    assert len(report.problems) == 1 and all(name in report.problems[0] for name in names), report.problems
+    assert not any(tmp_path.iterdir())

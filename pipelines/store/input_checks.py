@@ -17,7 +17,7 @@ from marepo.regressor.checkpoint import init_state_dict
 from marepo.weights_path import weights_location
 from pipelines.store.dataset_source import DatasetSource, RunDatasets
 from pipelines.store.input_files import InputFileError, is_remote, open_input_file
-from pipelines.store.storage import LocalStorage, Storage
+from pipelines.store.storage import LocalStorage, Storage, describe_error
 from pipelines.store.units import resolve_scenes
 
 PROBE_FOLDER = "_preflight"
@@ -59,7 +59,7 @@ def _check_dataset(setting: str, source_uri: str, make_source, report: InputRepo
         report.problems.append(f"{setting}: {_shown(exc)}")
         return None
     except Exception as exc:  # noqa: BLE001 - botocore's endpoint and credential errors have no common base
-        report.problems.append(f"{setting}: {source_uri}: cannot list ({type(exc).__name__}: {_shown(exc)})")
+        report.problems.append(f"{setting}: {source_uri}: cannot list ({describe_error(exc)})")
         return None
     report.lines.append(f"{setting}: {source.storage.uri} ({source.found.layout}): {count} scenes")
     return source
@@ -90,7 +90,7 @@ def _check_weights_file(setting: str, location: str, cfg, load, what: str, repor
         report.problems.append(f"{setting}: {_shown(exc)}")
         return
     except Exception as exc:  # noqa: BLE001 - endpoint and credential errors of the S3 client
-        report.problems.append(f"{setting}: {location}: cannot read ({type(exc).__name__}: {_shown(exc)})")
+        report.problems.append(f"{setting}: {location}: cannot read ({describe_error(exc)})")
         return
     report.lines.append(f"{setting}: {location}: {what}, {size / 1e6:.1f} MB")
 
@@ -136,7 +136,7 @@ def check_storage(run_cfg, report: InputReport) -> None:
             storage.write_bytes(key, b"marepo preflight probe\n")
             storage.delete(key)
         except Exception as exc:  # noqa: BLE001 - ClientError (no bucket, denied), endpoint errors
-            report.problems.append(f"run.storage: {storage.uri}: not writable ({type(exc).__name__}: {_shown(exc)})")
+            report.problems.append(f"run.storage: {storage.uri}: not writable ({describe_error(exc)})")
             return
     report.lines.append(f"run.storage: {storage.uri}: writable")
 

@@ -15,7 +15,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from pipelines.store.dataset_cache import ObjectInfo, SceneCache, default_root
-from pipelines.store.storage import S3Storage, Storage, _error_code
+from pipelines.store.storage import S3Storage, Storage, _error_code, describe_error
 
 SHA_METADATA = "sha256"  # object metadata written by `marepo datasets upload`
 CACHE_FOLDER = "files"   # the cache's "scene" that holds an input file
@@ -54,7 +54,7 @@ def _head(storage: S3Storage, uri: str, key: str) -> dict:
         code, status = _error_code(exc)
         if code in ("404", "NoSuchKey", "NotFound") or status == 404:
             raise InputFileError(f"{uri}: no such object (upload it with `marepo datasets upload`)") from None
-        raise InputFileError(f"{uri}: cannot read ({type(exc).__name__}: {exc})") from None
+        raise InputFileError(f"{uri}: cannot read ({describe_error(exc)})") from None
 
 
 def remote_info(uri: str) -> ObjectInfo:

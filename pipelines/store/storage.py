@@ -384,6 +384,34 @@ def _error_code(exc: Exception) -> tuple[str, int]:
     return code, status
 
 
+# Error codes of a store that refused the request's credentials (AWS, MinIO and SeaweedFS spell them so).
+_REFUSED_CREDENTIALS = ("InvalidAccessKeyId", "SignatureDoesNotMatch", "InvalidToken", "ExpiredToken")
+
+
+def s3_hint(exc: BaseException) -> str:
+    """What to set when ``exc`` says the S3 client has no usable credentials or cannot reach its
+    endpoint ('' for any other error): the ``AWS_*`` variables this module reads."""
+    from botocore.exceptions import (ClientError, ConnectTimeoutError, CredentialRetrievalError,
+                                     EndpointConnectionError, NoCredentialsError, PartialCredentialsError)
+    if isinstance(exc, (NoCredentialsError, PartialCredentialsError, CredentialRetrievalError)):
+        return ("no S3 credentials: set AWS_ACCESS_KEY_ID and AWS_SECRET_ACCESS_KEY (AWS_SESSION_TOKEN too for "
+                "temporary ones), or AWS_PROFILE")
+    if isinstance(exc, (EndpointConnectionError, ConnectTimeoutError)):
+        endpoint = s3_endpoint_url()
+        now = f"AWS_ENDPOINT_URL is {endpoint}" if endpoint else "no AWS_ENDPOINT_URL is set (AWS's own endpoint)"
+        return f"cannot reach the S3 endpoint ({now}): set AWS_ENDPOINT_URL to the store's http(s)://host:port"
+    if isinstance(exc, ClientError) and _error_code(exc)[0] in _REFUSED_CREDENTIALS:
+        return "the store refused the credentials: check AWS_ACCESS_KEY_ID and AWS_SECRET_ACCESS_KEY"
+    return ""
+
+
+def describe_error(exc: BaseException) -> str:
+    """``exc`` on one line as ``Type: message``, followed by :func:`s3_hint`'s advice when it has any."""
+    text = f"{type(exc).__name__}: {' '.join(str(exc).split())}"
+    hint = s3_hint(exc) if "botocore" in type(exc).__module__ else ""
+    return f"{text}; {hint}" if hint else text
+
+
 # boto3 and botocore are imported on first S3 use (here and in S3Storage's methods): local runs and
 # ``marepo --help`` never pay their ~0.3 s import.
 
