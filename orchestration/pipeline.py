@@ -116,8 +116,8 @@ def _did_work(before: tuple[dict, bytes | None], after: tuple[dict, bytes | None
     (markers_0, success_0), (markers_1, success_1) = before, after
     if markers_0 or markers_1:
         # Unit markers are create-only: a new or redone unit changes them. A stage that only had its
-        # manifest/_SUCCESS left to write also did work.
-        return markers_0 != markers_1 or success_0 is None
+        # manifest/_SUCCESS left to write also did work (one that still has none did not).
+        return markers_0 != markers_1 or (success_0 is None and success_1 is not None)
     return success_0 != success_1
 
 
@@ -132,22 +132,22 @@ def _run_one(stage: str, cfg: PipelineConfig, ctx: StageContext) -> StageOutcome
         else:
             log.exception("stage %s failed", stage)
         return StageOutcome(stage, "failed", seconds=time.monotonic() - t0, error=f"{type(exc).__name__}: {exc}",
-                            failures=open_failures(ctx.run_storage, stage))
+                            failures=open_failures(ctx.run_storage, stage),
+                            worked=_did_work(before, _completion_records(ctx.run_storage, stage)))
     seconds = time.monotonic() - t0
     failures = open_failures(ctx.run_storage, stage)
+    # Called because an earlier stage changed, but everything was already done: "skipped" says so.
+    worked = _did_work(before, _completion_records(ctx.run_storage, stage))
     success_key = f"{STAGE_FOLDER[stage]}/_SUCCESS"
     if not ctx.run_storage.exists(success_key):
         return StageOutcome(stage, "incomplete", str(output or ""), seconds,
-                            error=f"no {STAGE_FOLDER[stage]}/_SUCCESS written", failures=failures)
-    if failures:
-        status = "incomplete"
-    else:
-        # Called because an earlier stage changed, but everything was already done: say so.
-        status = "ran" if _did_work(before, _completion_records(ctx.run_storage, stage)) else "skipped"
+                            error=f"no {STAGE_FOLDER[stage]}/_SUCCESS written", failures=failures, worked=worked)
+    status = "incomplete" if failures else "ran" if worked else "skipped"
     retried = {}
     if status != "skipped" and stage in verify.MANIFEST_STAGES:  # _SUCCESS carries the executor's count
         retried = ctx.run_storage.read_json(success_key).get("retried", {})
-    return StageOutcome(stage, status, str(output or ""), seconds, failures=failures, retried=retried)
+    return StageOutcome(stage, status, str(output or ""), seconds, failures=failures, retried=retried,
+                        worked=worked)
 
 
 def run_pipeline(cfg: PipelineConfig, stages: list[str] | tuple[str, ...] = STAGES,

@@ -23,6 +23,9 @@ class StageOutcome:
     failures: list[str] = field(default_factory=list)
     # unit key -> retries Ray needed (a worker died or the unit raised), from the stage's _SUCCESS
     retried: dict[str, int] = field(default_factory=dict)
+    # Units finished in this invocation (new completion markers or _SUCCESS): an incomplete or failed
+    # stage that mapped some heads before quarantining others still ran.
+    worked: bool = False
 
 
 @dataclass
@@ -40,7 +43,9 @@ class PipelineResult:
 
     @property
     def ran(self) -> list[str]:
-        return [o.stage for o in self.outcomes if o.status == "ran"]
+        """Stages that did work in this invocation; one that left units undone says so."""
+        return [o.stage if o.status == "ran" else f"{o.stage} ({o.status})" for o in self.outcomes
+                if o.status == "ran" or (o.worked and o.status in ("incomplete", "failed"))]
 
     @property
     def skipped(self) -> list[str]:

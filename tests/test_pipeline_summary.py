@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 
+from orchestration import pipeline
 from orchestration.executor import AllQuarantined, StageReport, _finish
 from orchestration.run_summary import PipelineResult, StageOutcome, mlflow_open_hint
 from pipelines.store.storage import Storage
@@ -70,3 +71,30 @@ def test_the_mlflow_ui_hint_runs_without_an_activated_venv():
     command = hint.removeprefix("view with: ").split()[0]
     assert command == str(Path(sys.executable).parent / "mlflow")
     assert subprocess.run([command, "--version"], capture_output=True, text=True, check=True).stdout.strip()
+
+
+def test_a_stage_that_mapped_some_heads_and_quarantined_others_counts_as_ran(local_uri, monkeypatch):
+    """The summary's "ran:" counts what did work: map finished 2 units in this call and quarantined 3
+    (as the executor records them: markers, failure records, no _SUCCESS); a stage with nothing new
+    is neither "ran" nor "incomplete (worked)"."""
+    storage = Storage.from_uri(local_uri)
+
+    def map_two_quarantine_three(cfg, ctx):
+        for scene in ("s00000", "s00001"):
+            ctx.run_storage.write_json(f"_markers/map/{scene}.orig.json", {"unit": f"map/{scene}.orig"})
+        for scene in ("s00002", "s00003", "s00004"):
+            ctx.run_storage.write_json(f"_failures/map/{scene}.orig.json",
+                                       {"unit": f"map/{scene}.orig", "attempts": 1, "quarantined": True,
+                                        "error": ROOT})
+        return "heads/"
+
+    monkeypatch.setitem(pipeline.STAGE_RUNNERS, "map", map_two_quarantine_three)
+    ctx = pipeline.StageContext(storage, "", "", False, None)
+    outcome = pipeline._run_one("map", None, ctx)
+    assert (outcome.status, outcome.worked, len(outcome.failures)) == ("incomplete", True, 3)
+    text = _summary([outcome, StageOutcome("generate", "not run")])
+    assert "ran: map (incomplete); skipped as already done: nothing" in text
+    assert "QUARANTINED: 3 unit(s)" in text
+    again = pipeline._run_one("map", None, ctx)  # the same records again: nothing new was done
+    assert (again.status, again.worked) == ("incomplete", False)
+    assert "ran: nothing;" in _summary([again])
