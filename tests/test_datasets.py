@@ -10,11 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from marepo.datasets import DatasetError, Problem, list_scenes, read_scene
+from marepo.datasets import DatasetError, Problem, list_scenes, local_names, read_scene
 from marepo.datasets.synth import SynthConfig, generate_dataset
 from marepo.datasets.validate import validate_dataset
 from marepo.geometry import invert_pose, quat_t_from_pose_w2c, quat_wxyz_to_rotmat
 from orchestration.cli import main
+from pipelines.stages.dataset_validation import check_scene_sample
 
 TINY = SynthConfig(scenes=1, frames_per_scan=3, width=24, height=32, objects=4)
 
@@ -326,3 +327,30 @@ def test_validate_cli_exit_codes_and_output(mapfree_scene, capsys):
     report = json.loads(capsys.readouterr().out)
     assert report["ok"] is False and report["problems"][0]["line"] == 2
     assert report["checked"][""][0]["scene"] == mapfree_scene.name and report["checked"][""][0]["problems"] == 1
+
+
+def _sampled_problems(scene: Path, layout: str, per_scan: int = 1) -> list[Problem]:
+    """Preflight's check of a local scene: its text files, ``per_scan`` frames per scan read."""
+    names = local_names(scene)
+    payload = {"dataset": str(scene.parent), "scene_prefix": scene.name, "layout": layout}
+    return check_scene_sample(payload, names, per_scan)
+
+
+def test_a_sampled_check_parses_every_text_line_and_reads_only_the_sample(mapfree_scene, pristine, tmp_path):
+    dsac_scene = Path(shutil.copytree(pristine["dsac"], tmp_path / "dsac" / "s00000"))
+    assert _sampled_problems(mapfree_scene, "mapfree") == []  # unread frames are not "missing" or "empty"
+    assert _sampled_problems(dsac_scene, "dsac") == []
+    poses = mapfree_scene / "poses.txt"  # a bad line of a frame whose image is not read is still found
+    lines = poses.read_text().splitlines()
+    lines[2] = " ".join(lines[2].split()[:1] + ["2"] + lines[2].split()[2:])
+    poses.write_text("\n".join(lines) + "\n")
+    assert [(p.file, p.line) for p in _sampled_problems(mapfree_scene, "mapfree")] == [(str(poses), 3)]
+    # DSAC*: per-frame files are read for the sampled frames (the first of each scan, here) only ...
+    calibration = sorted((dsac_scene / "train" / "calibration").iterdir())
+    calibration[-1].write_text("not a number\n")
+    assert _sampled_problems(dsac_scene, "dsac") == []
+    calibration[0].write_text("not a number\n")
+    assert [p.file for p in _sampled_problems(dsac_scene, "dsac")] == [str(calibration[0])]
+    # ... and the file counts from the listing alone.
+    sorted((dsac_scene / "test" / "poses").iterdir())[1].unlink()
+    assert any("file counts differ" in p.message for p in _sampled_problems(dsac_scene, "dsac"))

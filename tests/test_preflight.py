@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import io
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -68,6 +69,46 @@ def test_good_inputs_list_scene_counts(tmp_path):
     assert any(line.startswith("encoder.path: ") and "ACE encoder" in line for line in report.lines)
     cfg.run.train_scenes = ["s00099"]
     assert any("['s00099'] not found" in p for p in check_inputs(cfg).problems)
+
+
+def _broken_world(tmp_path) -> Path:
+    """The tiny world with what `marepo datasets validate` rejects: a truncated JPEG (the last query frame
+    of s00000: sampled) and a 7-field poses.txt line (s00001, of a frame whose image is not sampled)."""
+    world = tmp_path / "world"
+    shutil.copytree(tiny_world(), world)
+    image = world / "s00000" / "seq1" / "frame_00007.jpg"
+    image.write_bytes(image.read_bytes()[:-200])  # the header still parses: only a decode finds it
+    poses = world / "s00001" / "poses.txt"
+    lines = poses.read_text().splitlines()
+    row = next(i for i, line in enumerate(lines) if line.startswith("seq0/frame_00005.jpg"))
+    lines[row] = " ".join(lines[row].split()[:-1])
+    poses.write_text("\n".join(lines) + "\n")
+    return world
+
+
+@pytest.mark.parametrize("where", ["local", "s3"])
+def test_preflight_parses_what_the_stages_parse(tmp_path, request, where):
+    """Preflight rejects what `marepo datasets validate` rejects, naming the file (the object on S3) and
+    line: each scene's text files are parsed in full and a sample of its images is decoded."""
+    world = _broken_world(tmp_path)
+    dataset = str(world)
+    if where == "s3":
+        dataset = f"{request.getfixturevalue('s3_uri')}/world"
+        upload_dataset(world, dataset)
+    cfg = load_config("demo", _tiny(tmp_path, f"run.dataset={dataset}"))
+    report = check_inputs(cfg)
+    assert report.problems == [
+        f"scene s00000: {dataset}/s00000/seq1/frame_00007.jpg: corrupt JPEG: truncated (no end-of-image marker)",
+        f"scene s00001: {dataset}/s00001/poses.txt:{row_of(world, 's00001', 'seq0/frame_00005.jpg')}: "
+        "expected 'frame_path qw qx qy qz tx ty tz' (8 fields), got 7 fields"], report.problems
+    assert "scenes: 2 parsed (text files in full, 3 images per scan decoded), 2 with problems" in report.lines
+    if where == "s3":
+        assert not list((tmp_path / "cache").glob("**/*.jpg"))  # the sample is not kept in the scene cache
+
+
+def row_of(world: Path, scene: str, frame: str) -> int:
+    lines = (world / scene / "poses.txt").read_text().splitlines()
+    return next(i for i, line in enumerate(lines, start=1) if line.startswith(frame))
 
 
 def test_regressor_init_must_exist_and_fit_the_configured_architecture(tmp_path):

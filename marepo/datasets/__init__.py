@@ -33,9 +33,9 @@ from pathlib import Path
 
 from marepo.datasets import discovery, dsac, mapfree
 from marepo.datasets.names import name_problem
-from marepo.datasets.scene import DatasetError, Frame, Problem, Scan, Scene, load_depth
+from marepo.datasets.scene import DatasetError, Frame, ListedFiles, Problem, Scan, Scene, SceneFiles, load_depth
 
-__all__ = ["DatasetError", "Frame", "Problem", "Scan", "Scene", "LAYOUTS", "detect_layout", "discover_local",
+__all__ = ["DatasetError", "Frame", "ListedFiles", "Problem", "Scan", "Scene", "SceneFiles", "LAYOUTS", "detect_layout", "discover_local",
            "list_scenes", "load_depth", "local_names", "parse_scene", "read_scene"]
 
 LAYOUTS = {"mapfree": mapfree, "dsac": dsac}
@@ -80,8 +80,10 @@ def _any_split(names: list[str]) -> str:
     return next((s for s in discovery.MAPFREE_SPLITS if s in tops), "")
 
 
-def parse_scene(path: Path | str, layout: str | None = None) -> tuple[Scene, list[Problem]]:
-    """The valid part of a scene and every problem found (never raises for bad content)."""
+def parse_scene(path: Path | str, layout: str | None = None,
+                files: SceneFiles | None = None) -> tuple[Scene, list[Problem]]:
+    """The valid part of a scene and every problem found (never raises for bad content); ``files``: see
+    :class:`ListedFiles` (default: the folder's own files, every frame read)."""
     path = Path(path)
     if not path.is_dir():
         return Scene(scene_id=path.name, layout=layout or "", root=path), [
@@ -91,7 +93,7 @@ def parse_scene(path: Path | str, layout: str | None = None) -> tuple[Scene, lis
         return Scene(scene_id=path.name, layout=layout or "", root=path), [
             Problem(str(path), None, f"scene id {unsafe}; refused (it names storage keys)")]
     layout = layout or detect_layout(path)
-    return _layout_module(layout).parse_scene(path)
+    return _layout_module(layout).parse_scene(path, files)
 
 
 def read_scene(path: Path | str, layout: str | None = None) -> Scene:

@@ -14,18 +14,22 @@ file counts must match. The frame id is the rgb file name without its extension 
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
 
 from marepo.datasets.names import name_problem
-from marepo.datasets.scene import (Frame, Problem, Scan, Scene, check_intrinsics, check_pose_c2w, image_size,
-                                   parse_floats)
+from marepo.datasets.scene import (Frame, ListedFiles, Problem, Scan, Scene, SceneFiles, check_intrinsics,
+                                   check_pose_c2w, image_size, parse_floats, spread)
 from marepo.geometry import make_K
 
 LAYOUT = "dsac"
 SCAN_NAMES = ("train", "test")
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
+# Each scan's per-frame folders and the files of each that are read (paired by sorted order).
+FRAME_FOLDERS = (("rgb", IMAGE_SUFFIXES), ("poses", (".txt",)), ("calibration", (".txt",)),
+                 ("depth", (".png", ".npy")))
 
 
 def is_scene(path: Path) -> bool:
@@ -65,6 +69,22 @@ def write_metadata(scene: Scene, calibration: str = "focal") -> None:
             else:
                 raise ValueError(f"calibration: expected 'focal' or 'K', got {calibration!r}")
             (split / "calibration" / f"{stem}.calibration.txt").write_text(text + "\n")
+
+
+def sample_files(names: Iterable[str], per_scan: int) -> tuple[list[str], list[str]]:
+    """``(images, files)`` of a scene listed as ``names`` that a sampled check reads: ``per_scan`` rgb
+    images of each scan spread over their sorted order, and what to fetch for them (each one's pose,
+    calibration and depth file: the files of the same index in their folders)."""
+    root = Path("/scene")  # any root: the names are relative to it
+    files = ListedFiles(root, names, ())
+    images, fetch = [], []
+    for split in SCAN_NAMES:
+        folders = [_listing(files, root / split / sub, suffixes) if files.is_dir(root / split / sub) else []
+                   for sub, suffixes in FRAME_FOLDERS]
+        for i in spread(len(folders[0]), per_scan):
+            images.append(folders[0][i].relative_to(root).as_posix())
+            fetch += [folder[i].relative_to(root).as_posix() for folder in folders if i < len(folder)]
+    return images, fetch
 
 
 def _frame_id(path: Path) -> str:
@@ -120,26 +140,26 @@ def _read_K(path: Path, width: int, height: int, problems: list[Problem]) -> np.
     return K if check_intrinsics(K[0, 0], K[1, 1], str(path), None, problems) else None
 
 
-def _listing(folder: Path, suffixes: tuple[str, ...]) -> list[Path]:
-    return sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in suffixes)
+def _listing(files: SceneFiles, folder: Path, suffixes: tuple[str, ...]) -> list[Path]:
+    return [p for p in files.files(folder) if p.suffix.lower() in suffixes]
 
 
-def _parse_split(root: Path, split: str, problems: list[Problem]) -> Scan:
+def _parse_split(root: Path, split: str, problems: list[Problem], files: SceneFiles) -> Scan:
     scan = Scan(name=split)
     base = root / split
-    if not base.is_dir():
+    if not files.is_dir(base):
         problems.append(Problem(str(base), None, f"missing scan folder {split}/"))
         return scan
     folders = {}
     for sub in ("rgb", "poses", "calibration"):
-        if not (base / sub).is_dir():
+        if not files.is_dir(base / sub):
             problems.append(Problem(str(base / sub), None, f"missing folder {split}/{sub}/"))
             return scan
-    folders["rgb"] = _listing(base / "rgb", IMAGE_SUFFIXES)
-    folders["poses"] = _listing(base / "poses", (".txt",))
-    folders["calibration"] = _listing(base / "calibration", (".txt",))
+    folders["rgb"] = _listing(files, base / "rgb", IMAGE_SUFFIXES)
+    folders["poses"] = _listing(files, base / "poses", (".txt",))
+    folders["calibration"] = _listing(files, base / "calibration", (".txt",))
     depth_dir = base / "depth"
-    depths = _listing(depth_dir, (".png", ".npy")) if depth_dir.is_dir() else None
+    depths = _listing(files, depth_dir, (".png", ".npy")) if files.is_dir(depth_dir) else None
 
     counts = {name: len(files) for name, files in folders.items()}
     if len(set(counts.values())) != 1:
@@ -155,6 +175,7 @@ def _parse_split(root: Path, split: str, problems: list[Problem]) -> Scan:
         return scan
 
     seen: dict[str, Path] = {}
+    unread = 0  # frames ``files`` does not read (their per-frame files are not at hand either)
     for i, (image_path, pose_path, calib_path) in enumerate(zip(folders["rgb"], folders["poses"],
                                                                folders["calibration"])):
         frame_id = _frame_id(image_path)
@@ -167,6 +188,9 @@ def _parse_split(root: Path, split: str, problems: list[Problem]) -> Scan:
                                                            f"(also {seen[frame_id].name})"))
             continue
         seen[frame_id] = image_path
+        if not files.read(image_path):
+            unread += 1
+            continue
         try:
             width, height = image_size(image_path)
         except (OSError, ValueError) as exc:
@@ -178,15 +202,17 @@ def _parse_split(root: Path, split: str, problems: list[Problem]) -> Scan:
             continue
         scan.frames.append(Frame(frame_id=frame_id, image_path=image_path, width=width, height=height, K_33=K,
                                  pose_c2w_44=pose, depth_path=depths[i] if depths is not None else None))
-    if not scan.frames:
+    if not scan.frames and not unread:
         problems.append(Problem(str(base), None, f"scan {split} is empty (no valid frames)"))
     return scan
 
 
-def parse_scene(root: Path) -> tuple[Scene, list[Problem]]:
-    """Read a DSAC*-layout scene folder; returns the fully valid frames and every problem found."""
-    root = Path(root)
+def parse_scene(root: Path, files: SceneFiles | None = None) -> tuple[Scene, list[Problem]]:
+    """Read a DSAC*-layout scene folder; returns the fully valid frames and every problem found.
+    ``files`` (default: the folder's own) may read only some frames (:class:`ListedFiles`): the others
+    are checked by their names and counts alone and left out of the scans."""
+    root, files = Path(root), files or SceneFiles()
     problems: list[Problem] = []
     scene = Scene(scene_id=root.name, layout=LAYOUT, root=root)
-    scene.scans = [_parse_split(root, split, problems) for split in SCAN_NAMES]
+    scene.scans = [_parse_split(root, split, problems, files) for split in SCAN_NAMES]
     return scene, problems

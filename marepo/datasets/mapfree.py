@@ -25,13 +25,14 @@ not frame number / 5 where frames are skipped) and keys frames by their 5-digit 
 from __future__ import annotations
 
 import re
+from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
 
 from marepo.datasets.names import frame_path_problem
-from marepo.datasets.scene import (Frame, Problem, Scan, Scene, check_intrinsics, check_quaternion,
-                                   image_size, parse_floats)
+from marepo.datasets.scene import (Frame, Problem, Scan, Scene, SceneFiles, check_intrinsics, check_quaternion,
+                                   image_size, parse_floats, spread)
 from marepo.geometry import invert_pose, make_K, pose_w2c_from_quat_t, quat_t_from_pose_w2c
 
 LAYOUT = "mapfree"
@@ -65,6 +66,19 @@ def scored_query_frames(scene_root: Path) -> list[str]:
     lines = [text.split()[0] for text in (Path(scene_root) / "poses.txt").read_text().splitlines()
              if text.strip() and not text.lstrip().startswith("#")]
     return [rel for rel in lines if rel.startswith(f"{SCAN_NAMES[1]}/")][::SCORED_EVERY]
+
+
+def sample_files(names: Iterable[str], per_scan: int) -> tuple[list[str], list[str]]:
+    """``(images, files)`` of a scene listed as ``names`` that a sampled check reads: ``per_scan`` images
+    of each scan spread over its file order, and what to fetch for them (``poses.txt``,
+    ``intrinsics.txt``, the images and their depth maps)."""
+    names = set(names)
+    images = []
+    for scan in SCAN_NAMES:
+        listed = sorted(n for n in names if n.startswith(f"{scan}/") and is_image_file(n[len(scan) + 1:]))
+        images += [listed[i] for i in spread(len(listed), per_scan)]
+    depths = [n for n in (str(Path(rel).with_name(Path(rel).stem + DEPTH_SUFFIX)) for rel in images) if n in names]
+    return images, [n for n in ("poses.txt", "intrinsics.txt") if n in names] + images + depths
 
 
 def is_scene(path: Path) -> bool:
@@ -140,9 +154,11 @@ def _records(path: Path, n_values: int, what: str, problems: list[Problem],
     return out
 
 
-def parse_scene(root: Path) -> tuple[Scene, list[Problem]]:
-    """Read a Map-free scene folder; returns the frames that are fully valid and every problem found."""
-    root = Path(root)
+def parse_scene(root: Path, files: SceneFiles | None = None) -> tuple[Scene, list[Problem]]:
+    """Read a Map-free scene folder; returns the frames that are fully valid and every problem found.
+    ``files`` (default: the folder's own) may read only some frames (:class:`ListedFiles`): the others
+    are checked from ``poses.txt`` and ``intrinsics.txt`` alone and left out of the scans."""
+    root, files = Path(root), files or SceneFiles()
     problems: list[Problem] = []
     scene = Scene(scene_id=root.name, layout=LAYOUT, root=root)
     poses_file, intr_file = root / "poses.txt", root / "intrinsics.txt"
@@ -155,10 +171,10 @@ def parse_scene(root: Path) -> tuple[Scene, list[Problem]]:
     on_disk: set[str] = set()
     for name in SCAN_NAMES:
         folder = root / name
-        if not folder.is_dir():
+        if not files.is_dir(folder):
             problems.append(Problem(str(folder), None, f"missing scan folder {name}/"))
             continue
-        on_disk |= {f"{name}/{p.name}" for p in folder.iterdir() if is_image_file(p.name)}
+        on_disk |= {f"{name}/{p.name}" for p in files.files(folder) if is_image_file(p.name)}
     if poses is None or intrinsics is None:
         # The missing or empty file is the one problem: each frame without its line, and each scan
         # without frames, would only repeat it.
@@ -169,13 +185,14 @@ def parse_scene(root: Path) -> tuple[Scene, list[Problem]]:
     _missing_lines(intr_file, intrinsics, poses_file, poses, listed, "intrinsics", problems)
 
     frames_by_scan: dict[str, list[Frame]] = {name: [] for name in SCAN_NAMES}
+    text_only: set[str] = set()  # valid lines of frames that ``files`` does not read
     unposed = sorted(rel for rel in set(poses) & set(intrinsics)
                      if rel.startswith(f"{SCAN_NAMES[1]}/") and not np.any(poses[rel][1]))
     if unposed:
         scene.notes.append(f"{poses_file}: {len(unposed)} {SCAN_NAMES[1]} frames have all-zero poses (queries "
                            f"without ground truth, as in the Map-free test split): left out")
     for rel in sorted(set(poses) & set(intrinsics) - set(unposed)):
-        frame = _frame(root, rel, poses_file, poses[rel], intr_file, intrinsics[rel], problems)
+        frame = _frame(root, rel, poses_file, poses[rel], intr_file, intrinsics[rel], problems, files, text_only)
         scan_name = rel.split("/")[0]
         if frame is not None and scan_name in frames_by_scan:
             frames_by_scan[scan_name].append(frame)
@@ -184,7 +201,8 @@ def parse_scene(root: Path) -> tuple[Scene, list[Problem]]:
                                     f"frame {rel} belongs to no scan of the layout ({', '.join(SCAN_NAMES)})"))
     for name in SCAN_NAMES:
         all_unposed = name == SCAN_NAMES[1] and unposed
-        if (root / name).is_dir() and not frames_by_scan[name] and not all_unposed:
+        unread = any(rel.startswith(f"{name}/") for rel in text_only)
+        if files.is_dir(root / name) and not frames_by_scan[name] and not all_unposed and not unread:
             problems.append(Problem(str(root / name), None, f"scan {name} is empty (no valid frames)"))
         scene.scans.append(Scan(name=name, frames=frames_by_scan[name]))
     return scene, problems
@@ -203,7 +221,9 @@ def _missing_lines(file: Path, records: dict, other_file: Path, other: dict, fra
 
 
 def _frame(root: Path, rel: str, poses_file: Path, pose_rec, intr_file: Path, intr_rec,
-           problems: list[Problem]) -> Frame | None:
+           problems: list[Problem], files: SceneFiles, text_only: set[str]) -> Frame | None:
+    """The frame ``rel`` (None: invalid, or its lines are valid and ``files`` does not read it, which
+    adds it to ``text_only``)."""
     pose_line, pose_vals = pose_rec
     intr_line, intr_vals = intr_rec
     ok = check_quaternion(pose_vals[:4], str(poses_file), pose_line, problems)
@@ -214,8 +234,12 @@ def _frame(root: Path, rel: str, poses_file: Path, pose_rec, intr_file: Path, in
                                 f"width/height must be positive integers, got {width:g} {height:g}"))
         return None
     image_path = root / rel
-    if not image_path.is_file():
+    if not files.is_file(image_path):
         problems.append(Problem(str(image_path), None, f"missing image (listed at {poses_file.name}:{pose_line})"))
+        return None
+    if not files.read(image_path):
+        if ok:
+            text_only.add(rel)
         return None
     try:
         size = image_size(image_path)

@@ -8,6 +8,7 @@ validate`` and a failing ``read_scene`` report exactly the same things.
 from __future__ import annotations
 
 import struct
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -47,6 +48,61 @@ class DatasetError(ValueError):
 
     def __reduce__(self):  # keep the problem list when pickled (Ray ships exceptions between processes)
         return (DatasetError, (self.problems,))
+
+
+def spread(count: int, k: int) -> list[int]:
+    """``k`` indices of ``range(count)`` spread evenly, first and last included (all when ``count <= k``)."""
+    if count <= k:
+        return list(range(count))
+    if k == 1:
+        return [0]
+    return sorted({round(i * (count - 1) / (k - 1)) for i in range(k)})
+
+
+class SceneFiles:
+    """What the readers ask of a scene folder: by default its own files, all of them read."""
+
+    def is_dir(self, path: Path) -> bool:
+        return path.is_dir()
+
+    def is_file(self, path: Path) -> bool:
+        return path.is_file()
+
+    def files(self, folder: Path) -> list[Path]:
+        """The files directly in ``folder``, sorted."""
+        return sorted(p for p in folder.iterdir() if p.is_file())
+
+    def read(self, path: Path) -> bool:
+        """Whether the frame whose image is ``path`` is read (its image, per-frame files and depth);
+        every frame is, here."""
+        return True
+
+
+class ListedFiles(SceneFiles):
+    """A scene known by its listing (``names``, relative to ``root``) of which only the frames whose
+    images are in ``read`` are read: their files lie under ``root``, the other frames are checked from the
+    scene's text files alone (preflight's sample; ``root`` may hold only the sampled files)."""
+
+    def __init__(self, root: Path, names: Iterable[str], read: Iterable[str]):
+        self.root, self.names, self.sampled = Path(root), set(names), set(read)
+        self.folders = {"/".join(n.split("/")[:i]) for n in self.names for i in range(1, n.count("/") + 1)}
+
+    def _rel(self, path: Path) -> str:
+        return Path(path).relative_to(self.root).as_posix()
+
+    def is_dir(self, path: Path) -> bool:
+        return self._rel(path) in self.folders or Path(path) == self.root
+
+    def is_file(self, path: Path) -> bool:
+        return self._rel(path) in self.names
+
+    def files(self, folder: Path) -> list[Path]:
+        rel = self._rel(folder)
+        start = "" if rel == "." else f"{rel}/"
+        return sorted(self.root / n for n in self.names if n.startswith(start) and "/" not in n[len(start):])
+
+    def read(self, path: Path) -> bool:
+        return self._rel(path) in self.sampled
 
 
 @dataclass

@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 
 from marepo.datasets import LAYOUTS, discovery, local_names, parse_scene
-from marepo.datasets.scene import Problem, Scene
+from marepo.datasets.scene import Problem, Scene, SceneFiles
 
 
 def _decode_problems(scene: Scene) -> list[Problem]:
@@ -59,10 +59,19 @@ class SceneCheck:
     problems: list[Problem]
 
 
-def check_scene(path: Path | str, layout: str | None = None) -> SceneCheck:
-    scene, problems = parse_scene(path, layout)
+def check_scene(path: Path | str, layout: str | None = None, files: SceneFiles | None = None) -> SceneCheck:
+    """Every problem of the scene at ``path``; ``files``: the frames read (default: all of them, see
+    :class:`marepo.datasets.ListedFiles`)."""
+    scene, problems = parse_scene(path, layout, files)
     return SceneCheck(scene.scene_id, {scan.name: len(scan.frames) for scan in scene.scans}, list(scene.notes),
                       problems + _decode_problems(scene))
+
+
+def sample_files(layout: str, names, per_scan: int) -> tuple[list[str], list[str]]:
+    """``(images, files)`` a sampled check of a scene listed as ``names`` reads (the layout's
+    ``sample_files``): :func:`check_scene` with ``ListedFiles(folder, names, images)`` on a folder that
+    holds at least ``files``."""
+    return LAYOUTS[layout].sample_files(names, per_scan)
 
 
 def validate_scene(path: Path | str, layout: str | None = None) -> list[Problem]:

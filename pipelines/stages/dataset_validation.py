@@ -1,16 +1,22 @@
 """Validation of a whole dataset, one scene per task: the planning half (a listing, no scene opened) and
 the per-scene check, which runs wherever the task lands (``orchestration.dataset_tasks`` fans it out
 on Ray). The checks are :func:`marepo.datasets.validate.validate_scene`'s, on the scene as the units
-see it (in place, or fetched into the node's cache), with problems naming the objects on storage."""
+see it (in place, or fetched into the node's cache), with problems naming the objects on storage.
+:func:`check_scene_sample` is preflight's cheaper check of a scene: every text file the readers parse
+and a few images per scan, fetched alone."""
 
 from __future__ import annotations
 
 import dataclasses
+import tempfile
+from pathlib import Path
 
-from marepo.datasets import DatasetError, Problem
+from marepo.datasets import DatasetError, ListedFiles, Problem
 from marepo.datasets import discovery
-from marepo.datasets.validate import SceneCheck, check_scene as check_scene_folder
-from pipelines.store.dataset_source import DatasetSource, open_scene
+from marepo.datasets.validate import SceneCheck, check_scene as check_scene_folder, sample_files
+from pipelines.store.dataset_cache import MissingObject
+from pipelines.store.dataset_source import DatasetSource, downloader, on_storage, open_scene
+from pipelines.store.storage import S3Storage, Storage
 
 
 def plan(uri: str, layout: str | None = None, split: str = "", cache: str = "",
@@ -46,3 +52,27 @@ def check_scene(payload: dict) -> SceneCheck:
     except DatasetError as exc:
         return dataclasses.replace(check, problems=exc.problems)
     return check
+
+
+def check_scene_sample(payload: dict, names: list[str], per_scan: int) -> list[Problem]:
+    """The problems of one scene (``payload`` as :meth:`DatasetSource.unit_payload` makes it, ``names``
+    its files from the dataset's listing) that the readers find in its text files (Map-free
+    ``poses.txt`` and ``intrinsics.txt``; DSAC* file names and counts), and, for ``per_scan`` frames of
+    each scan, in their images (header and full decode), per-frame pose and calibration files and depth
+    maps. An S3 scene's sampled files are fetched into a temporary folder, not the scene cache."""
+    storage, prefix, layout = Storage.from_uri(payload["dataset"]), payload["scene_prefix"], payload["layout"]
+    images, fetch = sample_files(layout, names, per_scan)
+    if not isinstance(storage, S3Storage):
+        folder = Path(storage.uri_of(prefix))
+        return check_scene_folder(folder, layout, ListedFiles(folder, names, images)).problems
+    with tempfile.TemporaryDirectory(prefix="marepo-preflight-") as tmp:
+        folder = Path(tmp) / prefix.rsplit("/", 1)[-1]  # the readers take the scene id from the folder name
+        download = downloader(storage)
+        try:
+            for name in fetch:
+                (folder / name).parent.mkdir(parents=True, exist_ok=True)
+                download(f"{prefix}/{name}", folder / name)
+        except MissingObject as exc:
+            return [Problem(exc.uri, None, f"scene {prefix}: object {exc.key} was listed but is missing on storage")]
+        problems = check_scene_folder(folder, layout, ListedFiles(folder, names, images)).problems
+        return [on_storage(p, folder, storage.uri_of(prefix)) for p in problems]

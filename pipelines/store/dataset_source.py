@@ -106,6 +106,10 @@ class DatasetSource:
                     break
         return out
 
+    def scene_files(self, scene_id: str) -> list[str]:
+        """The names (relative to the scene) of the scene's files its readers use, from the listing."""
+        return list(self._files_by_scene[self.scene_prefix(scene_id)])
+
     def scan_digest(self, scene_id: str, *scan_indices: int) -> str:
         """Hash of the listed files (name, size, version) the scans ``scan_indices`` are read from: a
         unit's "inputs" fingerprint, from the listing alone. Copying a dataset elsewhere (new mtimes,
@@ -132,6 +136,10 @@ class RunDatasets:
     def of_scene(self, scene_id: str) -> DatasetSource:
         return self._of_scene.get(scene_id, self.main)
 
+    def scene_files(self, scene_id: str) -> list[str]:
+        """The names (relative to the scene) of the scene's files its readers use, from the listing."""
+        return list(self._files_by_scene[self.scene_prefix(scene_id)])
+
     def scan_digest(self, scene_id: str, *scan_indices: int) -> str:
         return self.of_scene(scene_id).scan_digest(scene_id, *scan_indices)
 
@@ -155,11 +163,11 @@ def open_scene(payload: dict):
         raise DatasetError([Problem(storage.uri_of(prefix), None, f"scene {prefix}: no objects under this prefix")])
     cache = SceneCache(default_root(payload["dataset_cache"]), int(payload["dataset_cache_gb"] * 1e9))
     try:
-        with cache.scene(storage.uri, prefix, objects, _downloader(storage)) as (folder, record):
+        with cache.scene(storage.uri, prefix, objects, downloader(storage)) as (folder, record):
             try:
                 yield folder, {**record, "in_place": False}
             except DatasetError as exc:
-                raise DatasetError([_on_storage(p, folder, storage.uri_of(prefix)) for p in exc.problems]) from None
+                raise DatasetError([on_storage(p, folder, storage.uri_of(prefix)) for p in exc.problems]) from None
     except MissingObject as exc:
         raise DatasetError([Problem(exc.uri, None, f"scene {prefix}: object {exc.key} was listed but is "
                                                    "missing on storage")]) from None
@@ -174,14 +182,16 @@ def open_unit_scene(payload: dict, preprocess_cfg):
         yield orient_scene(read_scene(folder, payload["layout"]), preprocess_cfg), fetch
 
 
-def _on_storage(problem: Problem, folder: Path, scene_uri: str) -> Problem:
+def on_storage(problem: Problem, folder: Path, scene_uri: str) -> Problem:
+    """``problem`` naming the object at ``scene_uri`` instead of its local copy under ``folder``."""
     name = problem.file
     if name == str(folder) or name.startswith(f"{folder}/"):
         name = scene_uri + name[len(str(folder)):]
     return Problem(name, problem.line, problem.message)
 
 
-def _downloader(storage: S3Storage):
+def downloader(storage: S3Storage):
+    """``download(key, path)``: the object ``key`` of ``storage`` into ``path``; MissingObject if absent."""
     root = f"{storage.prefix}/" if storage.prefix else ""
 
     def download(key: str, path: Path) -> None:

@@ -1,6 +1,9 @@
 """Checks of a run's inputs and storage that need neither Ray nor MLflow (the first half of ``marepo
-preflight``): every dataset lists and holds the scenes the config names, the encoder exists and loads,
-so does the regressor's ``regressor.init`` (in the configured architecture), the storage root is writable. Each problem is one line naming the setting and the root cause; nothing
+preflight``): every dataset lists and holds the scenes the config names, and each scene the run uses
+parses as the stages will parse it (its text files in full, :data:`IMAGES_PER_SCAN` images per scan
+decoded: :func:`pipelines.stages.dataset_validation.check_scene_sample`, scenes in parallel); the
+encoder exists and loads, so does the regressor's ``regressor.init`` (in the configured architecture),
+the storage root is writable. Each problem is one line naming the setting and the root cause; nothing
 is written anywhere except one probe object on object storage, deleted again.
 """
 
@@ -8,6 +11,7 @@ from __future__ import annotations
 
 import os
 import uuid
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -15,12 +19,20 @@ from marepo.checkpoints import load_ace_encoder
 from marepo.datasets import DatasetError
 from marepo.regressor.checkpoint import init_state_dict
 from marepo.weights_path import weights_location
+from pipelines.stages.dataset_validation import check_scene_sample
 from pipelines.store.dataset_source import DatasetSource, RunDatasets
 from pipelines.store.input_files import InputFileError, is_remote, open_input_file
 from pipelines.store.storage import LocalStorage, Storage, describe_error
 from pipelines.store.units import resolve_scenes
 
 PROBE_FOLDER = "_preflight"
+# Images decoded per scan of each scene (first, middle, last): corrupt files anywhere are the units'
+# to find (and quarantine); a dataset that is wrong throughout is found here, in seconds.
+IMAGES_PER_SCAN = 3
+# Scenes checked at once: S3 round trips dominate (a few small objects per scene).
+SCENE_CHECK_THREADS = 16
+# Problems listed per scene, and in all, before "... and N more" (`marepo datasets validate` lists all).
+SHOWN_PROBLEMS = 5, 20
 
 
 @dataclass
@@ -78,6 +90,33 @@ def check_datasets(run_cfg, report: InputReport) -> None:
         report.train_scenes, report.eval_scenes = resolve_scenes(run_cfg, datasets)
     except ValueError as exc:
         report.problems.append(_shown(exc))
+        return
+    check_scene_files(run_cfg, datasets, report)
+
+
+def check_scene_files(run_cfg, datasets: RunDatasets, report: InputReport) -> None:
+    """Every scene the run uses parses (:func:`check_scene_sample`), from the listing already taken."""
+    scenes = list(dict.fromkeys(report.train_scenes + report.eval_scenes))
+
+    def check(scene: str) -> list:
+        source = datasets.of_scene(scene)
+        try:
+            return check_scene_sample(source.unit_payload(run_cfg, scene), source.scene_files(scene), IMAGES_PER_SCAN)
+        except Exception as exc:  # noqa: BLE001 - endpoint and credential errors of the S3 client
+            return [f"{source.storage.uri_of(source.scene_prefix(scene))}: cannot read ({describe_error(exc)})"]
+
+    with ThreadPoolExecutor(SCENE_CHECK_THREADS) as pool:
+        found = dict(zip(scenes, pool.map(check, scenes)))
+    bad = {scene: problems for scene, problems in found.items() if problems}
+    per_scene, in_all = SHOWN_PROBLEMS
+    lines = [f"scene {scene}: {problem}" for scene, problems in bad.items() for problem in problems[:per_scene]]
+    total = sum(len(problems) for problems in bad.values())
+    report.problems += lines[:in_all]
+    if total > min(len(lines), in_all):
+        report.problems.append(f"... and {total - min(len(lines), in_all)} more problem(s) in {len(bad)} scene(s): "
+                               "`marepo datasets validate DATASET` lists every one")
+    report.lines.append(f"scenes: {len(scenes)} parsed (text files in full, {IMAGES_PER_SCAN} images per scan "
+                        f"decoded), {len(bad)} with problems")
 
 
 def _check_weights_file(setting: str, location: str, cfg, load, what: str, report: InputReport) -> None:
