@@ -15,7 +15,8 @@ from marepo.logs import setup_logging
 from orchestration import console
 from orchestration.cli_args import HelpFormatter, UserError
 from orchestration.commands import (config_cmd, datasets_cmd, jobs_cmd, localize_cmd, mapfree_cmd, preflight_cmd,
-                                    pretrain_cmd, run_cmd, serve_cmd, status_cmd, submit_cmd, synth_cmd, verify_cmd)
+                                    pretrain_cmd, run_cmd, serve_cmd, status_cmd, submit_cmd, synth_cmd, ui_cmd,
+                                    verify_cmd)
 
 VERBOSE_FLAGS = ("-v", "--verbose")
 VERBOSE_HELP = ("also show Ray's and MLflow's own output: Ray worker, task and Ray Train lines, MLflow's "
@@ -23,7 +24,7 @@ VERBOSE_HELP = ("also show Ray's and MLflow's own output: Ray worker, task and R
 
 # Order is the order shown by `marepo --help`.
 COMMAND_MODULES = (config_cmd, synth_cmd, datasets_cmd, pretrain_cmd, preflight_cmd, run_cmd, submit_cmd, jobs_cmd,
-                   status_cmd, verify_cmd, serve_cmd, localize_cmd, mapfree_cmd)
+                   status_cmd, verify_cmd, serve_cmd, ui_cmd, localize_cmd, mapfree_cmd)
 
 
 def build_parser() -> argparse.ArgumentParser:

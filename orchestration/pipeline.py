@@ -194,7 +194,8 @@ def _run_with_lease(cfg: PipelineConfig, stages: list[str], force: bool, run_sto
         ctx.ray.shutdown()
     return PipelineResult(cfg.run.name, run_storage.uri_of(""), fingerprint, outcomes, tracking_uri,
                           cfg.mlflow.experiment, parent_run_id, ctx.ray.dashboard_url, _read_eval_table(run_storage),
-                          ray_started=ctx.ray.started)
+                          ray_started=ctx.ray.started,
+                          experiment_id=tracking.client(tracking_uri).get_run(parent_run_id).info.experiment_id)
 
 
 def _run_stages(cfg: PipelineConfig, stages: list[str], ctx: StageContext, lease: driver_lease.DriverLease,

@@ -8,7 +8,8 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from orchestration.tracking import shown_uri
+from orchestration.runtime import local_artifact_root
+from orchestration.tracking import runs_page_url, shown_uri
 
 
 @dataclass
@@ -40,6 +41,7 @@ class PipelineResult:
     dashboard_url: str
     eval_table: str
     ray_started: bool = True  # False: map, generate and train were skipped as done (no Ray needed)
+    experiment_id: str = ""
 
     @property
     def ran(self) -> list[str]:
@@ -69,7 +71,7 @@ class PipelineResult:
             lines += ["", self.eval_table.rstrip()]
         lines.append("")
         lines.append(f"MLflow: experiment '{self.experiment}', pipeline run {self.mlflow_run_id}; "
-                     + mlflow_open_hint(self.tracking_uri))
+                     + mlflow_open_hint(self.tracking_uri, self.experiment_id))
         if not self.ray_started:
             lines.append("Ray: not started (no stage that runs on Ray had work)")
         else:
@@ -125,14 +127,19 @@ def next_steps(outcomes: list[StageOutcome], run_name: str) -> list[str]:
     return lines
 
 
-def mlflow_open_hint(tracking_uri: str) -> str:
+def mlflow_open_hint(tracking_uri: str, experiment_id: str = "") -> str:
+    """How to see the runs: a server's runs page, or ``marepo ui`` on the folder of a local store."""
     if tracking_uri.startswith(("http://", "https://")):
-        return f"open {shown_uri(tracking_uri)}"
-    return f"view with: {mlflow_command()} ui --backend-store-uri {tracking_uri} --host 127.0.0.1"
+        server = shown_uri(tracking_uri)
+        return f"open {runs_page_url(server, experiment_id) if experiment_id else server}"
+    root = local_artifact_root(tracking_uri)
+    if root is None:
+        return f"tracking store {shown_uri(tracking_uri)}"
+    return f"view with: {marepo_command()} ui {root.parent}"
 
 
-def mlflow_command() -> str:
-    """The ``mlflow`` executable beside this Python (a venv's ``.venv/bin/mlflow`` works without activating
-    the venv), else plain ``mlflow``."""
-    beside = Path(sys.executable).parent / "mlflow"
-    return str(beside) if beside.is_file() and os.access(beside, os.X_OK) else "mlflow"
+def marepo_command() -> str:
+    """The ``marepo`` executable beside this Python (a venv's ``.venv/bin/marepo`` works without activating
+    the venv), else plain ``marepo``."""
+    beside = Path(sys.executable).parent / "marepo"
+    return str(beside) if beside.is_file() and os.access(beside, os.X_OK) else "marepo"

@@ -190,6 +190,10 @@ def apply_mlflow_env(tracking_cfg: TrackingConfig, flag_uri: str | None = None,
     tracking_cfg.experiment = flag_experiment or os.environ.get(EXPERIMENT_ENV) or tracking_cfg.experiment
 
 
+LOCAL_ARTIFACTS = "mlartifacts"  # beside a local store's mlflow.db
+PROXIED_ARTIFACTS = "mlflow-artifacts:/"
+
+
 def resolve_mlflow_uri(tracking_cfg: TrackingConfig, storage_root_local_dir: str | os.PathLike | None,
                        run_local_dir: str | os.PathLike | None = None, create: bool = True) -> str:
     """``tracking_cfg.tracking_uri`` if set; else ``MLFLOW_TRACKING_URI``; else one SQLite store per
@@ -216,9 +220,18 @@ def tracking_uri_for(cfg, run_storage) -> str:
     return resolve_mlflow_uri(cfg.mlflow, getattr(root, "root", None), getattr(run_storage, "root", None))
 
 
-def default_artifact_location(tracking_uri: str) -> str | None:
-    """For a local SQLite store ``sqlite:///<dir>/mlflow.db``: ``file://<dir>/mlartifacts`` (MLflow would
-    otherwise use ``./mlruns`` in the current directory). None for servers, which decide themselves."""
+def local_artifact_root(tracking_uri: str) -> Path | None:
+    """The artifact folder of a local SQLite store ``sqlite:///<dir>/mlflow.db``: ``<dir>/mlartifacts``
+    (None for other stores)."""
     if not tracking_uri.startswith("sqlite:///"):
         return None
-    return (Path(tracking_uri.removeprefix("sqlite:///")).parent / "mlartifacts").as_uri()
+    return Path(tracking_uri.removeprefix("sqlite:///")).parent / LOCAL_ARTIFACTS
+
+
+def default_artifact_location(tracking_uri: str) -> str | None:
+    """For a local SQLite store: ``mlflow-artifacts:/``, a location relative to the store, so that a
+    copied or moved storage root opens with its own artifacts. This process writes them into
+    :func:`local_artifact_root` (``orchestration.tracking`` resolves the scheme so for SQLite stores),
+    and ``marepo ui`` serves that folder as the server's ``--artifacts-destination``. None for servers,
+    which decide themselves."""
+    return PROXIED_ARTIFACTS if tracking_uri.startswith("sqlite:///") else None

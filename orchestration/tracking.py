@@ -9,6 +9,10 @@
   the checkpoint) continues its curves without forks or duplicated points.
 * :func:`resume_or_start` keeps a stage's run id in a small record on storage, so rerunning the same
   command after the driver died reopens the same MLflow run instead of starting another one.
+* A local SQLite store's experiments keep their artifacts at ``mlflow-artifacts:/...``, resolved to the
+  ``mlartifacts`` folder beside the database in this process (:func:`_artifact_repository`) and by the
+  UI server ``marepo ui`` starts (``--artifacts-destination``): a copied or moved storage root opens
+  with its own artifacts. :func:`runs_page_url` is the UI page of an experiment's runs.
 * Every run carries the ``mlflow.source.*`` tags MLflow sets for ``mlflow.start_run`` (user, entry
   point, git commit, branch, repository and whether the checkout had uncommitted changes):
   :func:`source_tags`.
@@ -37,6 +41,9 @@ import numpy
 import torch
 import yaml
 from mlflow.entities import DatasetInput, InputTag, Metric, Param, RunStatus
+from mlflow.store.artifact.artifact_repository_registry import _artifact_repository_registry
+from mlflow.store.artifact.local_artifact_repo import LocalArtifactRepository
+from mlflow.store.artifact.mlflow_artifacts_repo import MlflowArtifactsRepository
 from mlflow.system_metrics.system_metrics_monitor import SystemMetricsMonitor
 from mlflow.tracking import MlflowClient
 from mlflow.tracking._tracking_service import utils as tracking_utils
@@ -45,7 +52,7 @@ from mlflow.utils.mlflow_tags import (MLFLOW_DATASET_CONTEXT, MLFLOW_GIT_BRANCH,
                                       MLFLOW_GIT_REPO_URL, MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME)
 
 from marepo.config import to_dict
-from orchestration.runtime import default_artifact_location, tracking_uri_for
+from orchestration.runtime import PROXIED_ARTIFACTS, default_artifact_location, local_artifact_root, tracking_uri_for
 from pipelines.store import placement
 from pipelines.store.run_config import output_config
 
@@ -61,6 +68,33 @@ _BATCH = 100  # MLflow's per-request cap on params (and a sensible one for metri
 _SECRET_KEY = re.compile(r"(secret|password|passwd|token|credential|api_?key|access_?key|session_?key|private)",
                          re.IGNORECASE)
 _URI = re.compile(r"^[a-zA-Z][a-zA-Z0-9+.-]*://")
+
+
+def _artifact_repository(artifact_uri: str, tracking_uri: str | None = None, registry_uri: str | None = None):
+    """The repository of an ``mlflow-artifacts:`` URI: below a local SQLite store's artifact folder when
+    the tracking URI is one (no server needed), else the tracking server's proxy (MLflow's own)."""
+    tracking_uri = tracking_uri or mlflow.get_tracking_uri()
+    root = local_artifact_root(tracking_uri)
+    if root is None:
+        return MlflowArtifactsRepository(artifact_uri, tracking_uri=tracking_uri, registry_uri=registry_uri)
+    path = urlsplit(artifact_uri).path.lstrip("/")
+    return LocalArtifactRepository(str(root / path), tracking_uri=tracking_uri, registry_uri=registry_uri)
+
+
+# MLflow's registry maps a URI scheme to its repository; this one replaces MLflow's for the scheme.
+_artifact_repository_registry.register(PROXIED_ARTIFACTS.removesuffix(":/"), _artifact_repository)
+
+# The runs table of MLflow 3's UI: "machine_learning" is its "Model training" view (the default, kept
+# in the browser, is the GenAI one: a "Send your first trace" home page, runs under "Evaluations"); a
+# sort key other than the start time (here the run name) shows the stage runs as rows of their own,
+# not folded under the pipeline's run.
+RUNS_PAGE_QUERY = urlencode({"workflowType": "machine_learning", "orderByKey": "tags.`mlflow.runName`",
+                             "orderByAsc": "true"})
+
+
+def runs_page_url(server_url: str, experiment_id: str) -> str:
+    """The UI page of ``experiment_id``'s runs on the MLflow server at ``server_url``."""
+    return f"{server_url.rstrip('/')}/#/experiments/{experiment_id}/runs?{RUNS_PAGE_QUERY}"
 
 
 def redact_value(value: str) -> str:

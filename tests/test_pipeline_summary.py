@@ -66,11 +66,15 @@ def test_a_stage_whose_units_were_all_quarantined_is_not_complete(local_uri):
 
 
 def test_the_mlflow_ui_hint_runs_without_an_activated_venv():
-    """The printed command names the mlflow beside this Python (the venv's), which exists and runs."""
+    """The printed command is `marepo ui <store folder>`, naming the marepo beside this Python (the
+    venv's), which exists and runs; a server's hint is its experiment's runs page."""
     hint = mlflow_open_hint("sqlite:////tmp/x/mlflow.db")
-    command = hint.removeprefix("view with: ").split()[0]
-    assert command == str(Path(sys.executable).parent / "mlflow")
-    assert subprocess.run([command, "--version"], capture_output=True, text=True, check=True).stdout.strip()
+    command, sub, folder = hint.removeprefix("view with: ").split()
+    assert (command, sub, folder) == (str(Path(sys.executable).parent / "marepo"), "ui", "/tmp/x")
+    assert subprocess.run([command, "ui", "--help"], capture_output=True).returncode == 0
+    assert mlflow_open_hint("http://127.0.0.1:5000", "7") == (
+        "open http://127.0.0.1:5000/#/experiments/7/runs?workflowType=machine_learning"
+        "&orderByKey=tags.%60mlflow.runName%60&orderByAsc=true")
 
 
 def test_a_stage_that_mapped_some_heads_and_quarantined_others_counts_as_ran(local_uri, monkeypatch):

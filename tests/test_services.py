@@ -26,8 +26,8 @@ from mlflow import MlflowClient
 from ray.job_submission import JobSubmissionClient
 
 from orchestration import services, tracking
-from orchestration.runtime import (apply_mlflow_env, default_artifact_location, forward_s3_env, resolve_mlflow_uri,
-                                   tracking_uri_for)
+from orchestration.runtime import (apply_mlflow_env, default_artifact_location, forward_s3_env, local_artifact_root,
+                                   resolve_mlflow_uri, tracking_uri_for)
 from orchestration.services import MlflowServer, SeaweedS3Server, http_status
 from pipelines.config import TrackingConfig, load_config
 from pipelines.store.storage import TMP_PREFIX, LocalStorage, Storage
@@ -307,7 +307,9 @@ def test_mlflow_uri_precedence_flag_env_preset_then_one_sqlite_store_per_storage
     uri = tracking_uri_for(cfg, run_a)
     assert uri == f"sqlite:///{tmp_path / 'runs' / 'mlflow.db'}" == tracking_uri_for(
         cfg, Storage.from_uri(cfg.run.storage).child("b"))
-    assert default_artifact_location(uri) == (tmp_path / "runs" / "mlartifacts").as_uri()
+    # Artifacts relative to the store (a moved root keeps them), in the folder beside it.
+    assert default_artifact_location(uri) == "mlflow-artifacts:/"
+    assert local_artifact_root(uri) == tmp_path / "runs" / "mlartifacts"
     # A run folder made before (its own mlflow.db) keeps its store, so its resume records stay valid.
     (tmp_path / "runs" / "old").mkdir(parents=True)
     (tmp_path / "runs" / "old" / "mlflow.db").write_bytes(b"")

@@ -35,7 +35,8 @@ from marepo.datasets import discovery, dsac, mapfree
 from marepo.datasets.names import name_problem
 from marepo.datasets.scene import DatasetError, Frame, ListedFiles, Problem, Scan, Scene, SceneFiles, load_depth
 
-__all__ = ["DatasetError", "Frame", "ListedFiles", "Problem", "Scan", "Scene", "SceneFiles", "LAYOUTS", "detect_layout", "discover_local",
+__all__ = ["DatasetError", "Frame", "ListedFiles", "Problem", "Scan", "Scene", "SceneFiles",
+           "LAYOUTS", "detect_layout", "discover_local",
            "list_scenes", "load_depth", "local_names", "parse_scene", "read_scene"]
 
 LAYOUTS = {"mapfree": mapfree, "dsac": dsac}

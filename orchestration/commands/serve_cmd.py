@@ -42,7 +42,7 @@ def register(subparsers) -> None:
     mlflow.set_defaults(func=_serve_mlflow)
 
 
-def _wait_for_interrupt(service) -> int:
+def wait_for_interrupt(service) -> int:
     """Block until Ctrl-C/SIGTERM (returns 0) or until the service dies on its own (returns 1)."""
     stop = threading.Event()
     previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())
@@ -75,7 +75,7 @@ def _serve_s3(args) -> int:
         note = "" if args.keep_credentials else _SECRET_NOTE
         print(f"\nthen use --storage s3://{server.bucket}/runs (or run.storage). {note}")
         print("Ctrl-C stops the server.", flush=True)
-        code = _wait_for_interrupt(server)
+        code = wait_for_interrupt(server)
     print("stopped.")
     return code
 
@@ -88,6 +88,6 @@ def _serve_mlflow(args) -> int:
         print(f"MLflow at {server.tracking_uri} (UI and API). In another shell:\n")
         print(f"export MLFLOW_TRACKING_URI={server.tracking_uri}")
         print(f"\nor pass --mlflow-uri {server.tracking_uri}. Ctrl-C stops the server.", flush=True)
-        code = _wait_for_interrupt(server)
+        code = wait_for_interrupt(server)
     print("stopped.")
     return code
