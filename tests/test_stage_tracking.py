@@ -17,6 +17,7 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from browser import Browser
+from mlflow_pages import SHOTS as SHOT_NAMES, capture_pages
 from conftest import SESSION_DIR
 from orchestration.cli import main
 from orchestration.pipeline import run_pipeline
@@ -135,42 +136,13 @@ def _artifacts(mlc: MlflowClient, run_id: str, path: str | None = None) -> set[s
 
 
 def test_mlflow_ui_shows_every_stage_run_the_training_curves_and_plots(tracked, tmp_path):
+    """The pages docs/tracking.md shows (tests/mlflow_pages.py; scripts/mlflow_screenshots.py makes the
+    docs' copies), on the server `marepo ui` starts: the store and its artifact folder."""
     mlc = tracked.mlc
-    parent = mlc.get_run(tracked.first.mlflow_run_id)
-    exp = parent.info.experiment_id
-    runs = {stage: r[0] for stage, r in _stage_runs(mlc, parent.info.run_id).items()}
-    train_id = runs["train"].info.run_id
-    names = [parent.info.run_name, *(runs[s].info.run_name for s in STAGES)]
-    # What the run prints: `mlflow ui --backend-store-uri <store>`; the same server, started as a service.
     with MlflowServer(tracked.first.tracking_uri, str(tracked.root / "mlartifacts"), log_dir=tmp_path) as server, \
             Browser(tmp_path / "chromium-profile") as page:
-        page.goto(f"{server.tracking_uri}/#/experiments/{exp}/runs")
-        page.wait_for_text(["pipeline:demo"], timeout_s=120)
-        _expand_child_runs(page)
-        page.wait_for_text(names, timeout_s=60)
-        page.screenshot(SHOTS / "experiment-runs.png")
-
-        page.goto(f"{server.tracking_uri}/#/experiments/{exp}/runs/{train_id}/model-metrics")
-        page.wait_for_text(["train_loss", "samples_per_s"], timeout_s=90)
-        page.wait_for("document.querySelectorAll('.js-plotly-plot').length >= 3", timeout_s=90, what="metric charts")
-        _close_assistant(page)
-        page.screenshot(SHOTS / "train-metrics.png")
-        # The validation curves (charts render as they scroll into view: filter to them instead).
-        _search_charts(page, "val_")
-        page.wait_for_text(["val_median_t_m", "val_median_r_deg"], timeout_s=60)
-        page.wait_for("document.querySelectorAll('.js-plotly-plot').length >= 2", timeout_s=60, what="validation charts")
-        page.screenshot(SHOTS / "train-validation.png")
-
-        for run_id, artifact, shot in ((train_id, "plots/curves.png", "train-curves.png"),
-                                       (train_id, "plots/error_cdf.png", "train-error-cdf.png"),
-                                       (runs["map"].info.run_id, "quality/histograms.png", "map-quality.png")):
-            page.goto("about:blank")  # a fresh load: the app ignores a hash change to another artifact
-            page.goto(f"{server.tracking_uri}/#/experiments/{exp}/runs/{run_id}/artifacts/{artifact}")
-            # The artifact view names the file and shows it as an image fetched into a blob.
-            page.wait_for(f"document.body.innerText.includes({json.dumps(artifact)}) && Array.from(document.images)"
-                          ".some(i => i.src.startsWith('blob:') && i.complete && i.naturalWidth > 100)",
-                          timeout_s=90, what=f"the image {artifact}")
-            page.screenshot(SHOTS / shot)
+        shots = capture_pages(page, server.tracking_uri, mlc, tracked.first.mlflow_run_id, SHOTS)
+    assert sorted(shots) == sorted(SHOT_NAMES) and all(path.stat().st_size > 10_000 for path in shots.values())
 
 
 def test_a_rerun_redoes_deleted_train_finetune_and_evaluate_outputs_and_registry_entry(tracked, tmp_path, capsys):
@@ -216,24 +188,3 @@ def test_a_rerun_redoes_deleted_train_finetune_and_evaluate_outputs_and_registry
     assert main(["verify", storage.uri_of("")]) == 0
 
 
-def _expand_child_runs(page) -> None:
-    """The runs table nests the stage runs under the pipeline's run, collapsed: open the group (the
-    run-name cell's button) and close the assistant panel that covers a third of the page."""
-    page.evaluate("""(() => {
-        document.querySelectorAll('button[data-component-id*="runnamecellrenderer"]').forEach(b => b.click());
-        document.querySelectorAll('button[aria-label="Close"]').forEach(b => b.click());
-    })()""")
-
-
-def _close_assistant(page) -> None:
-    page.evaluate("document.querySelectorAll('button[aria-label=\"Close\"]').forEach(b => b.click())")
-
-
-def _search_charts(page, text: str) -> None:
-    """Type into the run page's "Search metric charts" box (a React input: set the value natively)."""
-    page.evaluate("""(() => {
-        const input = document.querySelector('input[placeholder*="Search metric"]');
-        const setter = Object.getOwnPropertyDescriptor(HTMLInputElement.prototype, 'value').set;
-        setter.call(input, %s);
-        input.dispatchEvent(new Event('input', {bubbles: true}));
-    })()""" % json.dumps(text))
