@@ -88,8 +88,8 @@ _artifact_repository_registry.register(PROXIED_ARTIFACTS.removesuffix(":/"), _ar
 # in the browser, is the GenAI one: a "Send your first trace" home page, runs under "Evaluations"); a
 # sort key other than the start time (here the run name) shows the stage runs as rows of their own,
 # not folded under the pipeline's run.
-RUNS_PAGE_QUERY = urlencode({"workflowType": "machine_learning", "orderByKey": "tags.`mlflow.runName`",
-                             "orderByAsc": "true"})
+TRAINING_VIEW_QUERY = "workflowType=machine_learning"  # also for a run's own pages
+RUNS_PAGE_QUERY = TRAINING_VIEW_QUERY + "&" + urlencode({"orderByKey": "tags.`mlflow.runName`", "orderByAsc": "true"})
 
 
 def runs_page_url(server_url: str, experiment_id: str) -> str:

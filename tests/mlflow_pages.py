@@ -8,7 +8,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from orchestration.tracking import STAGE_TAG, runs_page_url
+from orchestration.tracking import STAGE_TAG, TRAINING_VIEW_QUERY, runs_page_url
 
 # docs/img/ names of the captures.
 SHOTS = ("experiment-runs", "train-metrics", "train-validation", "train-error-cdf", "map-quality")
@@ -51,10 +51,11 @@ def capture_pages(page, server_url: str, mlc, parent_run_id: str, out_dir: Path)
     close_assistant(page)
     shots["experiment-runs"] = page.screenshot(out_dir / "experiment-runs.png")
 
-    page.goto(f"{server_url}/#/experiments/{exp}/runs/{train_id}/model-metrics")
+    page.goto(f"{server_url}/#/experiments/{exp}/runs/{train_id}/model-metrics?{TRAINING_VIEW_QUERY}")
     page.wait_for_text(["train_loss", "samples_per_s"], timeout_s=90)
     page.wait_for("document.querySelectorAll('.js-plotly-plot').length >= 3", timeout_s=90, what="metric charts")
     close_assistant(page)
+    assert "Evaluation runs" not in page.text(), "the run page is in MLflow's GenAI view"
     shots["train-metrics"] = page.screenshot(out_dir / "train-metrics.png")
     # The validation curves (charts render as they scroll into view: filter to them instead).
     search_charts(page, "val_")
@@ -65,7 +66,7 @@ def capture_pages(page, server_url: str, mlc, parent_run_id: str, out_dir: Path)
     for run_id, artifact, shot in ((train_id, "plots/error_cdf.png", "train-error-cdf"),
                                    (runs["map"].info.run_id, "quality/histograms.png", "map-quality")):
         page.goto("about:blank")  # a fresh load: the app ignores a hash change to another artifact
-        page.goto(f"{server_url}/#/experiments/{exp}/runs/{run_id}/artifacts/{artifact}")
+        page.goto(f"{server_url}/#/experiments/{exp}/runs/{run_id}/artifacts/{artifact}?{TRAINING_VIEW_QUERY}")
         # The artifact view names the file and shows it as an image fetched into a blob.
         page.wait_for(f"document.body.innerText.includes({json.dumps(artifact)}) && Array.from(document.images)"
                       ".some(i => i.src.startsWith('blob:') && i.complete && i.naturalWidth > 100)",
