@@ -15,7 +15,8 @@ from marepo.logs import setup_logging
 from orchestration import console
 from orchestration.cli_args import HelpFormatter, UserError
 from orchestration.commands import (config_cmd, datasets_cmd, jobs_cmd, localize_cmd, mapfree_cmd, preflight_cmd,
-                                    pretrain_cmd, run_cmd, serve_cmd, status_cmd, submit_cmd, synth_cmd, verify_cmd)
+                                    pretrain_cmd, run_cmd, serve_cmd, status_cmd, submit_cmd, synth_cmd, ui_cmd,
+                                    verify_cmd)
 
 VERBOSE_FLAGS = ("-v", "--verbose")
 VERBOSE_HELP = ("also show Ray's and MLflow's own output: Ray worker, task and Ray Train lines, MLflow's "
@@ -23,7 +24,7 @@ VERBOSE_HELP = ("also show Ray's and MLflow's own output: Ray worker, task and R
 
 # Order is the order shown by `marepo --help`.
 COMMAND_MODULES = (config_cmd, synth_cmd, datasets_cmd, pretrain_cmd, preflight_cmd, run_cmd, submit_cmd, jobs_cmd,
-                   status_cmd, verify_cmd, serve_cmd, localize_cmd, mapfree_cmd)
+                   status_cmd, verify_cmd, serve_cmd, ui_cmd, localize_cmd, mapfree_cmd)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -53,6 +54,19 @@ def main(argv: list[str] | None = None) -> int:
     except (UserError, ConfigError) as exc:  # one place turns a user's mistake into a clear message and exit code 2
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except Exception as exc:  # noqa: BLE001 - only S3 credential and endpoint errors are the user's to fix
+        if (message := _s3_error(exc)) is None:
+            raise
+        print(f"error: {message}", file=sys.stderr)
+        return 2
+
+
+def _s3_error(exc: Exception) -> str | None:
+    """The message for an S3 client error the user fixes by setting ``AWS_*`` variables (None: another error)."""
+    if "botocore" not in type(exc).__module__:
+        return None
+    from pipelines.store.storage import describe_error, s3_hint  # only on an S3 error: it loads pyarrow
+    return describe_error(exc) if s3_hint(exc) else None
 
 
 if __name__ == "__main__":

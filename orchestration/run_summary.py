@@ -8,7 +8,8 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from orchestration.tracking import shown_uri
+from orchestration.runtime import local_artifact_root
+from orchestration.tracking import runs_page_url, shown_uri
 
 
 @dataclass
@@ -23,6 +24,9 @@ class StageOutcome:
     failures: list[str] = field(default_factory=list)
     # unit key -> retries Ray needed (a worker died or the unit raised), from the stage's _SUCCESS
     retried: dict[str, int] = field(default_factory=dict)
+    # Units finished in this invocation (new completion markers or _SUCCESS): an incomplete or failed
+    # stage that mapped some heads before quarantining others still ran.
+    worked: bool = False
 
 
 @dataclass
@@ -37,10 +41,13 @@ class PipelineResult:
     dashboard_url: str
     eval_table: str
     ray_started: bool = True  # False: map, generate and train were skipped as done (no Ray needed)
+    experiment_id: str = ""
 
     @property
     def ran(self) -> list[str]:
-        return [o.stage for o in self.outcomes if o.status == "ran"]
+        """Stages that did work in this invocation; one that left units undone says so."""
+        return [o.stage if o.status == "ran" else f"{o.stage} ({o.status})" for o in self.outcomes
+                if o.status == "ran" or (o.worked and o.status in ("incomplete", "failed"))]
 
     @property
     def skipped(self) -> list[str]:
@@ -64,7 +71,7 @@ class PipelineResult:
             lines += ["", self.eval_table.rstrip()]
         lines.append("")
         lines.append(f"MLflow: experiment '{self.experiment}', pipeline run {self.mlflow_run_id}; "
-                     + mlflow_open_hint(self.tracking_uri))
+                     + mlflow_open_hint(self.tracking_uri, self.experiment_id))
         if not self.ray_started:
             lines.append("Ray: not started (no stage that runs on Ray had work)")
         else:
@@ -120,14 +127,19 @@ def next_steps(outcomes: list[StageOutcome], run_name: str) -> list[str]:
     return lines
 
 
-def mlflow_open_hint(tracking_uri: str) -> str:
+def mlflow_open_hint(tracking_uri: str, experiment_id: str = "") -> str:
+    """How to see the runs: a server's runs page, or ``marepo ui`` on the folder of a local store."""
     if tracking_uri.startswith(("http://", "https://")):
-        return f"open {shown_uri(tracking_uri)}"
-    return f"view with: {mlflow_command()} ui --backend-store-uri {tracking_uri} --host 127.0.0.1"
+        server = shown_uri(tracking_uri)
+        return f"open {runs_page_url(server, experiment_id) if experiment_id else server}"
+    root = local_artifact_root(tracking_uri)
+    if root is None:
+        return f"tracking store {shown_uri(tracking_uri)}"
+    return f"view with: {marepo_command()} ui {root.parent}"
 
 
-def mlflow_command() -> str:
-    """The ``mlflow`` executable beside this Python (a venv's ``.venv/bin/mlflow`` works without activating
-    the venv), else plain ``mlflow``."""
-    beside = Path(sys.executable).parent / "mlflow"
-    return str(beside) if beside.is_file() and os.access(beside, os.X_OK) else "mlflow"
+def marepo_command() -> str:
+    """The ``marepo`` executable beside this Python (a venv's ``.venv/bin/marepo`` works without activating
+    the venv), else plain ``marepo``."""
+    beside = Path(sys.executable).parent / "marepo"
+    return str(beside) if beside.is_file() and os.access(beside, os.X_OK) else "marepo"
