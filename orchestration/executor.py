@@ -22,7 +22,9 @@ from dataclasses import dataclass, field
 import ray
 
 from marepo.logs import Progress
+from orchestration.autoscaler import autoscaler_word
 from orchestration.runtime import forward_s3_env, init_ray
+from orchestration.schedule_wait import ScheduleWatch
 from pipelines.stages import generate, map_stage
 from pipelines.store import faults, markers
 from pipelines.store.dataset_source import RunDatasets
@@ -35,6 +37,11 @@ log = logging.getLogger(__name__)
 
 class StageFailed(RuntimeError):
     """Some units of a stage failed after their retries (their records are under ``_failures/``)."""
+
+
+class StageUnschedulable(StageFailed):
+    """No unit of a stage started within ``ray.schedule_timeout_s``: the cluster cannot (or did not) give
+    them a node. Finished units are kept; a rerun continues."""
 
 
 class AllQuarantined(StageFailed):
@@ -101,12 +108,31 @@ def _first_attempts(storage, stage: str, pending: list[Unit]) -> dict[str, int]:
             for unit in pending}
 
 
+def request_shown(stage: StageDef) -> str:
+    """What one unit of ``stage`` asks Ray for, e.g. ``1 CPU, 1 marepo_map``."""
+    asked = {"CPU": stage.num_cpus, "GPU": stage.num_gpus, **(stage.resources or {})}
+    return ", ".join(f"{v:g} {k}" for k, v in asked.items() if v) or "nothing"
+
+
+def describe_cluster(autoscaling_config: str = "") -> tuple[str, str]:
+    """``(node types, what the autoscaler says)`` of the connected cluster, for a stage that waits."""
+    from orchestration.preflight import cluster_node_types, shape  # preflight plans stages: imported late
+    try:
+        nodes, _ = cluster_node_types(autoscaling_config)
+        shown = "; ".join(shape(n) for n in nodes) or "none"
+    except Exception as exc:  # noqa: BLE001 - the message of a failing stage must still be written
+        shown = f"unknown ({exc})"
+    return shown, autoscaler_word(ray.get_runtime_context().gcs_address)
+
+
 def run_stage(stage: StageDef, units: list[Unit], storage, force: bool = False, verify: str = "size",
-              runtime_env: dict | None = None) -> StageReport:
+              runtime_env: dict | None = None, schedule_timeout_s: float = 900.0,
+              autoscaling_config: str = "") -> StageReport:
     """Run ``units`` of ``stage`` on the connected Ray cluster; returns what happened.
 
     Raises :class:`pipelines.store.markers.FingerprintMismatch` (before running anything) when finished
-    units were made from different inputs, unless ``force``.
+    units were made from different inputs, unless ``force``, and :class:`StageUnschedulable` when the
+    units in flight wait ``schedule_timeout_s`` with none started (:mod:`orchestration.schedule_wait`).
     """
     report = StageReport(stage.name)
     pending: list[Unit] = []
@@ -139,10 +165,33 @@ def run_stage(stage: StageDef, units: list[Unit], storage, force: bool = False, 
     t0 = time.monotonic()
     first_attempt = _first_attempts(storage, stage.name, pending)
     inflight = {task.remote(stage, unit, storage): unit for unit in pending}
-    with Progress(f"{stage.name} units", total=len(units), logger=log, initial=len(report.skipped)) as bar:
+    watch = ScheduleWatch(storage, stage.name, request_shown(stage), schedule_timeout_s, first_attempt,
+                          lambda: describe_cluster(autoscaling_config))
+    try:
+        _await_units(stage, storage, report, inflight, first_attempt, watch, len(units))
+    finally:
+        watch.clear()
+    report.seconds = time.monotonic() - t0
+    log.info("%s", report.summary())
+    return report
+
+
+def _await_units(stage: StageDef, storage, report: StageReport, inflight: dict, first_attempt: dict[str, int],
+                 watch: ScheduleWatch, total: int) -> None:
+    """Collect every in-flight unit's outcome into ``report``; the units still waiting are cancelled
+    when ``watch`` finds the wait overdue (:class:`StageUnschedulable`)."""
+    with Progress(f"{stage.name} units", total=total, logger=log, initial=len(report.skipped)) as bar:
         while inflight:
-            ready, _ = ray.wait(list(inflight), num_returns=1)
+            ready, _ = ray.wait(list(inflight), num_returns=1, timeout=watch.poll_s)
+            if not ready:
+                message = watch.overdue({unit.key for unit in inflight.values()})
+                if message:
+                    for ref in inflight:
+                        ray.cancel(ref)
+                    raise StageUnschedulable(message)
+                continue
             unit = inflight.pop(ready[0])
+            watch.progress()
             try:
                 result = ray.get(ready[0])
             except Exception as exc:  # the task failed after all its retries
@@ -164,9 +213,6 @@ def run_stage(stage: StageDef, units: list[Unit], storage, force: bool = False, 
                     report.rows += result["rows"]
                     report.bytes += result["bytes"]
             bar.update()
-    report.seconds = time.monotonic() - t0
-    log.info("%s", report.summary())
-    return report
 
 
 # --- the dataset stages ------------------------------------------------------------------------------
@@ -223,7 +269,9 @@ def run_map(cfg, force: bool = False, on_report: OnReport = None) -> str:
         encoder_sha = map_stage.ensure_run_encoder(cfg, storage, force)
         units = map_stage.plan(cfg, train, evals, encoder_sha, source)
         report = run_stage(map_stage.stage_def(cfg), units, storage, force=force,
-                           verify=cfg.map.verify, runtime_env=_task_runtime_env())
+                           verify=cfg.map.verify, runtime_env=_task_runtime_env(),
+                           schedule_timeout_s=cfg.ray.schedule_timeout_s,
+                           autoscaling_config=cfg.ray.autoscaling_config)
         _finish(storage, map_stage.STAGE, units, report, "heads", on_report)
         return storage.uri_of("heads")
 
@@ -254,7 +302,8 @@ def run_generate(cfg, force: bool = False, on_report: OnReport = None) -> str:
         train, _ = resolve_scenes(cfg.run, source)
         units = generate.plan(cfg, storage, train, finished_map_markers(cfg, storage, source), source)
         report = run_stage(generate.stage_def(cfg), units, storage, force=force, verify=cfg.generate.verify,
-                           runtime_env=_task_runtime_env())
+                           runtime_env=_task_runtime_env(), schedule_timeout_s=cfg.ray.schedule_timeout_s,
+                           autoscaling_config=cfg.ray.autoscaling_config)
         _finish(storage, generate.STAGE, units, report, "units of shards", on_report)
         return storage.uri_of("shards")
 
@@ -273,7 +322,8 @@ def run_generate_from_depth(cfg, force: bool = False) -> str:
         train, _ = resolve_scenes(cfg.run, source)
         units = generate.plan_depth(cfg, train, source)
         report = run_stage(generate.depth_stage_def(cfg), units, storage, force=force, verify=cfg.generate.verify,
-                           runtime_env=_task_runtime_env())
+                           runtime_env=_task_runtime_env(), schedule_timeout_s=cfg.ray.schedule_timeout_s,
+                           autoscaling_config=cfg.ray.autoscaling_config)
         _finish(storage, generate.STAGE, units, report, "units of shards")
         return storage.uri_of("shards")
 

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 
 import requests
 
+from orchestration.autoscaler import AutoscalingConfigError, NodeType, autoscaler_node_types
 from orchestration.runtime import RayTokenMissing, TRACKING_URI_ENV, init_ray
 from pipelines.config import PipelineConfig
 from pipelines.store import markers
@@ -44,15 +45,6 @@ class StageRequest:
         many = f"{self.bundles} workers x " if self.bundles > 1 else ""
         where = " on one node" if self.one_node else ""
         return f"{many}{res}{where}"
-
-
-@dataclass(frozen=True)
-class NodeType:
-    """A node shape Ray can place work on: ``count`` nodes (-1: unbounded) with ``resources`` each."""
-
-    name: str
-    resources: dict[str, float]
-    count: int = 1
 
 
 @dataclass
@@ -99,7 +91,7 @@ def slots(req: StageRequest, node: NodeType) -> int:
     return min(counts) if counts else 0
 
 
-def _shape(node: NodeType) -> str:
+def shape(node: NodeType) -> str:
     shown = {k: v for k, v in sorted(node.resources.items())
              if not k.startswith("node:") and k not in ("memory", "object_store_memory")}
     return f"{node.name}: " + (", ".join(f"{v:g} {k}" for k, v in shown.items()) or "nothing")
@@ -109,7 +101,7 @@ def placement_problems(requests_: list[StageRequest], nodes: list[NodeType]) -> 
     """Each request that the node types cannot hold: a unit's bundles on one node where ``one_node``,
     else enough bundles over all nodes (a node group the autoscaler may launch counts ``count`` times)."""
     problems = []
-    shapes = "; ".join(_shape(n) for n in nodes) or "none"
+    shapes = "; ".join(shape(n) for n in nodes) or "none"
     for req in requests_:
         if req.one_node:
             ok = any(slots(req, n) >= req.bundles for n in nodes)
@@ -122,31 +114,39 @@ def placement_problems(requests_: list[StageRequest], nodes: list[NodeType]) -> 
 
 def local_node_types(cfg: PipelineConfig) -> list[NodeType]:
     """The one node of a local Ray that ``marepo run`` would start here."""
-    import torch  # loaded already by the config's sections
-    gpus = torch.cuda.device_count() if torch.cuda.is_available() else 0
     return [NodeType("this machine (local Ray)", {"CPU": float(cfg.ray.num_cpus or os.cpu_count() or 1),
-                                                  "GPU": float(gpus)})]
+                                                  "GPU": float(_driver_gpus())})]
 
 
-def cluster_node_types() -> list[NodeType]:
-    """Live nodes of the joined cluster and the node groups its autoscaler may launch."""
+def cluster_node_types(autoscaling_config: str = "") -> tuple[list[NodeType], str]:
+    """``(node types, where the autoscaler's came from)``: the live nodes of the joined cluster and the
+    node groups its autoscaler may launch, those at 0 nodes included (:mod:`orchestration.autoscaler`)."""
     import ray
-    from ray._private.state import state  # the autoscaler's node groups (no public API in Ray 2.61)
     types = []
     for node in ray.nodes():
         if node.get("Alive"):
             labels = node.get("Labels") or {}
             name = labels.get("ray.io/node-group") or node.get("NodeManagerAddress", "node")
             types.append(NodeType(f"live {name}", dict(node.get("Resources") or {})))
-    try:
-        config = state.get_cluster_config()
-    except Exception as exc:  # noqa: BLE001 - older GCS or no autoscaler: the live nodes are all there is
-        log.debug("no autoscaler node types: %s", exc)
-        config = None
-    for group in getattr(config, "node_group_configs", []) or []:
-        if group.max_count != 0:
-            types.append(NodeType(f"autoscaler {group.name}", dict(group.resources), group.max_count))
-    return types
+    groups, source = autoscaler_node_types(autoscaling_config)
+    return types + groups, source
+
+
+def driver_device_problems(cfg: PipelineConfig, nodes: list[NodeType], driver_gpus: int) -> list[str]:
+    """``device: auto`` of a stage that runs in the driver picks the driver's node's GPU, else its CPU: on a
+    driver without one while the cluster's node types have GPUs, that is a silent CPU run of a GPU stage."""
+    with_gpus = [f"{n.name}: {n.resources['GPU']:g} GPU" for n in nodes if n.resources.get("GPU", 0) > 0]
+    if driver_gpus or not with_gpus:
+        return []
+    return [f"{stage}.device: auto would run {stage} on the CPU: the driver's node has no GPU while the "
+            f"cluster's node types have GPUs ({'; '.join(with_gpus)}); run the driver on a GPU node, or accept "
+            f"the CPU with --set {stage}.device=cpu"
+            for stage in DRIVER_STAGES if getattr(cfg, stage).device == "auto"]
+
+
+def _driver_gpus() -> int:
+    import torch  # loaded already by the config's sections
+    return torch.cuda.device_count() if torch.cuda.is_available() else 0
 
 
 def check_mlflow(cfg: PipelineConfig) -> tuple[list[str], str]:
@@ -219,7 +219,13 @@ def preflight(cfg: PipelineConfig, stages, *, local_paths: bool = True, cluster:
         except RayTokenMissing as exc:
             report.problems.append(str(exc))
             return report
-        nodes = cluster_node_types()
+        try:
+            nodes, source = cluster_node_types(cfg.ray.autoscaling_config)
+        except AutoscalingConfigError as exc:
+            report.problems.append(str(exc))
+            return report
+        report.plan.append(f"autoscaler node groups: {source}")
+        report.problems += driver_device_problems(cfg, nodes, _driver_gpus())
     else:
         nodes = local_node_types(cfg)
     requests_ = stage_requests(cfg, len(report.inputs.train_scenes), len(report.inputs.eval_scenes), stages)

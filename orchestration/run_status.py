@@ -9,6 +9,7 @@ import time
 import yaml
 
 from marepo.config import ConfigError, to_dict
+from orchestration.schedule_wait import waiting_detail
 from pipelines.config import PipelineConfig, config_from_dict
 from pipelines.store import verify
 from pipelines.store.run_config import CONFIG_KEY, STAGE_FOLDER, STAGES, config_diff, train_prefix
@@ -47,6 +48,9 @@ def pipeline_status(cfg: PipelineConfig, run_storage) -> dict:
     stage of the pipeline that has no unit records, e.g. ``train``: done from its ``_SUCCESS``, progress
     and ETA from its checkpoints. Read-only: safe while a run or job is in progress."""
     report = run_status(cfg, run_storage)
+    if report["driver"] is not None and not driver_gone(report["driver"]):
+        for st in report["stages"]:  # a stage whose units wait for nodes says so while its driver lives
+            st["detail"] = waiting_detail(run_storage, st["stage"]) or st.get("detail", "")
     present = {st["stage"] for st in report["stages"]}
     report["stages"] += [_whole_stage_status(cfg, run_storage, s, report["driver"]) for s in STAGES
                          if s not in present]

@@ -362,11 +362,13 @@ class RayHead(_Service):
     For a multi-node cluster on one machine give ``node_ip`` another loopback address (127.0.0.2, ...):
     Ray then runs in cluster mode (``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=1``, which would rewrite
     127.0.0.1 to the routable address) and :class:`RayWorkerNode` processes can join it.
-    ``extra_args`` go to ``ray start`` (e.g. ``--num-gpus=0``), ``extra_env`` to its environment."""
+    ``extra_args`` go to ``ray start`` (e.g. ``--num-gpus=0``), ``extra_env`` to its environment;
+    ``gcs_port``: the GCS port, where it must be known before the start (e.g. for an autoscaler config
+    that names it), else one is chosen free."""
 
     def __init__(self, temp_dir: str | os.PathLike, num_cpus: int = 2, auth_token_path: str | os.PathLike | None = None,
                  start_timeout_s: float = 120.0, node_ip: str = LOOPBACK, extra_args: list[str] = (),
-                 extra_env: dict[str, str] | None = None):
+                 extra_env: dict[str, str] | None = None, gcs_port: int | None = None):
         # Ray puts unix sockets under temp_dir; keep it short (AF_UNIX paths are limited to 107 bytes).
         self.temp_dir = Path(temp_dir).resolve()
         self.num_cpus = num_cpus
@@ -374,7 +376,7 @@ class RayHead(_Service):
         self.start_timeout_s = start_timeout_s
         self.node_ip = node_ip
         self.extra_args, self.extra_env = list(extra_args), dict(extra_env or {})
-        self.gcs_port: int | None = None
+        self.gcs_port: int | None = gcs_port
         self.dashboard_port: int | None = None
         self._process = ManagedProcess("ray head", self.temp_dir / "ray-head.log")
 
@@ -408,6 +410,8 @@ class RayHead(_Service):
                  "dashboard-agent-listen-port", "dashboard-agent-grpc-port", "runtime-env-agent-port",
                  "metrics-export-port"]
         chosen = free_ports(len(names) + 2)
+        if self.gcs_port:
+            chosen[0] = self.gcs_port
         ports = dict(zip(names, chosen))
         # Ray's own metric ports are fixed (44217, 44227) unless set through the environment; a second
         # cluster on the same host (a test session's local Ray, a user's) would otherwise collide there.

@@ -109,6 +109,11 @@ class RayConfig:
     num_cpus: int = 0  # 0 = all cores of this machine (local Ray only)
     include_dashboard: bool = False
     object_store_memory_mb: int = 0  # 0 = Ray's default
+    # The autoscaler's config (launcher YAML/JSON or a KubeRay RayCluster manifest) for preflight to see the
+    # node groups at 0 nodes; empty = found on the cluster (orchestration.autoscaler).
+    autoscaling_config: str = ""
+    # A stage whose units all wait this long without one starting fails (sized for a cloud node's start).
+    schedule_timeout_s: float = 900.0
 
 
 @dataclass

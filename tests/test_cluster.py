@@ -60,6 +60,9 @@ CLUSTER_OVERRIDES = [
     # The tiny world in place of Map-free: its scenes (not the paper's 460 and its 7-Scenes/Wayspots
     # evaluation datasets), its frames as stored (what the demo encoder was pretrained on).
     "run.train_scenes=[]", "run.eval_datasets=[]", "train.val_scenes=[]", "preprocess.orientation=native",
+    # The driver (on the head, no GPU) runs finetune and evaluate: on its CPU, said so (preflight refuses
+    # `auto` there while the workers have GPUs).
+    "finetune.device=cpu", "evaluate.device=cpu",
 ]
 # The generate unit held (SIGSTOP after its first shard) until its node's raylet is killed.
 HELD_UNIT = "generate/s00000.orig"

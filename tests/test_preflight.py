@@ -106,7 +106,7 @@ def test_placement_by_node_type():
 
 def test_placement_on_a_live_cluster(ray_cluster):
     """The session's local Ray (2 CPUs, no GPU): a request of 3 CPUs per map unit cannot be placed."""
-    nodes = cluster_node_types()
+    nodes, _ = cluster_node_types()
     assert nodes and all(n.resources.get("CPU") == 2 for n in nodes)
     cfg = load_config("demo", ["map.num_cpus=3"])
     problems = placement_problems(stage_requests(cfg, 1, 1, ("map", "generate")), nodes)
