@@ -132,16 +132,18 @@ def cluster_node_types(autoscaling_config: str = "") -> tuple[list[NodeType], st
     return types + groups, source
 
 
-def driver_device_problems(cfg: PipelineConfig, nodes: list[NodeType], driver_gpus: int) -> list[str]:
-    """``device: auto`` of a stage that runs in the driver picks the driver's node's GPU, else its CPU: on a
-    driver without one while the cluster's node types have GPUs, that is a silent CPU run of a GPU stage."""
+def driver_device_problems(cfg: PipelineConfig, nodes: list[NodeType], driver_gpus: int,
+                           stages=DRIVER_STAGES) -> list[str]:
+    """``device: auto`` of a stage in ``stages`` that runs in the driver picks the driver's node's GPU, else
+    its CPU: on a driver without one while the cluster's node types have GPUs, a silent CPU run of a GPU
+    stage."""
     with_gpus = [f"{n.name}: {n.resources['GPU']:g} GPU" for n in nodes if n.resources.get("GPU", 0) > 0]
     if driver_gpus or not with_gpus:
         return []
     return [f"{stage}.device: auto would run {stage} on the CPU: the driver's node has no GPU while the "
             f"cluster's node types have GPUs ({'; '.join(with_gpus)}); run the driver on a GPU node, or accept "
             f"the CPU with --set {stage}.device=cpu"
-            for stage in DRIVER_STAGES if getattr(cfg, stage).device == "auto"]
+            for stage in DRIVER_STAGES if stage in stages and getattr(cfg, stage).device == "auto"]
 
 
 def _driver_gpus() -> int:
@@ -225,7 +227,7 @@ def preflight(cfg: PipelineConfig, stages, *, local_paths: bool = True, cluster:
             report.problems.append(str(exc))
             return report
         report.plan.append(f"autoscaler node groups: {source}")
-        report.problems += driver_device_problems(cfg, nodes, _driver_gpus())
+        report.problems += driver_device_problems(cfg, nodes, _driver_gpus(), stages)
     else:
         nodes = local_node_types(cfg)
     requests_ = stage_requests(cfg, len(report.inputs.train_scenes), len(report.inputs.eval_scenes), stages)

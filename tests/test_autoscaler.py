@@ -72,6 +72,7 @@ def test_device_auto_in_the_driver_is_refused_where_only_workers_have_gpus():
     assert "--set finetune.device=cpu" in problems[0] and "autoscaler train-workers: 8 GPU" in problems[0]
     assert driver_device_problems(cfg, [HEAD, *groups], driver_gpus=1) == []  # a driver on a GPU node
     assert driver_device_problems(cfg, [HEAD], driver_gpus=0) == []  # no GPU anywhere: the CPU is the plan
+    assert driver_device_problems(cfg, [HEAD, *groups], 0, stages=("map",)) == []  # neither stage runs
     cfg.finetune.device = cfg.evaluate.device = "cpu"  # accepted
     assert driver_device_problems(cfg, [HEAD, *groups], driver_gpus=0) == []
 
