@@ -61,7 +61,8 @@ class ScheduleWatch:
     def overdue(self, inflight_keys: set[str]) -> str | None:
         """Called each poll without a finished unit: the failure message once the units have waited past
         the timeout with none of them started, else None (the wait record kept up to date)."""
-        self._refresh_started(inflight_keys)
+        if not self._started & inflight_keys:  # a unit known to run is still running: no need to look
+            self._refresh_started(inflight_keys)
         if self._started & inflight_keys:
             self.progress()
             return None
