@@ -37,7 +37,7 @@ class _FakeRay:
         self.calls[ref] = (stage, unit, storage)
         return ref
 
-    def wait(self, refs, num_returns):
+    def wait(self, refs, num_returns, timeout=None):
         self.scanned += len(refs)
         oldest = min(refs)
         return [oldest], [r for r in refs if r != oldest]
