@@ -315,7 +315,9 @@ def test_registered_regressor_has_a_signature_aliases_and_localizes_by_alias(wor
     assert mlc.get_model_version(name, first).tags["marepo.run"] == "e"
 
     # Signature and input example in the registry; the model loads (no pickled objects) and agrees
-    # with the checkpoint it wraps.
+    # with the checkpoint it wraps. The version's artifacts are at an ``mlflow-artifacts:`` location,
+    # resolved against the tracking URI in effect, as MLflow resolves them.
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", world.tracking_uri)
     model = mlflow.pyfunc.load_model(mlc.get_model_version_download_uri(name, first))
     inputs = [spec.name for spec in model.metadata.get_input_schema().inputs]
     assert inputs == ["sc_b3hw", "K_b33", "mask_b1hw", "map_mean_b3"]

@@ -118,13 +118,15 @@ class ShardCache:
                                      "the object changed or was damaged on storage after generate wrote it")
         tmp = self.root / f"{_TMP}{uuid.uuid4().hex}"
         tmp.write_bytes(data)
-        os.replace(tmp, self.path(sha256))
+        with self._locked():  # not while reserve() counts: its listing could miss the entry it renames
+            os.replace(tmp, self.path(sha256))
         with self._mutex:
             self.stats.fetched += 1
 
     def release(self, size: int) -> None:
         """Give back the room :meth:`reserve` held for a fetch, once it is stored or abandoned."""
-        with self._mutex:
+        # Under the lock, so that reserve() sees a stored entry either in its listing or still in flight.
+        with self._locked(), self._mutex:
             self._in_flight = max(0, self._in_flight - size)
 
     def used_bytes(self) -> int:
