@@ -3,7 +3,8 @@
 Quiet (the default): Ray workers' and actors' output (Ray Train's controller and workers, the map and
 generate tasks) stays in the Ray session's log files (``ray.init(log_to_driver=False)``,
 :func:`orchestration.runtime.init_ray`); a failing task or worker still reaches the console, as the
-exception Ray raises on the driver. MLflow logs only warnings and errors, prints no artifact download
+exception Ray raises on the driver. The Jobs client of ``marepo submit`` / ``marepo jobs`` shows only
+Ray's errors (:func:`quiet_ray_client`). MLflow logs only warnings and errors, prints no artifact download
 bars and its Python warnings are not shown. Verbose: all of them, as Ray and MLflow print them.
 
 Either way no ANSI colour codes go to a stream that is not a terminal (or with ``NO_COLOR`` set): Ray
@@ -66,6 +67,20 @@ def _hide_mlflow_warnings() -> None:
 
     showwarning.hides = folder  # type: ignore[attr-defined]
     warnings.showwarning = showwarning
+
+
+def quiet_ray_client() -> None:
+    """Unless verbose, Ray's client-side loggers (``ray.*`` in this process: the Jobs SDK's packaging
+    and upload notices such as "Directory '.git' is now ignored by default") show errors only; call
+    after ``import ray``, which configures them."""
+    if verbose():
+        return
+    ray_logger = logging.getLogger("ray")
+    ray_logger.setLevel(logging.ERROR)
+    # Some of them (the Jobs SDK's) set their own level INFO; their records reach the console through
+    # the handler Ray puts on the "ray" logger.
+    for handler in ray_logger.handlers:
+        handler.setLevel(logging.ERROR)
 
 
 def colour_allowed() -> bool:

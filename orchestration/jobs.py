@@ -10,11 +10,20 @@ Authentication: Ray 2.61 clusters use token auth by default. The Jobs SDK sends 
 ``RAY_AUTH_TOKEN``, the file named by ``RAY_AUTH_TOKEN_PATH`` or ``~/.ray/auth_token``;
 :func:`check_auth_token` fails early with instructions when none is there. The token is never put
 into the job's runtime env (the cluster already has it, and runtime envs are visible in the dashboard).
+
+Input paths (:func:`job_inputs`): the weights files the config names in the checkout's ``weights/``
+folder are uploaded with the working dir (an installed package's job uses the cluster's own installed
+copy); a relative local storage, dataset or other weights path is made absolute when the cluster shares
+this machine's filesystem (:func:`shares_filesystem`: every node of the cluster is at an address of
+this machine) and refused before anything is submitted otherwise.
 """
 
 from __future__ import annotations
 
 import asyncio
+import dataclasses
+import ipaddress
+import json
 import logging
 import os
 import re
@@ -26,22 +35,27 @@ from pathlib import Path
 from urllib.parse import urlparse
 
 from ray.job_submission import JobSubmissionClient
+from ray.util import get_node_ip_address
+from ray.util.state import list_nodes
 
-from marepo.ace.encoder import EncoderConfig
+from marepo.weights_path import INSTALLED_DATA, resolve_weights_path
 from orchestration import console
 from orchestration.ray_auth import auth_disabled, find_ray_token, missing_token_message
+from pipelines.store.input_checks import InputReport, check_encoder, check_regressor_init
 from pipelines.config import LEGACY_PRESET_FOLDER, PRESET_DIR, REPO_ROOT, PipelineConfig, preset_path
 from pipelines.store.run_config import config_fingerprint
 
 log = logging.getLogger(__name__)
 
-# Never uploaded with the working dir: data, model weights, run outputs, environments and caches
-# (.gitignore is honoured by Ray as well; these also cover checkouts without one). Weights are read
-# from a path the cluster shares, like the dataset (the image has them under /app/weights).
+# Never uploaded with the working dir: data, run outputs, environments and caches (.gitignore is
+# honoured by Ray as well; these also cover checkouts without one). Of weights/ only the files the
+# config names go (job_runtime_env): each is tens of MB, Ray's package limit is 512 MiB.
 WORKING_DIR_EXCLUDES: list[str] = [
-    ".git", ".venv", "data", "weights", "runs", "mlruns", "mlflow", "*.db", "bench_out", "__pycache__",
+    ".git", ".venv", "data", "/weights/*", "runs", "mlruns", "mlflow", "*.db", "bench_out", "__pycache__",
     ".pytest_cache", "*.egg-info",
 ]
+WEIGHTS_FOLDER = "weights"
+NODES_TIMEOUT_S = 15.0  # a head that has just started lists its own node a few seconds after its Jobs API answers
 # Non-secret settings forwarded when set on the submitting machine (credentials come from the
 # cluster's own environment / IAM role, or are forwarded explicitly with --env NAME).
 # The endpoint is not among them: the cluster may reach the store under another address than this
@@ -60,6 +74,18 @@ _SECRET_HINT = re.compile(r"SECRET|TOKEN|PASSWORD|SESSION|PRIVATE", re.IGNORECAS
 
 class JobsError(RuntimeError):
     """A submission or job query failed; the message says what to do."""
+
+
+@dataclass
+class JobInputs:
+    """How the config's local inputs reach the job (:func:`job_inputs`): ``overrides`` (``--set`` items
+    with the absolute paths) and ``storage`` go on the job's command line, ``uploaded`` are the
+    repository-relative weights files sent with the working dir."""
+
+    shared_filesystem: bool
+    storage: str
+    overrides: list[str] = field(default_factory=list)
+    uploaded: list[str] = field(default_factory=list)
 
 
 @dataclass
@@ -122,6 +148,7 @@ def client(address: str, probe_timeout_s: float = PROBE_TIMEOUT_S):
     auth token checked (it only matters for a cluster that is there)."""
     probe(address, probe_timeout_s)
     check_auth_token()
+    console.quiet_ray_client()
     try:
         return _retrying(lambda: JobSubmissionClient(address), f"cannot reach the Ray Jobs API at {address}")
     except JobsError:
@@ -164,15 +191,128 @@ def config_arg_for_cluster(config: str) -> str:
         "cluster cannot read it: pass a preset name with --set overrides instead")
 
 
-def _require_shared_path(kind: str, value: str) -> None:
-    # A relative local path would resolve inside the job's temporary working dir on the cluster.
-    if "://" in value:
-        return
-    if not Path(value).is_absolute():
-        raise JobsError(
-            f"{kind} {value!r} is a relative local path; on the cluster it would resolve inside the job's "
-            f"temporary working directory. Pass an s3:// URI or an absolute path the cluster shares "
-            f"(e.g. --set {kind}=/abs/path)")
+def is_local_path(value: str) -> bool:
+    """A path on some machine's filesystem (not an ``s3://``, ``file://`` or ``models:/`` URI, not empty)."""
+    return bool(value) and "://" not in value and not value.startswith("models:/")
+
+
+def _relative_path_problem(setting: str, value: str, flag: str) -> JobsError:
+    return JobsError(
+        f"{setting} {value!r} is a relative local path, and the cluster does not share this machine's "
+        f"filesystem (its nodes are at other addresses), so the job would look for it inside its temporary "
+        f"working directory. Pass an s3:// URI or an absolute path the cluster's nodes share: {flag}")
+
+
+def _is_relative_local(value: str) -> bool:
+    return is_local_path(value) and not Path(value).expanduser().is_absolute()
+
+
+def _absolute(value: str) -> str:
+    return str(Path(value).expanduser().absolute())
+
+
+def _weights_input(setting: str, value: str, shared: bool, inputs: JobInputs) -> str:
+    """The value of the weights setting ``setting`` for the job (see :func:`job_inputs`); a file to
+    upload is added to ``inputs.uploaded``."""
+    if not _is_relative_local(value):
+        return value  # a URI, or an absolute path: the cluster's own (checked by the job's preflight)
+    # A relative weights path resolves against the checkout (or the installed package's data folder),
+    # not against this directory: marepo.weights_path.
+    local = resolve_weights_path(value)
+    if is_source_checkout() and local.parent == REPO_ROOT / WEIGHTS_FOLDER:
+        inputs.uploaded.append(local.relative_to(REPO_ROOT).as_posix())
+        return value
+    if not is_source_checkout() and local.is_relative_to(INSTALLED_DATA):
+        return value  # the package's own weights: the cluster's installation has them
+    if shared:
+        return str(local)
+    raise _relative_path_problem(setting, value, f"--set {setting}=/abs/path.pt")
+
+
+def _shared_path(setting: str, value: str, shared: bool, flag: str) -> str:
+    """``value`` of a storage or dataset ``setting`` for the job (see :func:`job_inputs`)."""
+    if not _is_relative_local(value):
+        return value
+    if not shared:
+        raise _relative_path_problem(setting, value, flag)
+    return _absolute(value)
+
+
+def job_inputs(cfg: PipelineConfig, shared: bool) -> JobInputs:
+    """Every local input path of ``cfg`` as the job will see it, applied to ``cfg`` in place:
+
+    * ``run.storage``, ``run.dataset``, ``run.eval_datasets[].path``: URIs and absolute paths as given;
+      a relative path made absolute (against this directory, as ``marepo run`` reads it) when the cluster
+      shares this filesystem (``shared``), else a :class:`JobsError` naming the flag to use.
+    * ``encoder.path``, ``regressor.init``: a relative path to a file of the checkout's ``weights/`` is
+      uploaded with the job (an installed package's: the cluster's installation has it); another
+      relative one is made absolute or refused like the storage."""
+    run = cfg.run
+    run.storage = _shared_path("run.storage", run.storage, shared, "--storage s3://bucket/runs")
+    inputs = JobInputs(shared, run.storage)
+    if (dataset := _shared_path("run.dataset", run.dataset, shared, "--set run.dataset=s3://bucket/prefix")) != run.dataset:
+        run.dataset = dataset
+        inputs.overrides.append(f"run.dataset={dataset}")
+    if any(_is_relative_local(d.path) for d in run.eval_datasets):
+        for d in run.eval_datasets:
+            d.path = _shared_path(f"run.eval_datasets {d.name}: path", d.path, shared,
+                                  "--set 'run.eval_datasets=[{name: ..., path: s3://bucket/prefix, ...}]'")
+        inputs.overrides.append("run.eval_datasets=" + json.dumps([dataclasses.asdict(d) for d in run.eval_datasets]))
+    for setting, section, attribute in (("encoder.path", cfg.encoder, "path"), ("regressor.init", cfg.regressor, "init")):
+        value = getattr(section, attribute)
+        if (for_job := _weights_input(setting, value, shared, inputs)) != value:
+            setattr(section, attribute, for_job)
+            inputs.overrides.append(f"{setting}={for_job}")
+    return inputs
+
+
+def uploaded_weights_problems(cfg: PipelineConfig, inputs: JobInputs) -> list[str]:
+    """The checks the job's preflight makes of the weights uploaded with it (:func:`job_inputs`), made
+    here on the same files; for a cluster sharing this filesystem the whole preflight runs here instead."""
+    report = InputReport()
+    if inputs.shared_filesystem:
+        return []
+    uploaded = {REPO_ROOT / path for path in inputs.uploaded}
+    if resolve_weights_path(cfg.encoder.path) in uploaded:
+        check_encoder(cfg, report)
+    if cfg.regressor.init and resolve_weights_path(cfg.regressor.init) in uploaded:
+        check_regressor_init(cfg, report)
+    return report.problems
+
+
+def this_machines_addresses() -> set[str]:
+    """The addresses a Ray node on this machine can have: its name's addresses and the routable one
+    Ray picks (loopback addresses are tested apart, :func:`shares_filesystem`)."""
+    addresses = {get_node_ip_address()}
+    try:
+        addresses |= {info[4][0] for info in socket.getaddrinfo(socket.gethostname(), None)}
+    except OSError:
+        pass
+    return addresses
+
+
+def is_this_machine(ip: str, own: set[str]) -> bool:
+    try:
+        return ipaddress.ip_address(ip).is_loopback or ip in own
+    except ValueError:
+        return False
+
+
+def shares_filesystem(address: str, timeout_s: float = NODES_TIMEOUT_S) -> bool:
+    """Whether the cluster behind ``address`` runs on this machine: every live node's address is a
+    loopback address or one of this machine's (a head from ``marepo serve ray``, a ``ray start`` here).
+    The Jobs address alone cannot tell: a port-forward or an SSH tunnel to a remote head is at 127.0.0.1
+    too. A remote single-node cluster started with ``--node-ip-address 127.0.0.1`` behind a tunnel would
+    pass; give such a cluster s3:// or absolute paths."""
+    client(address)  # a clear error when nothing answers or the token is missing
+    deadline = time.monotonic() + timeout_s
+    while not (nodes := [n for n in _retrying(lambda: list_nodes(address=address), f"listing the nodes at {address}")
+                         if n.state == "ALIVE"]):
+        if time.monotonic() > deadline:
+            raise JobsError(f"the cluster at {address} lists no live node after {timeout_s:g} s")
+        time.sleep(0.5)
+    own = this_machines_addresses()
+    return all(is_this_machine(n.node_ip, own) for n in nodes)
 
 
 def build_entrypoint(config_arg: str, overrides: list[str], storage: str | None, mlflow_uri: str | None,
@@ -206,30 +346,33 @@ def forwarded_env(names: list[str]) -> dict[str, str]:
     return env
 
 
-def job_runtime_env(env_names: list[str]) -> dict:
+def job_runtime_env(env_names: list[str], uploaded: list[str] = ()) -> dict:
     """The submitted job's runtime env: the non-secret forwarded settings (credentials come from the
-    cluster's own environment) and, from a source checkout only, that checkout as the working dir; an
-    installed package uses the one installed on the cluster (never uploads site-packages)."""
+    cluster's own environment) and, from a source checkout only, that checkout as the working dir with
+    the ``uploaded`` weights files (repository-relative); an installed package uses the one installed
+    on the cluster (never uploads site-packages)."""
     # The job's driver calls init_ray, which forwards the S3 settings it finds in its environment; Ray
     # refuses two runtime envs naming the same variables unless told to merge them (the values agree).
     runtime_env: dict = {"env_vars": {**forwarded_env(env_names), "RAY_OVERRIDE_JOB_RUNTIME_ENV": "1"}}
     if is_source_checkout():
-        runtime_env.update(working_dir=str(REPO_ROOT), excludes=WORKING_DIR_EXCLUDES)
+        # gitignore-style patterns: "!/weights/x.pt" takes x.pt back out of "/weights/*".
+        runtime_env.update(working_dir=str(REPO_ROOT),
+                           excludes=[*WORKING_DIR_EXCLUDES, *(f"!/{path}" for path in uploaded)])
     return runtime_env
 
 
-def submit(address: str, cfg: PipelineConfig, config: str, overrides: list[str], *,
-           storage: str | None = None, mlflow_uri: str | None = None, env_names: list[str] = (),
-           python: str = "python") -> SubmitResult:
-    """Submit the pipeline for ``cfg`` (already resolved from ``config`` + ``overrides``) as a Ray Job."""
-    _require_shared_path("run.storage", cfg.run.storage)
-    _require_shared_path("run.dataset", cfg.run.dataset)
-    if cfg.encoder.path != EncoderConfig().path:  # the default ships with the package (image, wheel)
-        _require_shared_path("encoder.path", cfg.encoder.path)
+def check_tracking(cfg: PipelineConfig) -> None:
     if "://" in cfg.run.storage and not cfg.mlflow.tracking_uri:
         raise JobsError("run.storage is an object store, so the default SQLite MLflow store would be created "
                         "inside the job's temporary directory and lost: pass --mlflow-uri with a tracking "
                         "server the cluster can reach")
+
+
+def submit(address: str, cfg: PipelineConfig, config: str, overrides: list[str], inputs: JobInputs, *,
+           mlflow_uri: str | None = None, env_names: list[str] = (), python: str = "python") -> SubmitResult:
+    """Submit the pipeline for ``cfg`` (resolved from ``config`` + ``overrides``, with ``inputs`` applied:
+    :func:`job_inputs`) as a Ray Job."""
+    check_tracking(cfg)
     config_arg = config_arg_for_cluster(config)
     jobs = client(address)
     base = submission_base_id(cfg)
@@ -243,8 +386,8 @@ def submit(address: str, cfg: PipelineConfig, config: str, overrides: list[str],
             return SubmitResult(job.submission_id, "running", str(job.status), n, previous, job.entrypoint)
     attempt = attempts[-1][0] + 1 if attempts else 1
     submission_id = base if attempt == 1 else f"{base}-a{attempt}"
-    entrypoint = build_entrypoint(config_arg, list(overrides), storage, mlflow_uri, python)
-    runtime_env = job_runtime_env(list(env_names))
+    entrypoint = build_entrypoint(config_arg, [*overrides, *inputs.overrides], inputs.storage, mlflow_uri, python)
+    runtime_env = job_runtime_env(list(env_names), inputs.uploaded)
     metadata = {"marepo_run": cfg.run.name, "marepo_fingerprint": base.rsplit("-", 1)[-1],
                 "marepo_attempt": str(attempt), "marepo_config": config_arg}
     try:
@@ -272,6 +415,19 @@ class JobRow:
     message: str
 
 
+def first_problem(message: str) -> str:
+    """The first problem of a job's message (Ray's status line and the log's tail): the first
+    ``error: ...`` line marepo printed, with the first item below it when it introduces a list
+    (``preflight found 2 problem(s), nothing was started:``); else the message's last line."""
+    lines = [line.strip() for line in message.strip().splitlines()]
+    for i, line in enumerate(lines):
+        if line.startswith("error:"):
+            if line.endswith(":") and i + 1 < len(lines) and lines[i + 1]:
+                return f"{line} {lines[i + 1]}"
+            return line
+    return lines[-1] if lines else ""
+
+
 def list_jobs(address: str, run: str | None = None) -> list[JobRow]:
     """The cluster's submitted jobs, newest first; only marepo runs named ``run`` if given.
 
@@ -284,10 +440,9 @@ def list_jobs(address: str, run: str | None = None) -> list[JobRow]:
         meta = job.metadata or {}
         if run is not None and meta.get("marepo_run") != run:
             continue
-        message_lines = (job.message or "").strip().splitlines()
         rows.append(JobRow(job.submission_id, str(job.status), meta.get("marepo_run", ""),
                            meta.get("marepo_attempt", ""), job.start_time, job.end_time,
-                           message_lines[-1] if message_lines else ""))
+                           first_problem(job.message or "")))
     rows.sort(key=lambda r: r.start_time or 0, reverse=True)
     return rows
 

@@ -127,6 +127,13 @@ def quiet_placement_group_cleaner() -> None:
     logging.getLogger(PG_CLEANER_LOGGER).setLevel(logging.ERROR)
 
 
+def connected_dashboard_url() -> str:
+    """The dashboard of the Ray this process is connected to ('' if it has none); like ``ray.init``'s
+    result, it honours ``RAY_OVERRIDE_DASHBOARD_URL`` (set where the dashboard is reached through a proxy)."""
+    from ray._private.worker import get_dashboard_url  # no public API in Ray 2.61 once ray.init has returned
+    return get_dashboard_url() or ""
+
+
 def init_ray(ray_cfg: RayConfig, runtime_env: dict | None = None,
              temp_dir: str | os.PathLike | None = None) -> RayHandle:
     """Connect to ``ray_cfg.address``, or start a local Ray sized to this machine (``ray_cfg.num_cpus``
@@ -146,8 +153,9 @@ def init_ray(ray_cfg: RayConfig, runtime_env: dict | None = None,
     from ray._private import ray_constants
 
     if ray.is_initialized():
+        # E.g. the cluster that preflight joined: the run's summary still names its dashboard.
         log.debug("Ray already initialised; reusing it")
-        return RayHandle(dashboard_url="", started=False)
+        return RayHandle(dashboard_url=connected_dashboard_url(), started=False)
     if local and os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] == "0":
         # Ray reads this variable once, at import; if ray was imported before it was set, the driver would
         # still advertise the routable address while its child processes (which read the variable) use

@@ -362,11 +362,12 @@ class RayHead(_Service):
     For a multi-node cluster on one machine give ``node_ip`` another loopback address (127.0.0.2, ...):
     Ray then runs in cluster mode (``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=1``, which would rewrite
     127.0.0.1 to the routable address) and :class:`RayWorkerNode` processes can join it.
-    ``extra_args`` go to ``ray start`` (e.g. ``--num-gpus=0``), ``extra_env`` to its environment."""
+    ``extra_args`` go to ``ray start`` (e.g. ``--num-gpus=0``), ``extra_env`` to its environment.
+    ``dashboard_port`` fixes the Jobs API's port (e.g. Ray's usual 8265) instead of a free one."""
 
     def __init__(self, temp_dir: str | os.PathLike, num_cpus: int = 2, auth_token_path: str | os.PathLike | None = None,
                  start_timeout_s: float = 120.0, node_ip: str = LOOPBACK, extra_args: list[str] = (),
-                 extra_env: dict[str, str] | None = None):
+                 extra_env: dict[str, str] | None = None, dashboard_port: int | None = None):
         # Ray puts unix sockets under temp_dir; keep it short (AF_UNIX paths are limited to 107 bytes).
         self.temp_dir = Path(temp_dir).resolve()
         self.num_cpus = num_cpus
@@ -376,6 +377,7 @@ class RayHead(_Service):
         self.extra_args, self.extra_env = list(extra_args), dict(extra_env or {})
         self.gcs_port: int | None = None
         self.dashboard_port: int | None = None
+        self._fixed_dashboard_port = dashboard_port
         self._process = ManagedProcess("ray head", self.temp_dir / "ray-head.log")
 
     def __repr__(self) -> str:
@@ -408,6 +410,8 @@ class RayHead(_Service):
                  "dashboard-agent-listen-port", "dashboard-agent-grpc-port", "runtime-env-agent-port",
                  "metrics-export-port"]
         chosen = free_ports(len(names) + 2)
+        if self._fixed_dashboard_port:
+            chosen[names.index("dashboard-port")] = self._fixed_dashboard_port
         ports = dict(zip(names, chosen))
         # Ray's own metric ports are fixed (44217, 44227) unless set through the environment; a second
         # cluster on the same host (a test session's local Ray, a user's) would otherwise collide there.
@@ -434,8 +438,11 @@ class RayHead(_Service):
 
 def ray_node_env(node_ip: str, auth_token_path: Path) -> dict[str, str]:
     """The environment of a ``ray start`` on this machine: loopback-only single node at 127.0.0.1,
-    cluster mode on any other loopback address (see :class:`RayHead`)."""
-    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0",
+    cluster mode on any other loopback address (see :class:`RayHead`), this interpreter's folder first
+    on ``PATH``."""
+    # This environment's interpreter first on PATH: a job's `python` entrypoint has the package's dependencies.
+    path = os.pathsep.join([str(Path(sys.executable).parent), os.environ.get("PATH", "")])
+    env = {**os.environ, "PATH": path, "RAY_USAGE_STATS_ENABLED": "0",
            "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0" if node_ip == LOOPBACK else "1",
            "RAY_AUTH_TOKEN_PATH": str(auth_token_path),
            # SIGTERM would otherwise drain the node for up to 30 s (meant for Serve on Kubernetes).

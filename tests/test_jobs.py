@@ -4,9 +4,14 @@ world, then a resubmission that resumes the run (a new attempt that redoes nothi
 from __future__ import annotations
 
 import json
+import os
+import re
+import shutil
 import socket
+import subprocess
 import sys
 import time
+import zipfile
 from pathlib import Path
 
 import pytest
@@ -88,16 +93,156 @@ def test_submit_runs_the_pipeline_and_resubmitting_resumes_it(ray_head, tmp_path
     assert "already ended (status SUCCEEDED)" in capsys.readouterr().out
 
 
-def test_submit_refuses_paths_the_cluster_cannot_see():
+def _checkout_copy(folder: Path) -> Path:
+    """The repository's files as a clone has them (its tracked files as they are now, and a .git folder)."""
+    files = subprocess.run(["git", "ls-files", "-z"], cwd=jobs.REPO_ROOT, capture_output=True, check=True).stdout
+    for name in filter(None, files.decode().split("\0")):
+        if (jobs.REPO_ROOT / name).is_file():
+            (folder / name).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(jobs.REPO_ROOT / name, folder / name)
+    (folder / ".git").mkdir()
+    return folder
+
+
+def _marepo(argv: list[str], cwd: Path, timeout_s: float = 600) -> subprocess.CompletedProcess:
+    """``marepo ARGV`` as a user runs it in ``cwd``: that checkout's code, this test session's token."""
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "RAY_ADDRESS", "MAREPO_VERBOSE")}
+    return subprocess.run([sys.executable, "-m", "orchestration.cli", *argv], cwd=cwd, env=env, text=True,
+                          capture_output=True, timeout=timeout_s)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(1500)
+def test_the_readme_submit_line_runs_the_demo_from_a_checkout_with_its_relative_paths(ray_head, tmp_path):
+    """`marepo synth configs/demo.yaml`, then `marepo submit configs/demo.yaml --address ...` from a copy
+    of the checkout: ./data/demo, ./runs, weights/ace_encoder_indoor.pt and weights/marepo_synth.pt are
+    all relative, as a new user has them. Only the sizes are made tiny (--set): the preset's own world
+    and training take 5-15 min on 2 idle cores."""
+    checkout = _checkout_copy(tmp_path / "marepo-scale")
+    sizes = set_args([item for item in TINY if not item.startswith("regressor.init")])  # keep the demo's start
+    synth = _marepo(["synth", "configs/demo.yaml", *sizes], checkout)
+    assert synth.returncode == 0, synth.stderr
+    address = ray_head.dashboard_url
+    assert jobs.shares_filesystem(address)  # its nodes are at 127.0.0.1
+    submitted = _marepo(["submit", "configs/demo.yaml", "--address", address, *sizes], checkout)
+    console = submitted.stdout + submitted.stderr
+    assert submitted.returncode == 0, console
+    # marepo's own lines only: none of the Jobs SDK's packaging notices ("Directory '.git' is now
+    # ignored by default ...", "Uploading package ...").
+    assert "preflight: OK" in console and "uploaded with the job: weights/ace_encoder_indoor.pt, " \
+        "weights/marepo_synth.pt" in console
+    assert not [line for line in console.splitlines() if " -- " in line or "_ray_pkg_" in line], console
+    submission_id = re.search(r"^submitted (\S+): attempt 1 of run 'demo'$", submitted.stdout, re.M).group(1)
+    assert f"--set run.dataset={checkout / 'data' / 'demo'} --storage {checkout / 'runs'}" in submitted.stdout
+    status = _wait(address, submission_id)
+    logs = jobs.job_logs(address, submission_id)
+    assert status == "SUCCEEDED", logs[-3000:]
+    assert f"ran: {', '.join(STAGES)}; skipped as already done: nothing" in logs
+    assert "starting from weights/marepo_synth.pt" in logs
+    assert f"Ray dashboard: {address}\n" in logs  # the cluster's, not "off for this local run"
+    assert_pipeline_outputs(Storage.from_uri(checkout / "runs").child("demo"), logs)
+
+    # --verbose shows what the default hides (the same check, with the opposite outcome).
+    verbose = _marepo(["submit", "configs/demo.yaml", "--address", address, *sizes, "--verbose"], checkout)
+    assert verbose.returncode == 0 and "dashboard_sdk.py" in verbose.stdout + verbose.stderr
+    assert _wait(address, f"{submission_id}-a2") == "SUCCEEDED"
+
+    # A job that fails on the cluster: `marepo jobs list` shows its whole first problem.
+    cfg = load_config("demo", [*TINY, f"regressor.init={tmp_path / ('a-long-folder-name-' * 4)}/gone.pt",
+                               f"run.dataset={checkout / 'data' / 'demo'}", f"run.storage={tmp_path / 'other'}"])
+    inputs = jobs.job_inputs(cfg, shared=True)
+    failing = jobs.submit(address, cfg, "demo", [*TINY, f"regressor.init={cfg.regressor.init}"], inputs,
+                          python=sys.executable)
+    assert _wait(address, failing.submission_id) == "FAILED"
+    listing = _marepo(["jobs", "list", "--address", address], checkout).stdout
+    row = next(line for line in listing.splitlines() if line.startswith(failing.submission_id))
+    assert row.endswith(f"error: preflight found 1 problem(s), nothing was started: regressor.init: "
+                        f"{cfg.regressor.init}: no such file"), row
+
+
+def test_a_cluster_on_this_machine_gets_absolute_paths_and_the_named_weights(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # the preset's ./runs and ./data/demo, as `marepo run` reads them here
+    cfg = load_config("demo")
+    inputs = jobs.job_inputs(cfg, shared=True)
+    assert (inputs.storage, cfg.run.storage, cfg.run.dataset) == (
+        str(tmp_path / "runs"), str(tmp_path / "runs"), str(tmp_path / "data" / "demo"))
+    assert inputs.overrides == [f"run.dataset={tmp_path / 'data' / 'demo'}"]
+    # The default encoder and the demo's start travel with the job: no other weights file.
+    assert inputs.uploaded == ["weights/ace_encoder_indoor.pt", "weights/marepo_synth.pt"]
+    assert (cfg.encoder.path, cfg.regressor.init) == ("weights/ace_encoder_indoor.pt", "weights/marepo_synth.pt")
+    # A weights file outside weights/ resolves against the checkout (marepo.weights_path), made absolute.
+    cfg = load_config("demo", ["encoder.path=mine/enc.pt", "regressor.init=''", "run.dataset=s3://b/demo",
+                               "run.eval_datasets=[{name: extra, path: more/ds, scenes: [a]}]"])
+    inputs = jobs.job_inputs(cfg, shared=True)
+    assert inputs.uploaded == [] and cfg.encoder.path == str(jobs.REPO_ROOT / "mine" / "enc.pt")
+    assert cfg.run.eval_datasets[0].path == str(tmp_path / "more" / "ds")
+    assert inputs.overrides == [
+        'run.eval_datasets=[{"name": "extra", "path": "%s", "layout": "dsac", "scenes": ["a"]}]' % (tmp_path / "more" / "ds"),
+        f"encoder.path={jobs.REPO_ROOT / 'mine' / 'enc.pt'}"]
+    assert load_config("demo", inputs.overrides).run.eval_datasets == cfg.run.eval_datasets  # the job reads them back
+
+
+def test_a_remote_cluster_is_refused_relative_paths_with_the_flag_to_use():
     cfg = load_config("demo")  # run.storage ./runs and run.dataset ./data/demo are relative
-    with pytest.raises(jobs.JobsError, match=r"run.storage './runs' is a relative local path"):
-        jobs.submit("http://127.0.0.1:9", cfg, "demo", [])
+    with pytest.raises(jobs.JobsError, match=r"run.storage './runs' is a relative local path.*--storage s3://"):
+        jobs.job_inputs(cfg, shared=False)
+    cfg = load_config("demo", ["run.storage=/runs"])
+    with pytest.raises(jobs.JobsError, match=r"run.dataset './data/demo' .*--set run.dataset=s3://"):
+        jobs.job_inputs(cfg, shared=False)
     cfg = load_config("demo", ["run.storage=/runs", "run.dataset=/data/demo", "encoder.path=mine/enc.pt"])
-    with pytest.raises(jobs.JobsError, match=r"encoder.path 'mine/enc.pt' is a relative local path"):
-        jobs.submit("http://127.0.0.1:9", cfg, "demo", [])
+    with pytest.raises(jobs.JobsError, match=r"encoder.path 'mine/enc.pt' is a relative local path.*--set encoder.path="):
+        jobs.job_inputs(cfg, shared=False)
+    cfg = load_config("demo", ["run.storage=/runs", "run.dataset=/data/demo"])
+    assert jobs.job_inputs(cfg, shared=False).uploaded == ["weights/ace_encoder_indoor.pt", "weights/marepo_synth.pt"]
     cfg = load_config("demo", ["run.storage=s3://bucket/runs", "run.dataset=/data/demo", "encoder.path=/w/e.pt"])
     with pytest.raises(jobs.JobsError, match="pass --mlflow-uri"):
-        jobs.submit("http://127.0.0.1:9", cfg, "demo", [])
+        jobs.check_tracking(cfg)
+
+
+def test_the_working_dir_package_holds_the_named_weights_only(tmp_path):
+    """What Ray zips for the job (its own packaging code, the runtime env's excludes)."""
+    from ray._private.runtime_env.packaging import create_package
+    runtime_env = jobs.job_runtime_env([], ["weights/marepo_synth.pt"])
+    zipped = tmp_path / "pkg.zip"
+    create_package(runtime_env["working_dir"], zipped, include_gitignore=True, excludes=runtime_env["excludes"])
+    names = {name for name in zipfile.ZipFile(zipped).namelist() if not name.endswith("/")}
+    assert {"weights/marepo_synth.pt", "orchestration/jobs.py", "pipelines/presets/demo.yaml"} <= names
+    assert not {n for n in names if n.startswith(("weights/ace_encoder", "data/", "runs/", ".venv/"))}
+
+
+def test_uploaded_weights_are_checked_before_submitting(tmp_path):
+    broken = jobs.REPO_ROOT / "weights" / f"broken-{tmp_path.name}.pt"
+    broken.write_bytes(b"not a checkpoint")
+    try:
+        cfg = load_config("demo", ["run.storage=/runs", "run.dataset=/data/demo",
+                                   f"regressor.init=weights/{broken.name}"])
+        inputs = jobs.job_inputs(cfg, shared=False)
+        assert f"weights/{broken.name}" in inputs.uploaded
+        problems = jobs.uploaded_weights_problems(cfg, inputs)
+    finally:
+        broken.unlink()
+    assert len(problems) == 1 and problems[0].startswith(f"regressor.init: {broken}")
+
+
+def test_only_nodes_at_this_machines_addresses_share_its_filesystem():
+    assert jobs.is_this_machine("127.0.0.1", set()) and jobs.is_this_machine("127.0.0.2", set())
+    assert jobs.is_this_machine("::1", set())
+    assert not jobs.is_this_machine("10.0.0.5", set()) and jobs.is_this_machine("10.0.0.5", {"10.0.0.5"})
+    assert not jobs.is_this_machine("not-an-ip", {"10.0.0.5"})
+
+
+def test_jobs_list_shows_the_whole_first_problem():
+    tail = "\n".join([
+        "Job entrypoint command failed with exit code 2, last available logs (truncated to 20,000 chars):",
+        "20:31:04 INFO orchestration.runtime: connecting to Ray at auto",
+        "error: preflight found 2 problem(s), nothing was started:",
+        "  encoder.path: /tmp/ray/session_x/runtime_resources/working_dir_files/_ray_pkg_1/weights/a.pt: no such file",
+        "  regressor.init: /tmp/ray/session_x/runtime_resources/working_dir_files/_ray_pkg_1/weights/b.pt: no such file"])
+    assert jobs.first_problem(tail) == (
+        "error: preflight found 2 problem(s), nothing was started: encoder.path: "
+        "/tmp/ray/session_x/runtime_resources/working_dir_files/_ray_pkg_1/weights/a.pt: no such file")
+    assert jobs.first_problem("Job finished successfully.") == "Job finished successfully."
+    assert jobs.first_problem("") == ""
 
 
 @pytest.fixture

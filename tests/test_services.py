@@ -28,9 +28,10 @@ from ray.job_submission import JobSubmissionClient
 from orchestration import services, tracking
 from orchestration.runtime import (apply_mlflow_env, default_artifact_location, forward_s3_env, resolve_mlflow_uri,
                                    tracking_uri_for)
-from orchestration.services import MlflowServer, SeaweedS3Server, http_status
+from orchestration.services import MlflowServer, SeaweedS3Server, http_status, venv_bin
 from pipelines.config import TrackingConfig, load_config
 from pipelines.store.storage import TMP_PREFIX, LocalStorage, Storage
+from conftest import SESSION_DIR
 from spawn_workers import race_create_only
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -279,6 +280,65 @@ def test_serve_s3_prints_working_exports_and_stops_on_ctrl_c(tmp_path):
         if serve.poll() is None:
             serve.kill()
             serve.wait()
+
+
+def _processes_mentioning(text: str) -> dict[int, int]:
+    """``pid -> process group`` of every process whose command line holds ``text``."""
+    found = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                if text.encode() in Path(f"/proc/{entry}/cmdline").read_bytes():
+                    found[int(entry)] = os.getpgid(int(entry))
+            except OSError:  # ended meanwhile
+                continue
+    return found
+
+
+@pytest.mark.slow
+def test_serve_ray_is_a_loopback_jobs_head_that_ray_job_and_marepo_find_and_stops_by_pid(tmp_path):
+    home, head_dir = tmp_path / "home", SESSION_DIR / "serve-ray"  # Ray's socket paths: keep it short
+    home.mkdir()
+    # A new user's shell: no token anywhere yet; the head makes ~/.ray/auth_token.
+    env = {**{k: v for k, v in os.environ.items() if k not in ("RAY_AUTH_TOKEN_PATH", "RAY_ADDRESS")},
+           "HOME": str(home)}
+    serve = subprocess.Popen([sys.executable, "-m", "orchestration.cli", "serve", "ray", "--dir", str(head_dir),
+                              "--port", "0", "--num-cpus", "1"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                             text=True, cwd=REPO_ROOT, env=env, start_new_session=True)
+    try:
+        printed = []
+        for line in serve.stdout:
+            printed.append(line)
+            if line.startswith("Ctrl-C"):
+                break
+        text = "".join(printed)
+        address = next(line.split("=", 1)[1].strip() for line in printed if line.startswith("export RAY_ADDRESS="))
+        token = home / ".ray" / "auth_token"
+        assert f"Auth token made in {token}" in text and f"--address {address}" in text
+        assert f"kill -TERM {serve.pid}" in text
+        assert token.stat().st_mode & 0o077 == 0 and token.read_text().strip()
+        head_groups = set(_processes_mentioning(str(head_dir)).values())
+        listening = set().union(*(_listening_addresses(group) for group in head_groups))
+        assert listening and listening <= {"127.0.0.1"}, listening
+        # Ray's own CLI finds the token and the address; the job's `python` is this environment's.
+        ran = subprocess.run([venv_bin("ray"), "job", "submit", "--address", address, "--", "python", "-c",
+                              "import sys; print('ran by', sys.executable)"],
+                             capture_output=True, text=True, env=env, timeout=300)
+        assert ran.returncode == 0 and f"ran by {Path(sys.executable).parent}" in ran.stdout, ran.stdout + ran.stderr
+        listed = subprocess.run([sys.executable, "-m", "orchestration.cli", "jobs", "list", "--address", address],
+                                capture_output=True, text=True, env=env, cwd=REPO_ROOT, timeout=120)
+        assert listed.returncode == 0 and "SUCCEEDED" in listed.stdout, listed.stdout + listed.stderr
+        os.kill(serve.pid, signal.SIGTERM)
+        assert serve.wait(timeout=60) == 0
+        assert "stopped." in serve.stdout.read()
+        assert not _processes_mentioning(str(head_dir))  # the head, its GCS, raylet, dashboard and workers
+        assert http_status(address + "/api/jobs/") is None
+    finally:
+        if serve.poll() is None:
+            serve.terminate()  # stops the head too
+            serve.wait(timeout=60)
+        for group in set(_processes_mentioning(str(head_dir)).values()):  # only after a failure above
+            os.killpg(group, signal.SIGKILL)
 
 
 @pytest.mark.slow

@@ -45,7 +45,7 @@ def _list(args) -> int:
           f"{'ENDED (UTC)':<19}  MESSAGE")
     for r in rows:
         print(f"{r.submission_id:<{width}}  {r.status:<9}  {r.run:<16}  {r.attempt:<7}  {_when(r.start_time):<19}  "
-              f"{_when(r.end_time):<19}  {r.message[:80]}")
+              f"{_when(r.end_time):<19}  {r.message}")
     return 0
 
 

@@ -42,13 +42,15 @@ def parse_stages(text: str) -> list[str]:
     return [s for s in STAGES if s in names]
 
 
-def check_first(cfg, stages, **kwargs) -> None:
-    """:func:`orchestration.preflight.preflight`; its problems are a UserError (exit 2, nothing written)."""
+def check_first(cfg, stages, more_problems: list[str] = (), **kwargs) -> None:
+    """:func:`orchestration.preflight.preflight`; its problems (and ``more_problems``, found by the caller)
+    are a UserError (exit 2, nothing written)."""
     from orchestration.preflight import preflight
     report = preflight(cfg, stages, **kwargs)
-    if not report.ok:
-        raise UserError(f"preflight found {len(report.problems)} problem(s), nothing was started:\n  "
-                        + "\n  ".join(report.problems))
+    problems = [*more_problems, *report.problems]
+    if problems:
+        raise UserError(f"preflight found {len(problems)} problem(s), nothing was started:\n  "
+                        + "\n  ".join(problems))
     log.info("%s", report.text().rstrip())
 
 

@@ -1,14 +1,16 @@
-"""``marepo serve s3|mlflow``: run a local S3 server (SeaweedFS) or MLflow server in the foreground."""
+"""``marepo serve s3|mlflow|ray``: run a local S3 server (SeaweedFS), MLflow server or Ray head (Ray Jobs)
+in the foreground."""
 
 from __future__ import annotations
 
 import os
 import signal
 import sys
+import tempfile
 import threading
 from pathlib import Path
 
-from orchestration.cli_args import HelpFormatter, UserError
+from orchestration.cli_args import DEFAULT_JOBS_ADDRESS, HelpFormatter, UserError
 
 _SECRET_NOTE = ("The S3 secret key is printed once, to this terminal only, because you asked for the server; "
                 "it is not written to any file or log. Keep it out of shell history and shared logs.")
@@ -18,7 +20,7 @@ _S3_DESCRIPTION = (_SECRET_NOTE[:-1] + " (unless --keep-credentials). Data persi
 
 def register(subparsers) -> None:
     parser = subparsers.add_parser(
-        "serve", help="run a local S3 or MLflow server until Ctrl-C", formatter_class=HelpFormatter,
+        "serve", help="run a local S3 server, MLflow server or Ray head until Ctrl-C", formatter_class=HelpFormatter,
         description="Start a service on 127.0.0.1, print the `export` lines that point marepo at it, and "
                     "keep it running until Ctrl-C (then stop it cleanly).")
     sub = parser.add_subparsers(dest="service", metavar="SERVICE", required=True)
@@ -40,6 +42,20 @@ def register(subparsers) -> None:
                         help="folder for mlflow.db, the artifacts and the server log")
     mlflow.add_argument("--port", type=int, default=0, help="port on 127.0.0.1 (0 = any free port)")
     mlflow.set_defaults(func=_serve_mlflow)
+
+    ray = sub.add_parser(
+        "ray", help="a Ray head on 127.0.0.1 with its dashboard and Jobs API, for `marepo submit`",
+        formatter_class=HelpFormatter,
+        description="A one-machine Ray cluster to submit jobs to: loopback only, token auth with the token "
+                    "in ~/.ray/auth_token (or the file $RAY_AUTH_TOKEN_PATH names; made if missing, reused "
+                    "if there), where `marepo submit`, `marepo jobs` and `ray job` read it. Jobs run with "
+                    "this environment's python and see this machine's files.")
+    ray.add_argument("--dir", default=str(Path(tempfile.gettempdir()) / f"marepo-ray-head-{os.getuid()}"),
+                     metavar="DIR", help="Ray's temp folder: sessions, logs, sockets (keep the path short)")
+    ray.add_argument("--num-cpus", type=int, default=os.cpu_count() or 1, help="CPUs the head offers to tasks")
+    ray.add_argument("--port", type=int, default=int(DEFAULT_JOBS_ADDRESS.rsplit(":", 1)[1]),
+                     help="dashboard / Jobs API port on 127.0.0.1 (0 = any free port)")
+    ray.set_defaults(func=_serve_ray)
 
 
 def _wait_for_interrupt(service) -> int:
@@ -89,5 +105,28 @@ def _serve_mlflow(args) -> int:
         print(f"export MLFLOW_TRACKING_URI={server.tracking_uri}")
         print(f"\nor pass --mlflow-uri {server.tracking_uri}. Ctrl-C stops the server.", flush=True)
         code = _wait_for_interrupt(server)
+    print("stopped.")
+    return code
+
+
+def _serve_ray(args) -> int:
+    from orchestration.ray_auth import TOKEN_ENV, TOKEN_PATH_ENV, ray_home_token_path  # as in _serve_s3
+    from orchestration.services import RayHead
+    if os.environ.get(TOKEN_ENV, "").strip():
+        raise UserError(f"{TOKEN_ENV} is set: the head keeps its token in a file (~/.ray/auth_token or "
+                        f"${TOKEN_PATH_ENV}); unset {TOKEN_ENV} here and in the shells that submit")
+    path_env = os.environ.get(TOKEN_PATH_ENV, "").strip()
+    token = Path(path_env).expanduser() if path_env else ray_home_token_path()
+    made = not (token.is_file() and token.read_text().strip())
+    with RayHead(args.dir, num_cpus=args.num_cpus, auth_token_path=token, dashboard_port=args.port or None) as head:
+        print(f"Ray head at {head.address}: dashboard and Jobs API at {head.dashboard_url}, "
+              f"{args.num_cpus} CPUs, logs in {args.dir}.")
+        print(f"Auth token {'made in' if made else 'read from'} {token}: marepo submit, marepo jobs and "
+              "ray job read it there. In another shell:\n")
+        print(f"export RAY_ADDRESS={head.dashboard_url}")
+        print(f"\nor pass --address {head.dashboard_url}, e.g. marepo submit configs/demo.yaml --address "
+              f"{head.dashboard_url}")
+        print(f"Ctrl-C (or kill -TERM {os.getpid()}) stops the head and every job on it.", flush=True)
+        code = _wait_for_interrupt(head)
     print("stopped.")
     return code

@@ -16,7 +16,10 @@ def register(subparsers) -> None:
         description="Uploads the package (without data/runs/.venv) and runs `marepo run CONFIG` on the "
                     "cluster. The submission id is derived from the run name and config fingerprint: while "
                     "an attempt is running a resubmission reports it; after it ended a new attempt resumes "
-                    "from storage. Storage and dataset must be paths or URIs the cluster can reach.")
+                    "from storage. The weights the config names in weights/ are uploaded with the job. "
+                    "Relative storage and dataset paths are made absolute when every node of the cluster is "
+                    "on this machine (e.g. `marepo serve ray`), else refused: give such a cluster s3:// URIs "
+                    "or absolute paths its nodes share.")
     add_config_args(parser)
     add_address_arg(parser)
     add_service_args(parser)
@@ -41,14 +44,18 @@ def _submit(args) -> int:
         cfg = load_config(args.config, args.overrides)
         apply_service_args(cfg, args)
         args.address = jobs_address(args.address, cfg.ray.address)
-        # What this machine can see (object storage); the job's `marepo run` checks the cluster's own paths.
-        check_first(cfg, parse_stages(",".join(STAGES)), local_paths=False, cluster=False)
+        shared = jobs.shares_filesystem(args.address)
+        inputs = jobs.job_inputs(cfg, shared)
+        # The checks of the job's own `marepo run` that this machine can make on what the job will read:
+        # all its inputs when the cluster shares this filesystem, else object storage and uploaded weights.
+        check_first(cfg, parse_stages(",".join(STAGES)), jobs.uploaded_weights_problems(cfg, inputs),
+                    local_paths=shared, cluster=False)
         overrides = list(args.overrides)
         if args.mlflow_experiment or os.environ.get(EXPERIMENT_ENV):  # the job's driver has neither
             overrides.append(f"mlflow.experiment={cfg.mlflow.experiment}")
         # The tracking URI as resolved here (flag, $MLFLOW_TRACKING_URI or preset), so that the job
         # tracks where this machine would.
-        result = jobs.submit(args.address, cfg, args.config, overrides, storage=args.storage,
+        result = jobs.submit(args.address, cfg, args.config, overrides, inputs,
                              mlflow_uri=cfg.mlflow.tracking_uri or None, env_names=args.env_names,
                              python=args.python)
     if result.action == "running":
@@ -58,6 +65,8 @@ def _submit(args) -> int:
         earlier = f" (earlier attempts: {', '.join(result.previous)})" if result.previous else ""
         print(f"submitted {result.submission_id}: attempt {result.attempt} of run '{cfg.run.name}'{earlier}")
         print(f"  entrypoint: {result.entrypoint}")
+        if inputs.uploaded:
+            print(f"  uploaded with the job: {', '.join(inputs.uploaded)}")
     print(f"  follow: marepo jobs logs {result.submission_id} --follow --address {args.address}")
     if not args.follow:
         return 0
