@@ -37,6 +37,7 @@ from urllib.parse import urlparse
 from ray.job_submission import JobSubmissionClient
 from ray.util import get_node_ip_address
 from ray.util.state import list_nodes
+from ray.util.state.exception import RayStateApiException
 
 from marepo.weights_path import INSTALLED_DATA, resolve_weights_path
 from orchestration import console
@@ -69,6 +70,8 @@ NEVER_FORWARDED_ENV: frozenset[str] = frozenset({"RAY_AUTH_TOKEN", "RAY_AUTH_TOK
 ACTIVE_STATUSES = frozenset({"PENDING", "RUNNING"})
 CONNECT_TIMEOUT_S = 60.0
 PROBE_TIMEOUT_S = 3.0  # a TCP connect to the Jobs API's port: a cluster that is there answers at once
+# What the Jobs API answers (HTTP 500) while the head node's job agent is still starting: "try again later".
+AGENT_STARTING = "No available agent"
 _SECRET_HINT = re.compile(r"SECRET|TOKEN|PASSWORD|SESSION|PRIVATE", re.IGNORECASE)
 
 
@@ -109,13 +112,16 @@ def check_auth_token() -> None:
 
 
 def _retrying(call, what: str, timeout_s: float = CONNECT_TIMEOUT_S):
-    """``call()``, retried while the dashboard drops connections (it does while a fresh or busy head
-    is still bringing up its modules), until ``timeout_s``; other errors pass through at once."""
+    """``call()``, retried while the dashboard drops connections or has no job agent yet (both happen
+    while a fresh or busy head is still bringing up its modules), until ``timeout_s``; other errors
+    pass through at once."""
     deadline = time.monotonic() + timeout_s
     while True:
         try:
             return call()
-        except OSError as exc:  # requests' ConnectionError is an OSError, like a refused socket
+        except (OSError, RuntimeError) as exc:  # requests' ConnectionError is an OSError, like a refused socket
+            if isinstance(exc, RuntimeError) and AGENT_STARTING not in str(exc):
+                raise
             if time.monotonic() > deadline:
                 raise JobsError(f"{what}: {exc}") from None
             log.warning("%s: %s; retrying", what, exc)
@@ -250,15 +256,18 @@ def job_inputs(cfg: PipelineConfig, shared: bool) -> JobInputs:
     run = cfg.run
     run.storage = _shared_path("run.storage", run.storage, shared, "--storage s3://bucket/runs")
     inputs = JobInputs(shared, run.storage)
-    if (dataset := _shared_path("run.dataset", run.dataset, shared, "--set run.dataset=s3://bucket/prefix")) != run.dataset:
+    dataset = _shared_path("run.dataset", run.dataset, shared, "--set run.dataset=s3://bucket/prefix")
+    if dataset != run.dataset:
         run.dataset = dataset
         inputs.overrides.append(f"run.dataset={dataset}")
     if any(_is_relative_local(d.path) for d in run.eval_datasets):
         for d in run.eval_datasets:
             d.path = _shared_path(f"run.eval_datasets {d.name}: path", d.path, shared,
                                   "--set 'run.eval_datasets=[{name: ..., path: s3://bucket/prefix, ...}]'")
-        inputs.overrides.append("run.eval_datasets=" + json.dumps([dataclasses.asdict(d) for d in run.eval_datasets]))
-    for setting, section, attribute in (("encoder.path", cfg.encoder, "path"), ("regressor.init", cfg.regressor, "init")):
+        listed = json.dumps([dataclasses.asdict(d) for d in run.eval_datasets])  # JSON is YAML for --set
+        inputs.overrides.append(f"run.eval_datasets={listed}")
+    weights = (("encoder.path", cfg.encoder, "path"), ("regressor.init", cfg.regressor, "init"))
+    for setting, section, attribute in weights:
         value = getattr(section, attribute)
         if (for_job := _weights_input(setting, value, shared, inputs)) != value:
             setattr(section, attribute, for_job)
@@ -269,9 +278,9 @@ def job_inputs(cfg: PipelineConfig, shared: bool) -> JobInputs:
 def uploaded_weights_problems(cfg: PipelineConfig, inputs: JobInputs) -> list[str]:
     """The checks the job's preflight makes of the weights uploaded with it (:func:`job_inputs`), made
     here on the same files; for a cluster sharing this filesystem the whole preflight runs here instead."""
-    report = InputReport()
     if inputs.shared_filesystem:
         return []
+    report = InputReport()
     uploaded = {REPO_ROOT / path for path in inputs.uploaded}
     if resolve_weights_path(cfg.encoder.path) in uploaded:
         check_encoder(cfg, report)
@@ -298,6 +307,13 @@ def is_this_machine(ip: str, own: set[str]) -> bool:
         return False
 
 
+def _listed_nodes(address: str) -> list:
+    try:
+        return _retrying(lambda: list_nodes(address=address), f"listing the nodes at {address}")
+    except RayStateApiException as exc:
+        raise JobsError(f"listing the nodes at {address}: {exc}") from None
+
+
 def shares_filesystem(address: str, timeout_s: float = NODES_TIMEOUT_S) -> bool:
     """Whether the cluster behind ``address`` runs on this machine: every live node's address is a
     loopback address or one of this machine's (a head from ``marepo serve ray``, a ``ray start`` here).
@@ -306,8 +322,7 @@ def shares_filesystem(address: str, timeout_s: float = NODES_TIMEOUT_S) -> bool:
     pass; give such a cluster s3:// or absolute paths."""
     client(address)  # a clear error when nothing answers or the token is missing
     deadline = time.monotonic() + timeout_s
-    while not (nodes := [n for n in _retrying(lambda: list_nodes(address=address), f"listing the nodes at {address}")
-                         if n.state == "ALIVE"]):
+    while not (nodes := [n for n in _listed_nodes(address) if n.state == "ALIVE"]):
         if time.monotonic() > deadline:
             raise JobsError(f"the cluster at {address} lists no live node after {timeout_s:g} s")
         time.sleep(0.5)

@@ -109,6 +109,15 @@ def http_status(url: str, headers: dict[str, str] | None = None, timeout: float 
         return None
 
 
+def port_open(host: str, port: int, timeout: float = 2.0) -> bool:
+    """Whether something accepts TCP connections at ``host:port``."""
+    try:
+        socket.create_connection((host, port), timeout=timeout).close()
+        return True
+    except OSError:
+        return False
+
+
 class ManagedProcess:
     """A child process in its own session/process group, with its output in a log file."""
 
@@ -429,6 +438,10 @@ class RayHead(_Service):
             self._process.wait_until(
                 lambda: http_status(self.dashboard_url + "/api/jobs/", self._auth_headers()) == 200,
                 self.start_timeout_s, "serving the Jobs API")
+            # Jobs are handed to the head node's agent: until it listens, a submission is refused.
+            agent_port = ports["dashboard-agent-listen-port"]
+            self._process.wait_until(lambda: port_open(self.node_ip, agent_port), self.start_timeout_s,
+                                     "running its job agent")
         except BaseException:
             self.stop()
             raise

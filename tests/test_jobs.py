@@ -177,7 +177,8 @@ def test_a_cluster_on_this_machine_gets_absolute_paths_and_the_named_weights(tmp
     assert inputs.uploaded == [] and cfg.encoder.path == str(jobs.REPO_ROOT / "mine" / "enc.pt")
     assert cfg.run.eval_datasets[0].path == str(tmp_path / "more" / "ds")
     assert inputs.overrides == [
-        'run.eval_datasets=[{"name": "extra", "path": "%s", "layout": "dsac", "scenes": ["a"]}]' % (tmp_path / "more" / "ds"),
+        'run.eval_datasets=[{"name": "extra", "path": "%s", "layout": "dsac", "scenes": ["a"]}]'
+        % (tmp_path / "more" / "ds"),
         f"encoder.path={jobs.REPO_ROOT / 'mine' / 'enc.pt'}"]
     assert load_config("demo", inputs.overrides).run.eval_datasets == cfg.run.eval_datasets  # the job reads them back
 
@@ -190,7 +191,7 @@ def test_a_remote_cluster_is_refused_relative_paths_with_the_flag_to_use():
     with pytest.raises(jobs.JobsError, match=r"run.dataset './data/demo' .*--set run.dataset=s3://"):
         jobs.job_inputs(cfg, shared=False)
     cfg = load_config("demo", ["run.storage=/runs", "run.dataset=/data/demo", "encoder.path=mine/enc.pt"])
-    with pytest.raises(jobs.JobsError, match=r"encoder.path 'mine/enc.pt' is a relative local path.*--set encoder.path="):
+    with pytest.raises(jobs.JobsError, match=r"encoder.path 'mine/enc.pt' is a relative local path.*--set encoder."):
         jobs.job_inputs(cfg, shared=False)
     cfg = load_config("demo", ["run.storage=/runs", "run.dataset=/data/demo"])
     assert jobs.job_inputs(cfg, shared=False).uploaded == ["weights/ace_encoder_indoor.pt", "weights/marepo_synth.pt"]
@@ -232,15 +233,14 @@ def test_only_nodes_at_this_machines_addresses_share_its_filesystem():
 
 
 def test_jobs_list_shows_the_whole_first_problem():
+    pkg = "/tmp/ray/session_x/runtime_resources/working_dir_files/_ray_pkg_1"
     tail = "\n".join([
         "Job entrypoint command failed with exit code 2, last available logs (truncated to 20,000 chars):",
         "20:31:04 INFO orchestration.runtime: connecting to Ray at auto",
         "error: preflight found 2 problem(s), nothing was started:",
-        "  encoder.path: /tmp/ray/session_x/runtime_resources/working_dir_files/_ray_pkg_1/weights/a.pt: no such file",
-        "  regressor.init: /tmp/ray/session_x/runtime_resources/working_dir_files/_ray_pkg_1/weights/b.pt: no such file"])
+        f"  encoder.path: {pkg}/weights/a.pt: no such file", f"  regressor.init: {pkg}/weights/b.pt: no such file"])
     assert jobs.first_problem(tail) == (
-        "error: preflight found 2 problem(s), nothing was started: encoder.path: "
-        "/tmp/ray/session_x/runtime_resources/working_dir_files/_ray_pkg_1/weights/a.pt: no such file")
+        f"error: preflight found 2 problem(s), nothing was started: encoder.path: {pkg}/weights/a.pt: no such file")
     assert jobs.first_problem("Job finished successfully.") == "Job finished successfully."
     assert jobs.first_problem("") == ""
 
