@@ -28,10 +28,10 @@ from pipelines.store.storage import Storage
 JOB_DEADLINE_S = 540  # a tiny pipeline takes ~3 min on idle 2 cores; much longer under load
 
 
-def _wait(address: str, submission_id: str) -> str:
-    deadline = time.monotonic() + JOB_DEADLINE_S
+def _wait(address: str, submission_id: str, deadline_s: float = JOB_DEADLINE_S) -> str:
+    deadline = time.monotonic() + deadline_s
     while (status := jobs.job_status(address, submission_id)) not in ("SUCCEEDED", "FAILED", "STOPPED"):
-        assert time.monotonic() < deadline, f"{submission_id} still {status} after {JOB_DEADLINE_S} s"
+        assert time.monotonic() < deadline, f"{submission_id} still {status} after {deadline_s} s"
         time.sleep(0.5)
     return status
 
@@ -112,7 +112,7 @@ def _marepo(argv: list[str], cwd: Path, timeout_s: float = 600) -> subprocess.Co
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(1500)
+@pytest.mark.timeout(2400)
 def test_the_readme_submit_line_runs_the_demo_from_a_checkout_with_its_relative_paths(ray_head, tmp_path):
     """`marepo synth configs/demo.yaml`, then `marepo submit configs/demo.yaml --address ...` from a copy
     of the checkout: ./data/demo, ./runs, weights/ace_encoder_indoor.pt and weights/marepo_synth.pt are
@@ -134,7 +134,7 @@ def test_the_readme_submit_line_runs_the_demo_from_a_checkout_with_its_relative_
     assert not [line for line in console.splitlines() if " -- " in line or "_ray_pkg_" in line], console
     submission_id = re.search(r"^submitted (\S+): attempt 1 of run 'demo'$", submitted.stdout, re.M).group(1)
     assert f"--set run.dataset={checkout / 'data' / 'demo'} --storage {checkout / 'runs'}" in submitted.stdout
-    status = _wait(address, submission_id)
+    status = _wait(address, submission_id, 2 * JOB_DEADLINE_S)  # 9 min measured here under a load of 25
     logs = jobs.job_logs(address, submission_id)
     assert status == "SUCCEEDED", logs[-3000:]
     assert f"ran: {', '.join(STAGES)}; skipped as already done: nothing" in logs
