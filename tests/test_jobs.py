@@ -148,11 +148,10 @@ def test_the_readme_submit_line_runs_the_demo_from_a_checkout_with_its_relative_
     assert _wait(address, f"{submission_id}-a2") == "SUCCEEDED"
 
     # A job that fails on the cluster: `marepo jobs list` shows its whole first problem.
-    cfg = load_config("demo", [*TINY, f"regressor.init={tmp_path / ('a-long-folder-name-' * 4)}/gone.pt",
-                               f"run.dataset={checkout / 'data' / 'demo'}", f"run.storage={tmp_path / 'other'}"])
-    inputs = jobs.job_inputs(cfg, shared=True)
-    failing = jobs.submit(address, cfg, "demo", [*TINY, f"regressor.init={cfg.regressor.init}"], inputs,
-                          python=sys.executable)
+    overrides = [*TINY, f"regressor.init={tmp_path / ('a-long-folder-name-' * 4)}/gone.pt",
+                 f"run.dataset={checkout / 'data' / 'demo'}", f"run.storage={tmp_path / 'other'}"]
+    cfg = load_config("demo", overrides)
+    failing = jobs.submit(address, cfg, "demo", overrides, jobs.job_inputs(cfg, shared=True), python=sys.executable)
     assert _wait(address, failing.submission_id) == "FAILED"
     listing = _marepo(["jobs", "list", "--address", address], checkout).stdout
     row = next(line for line in listing.splitlines() if line.startswith(failing.submission_id))
