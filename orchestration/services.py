@@ -109,6 +109,15 @@ def http_status(url: str, headers: dict[str, str] | None = None, timeout: float 
         return None
 
 
+def port_open(host: str, port: int, timeout: float = 2.0) -> bool:
+    """Whether something accepts TCP connections at ``host:port``."""
+    try:
+        socket.create_connection((host, port), timeout=timeout).close()
+        return True
+    except OSError:
+        return False
+
+
 class ManagedProcess:
     """A child process in its own session/process group, with its output in a log file."""
 
@@ -371,11 +380,13 @@ class RayHead(_Service):
     127.0.0.1 to the routable address) and :class:`RayWorkerNode` processes can join it.
     ``extra_args`` go to ``ray start`` (e.g. ``--num-gpus=0``), ``extra_env`` to its environment;
     ``gcs_port``: the GCS port, where it must be known before the start (e.g. for an autoscaler config
-    that names it), else one is chosen free."""
+    that names it), else one is chosen free; ``dashboard_port`` fixes the Jobs API's port (e.g. Ray's
+    usual 8265) instead of a free one."""
 
     def __init__(self, temp_dir: str | os.PathLike, num_cpus: int = 2, auth_token_path: str | os.PathLike | None = None,
                  start_timeout_s: float = 120.0, node_ip: str = LOOPBACK, extra_args: list[str] = (),
-                 extra_env: dict[str, str] | None = None, gcs_port: int | None = None):
+                 extra_env: dict[str, str] | None = None, gcs_port: int | None = None,
+                 dashboard_port: int | None = None):
         # Ray puts unix sockets under temp_dir; keep it short (AF_UNIX paths are limited to 107 bytes).
         self.temp_dir = Path(temp_dir).resolve()
         self.num_cpus = num_cpus
@@ -385,6 +396,7 @@ class RayHead(_Service):
         self.extra_args, self.extra_env = list(extra_args), dict(extra_env or {})
         self.gcs_port: int | None = gcs_port
         self.dashboard_port: int | None = None
+        self._fixed_dashboard_port = dashboard_port
         self._process = ManagedProcess("ray head", self.temp_dir / "ray-head.log")
 
     def __repr__(self) -> str:
@@ -419,6 +431,8 @@ class RayHead(_Service):
         chosen = free_ports(len(names) + 2)
         if self.gcs_port:
             chosen[0] = self.gcs_port
+        if self._fixed_dashboard_port:
+            chosen[names.index("dashboard-port")] = self._fixed_dashboard_port
         ports = dict(zip(names, chosen))
         # Ray's own metric ports are fixed (44217, 44227) unless set through the environment; a second
         # cluster on the same host (a test session's local Ray, a user's) would otherwise collide there.
@@ -436,6 +450,10 @@ class RayHead(_Service):
             self._process.wait_until(
                 lambda: http_status(self.dashboard_url + "/api/jobs/", self._auth_headers()) == 200,
                 self.start_timeout_s, "serving the Jobs API")
+            # Jobs are handed to the head node's agent: until it listens, a submission is refused.
+            agent_port = ports["dashboard-agent-listen-port"]
+            self._process.wait_until(lambda: port_open(self.node_ip, agent_port), self.start_timeout_s,
+                                     "running its job agent")
         except BaseException:
             self.stop()
             raise
@@ -445,8 +463,11 @@ class RayHead(_Service):
 
 def ray_node_env(node_ip: str, auth_token_path: Path) -> dict[str, str]:
     """The environment of a ``ray start`` on this machine: loopback-only single node at 127.0.0.1,
-    cluster mode on any other loopback address (see :class:`RayHead`)."""
-    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0",
+    cluster mode on any other loopback address (see :class:`RayHead`), this interpreter's folder first
+    on ``PATH``."""
+    # This environment's interpreter first on PATH: a job's `python` entrypoint has the package's dependencies.
+    path = os.pathsep.join([str(Path(sys.executable).parent), os.environ.get("PATH", "")])
+    env = {**os.environ, "PATH": path, "RAY_USAGE_STATS_ENABLED": "0",
            "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0" if node_ip == LOOPBACK else "1",
            "RAY_AUTH_TOKEN_PATH": str(auth_token_path),
            # SIGTERM would otherwise drain the node for up to 30 s (meant for Serve on Kubernetes).
