@@ -25,7 +25,7 @@ EXAMPLES = doc_examples(PARSER) + help_examples(PARSER)
 # The demo preset's world at 120x160 with 8 frames per scan (its 5 scenes, so s00004 is there).
 WORLD_SIZE = ["synth.frames_per_scan=8", "synth.width=120", "synth.height=160"]
 # The cheap map run: one training scene (two heads) and the held-out one, TINY's mapping sizes.
-MAP_RUN = ["run.train_scenes=[s00000]", *WORLD_SIZE,
+MAP_RUN = ["run.train_scenes=[s00000]", "train.val_scenes=[]", *WORLD_SIZE,
            *(item for item in TINY if item.split(".")[0] in ("preprocess", "mapping", "head", "ransac"))]
 
 

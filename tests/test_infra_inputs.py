@@ -3,13 +3,15 @@ preflight of its RayJob's own entrypoint (``marepo preflight --plan-only`` with 
 arguments) runs against objects uploaded to S3 (SeaweedFS) exactly as docs/cluster.md's upload commands
 lay them out, and, for the dataset-volume overlay, copied onto "the volume" the way its fill Job copies
 them. The objects are tiny, but real to the checks: the encoder is a real ACE encoder file (loaded), the
-scenes are listed and counted."""
+scenes are listed and counted, their text files parse and their images decode."""
 
 from __future__ import annotations
 
 import re
 from pathlib import Path
 
+import cv2
+import numpy as np
 import pytest
 from botocore.exceptions import ClientError
 
@@ -22,20 +24,31 @@ from pipelines.store.dataset_cache import CACHE_ENV
 from pipelines.store.dataset_source import list_objects
 from pipelines.store.storage import Storage
 
-pytestmark = pytest.mark.slow  # about 460 objects uploaded, three preflights: ~1 min on the 2-core machine
+pytestmark = pytest.mark.slow  # about 2,000 objects uploaded, six preflights
 
 CLUSTER_DOC = REPO_ROOT / "docs" / "cluster.md"
 PAPER = load_config("mapfree-paper")
-DSAC_FILES = ("train/rgb/frame-000000.color.png", "train/poses/frame-000000.pose.txt",
-              "train/calibration/frame-000000.calibration.txt", "test/rgb/frame-000000.color.png",
-              "test/poses/frame-000000.pose.txt", "test/calibration/frame-000000.calibration.txt")
+DSAC_SPLITS = ("train", "test")
+
+
+def _tiny_image(path: Path) -> None:
+    """A real (decodable) 8 x 8 image: preflight decodes a sample of every scan's frames."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    ok, data = cv2.imencode(path.suffix, np.full((8, 8, 3), 127, np.uint8))
+    assert ok
+    path.write_bytes(data.tobytes())
 
 
 def _fake_mapfree(root: Path):
-    """The Map-free extraction root (``train/<scene>/...``) with the preset's training scenes."""
+    """The Map-free extraction root (``train/<scene>/...``) with the preset's training scenes, one frame
+    per scan: the text files parse and the images decode, as preflight checks."""
+    frames = ("seq0/frame_00000.jpg", "seq1/frame_00000.jpg")
     for scene in PAPER.run.train_scenes:
-        (root / "train" / scene).mkdir(parents=True)
-        (root / "train" / scene / "poses.txt").write_text("# fake\n")
+        folder = root / "train" / scene
+        for frame in frames:
+            _tiny_image(folder / frame)
+        (folder / "poses.txt").write_text("".join(f"{f} 1 0 0 0 0 0 0\n" for f in frames))
+        (folder / "intrinsics.txt").write_text("".join(f"{f} 10 10 4 4 8 8\n" for f in frames))
 
 
 def _fake_weights(root: Path):
@@ -44,12 +57,17 @@ def _fake_weights(root: Path):
 
 
 def _fake_ace(root: Path):
-    """ACE's datasets/ folder (DSAC* layout) with every evaluation scene of the preset."""
+    """ACE's datasets/ folder (DSAC* layout) with every evaluation scene of the preset, one frame per split."""
     for dataset in PAPER.run.eval_datasets:
         for scene in dataset.scenes:
-            for name in DSAC_FILES:
-                (root / scene / name).parent.mkdir(parents=True, exist_ok=True)
-                (root / scene / name).write_text("0\n")
+            for split in DSAC_SPLITS:
+                folder = root / scene / split
+                _tiny_image(folder / "rgb" / "frame-000000.color.png")
+                (folder / "poses").mkdir(parents=True)
+                (folder / "poses" / "frame-000000.pose.txt").write_text(
+                    "1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n")
+                (folder / "calibration").mkdir(parents=True)
+                (folder / "calibration" / "frame-000000.calibration.txt").write_text("10\n")
 
 
 # docs/cluster.md's placeholders for the operator's folders, and what stands in for each.

@@ -76,6 +76,7 @@ def test_map_and_generate_on_the_extraction_and_localize_a_test_scene(trees, ray
         "mapping": {"buffer_size": 4096, "samples_per_image": 256, "batch_size": 512, "epochs": 2},
         "ransac": {"hypotheses": 16, "max_tries": 200},
         "map": {"num_cpus": 1, "holdout_every": 0},
+        "train": {"val_scenes": []},  # the demo's validation room is not in this tree
         "generate": {"variants": 1, "crop_height": 48, "crop_width": 64, "batch_size": 4, "num_cpus": 1},
     }))
     assert main(["run", str(preset), "--stages", "map,generate"]) == 0
