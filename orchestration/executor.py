@@ -47,8 +47,9 @@ class StageFailed(RuntimeError):
 
 
 class StageUnschedulable(StageFailed):
-    """No unit of a stage started within ``ray.schedule_timeout_s``: the cluster cannot (or did not) give
-    them a node. Finished units are kept; a rerun continues."""
+    """No unit of a stage (or the train stage's worker group, :func:`orchestration.train_runner._fit`)
+    started within ``ray.schedule_timeout_s``: the cluster cannot (or did not) give them a node. Finished
+    units and checkpoints are kept; a rerun continues."""
 
 
 class AllQuarantined(StageFailed):
@@ -119,7 +120,11 @@ def _first_attempts(storage, stage: str, pending: list[Unit]) -> dict[str, int]:
 
 def request_shown(stage: StageDef) -> str:
     """What one unit of ``stage`` asks Ray for, e.g. ``1 CPU, 1 marepo_map``."""
-    asked = {"CPU": stage.num_cpus, "GPU": stage.num_gpus, **(stage.resources or {})}
+    return resources_shown({"CPU": stage.num_cpus, "GPU": stage.num_gpus, **(stage.resources or {})})
+
+
+def resources_shown(asked: dict[str, float]) -> str:
+    """A Ray resource request as people read it, e.g. ``1 CPU, 1 marepo_map`` (zeros left out)."""
     return ", ".join(f"{v:g} {k}" for k, v in asked.items() if v) or "nothing"
 
 

@@ -27,6 +27,16 @@ def waiting_key(stage: str) -> str:
     return f"{WAITING_PREFIX}{stage}.json"
 
 
+def overdue_message(stage: str, what: str, waited: float, timeout_s: float,
+                    describe: Callable[[], tuple[str, str]], kept: str) -> str:
+    """The message of a stage whose ``what`` (e.g. ``3 unit(s) of 1 CPU``) waited ``waited`` s with none
+    started: what it asked for, the node types and the autoscaler's word, and what a rerun keeps."""
+    nodes, word = describe()
+    return (f"stage {stage}: {what} waited {waited:.0f} s and none started (ray.schedule_timeout_s = "
+            f"{timeout_s:g}); node types: {nodes}; {word}. {kept}: fix the cluster or the stage's resources "
+            "and rerun.")
+
+
 class ScheduleWatch:
     """Times how long ``stage``'s in-flight units wait with none started. ``request`` says what each unit
     asks for; ``describe()`` returns ``(node types, autoscaler's word)`` lines, called only when the wait
@@ -73,10 +83,8 @@ class ScheduleWatch:
             if not self._recorded and waited >= self.poll_s:
                 self._record(len(inflight_keys), time.time() - waited)
             return None
-        nodes, word = self.describe()
-        return (f"stage {self.stage}: {len(inflight_keys)} unit(s) of {self.request} waited {waited:.0f} s "
-                f"and none started (ray.schedule_timeout_s = {self.timeout_s:g}); node types: {nodes}; "
-                f"{word}. Finished units are kept: fix the cluster or the stage's resources and rerun.")
+        return overdue_message(self.stage, f"{len(inflight_keys)} unit(s) of {self.request}", waited,
+                               self.timeout_s, self.describe, "Finished units are kept")
 
     def _record(self, units: int, since: float) -> None:
         nodes, word = self.describe()

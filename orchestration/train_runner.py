@@ -10,6 +10,7 @@ every DDP rank (gloo on CPU, NCCL on GPU), tracked in MLflow, resumable at two l
   (``meta.json`` holds its state's sha256; it wins if Ray's list is older, as after a driver killed
   between an upload and the list update) and the same MLflow run (its id is recorded under
   ``train/<name>/mlflow_run.json`` before training starts and carried in every checkpoint).
+* Workers that never get their nodes: the stage fails after ``ray.schedule_timeout_s`` (:func:`_fit`).
 
 The trained model is the checkpoint ``train.select`` picks (:func:`selected_checkpoint`): with
 ``best_val`` Ray Train keeps checkpoints by their validation score (``CheckpointConfig`` with
@@ -37,14 +38,17 @@ import ray.train
 import ray.train.torch
 import torch
 import torch.distributed as dist
-from ray.train import CheckpointConfig, FailureConfig, RunConfig, ScalingConfig
+from ray.train import CheckpointConfig, ControllerError, FailureConfig, RunConfig, ScalingConfig
 from ray.train.torch import TorchConfig, TorchTrainer
+from ray.train.v2._internal.exceptions import WorkerGroupStartupTimeoutError
 
 from marepo.config import to_dict
 from marepo.regressor import MarepoRegressor
 from marepo.regressor.checkpoint import save_marepo_regressor
 from orchestration import registry, tracking
+from orchestration.executor import StageUnschedulable, describe_cluster, resources_shown
 from orchestration.runtime import init_ray, tracking_uri_for
+from orchestration.schedule_wait import overdue_message
 from orchestration.train_follow import MetricFollower
 from pipelines.config import PipelineConfig, config_from_dict
 from pipelines.stages import plots
@@ -63,6 +67,9 @@ log = logging.getLogger(__name__)
 
 STAGE = "train"
 HEALTH_CHECK_ENV = "RAY_TRAIN_HEALTH_CHECK_INTERVAL_S"
+# How long one start of the worker group waits for its placement group; Ray Train passes it from the
+# driver's environment to its controller (``ENV_VARS_TO_PROPAGATE``), on a cluster as on a local Ray.
+START_TIMEOUT_ENV = "RAY_TRAIN_WORKER_GROUP_START_TIMEOUT_S"
 
 
 def mlflow_record_key(train_cfg: TrainConfig) -> str:
@@ -197,19 +204,50 @@ def _train_loop(config: dict) -> None:
 
 # --- the driver ----------------------------------------------------------------------------------------
 
+def _worker_resources(tcfg: TrainConfig) -> dict[str, float]:
+    return {"CPU": tcfg.cpus_per_worker, **({"GPU": 1} if tcfg.use_gpu else {}), **tcfg.resources}
+
+
 def _trainer(cfg: PipelineConfig, run_storage: Storage, loop_config: dict):
     tcfg = cfg.train
-    resources = {"CPU": tcfg.cpus_per_worker, **({"GPU": 1} if tcfg.use_gpu else {}), **tcfg.resources}
     return TorchTrainer(
         _train_loop, train_loop_config=loop_config,
         torch_config=TorchConfig(backend="nccl" if tcfg.use_gpu else "gloo"),
         scaling_config=ScalingConfig(num_workers=tcfg.num_workers, use_gpu=tcfg.use_gpu,
-                                     resources_per_worker=resources,
+                                     resources_per_worker=_worker_resources(tcfg),
                                      placement_strategy=tcfg.placement_strategy),
         run_config=RunConfig(name=tcfg.name, storage_path=run_storage.arrow_path(STAGE),
                              storage_filesystem=run_storage.arrow_fs,
                              checkpoint_config=_checkpoint_config(tcfg),
-                             failure_config=FailureConfig(max_failures=tcfg.max_failures)))
+                             # No controller retries: a worker group start that timed out (it waited the
+                             # whole ray.schedule_timeout_s, see _fit) fails the stage at once.
+                             failure_config=FailureConfig(max_failures=tcfg.max_failures,
+                                                          controller_failure_limit=0)))
+
+
+def _fit(cfg: PipelineConfig, run_storage: Storage, loop_config: dict):
+    """``fit()`` whose worker group waits at most ``ray.schedule_timeout_s`` for its nodes.
+
+    Ray Train's own bound is one start's wait for its placement group (60 s by default), and its
+    controller retries a start that timed out without limit. Here each start (the first, and each after a
+    worker failure) may wait the whole ``ray.schedule_timeout_s``, and the first start that waited that
+    long fails the stage (:class:`StageUnschedulable`). A count of timed-out starts under a shorter wait
+    would be cumulative over the whole run (Ray never resets it), so a long training would die of a
+    few slow restarts days apart. The price: a worker that dies while its group starts
+    (``WorkerGroupStartupFailedError``) is not retried by Ray Train either; the stage fails and a rerun
+    continues from the last checkpoint. Failures during training still count against ``max_failures``.
+    """
+    tcfg = cfg.train
+    os.environ[START_TIMEOUT_ENV] = f"{cfg.ray.schedule_timeout_s:g}"  # this config's, not an earlier one's
+    try:
+        return _trainer(cfg, run_storage, loop_config).fit()
+    except ControllerError as exc:
+        if not isinstance(exc.controller_failure, WorkerGroupStartupTimeoutError):
+            raise
+        what = f"{tcfg.num_workers} worker(s) of {resources_shown(_worker_resources(tcfg))}"
+        raise StageUnschedulable(overdue_message(
+            STAGE, what, cfg.ray.schedule_timeout_s, cfg.ray.schedule_timeout_s,
+            lambda: describe_cluster(cfg.ray.autoscaling_config), "Checkpoints are kept")) from exc
 
 
 def _checkpoint_config(tcfg: TrainConfig) -> CheckpointConfig:
@@ -280,7 +318,7 @@ def run_train(cfg: PipelineConfig, parent_run_id: str | None = None, run_storage
     progress = TrainProgress(f"train {tcfg.name}", steps, cfg.regressor.optim.epochs, log)
     try:
         with MetricFollower(tracking_uri, run_id, progress):
-            result = _trainer(cfg, run_storage, loop_config).fit()
+            result = _fit(cfg, run_storage, loop_config)
     except Exception:
         tracking.finish_run(tracking_uri, run_id, "FAILED")
         raise

@@ -112,7 +112,8 @@ class RayConfig:
     # The autoscaler's config (launcher YAML/JSON or a KubeRay RayCluster manifest) for preflight to see the
     # node groups at 0 nodes; empty = found on the cluster (orchestration.autoscaler).
     autoscaling_config: str = ""
-    # A stage whose units all wait this long without one starting fails (sized for a cloud node's start).
+    # A stage whose units all wait this long without one starting fails, and so does a start of the train
+    # stage's worker group (sized for a cloud node's start).
     schedule_timeout_s: float = 900.0
 
 

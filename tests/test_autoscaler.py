@@ -1,6 +1,7 @@
 """What preflight and the executor learn from the cluster's autoscaler: the node groups at 0 nodes (from the
 config the autoscaler reads), the device of the stages that run in the driver, and a stage whose units
-never start, which fails after ``ray.schedule_timeout_s`` instead of waiting forever.
+never start, which fails after ``ray.schedule_timeout_s`` instead of waiting forever (map units, and the
+train stage's Ray Train worker group).
 
 The same on Ray's own autoscaler, launching real nodes: tests/test_autoscaling_cluster.py."""
 
@@ -13,14 +14,18 @@ import pytest
 import yaml
 
 from orchestration.autoscaler import AutoscalingConfigError, autoscaler_node_types
+from orchestration import tracking
 from orchestration.executor import StageUnschedulable, run_map
 from orchestration.preflight import NodeType, driver_device_problems, placement_problems, stage_requests
 from orchestration.run_status import pipeline_status
+from orchestration.runtime import tracking_uri_for
 from orchestration.schedule_wait import waiting_key
+from orchestration.train_runner import mlflow_record_key, run_train
 from pipeline_helpers import TINY, wait_for, tiny_world
 from pipelines.config import REPO_ROOT, load_config
 from pipelines.store import driver_lease
 from pipelines.store.storage import Storage
+from tests.train_helpers import write_dataset
 
 RAYCLUSTER = REPO_ROOT / "infra" / "k8s" / "raycluster.yaml"
 HEAD = NodeType("live head", {"CPU": 0.0, "memory": 1e10})
@@ -125,3 +130,50 @@ def test_after_a_stage_that_never_started_the_fixed_config_continues_the_run(tmp
     assert isinstance(error, StageUnschedulable), error
     assert run_map(load_config("demo", _tiny_overrides(tmp_path))).endswith("heads")
     assert len(run_storage.list("_markers/map/")) == 3 and not run_storage.list("_failures/")
+
+
+def _train_that_never_starts(tmp_path) -> tuple[Exception | None, Storage, list[str]]:
+    """``run_train`` on two generated scenes whose workers ask for a resource no node has, with a 3 s
+    ``ray.schedule_timeout_s``, in a thread given 180 s (Ray Train's start-up takes seconds here): ``(its
+    error, or None while it still waits; the run folder; the config's overrides)``."""
+    overrides = [*_tiny_overrides(tmp_path), "train.resources={marepo_nowhere: 1}", "ray.schedule_timeout_s=3"]
+    cfg = load_config("demo", overrides)
+    run_storage = Storage.from_uri(cfg.run.storage).child(cfg.run.name)
+    write_dataset(run_storage, ["s00000", "s00001"], 8, 1)
+    outcome = {}
+
+    def run() -> None:
+        try:
+            run_train(cfg)
+        except Exception as exc:  # noqa: BLE001 - the test asserts which
+            outcome["error"] = exc
+
+    worker = threading.Thread(target=run, daemon=True)  # daemon: a fit that never ends must not hold pytest
+    worker.start()
+    worker.join(180)
+    assert not worker.is_alive(), "the train stage still waits for its workers after 180 s"
+    return outcome.get("error"), run_storage, overrides
+
+
+def test_a_train_stage_whose_workers_never_start_fails_after_the_timeout(tmp_path, ray_cluster):
+    """On a real local Ray, a Ray Train worker group that asks for a resource no node has fails the stage
+    after ``ray.schedule_timeout_s`` (Ray Train alone retries its start forever), naming the request, the
+    node types and the autoscaler's word; the stage's MLflow run is kept, marked failed, for the rerun."""
+    error, run_storage, _ = _train_that_never_starts(tmp_path)
+    assert isinstance(error, StageUnschedulable), error
+    text = str(error)
+    assert text.startswith("stage train: 2 worker(s) of 1 CPU, 1 marepo_nowhere waited 3 s and none started "
+                           "(ray.schedule_timeout_s = 3); node types: live "), text
+    assert "autoscaler v1: launching: nothing" in text and "Checkpoints are kept" in text
+    cfg = load_config("demo", _tiny_overrides(tmp_path))
+    run_id = run_storage.read_json(mlflow_record_key(cfg.train))["mlflow_run_id"]
+    assert tracking.client(tracking_uri_for(cfg, run_storage)).get_run(run_id).info.status == "FAILED"
+
+
+@pytest.mark.slow
+def test_after_a_train_stage_that_never_started_the_fixed_config_continues_its_run(tmp_path, ray_cluster):
+    _, run_storage, overrides = _train_that_never_starts(tmp_path)
+    cfg = load_config("demo", _tiny_overrides(tmp_path))
+    run_id = run_storage.read_json(mlflow_record_key(cfg.train))["mlflow_run_id"]
+    run_train(cfg)
+    assert run_storage.read_json("train/_SUCCESS")["mlflow_run_id"] == run_id  # the same MLflow run, finished
