@@ -132,12 +132,12 @@ def test_after_a_stage_that_never_started_the_fixed_config_continues_the_run(tmp
     assert len(run_storage.list("_markers/map/")) == 3 and not run_storage.list("_failures/")
 
 
-def _train_that_never_starts(tmp_path) -> tuple[Exception | None, Storage, list[str]]:
+def _train_that_never_starts(tmp_path) -> tuple[Exception | None, Storage]:
     """``run_train`` on two generated scenes whose workers ask for a resource no node has, with a 3 s
     ``ray.schedule_timeout_s``, in a thread given 180 s (Ray Train's start-up takes seconds here): ``(its
-    error, or None while it still waits; the run folder; the config's overrides)``."""
-    overrides = [*_tiny_overrides(tmp_path), "train.resources={marepo_nowhere: 1}", "ray.schedule_timeout_s=3"]
-    cfg = load_config("demo", overrides)
+    error, the run folder)``."""
+    cfg = load_config("demo", [*_tiny_overrides(tmp_path), "train.resources={marepo_nowhere: 1}",
+                               "ray.schedule_timeout_s=3"])
     run_storage = Storage.from_uri(cfg.run.storage).child(cfg.run.name)
     write_dataset(run_storage, ["s00000", "s00001"], 8, 1)
     outcome = {}
@@ -152,14 +152,14 @@ def _train_that_never_starts(tmp_path) -> tuple[Exception | None, Storage, list[
     worker.start()
     worker.join(180)
     assert not worker.is_alive(), "the train stage still waits for its workers after 180 s"
-    return outcome.get("error"), run_storage, overrides
+    return outcome.get("error"), run_storage
 
 
 def test_a_train_stage_whose_workers_never_start_fails_after_the_timeout(tmp_path, ray_cluster):
     """On a real local Ray, a Ray Train worker group that asks for a resource no node has fails the stage
     after ``ray.schedule_timeout_s`` (Ray Train alone retries its start forever), naming the request, the
     node types and the autoscaler's word; the stage's MLflow run is kept, marked failed, for the rerun."""
-    error, run_storage, _ = _train_that_never_starts(tmp_path)
+    error, run_storage = _train_that_never_starts(tmp_path)
     assert isinstance(error, StageUnschedulable), error
     text = str(error)
     assert text.startswith("stage train: 2 worker(s) of 1 CPU, 1 marepo_nowhere waited 3 s and none started "
@@ -172,7 +172,8 @@ def test_a_train_stage_whose_workers_never_start_fails_after_the_timeout(tmp_pat
 
 @pytest.mark.slow
 def test_after_a_train_stage_that_never_started_the_fixed_config_continues_its_run(tmp_path, ray_cluster):
-    _, run_storage, overrides = _train_that_never_starts(tmp_path)
+    """The rerun with the request fixed trains to the end in the MLflow run the failed stage recorded."""
+    _, run_storage = _train_that_never_starts(tmp_path)
     cfg = load_config("demo", _tiny_overrides(tmp_path))
     run_id = run_storage.read_json(mlflow_record_key(cfg.train))["mlflow_run_id"]
     run_train(cfg)
