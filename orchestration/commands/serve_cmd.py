@@ -127,6 +127,6 @@ def _serve_ray(args) -> int:
         print(f"\nor pass --address {head.dashboard_url}, e.g. marepo submit configs/demo.yaml --address "
               f"{head.dashboard_url}")
         print(f"Ctrl-C (or kill -TERM {os.getpid()}) stops the head and every job on it.", flush=True)
-        code = _wait_for_interrupt(head)
+        code = wait_for_interrupt(head)
     print("stopped.")
     return code
