@@ -217,7 +217,6 @@ def _run_units(stage: StageDef, task, storage, report: StageReport, pending: lis
             watch.progress()
             _record_result(report, storage, unit, ready[0], first_attempt)
             bar.update()
-            bar.update()
 
 
 def _record_result(report: StageReport, storage, unit: Unit, ref, first_attempt: dict[str, int]) -> None:

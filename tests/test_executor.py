@@ -66,11 +66,23 @@ def _units(n: int) -> list[Unit]:
     return [Unit("generate", f"s{i:05d}", "orig", Fingerprint({"config": "x"}), {}) for i in range(n)]
 
 
+class _CountedProgress(executor.Progress):
+    """The executor's progress counter, its last count kept for the test."""
+
+    last_n = 0
+
+    def update(self, k: int = 1) -> None:
+        super().update(k)
+        _CountedProgress.last_n = self.n
+
+
 def _scheduled(tmp_path, monkeypatch, n_units: int) -> _FakeRay:
     fake = _FakeRay(run_units=False)
     monkeypatch.setattr(executor, "ray", fake)
+    monkeypatch.setattr(executor, "Progress", _CountedProgress)
     report = executor.run_stage(_stage(parts=0), _units(n_units), Storage.from_uri(tmp_path / f"run-{n_units}"))
     assert len(report.done_now) == n_units and fake.submitted == n_units
+    assert _CountedProgress.last_n == n_units  # one step of the progress line per unit returned
     return fake
 
 
