@@ -87,6 +87,22 @@ def _tiny_overrides(tmp_path) -> list[str]:
             f"run.dataset_cache={tmp_path / 'cache'}"]
 
 
+def _in_thread(call) -> tuple[threading.Thread, dict]:
+    """``call()`` started in a daemon thread (a stage that never ends must not hold pytest); the dict gets
+    its exception as ``"error"``."""
+    outcome = {}
+
+    def run() -> None:
+        try:
+            call()
+        except Exception as exc:  # noqa: BLE001 - the test asserts which
+            outcome["error"] = exc
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    return thread, outcome
+
+
 def _map_that_never_starts(tmp_path) -> tuple[Exception | None, str, Storage]:
     """``run_map`` whose units ask for a resource no node has, under a driver lease, with a 4 s
     ``ray.schedule_timeout_s`` (a unit has started once its worker runs it, and a cold worker on this
@@ -94,17 +110,8 @@ def _map_that_never_starts(tmp_path) -> tuple[Exception | None, str, Storage]:
     cfg = load_config("demo", [*_tiny_overrides(tmp_path), "map.resources={marepo_nowhere: 1}",
                                "ray.schedule_timeout_s=4"])
     run_storage = Storage.from_uri(cfg.run.storage).child(cfg.run.name)
-    outcome = {}
-
-    def run() -> None:
-        try:
-            run_map(cfg)
-        except Exception as exc:  # noqa: BLE001 - the test asserts which
-            outcome["error"] = exc
-
     with driver_lease.acquire(run_storage):
-        worker = threading.Thread(target=run)
-        worker.start()
+        worker, outcome = _in_thread(lambda: run_map(cfg))
         detail = wait_for(lambda: next(st["detail"] for st in pipeline_status(cfg, run_storage)["stages"]
                                        if st["stage"] == "map"), 60, "status to show the wait")
         worker.join(120)
@@ -140,16 +147,7 @@ def _train_that_never_starts(tmp_path) -> tuple[Exception | None, Storage]:
                                "ray.schedule_timeout_s=3"])
     run_storage = Storage.from_uri(cfg.run.storage).child(cfg.run.name)
     write_dataset(run_storage, ["s00000", "s00001"], 8, 1)
-    outcome = {}
-
-    def run() -> None:
-        try:
-            run_train(cfg)
-        except Exception as exc:  # noqa: BLE001 - the test asserts which
-            outcome["error"] = exc
-
-    worker = threading.Thread(target=run, daemon=True)  # daemon: a fit that never ends must not hold pytest
-    worker.start()
+    worker, outcome = _in_thread(lambda: run_train(cfg))
     worker.join(180)
     assert not worker.is_alive(), "the train stage still waits for its workers after 180 s"
     return outcome.get("error"), run_storage
