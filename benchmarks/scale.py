@@ -39,7 +39,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from contextlib import ExitStack
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -112,7 +112,7 @@ class Services:
     head: RayHead
 
     def direct_env(self) -> dict[str, str]:
-        """This process's S3 settings: straight to SeaweedFS (its own reads are not counted)."""
+        """S3 settings straight to SeaweedFS: for set-up and this process's own reads (not counted)."""
         return self.s3.env()
 
     def run_env(self) -> dict[str, str]:
@@ -127,17 +127,31 @@ class Services:
 def start_services(stack: ExitStack, folder: Path, cpus: int) -> Services:
     s3 = stack.enter_context(SeaweedS3Server(folder / "s3", bucket=BUCKET))
     proxy = stack.enter_context(LatencyProxy("127.0.0.1", s3.port, delay_s=0.0))
-    os.environ.update(s3.env())  # Storage in this process, and the Ray nodes: through the proxy
-    os.environ["AWS_ENDPOINT_URL"] = proxy.url
     mlflow = stack.enter_context(MlflowServer(f"sqlite:///{folder / 'mlflow' / 'mlflow.db'}",
                                               str(folder / "mlflow" / "artifacts")))
-    # Ray puts unix sockets under its temp dir: a short one, outside the work folder.
+    # Ray puts unix sockets under its temp dir: a short one, outside the work folder. The nodes' own
+    # environment has the S3 settings (as on a cluster), through the proxy.
     temp = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="mrs-")))
-    head = stack.enter_context(RayHead(temp / "h", num_cpus=0, node_ip=HEAD_IP, extra_args=["--num-gpus=0"]))
+    head = stack.enter_context(RayHead(temp / "h", num_cpus=0, node_ip=HEAD_IP, extra_args=["--num-gpus=0"],
+                                       extra_env={**s3.env(), "AWS_ENDPOINT_URL": proxy.url}))
     for ip in WORKER_IPS:
         stack.enter_context(RayWorkerNode(head, ip, num_cpus=cpus, extra_args=["--num-gpus=0"]))
-    os.environ["AWS_ENDPOINT_URL"] = s3.endpoint_url  # this process's own reads: not counted
     return Services(s3, proxy, mlflow, head)
+
+
+@contextmanager
+def environ(values: dict[str, str]):
+    """``os.environ`` with ``values`` for the block (this process's own S3 reads), then as it was."""
+    saved = {name: os.environ.get(name) for name in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for name, value in saved.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
 
 
 # --- measured commands ----------------------------------------------------------------------------------
@@ -146,7 +160,8 @@ def marepo(args: list[str], env: dict[str, str]) -> None:
     """A ``marepo`` command that is set-up, not measured (render, upload); its failure stops the benchmark."""
     proc = subprocess.run([venv_bin("marepo"), *args], env=env, cwd=REPO, capture_output=True, text=True)
     if proc.returncode != 0:
-        sys.exit(f"marepo {' '.join(args)} failed (rc {proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
+        sys.exit(f"marepo {' '.join(args)} failed (rc {proc.returncode}):\n"
+                 f"{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
 
 
 def probe(args: list[str], services: Services, out: Path) -> dict:
@@ -242,9 +257,8 @@ def measure_point(n: int, work: Path, cpus: int, restart: bool = False) -> dict:
                                         dict(os.environ)))
     with ExitStack() as stack:
         services = start_services(stack, folder, cpus)
-        direct = {**os.environ, **services.direct_env()}
         state.phase("upload", lambda: marepo(["datasets", "upload", str(world), f"s3://{BUCKET}/data", "--quiet"],
-                                             direct))
+                                             {**os.environ, **services.direct_env()}))
         run = ["run", config, "--stages", ",".join(STAGES), "--storage", f"s3://{BUCKET}/runs",
                "--mlflow-uri", services.mlflow.tracking_uri, "--ray-address", services.head.address]
         db = folder / "mlflow" / "mlflow.db"
@@ -253,7 +267,9 @@ def measure_point(n: int, work: Path, cpus: int, restart: bool = False) -> dict:
         def first_pass() -> dict:
             before = mlflow_rows(db)
             record = probe(run, services, folder / "first.json")
-            return {**record, "units": unit_compute(storage), "mlflow_before": before, "mlflow_after": mlflow_rows(db)}
+            with environ(services.direct_env()):
+                units = unit_compute(storage)
+            return {**record, "units": units, "mlflow_before": before, "mlflow_after": mlflow_rows(db)}
 
         def rerun() -> dict:
             before = mlflow_rows(db)
@@ -416,7 +432,8 @@ def _number(value) -> str:
 def markdown(points: list[dict], fitted: dict[str, dict], checked: list[dict]) -> str:
     lines = ["| " + " | ".join(h for h, _ in COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
     lines += ["| " + " | ".join(f(p) for _, f in COLUMNS) + " |" for p in sorted(points, key=lambda p: p["n"])]
-    lines += ["", "| fitted against N | slope per unit | intercept | R^2 | per-N ratio, largest / smallest N | linear |",
+    lines += ["", "| fitted against N | slope per map unit | intercept | R^2 | per-N ratio, largest / smallest N "
+              "| linear |",
               "|---|---|---|---|---|---|"]
     lines += [f"| {name} | {_number(f['slope'])} | {_number(f['intercept'])} | {_number(f['r2'])} | "
               f"{_number(f['per_n_ratio'])} | {_number(f['linear'])} |" for name, f in fitted.items()]
