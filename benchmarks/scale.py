@@ -177,6 +177,7 @@ def probe(args: list[str], services: Services, out: Path) -> dict:
         sys.exit(f"{' '.join(args)} failed (rc {code}), log {log_path}:\n{tail}")
     record = json.loads(out.read_text())
     record["all_requests"] = services.proxy.snapshot()
+    record["load_avg"] = os.getloadavg()  # the machine is shared: its load beside each measured command
     return record
 
 
@@ -325,6 +326,8 @@ def point_record(n: int, cpus: int, first: dict, rerun: dict, status: dict, veri
         "verify_s": verify["wall_s"], "verify_requests": sum(verify["all_requests"]["kinds"].values()),
         "mlflow_rows": rows, "mlflow_rows_total": sum(rows.values()),
         "rerun_mlflow_rows_total": sum(rerun_rows.values()),
+        "load_avg": {name: r.get("load_avg") for name, r in
+                     (("first", first), ("rerun", rerun), ("status", status), ("verify", verify))},
     }
 
 
@@ -464,6 +467,13 @@ def plot(points: list[dict], path: Path) -> None:
     fig.savefig(path, dpi=110)
 
 
+def cpu_model() -> str:
+    for line in Path("/proc/cpuinfo").read_text().splitlines() if Path("/proc/cpuinfo").exists() else []:
+        if line.startswith("model name"):
+            return line.split(":", 1)[1].strip()
+    return platform.processor() or platform.machine()
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--points", default=",".join(map(str, POINTS)), help="map-unit counts N (even)")
@@ -492,7 +502,7 @@ def main() -> None:
     table = markdown(points, fitted, checked)
     print(table)
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    machine = f"{platform.processor() or platform.machine()}, {len(os.sched_getaffinity(0))} cores allowed"
+    machine = f"{cpu_model()}, {len(os.sched_getaffinity(0))} of {os.cpu_count()} cores allowed"
     args.out.write_text(json.dumps({"machine": machine, "points": points, "fits": fitted, "targets": checked,
                                     "demo_unit_compute_s": DEMO_UNIT_COMPUTE_S}, indent=2))
     args.out.with_suffix(".md").write_text(table)
