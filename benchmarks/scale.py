@@ -201,8 +201,8 @@ def mlflow_rows(db: Path) -> dict[str, int]:
 # --- one point, in phases -----------------------------------------------------------------------------
 
 class PointState:
-    """``state.json`` of a point: its run index and each phase's status (``started`` / ``done``), result
-    and how many invocations found it started but not done (``interrupted``)."""
+    """``state.json`` of a point: its run index and each phase's status (``started`` / ``done``), result,
+    wall seconds and how many invocations found it started but not done (``interrupted``)."""
 
     def __init__(self, path: Path):
         self.path = path
@@ -229,8 +229,9 @@ class PointState:
             entry["interrupted"] += 1
         entry["status"] = "started"
         self.save()
+        t0 = time.monotonic()
         entry["result"] = fn()
-        entry["status"] = "done"
+        entry["status"], entry["seconds"] = "done", time.monotonic() - t0
         self.save()
         return entry["result"]
 
@@ -285,6 +286,7 @@ def measure_point(n: int, work: Path, cpus: int, restart: bool = False) -> dict:
                                                         services.mlflow.tracking_uri], services,
                                                        folder / "verify.json"))
     point = point_record(n, cpus, first, again, status, verified, resumed=state.interrupted("first"))
+    point["phase_s"] = {name: entry.get("seconds") for name, entry in state.data["phases"].items()}
     point["config"] = yaml.safe_load((folder / "resolved_config.yaml").read_text())
     done.write_text(json.dumps(point, indent=2))
     return point
