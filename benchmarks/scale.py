@@ -34,6 +34,7 @@ import argparse
 import json
 import os
 import platform
+import signal
 import sqlite3
 import subprocess
 import sys
@@ -481,7 +482,8 @@ def main() -> None:
     parser.add_argument("--points", default=",".join(map(str, POINTS)), help="map-unit counts N (even)")
     parser.add_argument("--only", type=int, default=None, help="measure this N only (others read back if done)")
     parser.add_argument("--restart", type=int, action="append", default=[], metavar="N",
-                        help="measure N's first pass again in a fresh run folder")
+                        help="measure N's first pass again in a fresh run folder (once: a later plain call "
+                             "continues it)")
     parser.add_argument("--work", type=Path, default=Path.home() / ".cache" / "marepo-bench" / "scale",
                         help="where each point's world, services' data and records live (outside the repo)")
     parser.add_argument("--cpus", type=int, default=1, help="CPUs of each of the two Ray worker nodes")
@@ -492,6 +494,9 @@ def main() -> None:
         parser.error(f"--points/--only: each N must be an even number >= 2 (N/2 scenes), got {ns}")
     for name, value in {"MLFLOW_DISABLE_TELEMETRY": "true", "RAY_USAGE_STATS_ENABLED": "0"}.items():
         os.environ.setdefault(name, value)
+    # A plain `kill PID` (SIGTERM) ends the benchmark like Ctrl-C: the measured command is stopped and the
+    # services it started are shut down (they run in their own process groups), the phase left started.
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     points = []
     for n in ns:
         if args.only and n != args.only and not (args.work / f"n{n}" / "point.json").exists():
