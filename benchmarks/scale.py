@@ -287,7 +287,7 @@ def measure_point(n: int, work: Path, cpus: int, restart: bool = False) -> dict:
                                                         services.mlflow.tracking_uri], services,
                                                        folder / "verify.json"))
     point = point_record(n, cpus, first, again, status, verified, resumed=state.interrupted("first"))
-    point["phase_s"] = {name: entry.get("seconds") for name, entry in state.data["phases"].items()}
+    point["phase_s"] = {phase: entry.get("seconds") for phase, entry in state.data["phases"].items()}
     point["config"] = yaml.safe_load((folder / "resolved_config.yaml").read_text())
     done.write_text(json.dumps(point, indent=2))
     return point
