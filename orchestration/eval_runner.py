@@ -28,12 +28,13 @@ def _context(cfg, run_storage, tracking_uri):
 
 
 def run_finetune(cfg, parent_run_id: str | None = None, run_storage: Storage | None = None,
-                 tracking_uri: str | None = None) -> str:
-    """marepo_S for every evaluation scene; returns the location of ``finetune/``."""
+                 tracking_uri: str | None = None, source=None) -> str:
+    """marepo_S for every evaluation scene; returns the location of ``finetune/``. ``source``: the run's
+    :class:`pipelines.store.dataset_source.RunDatasets` when listed already."""
     run_storage, tracking_uri = _context(cfg, run_storage, tracking_uri)
     with tracking.stage_run(run_storage, "finetune/mlflow_run.json", tracking_uri, cfg.mlflow.experiment,
                             parent_run_id, "finetune", cfg, run_name="finetune") as (run_id, _):
-        summary = finetune.run(cfg, run_storage, evaluate.regressor_key(cfg.train.name))
+        summary = finetune.run(cfg, run_storage, evaluate.regressor_key(cfg.train.name), source)
         logger = tracking.MetricLogger(tracking_uri, run_id)
         for entry in summary["scenes"]:
             if not entry.get("skipped"):
@@ -43,12 +44,13 @@ def run_finetune(cfg, parent_run_id: str | None = None, run_storage: Storage | N
 
 
 def run_evaluate(cfg, parent_run_id: str | None = None, run_storage: Storage | None = None,
-                 tracking_uri: str | None = None) -> str:
-    """ACE + RANSAC, marepo and marepo_S on the evaluation scenes; returns the location of ``eval/``."""
+                 tracking_uri: str | None = None, source=None) -> str:
+    """ACE + RANSAC, marepo and marepo_S on the evaluation scenes; returns the location of ``eval/``
+    (``source`` as in :func:`run_finetune`)."""
     run_storage, tracking_uri = _context(cfg, run_storage, tracking_uri)
     with tracking.stage_run(run_storage, "eval/mlflow_run.json", tracking_uri, cfg.mlflow.experiment,
                             parent_run_id, "evaluate", cfg, run_name="evaluate") as (run_id, _):
-        report = evaluate.run(cfg, run_storage)
+        report = evaluate.run(cfg, run_storage, source)
         logger = tracking.MetricLogger(tracking_uri, run_id)
         for method, result in report["methods"].items():
             logger.log(_flat(f"{method}/", result["average"]), step=0)

@@ -287,13 +287,14 @@ def _with_ray(cfg, fn):
         handle.shutdown()
 
 
-def run_map(cfg, force: bool = False, on_report: OnReport = None) -> str:
+def run_map(cfg, force: bool = False, on_report: OnReport = None, source: RunDatasets | None = None) -> str:
     """Stage ``map`` of ``cfg``'s run: every head on Ray, resumable. Returns the heads' location.
-    ``on_report(report)`` sees the :class:`StageReport` before the stage's outcome is decided."""
+    ``on_report(report)`` sees the :class:`StageReport` before the stage's outcome is decided; ``source``:
+    the run's datasets, listed already (``marepo run`` shares one listing), else listed here."""
     storage = Storage.from_uri(cfg.run.storage).child(cfg.run.name)
+    source = source or RunDatasets(cfg.run)
 
     def go() -> str:
-        source = RunDatasets(cfg.run)  # one listing plans the stage
         train, evals = resolve_scenes(cfg.run, source)
         encoder_sha = map_stage.ensure_run_encoder(cfg, storage, force)
         units = map_stage.plan(cfg, train, evals, encoder_sha, source)
@@ -323,13 +324,13 @@ def finished_map_markers(cfg, storage, source=None) -> dict[str, dict]:
     return done
 
 
-def run_generate(cfg, force: bool = False, on_report: OnReport = None) -> str:
+def run_generate(cfg, force: bool = False, on_report: OnReport = None, source: RunDatasets | None = None) -> str:
     """Stage ``generate`` of ``cfg``'s run: shards of every finished head. Returns the shards' location
-    (``on_report`` as in :func:`run_map`)."""
+    (``on_report`` and ``source`` as in :func:`run_map`)."""
     storage = Storage.from_uri(cfg.run.storage).child(cfg.run.name)
+    source = source or RunDatasets(cfg.run)
 
     def go() -> str:
-        source = RunDatasets(cfg.run)
         train, _ = resolve_scenes(cfg.run, source)
         units = generate.plan(cfg, storage, train, finished_map_markers(cfg, storage, source), source)
         report = run_stage(generate.stage_def(cfg), units, storage, force=force, verify=cfg.generate.verify,

@@ -22,6 +22,7 @@ from orchestration.stage_tracking import run_tracked
 from orchestration.train_runner import run_train
 from pipelines.config import PipelineConfig
 from pipelines.store import driver_lease, verify
+from pipelines.store.dataset_source import RunDatasets
 from pipelines.store.run_config import STAGE_FOLDER, STAGES, check_and_write_config, config_fingerprint
 from pipelines.store.storage import Storage
 
@@ -39,15 +40,18 @@ class StageContext:
     parent_run_id: str
     force: bool
     ray: LazyRay  # started before the first RAY_STAGES stage that is called (a skipped one needs none)
+    datasets: RunDatasets  # listed once per invocation, shared by every stage (and the preflight before)
 
 
 def _run_map(cfg: PipelineConfig, ctx: StageContext) -> str:
-    return run_tracked(cfg, ctx, "map", lambda on_report: run_map(cfg, force=ctx.force, on_report=on_report))
+    return run_tracked(cfg, ctx, "map", lambda on_report: run_map(cfg, force=ctx.force, on_report=on_report,
+                                                                  source=ctx.datasets))
 
 
 def _run_generate(cfg: PipelineConfig, ctx: StageContext) -> str:
     return run_tracked(cfg, ctx, "generate",
-                       lambda on_report: run_generate(cfg, force=ctx.force, on_report=on_report))
+                       lambda on_report: run_generate(cfg, force=ctx.force, on_report=on_report,
+                                                      source=ctx.datasets))
 
 
 def _run_train(cfg: PipelineConfig, ctx: StageContext) -> str:
@@ -57,16 +61,18 @@ def _run_train(cfg: PipelineConfig, ctx: StageContext) -> str:
 
 def _run_finetune(cfg: PipelineConfig, ctx: StageContext) -> str:
     return run_finetune(cfg, parent_run_id=ctx.parent_run_id, run_storage=ctx.run_storage,
-                        tracking_uri=ctx.tracking_uri)
+                        tracking_uri=ctx.tracking_uri, source=ctx.datasets)
 
 
 def _run_evaluate(cfg: PipelineConfig, ctx: StageContext) -> str:
     return run_evaluate(cfg, parent_run_id=ctx.parent_run_id, run_storage=ctx.run_storage,
-                        tracking_uri=ctx.tracking_uri)
+                        tracking_uri=ctx.tracking_uri, source=ctx.datasets)
 
 
 # The stages that run on Ray (units as tasks, Ray Train); finetune and evaluate run in the driver.
 RAY_STAGES = ("map", "generate", "train")
+# The stages that plan from the dataset's listing (train reads the shards only).
+DATASET_STAGES = ("map", "generate", "finetune", "evaluate")
 
 STAGE_RUNNERS: dict[str, Callable[[PipelineConfig, StageContext], str]] = {
     "map": _run_map, "generate": _run_generate, "train": _run_train,
@@ -151,8 +157,9 @@ def _run_one(stage: str, cfg: PipelineConfig, ctx: StageContext) -> StageOutcome
 
 
 def run_pipeline(cfg: PipelineConfig, stages: list[str] | tuple[str, ...] = STAGES,
-                 force: bool = False) -> PipelineResult:
-    """Run ``stages`` (in pipeline order) for ``cfg``'s run folder (docs/architecture.md, "The pipeline")."""
+                 force: bool = False, datasets: RunDatasets | None = None) -> PipelineResult:
+    """Run ``stages`` (in pipeline order) for ``cfg``'s run folder (docs/architecture.md, "The pipeline").
+    ``datasets``: the run's datasets as the preflight listed them (listed here when not given)."""
     unknown = [s for s in stages if s not in STAGES]
     if unknown:
         raise ConfigError(f"stages: unknown {unknown}; expected a subset of {', '.join(STAGES)}")
@@ -166,13 +173,13 @@ def run_pipeline(cfg: PipelineConfig, stages: list[str] | tuple[str, ...] = STAG
     # One driver per run folder: a second `marepo run` (or job) on it is refused with the holder named.
     lease = driver_lease.acquire(run_storage)
     try:
-        return _run_with_lease(cfg, stages, force, run_storage, lease)
+        return _run_with_lease(cfg, stages, force, run_storage, lease, datasets or RunDatasets(cfg.run))
     finally:
         lease.release()
 
 
 def _run_with_lease(cfg: PipelineConfig, stages: list[str], force: bool, run_storage,
-                    lease: driver_lease.DriverLease) -> PipelineResult:
+                    lease: driver_lease.DriverLease, datasets: RunDatasets) -> PipelineResult:
     precisions = cfg.resolved_precisions()
     log.info("precision on this machine (each unit records its own): %s",
              "; ".join(f"{k} {v}" for k, v in precisions.items()))
@@ -184,7 +191,8 @@ def _run_with_lease(cfg: PipelineConfig, stages: list[str], force: bool, run_sto
     tracking_uri, parent_run_id = tracking.open_pipeline_run(cfg, run_storage, fingerprint, force or bool(changed))
     tracking.log_params(tracking.client(tracking_uri), parent_run_id,
                         {f"resolved_precision.{k}": v for k, v in precisions.items()})
-    ctx = StageContext(run_storage, tracking_uri, parent_run_id, force, LazyRay(cfg.ray))
+    dataset_changes = _save_listing(datasets, run_storage, stages)
+    ctx = StageContext(run_storage, tracking_uri, parent_run_id, force, LazyRay(cfg.ray), datasets)
     outcomes: list[StageOutcome] = []
     try:
         _run_stages(cfg, stages, ctx, lease, outcomes)
@@ -194,8 +202,19 @@ def _run_with_lease(cfg: PipelineConfig, stages: list[str], force: bool, run_sto
         ctx.ray.shutdown()
     return PipelineResult(cfg.run.name, run_storage.uri_of(""), fingerprint, outcomes, tracking_uri,
                           cfg.mlflow.experiment, parent_run_id, ctx.ray.dashboard_url, _read_eval_table(run_storage),
-                          ray_started=ctx.ray.started,
+                          ray_started=ctx.ray.started, dataset_changes=dataset_changes,
                           experiment_id=tracking.client(tracking_uri).get_run(parent_run_id).info.experiment_id)
+
+
+def _save_listing(datasets: RunDatasets, run_storage, stages: list[str]) -> list[str]:
+    """Save this invocation's dataset listing with the run (:meth:`RunDatasets.save`) where a stage plans
+    from it; returns the datasets that changed since the last saved listing, each logged."""
+    if not set(stages) & set(DATASET_STAGES):
+        return []
+    changes = datasets.save(run_storage)
+    for line in changes:
+        log.warning("dataset %s", line)
+    return changes
 
 
 def _run_stages(cfg: PipelineConfig, stages: list[str], ctx: StageContext, lease: driver_lease.DriverLease,

@@ -187,11 +187,14 @@ def plan_lines(cfg: PipelineConfig, requests_: list[StageRequest], nodes: list[N
     return lines
 
 
-def preflight(cfg: PipelineConfig, stages, *, local_paths: bool = True, cluster: bool = True) -> PreflightReport:
+def preflight(cfg: PipelineConfig, stages, *, local_paths: bool = True, cluster: bool = True,
+              datasets=None) -> PreflightReport:
     """Every check (module docstring). The inputs go first and, failing, stop it there: neither MLflow nor
     Ray is contacted. ``cluster=False`` skips MLflow and the placement check (``marepo submit``, whose
-    job's driver does them on the cluster). A joined cluster stays connected for the run that follows."""
-    report = PreflightReport(check_inputs(cfg, local_paths=local_paths))
+    job's driver does them on the cluster). A joined cluster stays connected for the run that follows.
+    ``datasets``: the run's :class:`pipelines.store.dataset_source.RunDatasets`, whose listings the run
+    that follows reuses (``marepo run`` lists each dataset once)."""
+    report = PreflightReport(check_inputs(cfg, local_paths=local_paths, datasets=datasets))
     report.problems += report.inputs.problems
     if report.problems or not cluster:
         return report

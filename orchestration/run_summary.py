@@ -42,6 +42,7 @@ class PipelineResult:
     eval_table: str
     ray_started: bool = True  # False: map, generate and train were skipped as done (no Ray needed)
     experiment_id: str = ""
+    dataset_changes: list[str] = field(default_factory=list)  # datasets changed since the last run's listing
 
     @property
     def ran(self) -> list[str]:
@@ -63,6 +64,7 @@ class PipelineResult:
 
     def summary(self) -> str:
         lines = [f"\n== marepo run '{self.run_name}' (config {self.config_fingerprint}) at {self.run_uri}"]
+        lines += [f"  dataset {line}" for line in self.dataset_changes]
         for o in self.outcomes:
             lines += _outcome_lines(o)
         lines.append(f"  ran: {', '.join(self.ran) or 'nothing'}; skipped as already done: "

@@ -58,13 +58,15 @@ def _run(args) -> int:
     # Imported when the command runs, not for --help: the pipeline loads Ray, MLflow and torch.
     from orchestration.pipeline import run_pipeline
     from pipelines.config import load_config
+    from pipelines.store.dataset_source import RunDatasets
     from pipelines.store.driver_lease import RunLocked
     cfg = load_config(args.config, args.overrides)
     apply_service_args(cfg, args)
     stages = parse_stages(args.stages)
-    check_first(cfg, stages)
+    datasets = RunDatasets(cfg.run)  # listed once, by the preflight, for every stage of this invocation
+    check_first(cfg, stages, datasets=datasets)
     # A changed config in the run folder is a ConfigError (pipelines.store.run_config.RunConfigMismatch).
     with user_errors(RunLocked):
-        result = run_pipeline(cfg, stages, force=args.force)
+        result = run_pipeline(cfg, stages, force=args.force, datasets=datasets)
     sys.stdout.write(result.summary())
     return result.exit_code

@@ -318,13 +318,13 @@ def selection_line(selection: dict) -> str:
             f"{selection['val_median_t_m'] * 100:.1f} cm / {selection['val_median_r_deg']:.2f} deg)")
 
 
-def run(cfg, run_storage) -> dict:
+def run(cfg, run_storage, source: RunDatasets | None = None) -> dict:
     """Evaluate every evaluation scene; writes ``eval/`` (see the module docstring) and returns the
     report. Idempotent: a finished evaluation (``eval/_SUCCESS``) is read back, not recomputed."""
     success = f"{STAGE_FOLDER}/_SUCCESS"
     if run_storage.exists(success):
         return run_storage.read_json(f"{STAGE_FOLDER}/report.json")
-    source = RunDatasets(cfg.run)
+    source = source or RunDatasets(cfg.run)
     _, eval_scenes = resolve_scenes(cfg.run, source)
     if not eval_scenes:
         raise ValueError("run.eval_scenes: no evaluation scenes configured")

@@ -107,13 +107,13 @@ def finetune_scene(cfg, run_storage, scene: str, base_model_bytes: bytes, source
             "data_s": t_data, "train_s": time.perf_counter() - t0 - t_data, "model": model_key(scene)}
 
 
-def run(cfg, run_storage, base_model_key: str) -> dict:
+def run(cfg, run_storage, base_model_key: str, source: RunDatasets | None = None) -> dict:
     """Fine-tune every configured evaluation scene that has no model yet; writes ``finetune/manifest.parquet``
     (each scene's regressor) and ``finetune/_SUCCESS`` and returns its summary. Idempotent per scene."""
     success = f"{STAGE}/_SUCCESS"
     if run_storage.exists(success):
         return run_storage.read_json(success)
-    source = RunDatasets(cfg.run)
+    source = source or RunDatasets(cfg.run)
     _, eval_scenes = resolve_scenes(cfg.run, source)
     scenes = cfg.finetune.scenes or eval_scenes
     unknown = sorted(set(scenes) - set(eval_scenes))

@@ -6,12 +6,22 @@ works on with :func:`open_scene`: a local dataset is read in place, an S3 one is
 :class:`pipelines.store.dataset_cache.SceneCache` first. Problems found by the readers in a cached copy name
 the object on storage, not the cache path. S3 credentials and the endpoint come from the ``AWS_*``
 environment, as for the run's outputs (:mod:`pipelines.store.storage`).
+
+One ``marepo run`` lists each dataset once (one :class:`RunDatasets` shared by preflight and every stage)
+and saves that listing with its fingerprint in the run folder (:data:`LISTING_KEY`,
+:meth:`RunDatasets.save`); the next run compares fingerprints and names the scenes that changed, and
+``marepo status`` plans from the saved listing instead of listing the dataset (:meth:`RunDatasets.saved`).
 """
 
 from __future__ import annotations
 
+import gzip
+import hashlib
+import json
+import logging
 import os
 from contextlib import contextmanager
+from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
 
@@ -24,6 +34,7 @@ from pipelines.store.dataset_cache import MissingObject, ObjectInfo, SceneCache,
 from pipelines.store.storage import TMP_PREFIX, LocalStorage, S3Storage, Storage, _error_code
 from pipelines.store.units import digest
 
+log = logging.getLogger(__name__)
 
 def list_objects(storage: Storage, prefix: str = "") -> dict[str, ObjectInfo]:
     """Every object under the string ``prefix`` of ``storage`` with its size and version, by key."""
@@ -64,19 +75,39 @@ def scene_objects(listing: dict[str, ObjectInfo], prefix: str) -> dict[str, Obje
             if key.startswith(start) and not discovery.is_ignored(key[len(start):])}
 
 
-class DatasetSource:
-    """A dataset root and its listing (taken once, when first needed)."""
+# The run folder's copy of the listing its last `marepo run` took (gzip JSON, one column per field).
+LISTING_KEY = "_dataset/listing.json.gz"
+LISTING_FORMAT = 1
 
-    def __init__(self, uri: str, layout: str, split: str = ""):
+
+def listing_fingerprint(listing: dict[str, ObjectInfo]) -> str:
+    """sha256 over the sorted (key, size, version) of every listed object: equal iff nothing changed."""
+    h = hashlib.sha256()
+    for key in sorted(listing):
+        info = listing[key]
+        h.update(f"{key}\0{info.size}\0{info.version}\n".encode())
+    return h.hexdigest()
+
+
+class DatasetSource:
+    """A dataset root and its listing (taken once, when first needed, unless ``listing`` is given)."""
+
+    def __init__(self, uri: str, layout: str, split: str = "", listing: dict[str, ObjectInfo] | None = None):
         self.layout, self.split = layout, split
         self.storage = Storage.from_uri(str(uri))
         # The storage's own URI: a relative folder made absolute here, on the driver, for the units that
         # read it in workers whose working directory is another.
         self.uri = self.storage.uri
+        if listing is not None:
+            self.__dict__["listing"] = listing  # the cached_property below, already taken
 
     @cached_property
     def listing(self) -> dict[str, ObjectInfo]:
         return list_objects(self.storage)
+
+    @cached_property
+    def fingerprint(self) -> str:
+        return listing_fingerprint(self.listing)
 
     @cached_property
     def found(self) -> discovery.Discovery:
@@ -136,15 +167,109 @@ class RunDatasets:
     def of_scene(self, scene_id: str) -> DatasetSource:
         return self._of_scene.get(scene_id, self.main)
 
-    def scene_files(self, scene_id: str) -> list[str]:
-        """The names (relative to the scene) of the scene's files its readers use, from the listing."""
-        return list(self._files_by_scene[self.scene_prefix(scene_id)])
+    def sources(self) -> dict[str, DatasetSource]:
+        """Every dataset of the run by its setting: ``run.dataset``, ``run.eval_datasets <name>``."""
+        return {"run.dataset": self.main, **{f"run.eval_datasets {n}": s for n, s in self.extra.items()}}
+
+    def save(self, run_storage: Storage) -> list[str]:
+        """Write every dataset's listing and fingerprint to ``run_storage`` (:data:`LISTING_KEY`, atomic) and
+        return what changed since the listing saved there before (:func:`listing_changes`, one line per
+        changed dataset; empty when every fingerprint is equal or none was saved)."""
+        try:
+            before = read_saved_listing(run_storage)
+        except ValueError as exc:  # replaced below: nothing to compare with
+            log.warning("%s", exc)
+            before = None
+        saved = {"format": LISTING_FORMAT, "datasets": {}}
+        for setting, source in self.sources().items():
+            keys = sorted(source.listing)
+            saved["datasets"][setting] = {
+                "uri": source.uri, "fingerprint": source.fingerprint, "objects": len(keys), "keys": keys,
+                "sizes": [source.listing[k].size for k in keys], "versions": [source.listing[k].version for k in keys]}
+        run_storage.write_bytes(LISTING_KEY, gzip.compress(json.dumps(saved).encode(), compresslevel=6, mtime=0))
+        return listing_changes(before, self)
+
+    @classmethod
+    def saved(cls, run_cfg, run_storage: Storage) -> RunDatasets | None:
+        """The run's datasets with the listings its last ``marepo run`` saved (no request to the datasets);
+        None when the run folder has none, or one of other dataset locations than ``run_cfg`` names."""
+        stored = read_saved_listing(run_storage)
+        datasets = cls(run_cfg)
+        for setting, source in datasets.sources().items():
+            entry = (stored or {}).get(setting)
+            if entry is None or entry["uri"] != source.uri:
+                return None
+            source.__dict__["listing"] = entry["listing"]
+            source.__dict__["fingerprint"] = entry["fingerprint"]
+        return datasets
 
     def scan_digest(self, scene_id: str, *scan_indices: int) -> str:
         return self.of_scene(scene_id).scan_digest(scene_id, *scan_indices)
 
     def unit_payload(self, run_cfg, scene_id: str) -> dict:
         return self.of_scene(scene_id).unit_payload(run_cfg, scene_id)
+
+
+def read_saved_listing(run_storage: Storage) -> dict[str, dict] | None:
+    """Setting -> ``{"uri", "fingerprint", "listing"}`` of the listing saved in ``run_storage``; None
+    without one. A saved listing that does not parse is named (it is the run's own bookkeeping)."""
+    try:
+        data = run_storage.read_bytes(LISTING_KEY)
+    except FileNotFoundError:
+        return None
+    try:
+        saved = json.loads(gzip.decompress(data))
+        if saved.get("format") != LISTING_FORMAT:
+            raise ValueError(f"format {saved.get('format')!r}, expected {LISTING_FORMAT}")
+        return {setting: {"uri": e["uri"], "fingerprint": e["fingerprint"],
+                          "listing": {k: ObjectInfo(int(n), v) for k, n, v in zip(e["keys"], e["sizes"], e["versions"])}}
+                for setting, e in saved["datasets"].items()}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+        raise ValueError(f"{run_storage.uri_of(LISTING_KEY)}: unreadable saved dataset listing ({exc}); "
+                         "delete it, the next `marepo run` lists the dataset again") from None
+
+
+@dataclass
+class SceneChanges:
+    """Scenes of one dataset whose listed files differ between two listings."""
+
+    changed: list[str] = field(default_factory=list)
+    added: list[str] = field(default_factory=list)
+    removed: list[str] = field(default_factory=list)
+
+    def line(self, setting: str, old: str, new: str) -> str:
+        def some(names: list[str]) -> str:
+            shown = ", ".join(names[:5])
+            return f" ({shown}{', ...' if len(names) > 5 else ''})" if names else ""
+        return (f"{setting}: changed since the last run's listing (fingerprint {old[:12]} -> {new[:12]}): "
+                f"{len(self.changed)} scene(s) changed{some(self.changed)}, {len(self.added)} added"
+                f"{some(self.added)}, {len(self.removed)} removed{some(self.removed)}; units of changed scenes "
+                "no longer match their fingerprints (`marepo run --force` redoes them, the others are kept)")
+
+
+def scene_changes(old: DatasetSource, new: DatasetSource) -> SceneChanges:
+    """Which scenes (by id) have other listed files in ``new`` than in ``old``."""
+    def by_scene(source: DatasetSource) -> dict[str, dict[str, ObjectInfo]]:
+        try:
+            return {scene: source._files_by_scene[prefix] for scene, prefix in source.found.scenes.items()}
+        except DatasetError:  # a listing that discovery refuses holds no scene
+            return {}
+    before, after = by_scene(old), by_scene(new)
+    return SceneChanges(changed=sorted(s for s in after.keys() & before.keys() if after[s] != before[s]),
+                        added=sorted(after.keys() - before.keys()), removed=sorted(before.keys() - after.keys()))
+
+
+def listing_changes(before: dict[str, dict] | None, now: RunDatasets) -> list[str]:
+    """One line per dataset of ``now`` whose fingerprint differs from the saved listing ``before`` of the
+    same location (:func:`read_saved_listing`); a dataset new to the run, or moved, has nothing to compare."""
+    lines = []
+    for setting, source in now.sources().items():
+        entry = (before or {}).get(setting)
+        if entry is None or entry["uri"] != source.uri or entry["fingerprint"] == source.fingerprint:
+            continue
+        old = DatasetSource(source.uri, source.layout, source.split, listing=entry["listing"])
+        lines.append(scene_changes(old, source).line(setting, entry["fingerprint"], source.fingerprint))
+    return lines
 
 
 @contextmanager

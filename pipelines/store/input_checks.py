@@ -77,9 +77,10 @@ def _check_dataset(setting: str, source_uri: str, make_source, report: InputRepo
     return source
 
 
-def check_datasets(run_cfg, report: InputReport) -> None:
-    """``run.dataset`` and every ``run.eval_datasets`` entry list, and hold the scenes named."""
-    datasets = RunDatasets(run_cfg)
+def check_datasets(run_cfg, report: InputReport, datasets: RunDatasets | None = None) -> None:
+    """``run.dataset`` and every ``run.eval_datasets`` entry list, and hold the scenes named (``datasets``:
+    the run's, whose listings the stages then reuse; a new one when not given)."""
+    datasets = datasets or RunDatasets(run_cfg)
     ok = _check_dataset("run.dataset", run_cfg.dataset, lambda: datasets.main, report) is not None
     for extra in run_cfg.eval_datasets:
         setting = f"run.eval_datasets {extra.name}"
@@ -190,15 +191,16 @@ def check_storage(run_cfg, report: InputReport) -> None:
     report.lines.append(f"run.storage: {storage.uri}: writable")
 
 
-def check_inputs(cfg, *, local_paths: bool = True) -> InputReport:
+def check_inputs(cfg, *, local_paths: bool = True, datasets: RunDatasets | None = None) -> InputReport:
     """Every check of this module. ``local_paths=False`` (``marepo submit``: the cluster's own paths are
-    not visible here) checks only what is on object storage; the job's driver checks the rest."""
+    not visible here) checks only what is on object storage; the job's driver checks the rest.
+    ``datasets``: as in :func:`check_datasets`."""
     report = InputReport()
     if local_paths or is_remote(cfg.run.storage):
         check_storage(cfg.run, report)
     paths = [cfg.run.dataset] + [d.path for d in cfg.run.eval_datasets]
     if local_paths or all(is_remote(p) for p in paths):
-        check_datasets(cfg.run, report)
+        check_datasets(cfg.run, report, datasets)
         check_val_scenes(cfg, report)
     if local_paths or is_remote(cfg.encoder.location()):
         check_encoder(cfg, report)

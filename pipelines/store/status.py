@@ -15,8 +15,12 @@ ETA is given. A stage is ``complete`` when its ``_SUCCESS`` exists, no unit is l
 manifest still matches storage (:func:`pipelines.store.verify.check_stage`, sizes from listings: cheap);
 damaged units show as pending, the damage is listed.
 
-Expected units come from :data:`EXPECTED_UNITS` (stage -> function of config, storage and the run's datasets); a stage without
-one shows the units that have records. Throughput is measured over the last completions (so a resumed
+Expected units come from :data:`EXPECTED_UNITS` (stage -> function of config, the run's datasets and its
+records); a stage without one shows the units that have records. The datasets are never listed: status
+plans from the listing the run's last ``marepo run`` saved (:meth:`RunDatasets.saved`); only a run folder
+without one (stages run without ``marepo run``) lists the dataset, and the report says so. Records are read
+from one listing per record root (``_markers``, ``_failures``, ``_running``) for all stages, then
+:data:`pipelines.store.markers.MARKER_READ_THREADS` at a time. Throughput is measured over the last completions (so a resumed
 run's pause does not dilute it) and the ETA divides the remaining units by it.
 """
 
@@ -25,27 +29,32 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 
 from marepo.datasets import DatasetError
 from pipelines.store import driver_lease, markers, verify
-from pipelines.store.dataset_source import RunDatasets
+from pipelines.store.dataset_source import LISTING_KEY, RunDatasets
 from pipelines.store.units import DIRECTIONS, resolve_scenes, unit_name
 
 STATES = ("done", "running", "failed", "quarantined", "interrupted", "pending")
 _RATE_WINDOW = 50
 
 
-def _map_units(cfg, storage, source) -> list[str]:
+ROOTS = (markers.MARKERS, markers.FAILURES, markers.RUNNING)
+Records = dict[str, dict[str, dict[str, dict | None]]]  # stage -> record root -> unit name -> record
+
+
+def _map_units(cfg, source, records: Records) -> list[str]:
     train, evals = resolve_scenes(cfg.run, source)
     return [unit_name(s, d) for s in train for d in DIRECTIONS] + [unit_name(s, "orig") for s in evals]
 
 
-def _generate_units(cfg, storage, source) -> list[str]:
+def _generate_units(cfg, source, records: Records) -> list[str]:
     """One unit per training head; heads quarantined in ``map`` get none."""
     train, _ = resolve_scenes(cfg.run, source)
-    quarantined = {name for name, key in markers.list_records(storage, markers.FAILURES, "map")
-                   if (_read(storage, key) or {}).get("quarantined")
-                   and not storage.exists(markers.marker_key("map", name))}
+    of_map = records.get("map") or {root: {} for root in ROOTS}
+    quarantined = {name for name, record in of_map[markers.FAILURES].items()
+                   if (record or {}).get("quarantined") and name not in of_map[markers.MARKERS]}
     return [unit_name(s, d) for s in train for d in DIRECTIONS if unit_name(s, d) not in quarantined]
 
 
@@ -61,6 +70,22 @@ def _read(storage, key: str) -> dict | None:
         return None
 
 
+def read_records(storage, stage: str | None = None) -> Records:
+    """Every unit record of ``stage`` (all stages when None) by stage, root and unit: one listing per root,
+    the records read :data:`pipelines.store.markers.MARKER_READ_THREADS` at a time (None: unreadable)."""
+    keys = []
+    for root in ROOTS:
+        prefix = f"{root}/{stage}/" if stage else f"{root}/"
+        keys += [key for key in storage.list(prefix) if key.endswith(".json") and key.count("/") >= 2]
+    with ThreadPoolExecutor(markers.MARKER_READ_THREADS, thread_name_prefix="status") as pool:
+        found = dict(zip(keys, pool.map(lambda key: _read(storage, key), keys)))
+    out: Records = {}
+    for key, record in found.items():
+        root, stage_of, name = key.split("/", 2)
+        out.setdefault(stage_of, {r: {} for r in ROOTS})[root][name[:-len(".json")]] = record
+    return out
+
+
 def driver_gone(driver: dict | None) -> bool:
     """Whether the run's driver (a :func:`pipelines.store.driver_lease.lease_status` entry) is known dead."""
     return driver is not None and driver.get("state") in ("dead", "stale", "unreadable")
@@ -73,18 +98,16 @@ def _beating(beat: dict, now: float) -> bool:
 
 
 def stage_status(storage, stage: str, expected: list[str] | None = None, now: float | None = None,
-                 driver: dict | None = None) -> dict:
+                 driver: dict | None = None, records: Records | None = None) -> dict:
     """States, totals, throughput and ETA of one stage (see the module docstring); ``driver``: the
-    run's lease entry, if any."""
+    run's lease entry, if any; ``records``: :func:`read_records` already taken (else read here)."""
     now = time.time() if now is None else now
     driver_dead = driver_gone(driver)
-    done: dict[str, dict] = {}
-    for name, key in markers.list_records(storage, markers.MARKERS, stage):
-        marker = _read(storage, key)
-        if marker is not None and "fingerprint" in marker:
-            done[name] = marker
-    failures = {name: _read(storage, key) or {} for name, key in markers.list_records(storage, markers.FAILURES, stage)}
-    running = {name: _read(storage, key) or {} for name, key in markers.list_records(storage, markers.RUNNING, stage)}
+    records = read_records(storage, stage) if records is None else records
+    of_stage = records.get(stage) or {root: {} for root in ROOTS}
+    done = {name: m for name, m in of_stage[markers.MARKERS].items() if m is not None and "fingerprint" in m}
+    failures = {name: record or {} for name, record in of_stage[markers.FAILURES].items()}
+    running = {name: record or {} for name, record in of_stage[markers.RUNNING].items()}
     names = sorted(set(expected or []) | set(done) | set(failures) | set(running))
     units: dict[str, dict] = {}
     for name in names:
@@ -130,27 +153,41 @@ def stage_status(storage, stage: str, expected: list[str] | None = None, now: fl
 def run_status(cfg, storage, now: float | None = None) -> dict:
     """:func:`stage_status` of every stage with expected units or records, in pipeline order
     (``now``: the time to judge heartbeats against, default the current time)."""
-    stages = set(EXPECTED_UNITS)
-    for root in (markers.MARKERS, markers.FAILURES, markers.RUNNING):
-        stages |= {key.split("/")[1] for key in storage.list(root + "/") if key.count("/") >= 2}
+    records = read_records(storage)
+    stages = set(EXPECTED_UNITS) | set(records)
     ordered = [s for s in STAGE_ORDER if s in stages] + sorted(stages - set(STAGE_ORDER))
     driver = driver_lease.lease_status(storage, now)
     report = {"run": cfg.run.name, "uri": storage.uri_of("config.yaml").rsplit("/", 1)[0], "time": time.time(),
               "driver": driver, "stages": []}
-    source = RunDatasets(cfg.run)  # listed once, for every stage's expected units
+    source = _run_datasets(cfg, storage, report)
     for stage in ordered:
         try:
-            expected = EXPECTED_UNITS[stage](cfg, storage, source) if stage in EXPECTED_UNITS else None
+            expected = EXPECTED_UNITS[stage](cfg, source, records) if stage in EXPECTED_UNITS else None
         except DatasetError as exc:
             # Status reads the run, not the dataset: one that cannot be listed (moved, offline, empty)
             # leaves the stage with the units it has records of, and says so.
             expected = None
             report["dataset_problem"] = f"expected units unknown, the dataset cannot be listed: {exc}"
-        st = stage_status(storage, stage, expected, now, driver)
+        st = stage_status(storage, stage, expected, now, driver, records)
         if st["success"] and stage in verify.MANIFEST_STAGES:
             mark_damaged(st, verify.check_stage(storage, stage))
         report["stages"].append(st)
     return report
+
+
+def _run_datasets(cfg, storage, report: dict) -> RunDatasets:
+    """The run's datasets as its last ``marepo run`` listed them (saved with the run); a run folder without
+    that listing gets a fresh listing (taken lazily, only if a stage needs it), noted in ``report``."""
+    try:
+        saved = RunDatasets.saved(cfg.run, storage)
+    except ValueError as exc:
+        saved, why = None, str(exc)
+    else:
+        why = f"no dataset listing saved in the run folder ({LISTING_KEY})"
+    if saved is not None:
+        return saved
+    report["dataset_note"] = f"{why}: expected units planned from a new listing of the dataset"
+    return RunDatasets(cfg.run)
 
 
 def mark_damaged(st: dict, check: verify.StageCheck) -> None:
@@ -185,8 +222,9 @@ def format_status(report: dict) -> str:
              "driver: " + ("none (no marepo run is working on it)" if driver is None else
                            f"{driver['state']}: {driver.get('summary', 'unreadable lease record')}"),
              header, "-" * len(header)]
-    if report.get("dataset_problem"):
-        lines.insert(2, f"dataset: {report['dataset_problem']}")
+    for key in ("dataset_note", "dataset_problem"):
+        if report.get(key):
+            lines.insert(2, f"dataset: {report[key]}")
     for st in report["stages"]:
         c = st["counts"]
         lines.append(f"{st['stage']:<10}{c['done']:>6}{c['running']:>9}{c['failed']:>8}{c['quarantined']:>7}"
