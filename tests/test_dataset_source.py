@@ -127,6 +127,42 @@ def test_the_planner_works_from_a_listing_alone(tmp_path):
     assert [k for k in before if before[k] != again[k]] == ["map/s00000.flip"]
 
 
+def test_a_run_saves_its_listing_and_the_next_names_the_scenes_that_changed(tmp_path):
+    """The listing is saved with the run with its fingerprint and read back without listing the
+    dataset; a later listing of a changed dataset names the changed, added and removed scenes."""
+    cfg = PipelineConfig()
+    cfg.run.dataset, cfg.run.split = str(tmp_path / "nowhere"), "train"
+    run = Storage.from_uri(tmp_path / "run")
+    listing = {f"train/{n}": dataset_source.ObjectInfo(100, "v1")
+               for s in ("s00000", "s00001", "s00002") for n in mapfree_names(s)}
+    first = RunDatasets(cfg.run)
+    first.main.__dict__["listing"] = listing
+    assert first.save(run) == []  # nothing saved before: nothing to compare
+    saved = RunDatasets.saved(cfg.run, run)
+    assert saved.main.listing == listing and saved.main.fingerprint == dataset_source.listing_fingerprint(listing)
+    assert run.list("") == [dataset_source.LISTING_KEY]
+    assert RunDatasets(cfg.run).main.__dict__.get("listing") is None  # a new one lists again, lazily
+
+    same = RunDatasets(cfg.run)
+    same.main.__dict__["listing"] = dict(reversed(listing.items()))  # order does not matter
+    assert same.save(run) == []
+    changed = {k: v for k, v in listing.items() if not k.startswith("train/s00002/")}
+    changed["train/s00000/seq0/frame_00001.jpg"] = dataset_source.ObjectInfo(100, "v2")  # rewritten
+    changed.update({f"train/{n}": dataset_source.ObjectInfo(1, "v1") for n in mapfree_names("s00003")})
+    later = RunDatasets(cfg.run)
+    later.main.__dict__["listing"] = changed
+    [line] = later.save(run)
+    assert line.startswith(f"run.dataset: changed since the last run's listing (fingerprint "
+                           f"{dataset_source.listing_fingerprint(listing)[:12]} -> ")
+    assert "1 scene(s) changed (s00000), 1 added (s00003), 1 removed (s00002)" in line
+    assert RunDatasets.saved(cfg.run, run).main.listing == changed
+    cfg.run.dataset = str(tmp_path / "elsewhere")  # another dataset location: the saved listing is not its
+    assert RunDatasets.saved(cfg.run, run) is None
+    run.write_bytes(dataset_source.LISTING_KEY, b"not gzip")
+    with pytest.raises(ValueError, match=r"_dataset/listing.json.gz: unreadable saved dataset listing"):
+        dataset_source.read_saved_listing(run)
+
+
 def test_synth_refuses_an_s3_dataset_and_names_the_upload_command(capsys):
     assert main(["synth", "demo", "--set", "run.dataset=s3://bucket/tiny"]) == 2
     assert "marepo datasets upload DIR s3://" in capsys.readouterr().err

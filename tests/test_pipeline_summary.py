@@ -93,7 +93,7 @@ def test_a_stage_that_mapped_some_heads_and_quarantined_others_counts_as_ran(loc
         return "heads/"
 
     monkeypatch.setitem(pipeline.STAGE_RUNNERS, "map", map_two_quarantine_three)
-    ctx = pipeline.StageContext(storage, "", "", False, None)
+    ctx = pipeline.StageContext(storage, "", "", False, None, None)
     outcome = pipeline._run_one("map", None, ctx)
     assert (outcome.status, outcome.worked, len(outcome.failures)) == ("incomplete", True, 3)
     text = _summary([outcome, StageOutcome("generate", "not run")])

@@ -12,13 +12,15 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
 import yaml
 
 from marepo.config import to_dict
 from orchestration.cli import main
 
 from orchestration.run_status import pipeline_status
-from pipelines.store import markers
+from pipelines.store import dataset_source, markers
+from pipelines.store.dataset_source import RunDatasets
 from pipelines.config import load_config
 from pipelines.store.driver_lease import LEASE_KEY
 from pipelines.store.status import format_status
@@ -85,6 +87,30 @@ def test_units_and_train_of_a_dead_driver_are_interrupted_without_eta(tmp_path):
     # The dataset folder is empty: status still reports the run, and says why it knows no expected units.
     assert "the dataset cannot be listed" in report["dataset_problem"]
     assert format_status(report).splitlines()[2].startswith("dataset: expected units unknown")
+
+
+def test_status_plans_from_the_listing_saved_with_the_run_and_never_lists_the_dataset(tmp_path, monkeypatch):
+    cfg, storage, _ = _setup(tmp_path)
+    datasets = RunDatasets(cfg.run)
+    names = ["poses.txt", "intrinsics.txt", "seq0/frame_00000.jpg", "seq1/frame_00000.jpg"]  # Map-free scenes
+    datasets.main.__dict__["listing"] = {f"{s}/{n}": dataset_source.ObjectInfo(1, "v")
+                                         for s in ("s00000", "s00001") for n in names}
+    datasets.save(storage)
+
+    def refused(*args, **kwargs):
+        raise AssertionError("marepo status listed the dataset")
+
+    monkeypatch.setattr(dataset_source, "list_objects", refused)
+    report = pipeline_status(cfg, storage)
+    assert "dataset_problem" not in report and "dataset_note" not in report
+    stages = _stages(report)
+    assert sorted(stages["map"]["units"]) == ["s00000.flip", "s00000.orig", "s00001.flip", "s00001.orig"]
+    assert stages["map"]["counts"]["pending"] == 4
+    assert stages["generate"]["counts"]["done"] == 1 and stages["generate"]["total"] == 4
+    # A run folder without a saved listing (stages run without `marepo run`) lists it, and says so.
+    storage.delete(dataset_source.LISTING_KEY)
+    with pytest.raises(AssertionError, match="listed the dataset"):
+        pipeline_status(cfg, storage)
 
 
 def test_a_unit_whose_worker_is_gone_is_interrupted_and_a_claimed_stage_with_work_left_is_not_complete(tmp_path):
