@@ -195,7 +195,7 @@ def _run_with_lease(cfg: PipelineConfig, stages: list[str], force: bool, run_sto
     ctx = StageContext(run_storage, tracking_uri, parent_run_id, force, LazyRay(cfg.ray), datasets)
     outcomes: list[StageOutcome] = []
     try:
-        _run_stages(cfg, stages, ctx, lease, outcomes)
+        _run_stages(cfg, stages, ctx, lease, outcomes, inputs_changed=bool(dataset_changes))
     finally:
         ok = all(o.status in ("ran", "skipped") for o in outcomes) and len(outcomes) == len(stages)
         tracking.finish_run(tracking_uri, parent_run_id, "FINISHED" if ok else "FAILED")
@@ -218,9 +218,11 @@ def _save_listing(datasets: RunDatasets, run_storage, stages: list[str]) -> list
 
 
 def _run_stages(cfg: PipelineConfig, stages: list[str], ctx: StageContext, lease: driver_lease.DriverLease,
-                outcomes: list[StageOutcome]) -> None:
+                outcomes: list[StageOutcome], inputs_changed: bool = False) -> None:
     """Skip, call or block each stage in order, appending its outcome to ``outcomes`` (also when a
-    later one raises) and recording it on the pipeline's MLflow run."""
+    later one raises) and recording it on the pipeline's MLflow run. ``inputs_changed``: a dataset's
+    listing differs from the last run's, so the stages that plan from it are called even if done (their
+    units' fingerprints decide what is stale)."""
     mlc = tracking.client(ctx.tracking_uri)
     blocked = ""
     # Once a stage has produced something new, later stages are called even if their _SUCCESS exists:
@@ -233,7 +235,8 @@ def _run_stages(cfg: PipelineConfig, stages: list[str], ctx: StageContext, lease
                 outcomes.append(StageOutcome(stage, "not run", error=f"stage {blocked} did not complete"))
             # Checked also when the stage is called anyway: a damaged stage is reopened, so that the
             # call redoes the damage instead of returning at its _SUCCESS.
-            elif _already_done(cfg, ctx, stage) and not ctx.force and not upstream_changed:
+            elif (_already_done(cfg, ctx, stage) and not ctx.force and not upstream_changed
+                  and not (inputs_changed and stage in DATASET_STAGES)):
                 log.info("stage %s: already done (%s/_SUCCESS), skipping", stage, STAGE_FOLDER[stage])
                 outcomes.append(StageOutcome(stage, "skipped", ctx.run_storage.uri_of(STAGE_FOLDER[stage])))
             else:

@@ -26,6 +26,7 @@ from pipelines.store.dataset_source import RunDatasets, open_scene
 from pipelines.stages.dataset_upload import upload_dataset
 from pipelines.store.storage import Storage
 from pipelines.store.units import resolve_scenes
+import pipeline_helpers
 from spawn_workers import fetch_scene
 from test_generate_pipeline import assert_same_rows, config_dict, dataset_rows
 
@@ -321,3 +322,41 @@ def test_map_and_generate_with_the_dataset_on_s3_equal_the_local_run(world, s3_d
     s3_map = [f for key, f in fetches["s3"].items() if key.startswith("_markers/map/")]
     assert len(s3_map) == 2 and sum(f["fetched_objects"] for f in s3_map) == s3_map[0]["objects"]
     assert all(f["dataset"] == s3_dataset and f["fetch_s"] >= 0 for f in fetches["s3"].values())
+
+
+@pytest.mark.slow
+def test_marepo_run_lists_the_dataset_once_and_a_changed_scene_has_its_units_redone(tmp_path, ray_cluster,
+                                                                                   monkeypatch, capsys):
+    """Preflight, map and generate of one ``marepo run`` share one listing of the dataset. After one query
+    image of s00000 changes, the next run names that scene as changed and refuses its stale head; with
+    --force it redoes that head alone (the scan's own fingerprint), keeping the other units."""
+    world = tmp_path / "world"
+    shutil.copytree(pipeline_helpers.tiny_world(), world)
+    listed = []
+    real = dataset_source.list_objects
+
+    def counted(storage, prefix=""):
+        listed.append(prefix)
+        return real(storage, prefix)
+
+    monkeypatch.setattr(dataset_source, "list_objects", counted)
+    argv = ["run", "demo", *pipeline_helpers.set_args([*pipeline_helpers.TINY, f"run.dataset={world}",
+                                                        f"run.storage={tmp_path / 'runs'}"])]
+    assert main([*argv, "--stages", "map,generate"]) == 0, capsys.readouterr().err[-3000:]
+    assert listed == [""]  # one listing of the whole dataset for preflight and both stages
+    run = Storage.from_uri(tmp_path / "runs" / "demo")
+    assert run.exists(dataset_source.LISTING_KEY)
+    kept = {key: run.read_bytes(key) for key in run.list("_markers/map/")}
+    assert sorted(kept) == [f"_markers/map/{u}.json" for u in ("s00000.flip", "s00000.orig", "s00001.orig")]
+
+    query = sorted((world / "s00000" / "seq1").iterdir())[0]
+    os.utime(query, ns=(query.stat().st_atime_ns, query.stat().st_mtime_ns + 10**9))
+    capsys.readouterr()
+    assert main([*argv, "--stages", "map"]) == 1
+    out = capsys.readouterr().out
+    assert "dataset run.dataset: changed since the last run's listing" in out
+    assert "1 scene(s) changed (s00000), 0 added, 0 removed" in out
+    assert "map/s00000.flip: changed inputs" in out and "s00000.orig" not in out.split("FingerprintMismatch")[1]
+    assert main([*argv, "--stages", "map", "--force"]) == 0
+    after = {key: run.read_bytes(key) for key in run.list("_markers/map/")}
+    assert [k for k in kept if after[k] != kept[k]] == ["_markers/map/s00000.flip.json"]

@@ -423,6 +423,9 @@ _S3_CONDITIONAL_OK: set[tuple] = set()
 _S3_LOCK = threading.Lock()
 
 
+MAX_POOL_CONNECTIONS = 32
+
+
 def _s3_settings() -> tuple:
     names = ("AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY", "AWS_SESSION_TOKEN", "AWS_PROFILE")
     return (os.getpid(), s3_endpoint_url(), s3_region(), *(os.environ.get(n) for n in names))
@@ -444,7 +447,11 @@ def boto_config():
     from botocore.config import Config
     return Config(s3={"addressing_style": "path"} if s3_endpoint_url() else {},
                   request_checksum_calculation="when_required", response_checksum_validation="when_required",
-                  retries={"max_attempts": 5, "mode": "standard"})
+                  retries={"max_attempts": 5, "mode": "standard"},
+                  # One client serves the process's reading threads (16 marker/status readers, 16 range
+                  # readers of the training loader): botocore's default pool of 10 would drop and reopen
+                  # a connection for every request above 10 at once.
+                  max_pool_connections=MAX_POOL_CONNECTIONS)
 
 
 def _multipart_config():
