@@ -6,7 +6,7 @@ process (a ``before-send`` hook builds each page's XML, 1,000 keys like S3's, fr
 token), so botocore parses real responses and :func:`pipelines.store.dataset_source.list_objects` runs
 unchanged. The layout is ``--scenes`` scenes of ``train/sNNNNN/{poses.txt, intrinsics.txt,
 seq0|seq1/frame_NNNNN.jpg}`` with ``--frames`` frames per scan (460 x 1,099: 1.01 M objects). Measured
-per step: wall and CPU seconds and the peak of Python's traced memory (tracemalloc), plus the LIST pages
+per step: wall and CPU seconds and how far the peak RSS rose (``--traced``: Python's traced peak), plus the LIST pages
 and the LIST requests per unit of a run (map + generate units) once (this code: one listing per ``marepo
 run``) and as a run that lists in preflight, map, generate, finetune and evaluate would pay.
 
@@ -21,6 +21,7 @@ import argparse
 import json
 import os
 import platform
+import resource
 import sys
 import tempfile
 import time
@@ -100,14 +101,20 @@ class PageServer:
         return AWSResponse(request.url, 200, {"Content-Type": "application/xml"}, _Raw(body))
 
 
-def measured(fn):
-    """``(result, {wall_s, cpu_s, peak_mb})`` of ``fn()``; memory is Python's traced peak during the call."""
-    tracemalloc.start()
+def measured(fn, traced: bool = False):
+    """``(result, {wall_s, cpu_s, peak_mb})`` of ``fn()``. ``peak_mb``: how far the process's peak RSS rose
+    during the call, or with ``traced`` Python's traced peak (tracemalloc, which slows the call 3-5x)."""
+    if traced:
+        tracemalloc.start()
+    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     t0, c0 = time.perf_counter(), time.process_time()
     result = fn()
-    stats = {"wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0,
-             "peak_mb": tracemalloc.get_traced_memory()[1] / 1e6}
-    tracemalloc.stop()
+    stats = {"wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0}
+    if traced:
+        stats["peak_mb"] = tracemalloc.get_traced_memory()[1] / 1e6
+        tracemalloc.stop()
+    else:
+        stats["peak_mb"] = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0) / 1e3  # KiB on Linux
     return result, stats
 
 
@@ -121,7 +128,7 @@ def plan_units(cfg, source: RunDatasets) -> int:
     return len(maps) + len(generate.plan(cfg, None, train, heads, source))
 
 
-def run(scenes: int, frames: int) -> dict:
+def run(scenes: int, frames: int, traced: bool) -> dict:
     layout = MapfreeLayout(scenes, frames)
     os.environ.update({"AWS_ENDPOINT_URL": "http://127.0.0.1:9", "AWS_ACCESS_KEY_ID": "bench",
                        "AWS_SECRET_ACCESS_KEY": "bench", "AWS_DEFAULT_REGION": "us-east-1"})
@@ -133,18 +140,18 @@ def run(scenes: int, frames: int) -> dict:
     storage.client.list_objects_v2(Bucket=BUCKET, MaxKeys=1)  # botocore loads its models on a first call
     server.pages = 0
     out = {"scenes": scenes, "frames_per_scan": frames, "objects": layout.total}
-    listing, out["list"] = measured(lambda: dataset_source.list_objects(storage))
+    listing, out["list"] = measured(lambda: dataset_source.list_objects(storage), traced)
     out["list"]["pages"] = server.pages
     assert len(listing) == layout.total, (len(listing), layout.total)
     source = RunDatasets(cfg.run)
     source.main.__dict__["listing"] = listing
-    units, out["discover_plan"] = measured(lambda: plan_units(cfg, source))
+    units, out["discover_plan"] = measured(lambda: plan_units(cfg, source), traced)
     out["units"] = units
     with tempfile.TemporaryDirectory(prefix="marepo-bench-listing-") as tmp:
         run_storage = Storage.from_uri(tmp)
-        _, out["save"] = measured(lambda: source.save(run_storage))
+        _, out["save"] = measured(lambda: source.save(run_storage), traced)
         out["save"]["mb"] = run_storage.size(dataset_source.LISTING_KEY) / 1e6
-        _, out["status_load"] = measured(lambda: RunDatasets.saved(cfg.run, run_storage).main.found)
+        _, out["status_load"] = measured(lambda: RunDatasets.saved(cfg.run, run_storage).main.found, traced)
     out["list_requests_per_unit"] = {"now": server.pages / units,
                                      "before": LISTINGS_PER_RUN_BEFORE * server.pages / units}
     return out
@@ -154,9 +161,12 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scenes", type=int, default=460)
     parser.add_argument("--frames", type=int, default=1099, help="frames per scan (2 scans per scene)")
+    parser.add_argument("--traced", action="store_true",
+                        help="peak memory from tracemalloc (Python objects; 3-5x slower) instead of peak RSS")
     args = parser.parse_args()
     result = {"machine": f"{platform.machine()} {os.cpu_count()} cores, {platform.python_version()}",
-              "load_before": os.getloadavg(), **run(args.scenes, args.frames), "load_after": os.getloadavg()}
+              "load_before": os.getloadavg(), "memory": "tracemalloc peak" if args.traced else "peak RSS growth",
+              **run(args.scenes, args.frames, args.traced), "load_after": os.getloadavg()}
     print(f"{result['objects']:,} objects, {result['scenes']} scenes -> {result['units']} map + generate units")
     print(f"{'step':<34}{'wall s':>8}{'CPU s':>8}{'peak MB':>9}")
     names = {"list": f"list ({result['list']['pages']} LIST pages)", "discover_plan": "discovery + plan",

@@ -9,10 +9,12 @@ from __future__ import annotations
 import collections
 import functools
 import threading
+import tracemalloc
 from types import SimpleNamespace
 
 from orchestration import executor
 from pipelines.store import markers
+from pipelines.store.manifest import write_manifest
 from pipelines.store.storage import LocalStorage, Storage
 from pipelines.store.units import Fingerprint, StageDef, Unit, UnitResult
 
@@ -94,6 +96,36 @@ def test_scheduling_loop_is_linear_in_the_units(tmp_path, monkeypatch):
     assert small.most_in_flight == large.most_in_flight == 16
     assert small.scanned <= 16 * 1000 and large.scanned <= 16 * 2000
     assert large.scanned <= 2.05 * small.scanned
+
+
+def _paper_units(n: int) -> list[Unit]:
+    """Generate units as the planner makes them at paper size: six sha256 fingerprint parts, the payload."""
+    sha = [f"{i:064x}" for i in range(n)]
+    return [Unit("generate", f"s{i // 2:05d}", ("orig", "flip")[i % 2],
+                 Fingerprint({k: sha[i] for k in ("config", "code", "encoder", "head", "seed", "inputs")}),
+                 {"dataset": "s3://marepo/datasets/mapfree/train", "scene_prefix": f"train/s{i // 2:05d}",
+                  "layout": "mapfree", "dataset_cache": "", "dataset_cache_gb": 50.0, "seed": 0,
+                  "encoder_sha256": sha[0], "head_sha256": sha[i]}) for i in range(n)]
+
+
+def _driver_peak_mb(tmp_path, monkeypatch, n: int) -> float:
+    """Peak Python memory of the driver running a stage of ``n`` units (9 shards each, real markers)
+    and writing its manifest, the units' plan excluded."""
+    monkeypatch.setattr(executor, "ray", _FakeRay(run_units=True))
+    storage = Storage.from_uri(tmp_path / f"run-{n}")
+    units = _paper_units(n)
+    tracemalloc.start()
+    try:
+        report = executor.run_stage(_stage(parts=9), units, storage)
+        write_manifest(storage, "generate", units, report.quarantined, retried=report.retried, found=report.markers)
+        return tracemalloc.get_traced_memory()[1] / 1e6
+    finally:
+        tracemalloc.stop()
+
+
+def test_driver_memory_grows_at_most_1_mb_per_100_units(tmp_path, monkeypatch):
+    small, large = (_driver_peak_mb(tmp_path, monkeypatch, n) for n in (100, 600))
+    assert (large - small) / 5 <= 1.0, f"{small:.2f} MB at 100 units, {large:.2f} MB at 600"
 
 
 class _CountingStorage(LocalStorage):
