@@ -141,7 +141,7 @@ def test_a_run_saves_its_listing_and_the_next_names_the_scenes_that_changed(tmp_
     assert first.save(run) == []  # nothing saved before: nothing to compare
     saved = RunDatasets.saved(cfg.run, run)
     assert saved.main.listing == listing and saved.main.fingerprint == dataset_source.listing_fingerprint(listing)
-    assert run.list("") == [dataset_source.LISTING_KEY]
+    assert run.list("") == [dataset_source.LISTING_KEY, dataset_source.SCENES_KEY]
     assert RunDatasets(cfg.run).main.__dict__.get("listing") is None  # a new one lists again, lazily
 
     same = RunDatasets(cfg.run)

@@ -101,6 +101,8 @@ def test_status_plans_from_the_listing_saved_with_the_run_and_never_lists_the_da
         raise AssertionError("marepo status listed the dataset")
 
     monkeypatch.setattr(dataset_source, "list_objects", refused)
+    # Nor does it read the saved listing (1 M keys at paper size): the saved scenes suffice.
+    monkeypatch.setattr(dataset_source, "read_saved_listing", refused)
     report = pipeline_status(cfg, storage)
     assert "dataset_problem" not in report and "dataset_note" not in report
     stages = _stages(report)
@@ -108,7 +110,7 @@ def test_status_plans_from_the_listing_saved_with_the_run_and_never_lists_the_da
     assert stages["map"]["counts"]["pending"] == 4
     assert stages["generate"]["counts"]["done"] == 1 and stages["generate"]["total"] == 4
     # A run folder without a saved listing (stages run without `marepo run`) lists it, and says so.
-    storage.delete(dataset_source.LISTING_KEY)
+    storage.delete(dataset_source.SCENES_KEY)
     with pytest.raises(AssertionError, match="listed the dataset"):
         pipeline_status(cfg, storage)
 

@@ -75,8 +75,10 @@ def scene_objects(listing: dict[str, ObjectInfo], prefix: str) -> dict[str, Obje
             if key.startswith(start) and not discovery.is_ignored(key[len(start):])}
 
 
-# The run folder's copy of the listing its last `marepo run` took (gzip JSON, one column per field).
+# The run folder's copy of the listing its last `marepo run` took (gzip JSON, one column per field), and
+# what discovery found in it (small JSON: what `marepo status` plans from without the 1 M-key listing).
 LISTING_KEY = "_dataset/listing.json.gz"
+SCENES_KEY = "_dataset/scenes.json"
 LISTING_FORMAT = 1
 
 
@@ -100,10 +102,11 @@ class DatasetSource:
         self.uri = self.storage.uri
         if listing is not None:
             self.__dict__["listing"] = listing  # the cached_property below, already taken
+        self._take_listing = lambda: list_objects(self.storage)  # RunDatasets.saved reads the saved one
 
     @cached_property
     def listing(self) -> dict[str, ObjectInfo]:
-        return list_objects(self.storage)
+        return self._take_listing()
 
     @cached_property
     def fingerprint(self) -> str:
@@ -187,20 +190,31 @@ class RunDatasets:
                 "uri": source.uri, "fingerprint": source.fingerprint, "objects": len(keys), "keys": keys,
                 "sizes": [source.listing[k].size for k in keys], "versions": [source.listing[k].version for k in keys]}
         run_storage.write_bytes(LISTING_KEY, gzip.compress(json.dumps(saved).encode(), compresslevel=6, mtime=0))
+        run_storage.write_json(SCENES_KEY, {"format": LISTING_FORMAT, "datasets": {
+            setting: {"uri": s.uri, "fingerprint": s.fingerprint, **_discovered(s)} for setting, s in self.sources().items()}})
         return listing_changes(before, self)
 
     @classmethod
     def saved(cls, run_cfg, run_storage: Storage) -> RunDatasets | None:
-        """The run's datasets with the listings its last ``marepo run`` saved (no request to the datasets);
-        None when the run folder has none, or one of other dataset locations than ``run_cfg`` names."""
-        stored = read_saved_listing(run_storage)
+        """The run's datasets as its last ``marepo run`` saved them, without a request to the datasets: the
+        scenes from :data:`SCENES_KEY`, the listing read from :data:`LISTING_KEY` only if used. None when
+        the run folder has none, or one of other dataset locations than ``run_cfg`` names; ValueError
+        (naming the object) for one that does not parse."""
+        try:
+            stored = run_storage.read_json(SCENES_KEY)
+        except FileNotFoundError:
+            return None
+        except ValueError as exc:
+            raise ValueError(f"{run_storage.uri_of(SCENES_KEY)}: unreadable saved scene list ({exc}); delete "
+                             "it, the next `marepo run` writes it again") from None
         datasets = cls(run_cfg)
         for setting, source in datasets.sources().items():
-            entry = (stored or {}).get(setting)
-            if entry is None or entry["uri"] != source.uri:
+            entry = stored.get("datasets", {}).get(setting)
+            if entry is None or entry["uri"] != source.uri or entry.get("scenes") is None:
                 return None
-            source.__dict__["listing"] = entry["listing"]
+            source.__dict__["found"] = discovery.Discovery(entry["layout"], entry["scenes"], entry["split"])
             source.__dict__["fingerprint"] = entry["fingerprint"]
+            source._take_listing = lambda setting=setting: (read_saved_listing(run_storage) or {})[setting]["listing"]
         return datasets
 
     def scan_digest(self, scene_id: str, *scan_indices: int) -> str:
@@ -208,6 +222,16 @@ class RunDatasets:
 
     def unit_payload(self, run_cfg, scene_id: str) -> dict:
         return self.of_scene(scene_id).unit_payload(run_cfg, scene_id)
+
+
+def _discovered(source: DatasetSource) -> dict:
+    """What discovery found in ``source``'s listing, for :data:`SCENES_KEY` (``scenes`` None where it found
+    no scenes: the stages report that themselves)."""
+    try:
+        found = source.found
+    except DatasetError:
+        return {"layout": source.layout, "split": source.split, "scenes": None}
+    return {"layout": found.layout, "split": found.split, "scenes": found.scenes}
 
 
 def read_saved_listing(run_storage: Storage) -> dict[str, dict] | None:
