@@ -47,11 +47,15 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from benchmarks.latency_proxy import KINDS, LatencyProxy
-from marepo.config import to_dict
-from orchestration.services import MlflowServer, RayHead, RayWorkerNode, SeaweedS3Server, venv_bin
-from pipelines.config import load_config
-from pipelines.store.storage import Storage
+# Run as a script (python benchmarks/X.py), the repository root is not on the path for `benchmarks.`.
+if str(Path(__file__).resolve().parents[1]) not in sys.path:
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks.latency_proxy import KINDS, LatencyProxy  # noqa: E402
+from marepo.config import to_dict  # noqa: E402
+from orchestration.services import MlflowServer, RayHead, RayWorkerNode, SeaweedS3Server, venv_bin  # noqa: E402
+from pipelines.config import load_config  # noqa: E402
+from pipelines.store.storage import Storage  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 POINTS = (100, 300, 920)

@@ -32,20 +32,25 @@ import json
 import os
 import tempfile
 import time
+import sys
 from pathlib import Path
 from urllib.parse import urlparse
 
 import numpy as np
 import pyarrow as pa
 
-from benchmarks.latency_proxy import LatencyProxy
-from marepo.regressor.synthetic import random_correspondences
-from orchestration.services import SeaweedS3Server
-from pipelines.stages import train_data
-from pipelines.store import manifest as manifest_lib
-from pipelines.store import shards
-from pipelines.store.shard_cache import ShardCache
-from pipelines.store.storage import Storage
+# Run as a script (python benchmarks/X.py), the repository root is not on the path for `benchmarks.`.
+if str(Path(__file__).resolve().parents[1]) not in sys.path:
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks.latency_proxy import LatencyProxy  # noqa: E402
+from marepo.regressor.synthetic import random_correspondences  # noqa: E402
+from orchestration.services import SeaweedS3Server  # noqa: E402
+from pipelines.stages import train_data  # noqa: E402
+from pipelines.store import manifest as manifest_lib  # noqa: E402
+from pipelines.store import shards  # noqa: E402
+from pipelines.store.shard_cache import ShardCache  # noqa: E402
+from pipelines.store.storage import Storage  # noqa: E402
 
 MAP_H, MAP_W, VERSIONS, FRAMES_PER_SHARD = 60, 80, 17, 60
 BATCH = 8  # the official marepo recipe: 8 per GPU
