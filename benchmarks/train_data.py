@@ -30,9 +30,9 @@ import argparse
 import hashlib
 import json
 import os
+import sys
 import tempfile
 import time
-import sys
 from pathlib import Path
 from urllib.parse import urlparse
 
