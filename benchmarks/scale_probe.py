@@ -14,11 +14,15 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 import resource
 import sys
 import time
 from collections import Counter
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
+from urllib.parse import unquote
 
 from pipelines.store import storage as storage_lib
 
@@ -42,6 +46,7 @@ class RequestCounter:
     def __init__(self):
         self.counts: Counter = Counter()
         self.operations: Counter = Counter()
+        self.prefixes: Counter = Counter()
 
     def install(self) -> RequestCounter:
         build = storage_lib._build_boto_client
@@ -54,10 +59,30 @@ class RequestCounter:
         storage_lib._build_boto_client = counted_client
         return self
 
+    @contextmanager
+    def watching(self, client) -> Iterator[RequestCounter]:
+        """Count the requests of an already built boto3 ``client`` (e.g. a test process's cached one)
+        for the block."""
+        client.meta.events.register("before-send.s3", self._count)
+        try:
+            yield self
+        finally:
+            client.meta.events.unregister("before-send.s3", self._count)
+
     def _count(self, request=None, event_name: str = "", **_) -> None:
         operation = event_name.rsplit(".", 1)[-1]
         self.operations[operation] += 1
         self.counts[OPERATION_KINDS.get(operation, "OTHER")] += 1
+        self.prefixes[f"{operation} {key_prefix(getattr(request, 'url', ''))}"] += 1
+
+
+def key_prefix(url: str) -> str:
+    """The folder of a request's object key (a listing's ``prefix=``), the run folder and scene ids
+    shown as ``*`` so that requests group by kind of record, e.g. ``marepo/runs/*/_markers/map``."""
+    path, _, query = url.partition("://")[2].partition("/")[2].partition("?")
+    listed = re.search(r"(?:^|&)prefix=([^&]*)", query)
+    key = f"{path}/{unquote(listed.group(1))}" if listed else unquote(path).rsplit("/", 1)[0]
+    return re.sub(r"/s\d{5}[^/]*", "/*", re.sub(r"^([^/]+/runs)/[^/]+", r"\1/*", key.rstrip("/")))
 
 
 class StageClock(logging.Handler):
@@ -107,7 +132,8 @@ def main(argv: list[str]) -> int:
     out.write_text(json.dumps({
         "command": command, "exit_code": code, "wall_s": t1 - t0, "cpu_s": time.process_time() - cpu0,
         "peak_rss_mb": usage.ru_maxrss / 1024, "requests": dict(counter.counts),
-        "operations": dict(counter.operations), "stages": stage_times(clock.events, t0, t1)}, indent=2))
+        "operations": dict(counter.operations),
+        "prefixes": dict(counter.prefixes.most_common()), "stages": stage_times(clock.events, t0, t1)}, indent=2))
     return code
 
 

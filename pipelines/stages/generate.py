@@ -7,10 +7,10 @@ frames are ever read: docs/reference.md, 2.3) go through encoder + head, as the 
 frames, their rows consecutive in variant order -1, 0, ..., N-1. No images are written unless
 ``store_images``.
 
-Throughput: the encoder is loaded once per worker process (a per-process cache keyed by its
-sha256; the executor reuses task workers), frames are batched, and decoding/augmentation (a
-prefetch thread) and row encoding/writes (a writer thread) overlap with the network compute. The
-unit's marker records where the time went.
+Throughput: the encoder is loaded once per worker process (:func:`cached_encoder`, a per-process
+cache keyed by its sha256, shared with ``map``; the executor reuses task workers), frames are
+batched, and decoding/augmentation (a prefetch thread) and row encoding/writes (a writer thread)
+overlap with the network compute. The unit's marker records where the time went.
 
 :func:`run_depth_unit` writes the same samples with the true scene coordinates from the rendered
 depth instead of a head's (the upper-bound ablation; planned by :func:`plan_depth`, no heads needed).
@@ -128,7 +128,10 @@ _ENCODERS: dict[tuple[str, str], torch.nn.Module] = {}
 
 
 def cached_encoder(storage, sha256: str, device: torch.device) -> torch.nn.Module:
-    """The run's encoder, loaded once per process and device; checked against its fingerprint hash."""
+    """The run's encoder (``encoder/encoder.pt``), read and loaded once per process and device for the
+    units of ``map`` and ``generate`` alike; its bytes are checked against ``sha256``, the hash the
+    units' fingerprints record, so a cached copy is always the one the unit was planned with. The
+    stages use it in eval mode without gradients (only the heads train), so units may share it."""
     key = (sha256, str(device))
     if key not in _ENCODERS:
         data = storage.read_bytes(ENCODER_KEY)

@@ -22,13 +22,13 @@ import torch
 
 from marepo.ace.mapping import train_head
 from marepo.ace.quality import QualityThresholds, head_quality
-from marepo.checkpoints import load_ace_encoder, save_ace_head
+from marepo.checkpoints import save_ace_head
 from marepo.datasets import DatasetError
 from marepo.device import describe_precision, pick_device
 from pipelines.store import faults, markers
 from pipelines.store.dataset_source import RunDatasets, open_unit_scene
 from pipelines.store.input_files import InputFileError, open_input_file
-from pipelines.stages.generate import ENCODER_KEY, set_threads
+from pipelines.stages.generate import ENCODER_KEY, cached_encoder, set_threads
 from pipelines.store.units import (DIRECTIONS, check_custom_resources, Fingerprint, StageDef, Unit, UnitResult, code_version,
                              config_digest, map_scan_index)
 
@@ -108,7 +108,8 @@ def _map_scene(cfg, unit: Unit, storage, attempt: int, scene, fetch: dict) -> Un
     train_frames, held_out = split_mapping_frames(frames, cfg.map.holdout_every)
     set_threads(cfg.map.num_cpus)
     device = pick_device(cfg.map.device)
-    encoder = load_ace_encoder(io.BytesIO(storage.read_bytes(ENCODER_KEY))).to(device).eval()
+    # Once per worker process, not per unit (a 22 MB GET each): workers are reused across tasks.
+    encoder = cached_encoder(storage, unit.fingerprint.parts["encoder"], device)
     precision = describe_precision(cfg.mapping.precision, device)
     t0 = time.perf_counter()
     head, stats = train_head(train_frames, encoder, cfg.head, cfg.mapping, cfg.preprocess,
