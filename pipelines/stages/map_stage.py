@@ -26,6 +26,7 @@ from marepo.checkpoints import save_ace_head
 from marepo.datasets import DatasetError
 from marepo.device import describe_precision, pick_device
 from pipelines.store import faults, markers
+from pipelines.store import manifest as manifest_lib
 from pipelines.store.dataset_source import RunDatasets, open_unit_scene
 from pipelines.store.input_files import InputFileError, open_input_file
 from pipelines.stages.generate import ENCODER_KEY, cached_encoder, set_threads
@@ -182,6 +183,27 @@ def plan(cfg, train_scenes: list[str], eval_scenes: list[str], encoder_sha: str,
         units.append(Unit(STAGE, scene_id, direction, Fingerprint(parts),
                           {**source.unit_payload(cfg.run, scene_id), "seed": cfg.run.seed}))
     return units
+
+
+def scenes_read_by_heads(cfg, storage, scenes: list[str], source: RunDatasets) -> set[str]:
+    """The scenes of ``scenes`` whose every scan a finished head read as it is listed now: both
+    directions of the scene are in the finished map stage's manifest (``map/_SUCCESS``) with the
+    fingerprint this config, code, encoder (``encoder.path``'s file) and the scans' current listing
+    give (the "inputs" part hashes each scan's files: names, sizes, versions). Their files parsed then
+    and have not changed since. Two or three requests (the ``_SUCCESS`` HEAD, the manifest's two
+    columns), none per scene; an empty set when the stage has not finished or anything cannot be read
+    (then nothing is vouched for)."""
+    try:
+        if not storage.exists(manifest_lib.success_key(STAGE)):
+            return set()
+        encoder_sha = hashlib.sha256(read_encoder_bytes(cfg)).hexdigest()
+        rows = manifest_lib.read_manifest(storage, STAGE).select(["unit", "fingerprint"]).to_pylist()
+    except Exception:  # noqa: BLE001 - a check that cannot vouch for a scene leaves it to be read
+        return set()
+    finished = {(row["unit"], row["fingerprint"]) for row in rows}
+    changed = {u.scene for u in plan(cfg, scenes, [], encoder_sha, source)
+               if (u.key, u.fingerprint.value) not in finished}
+    return set(scenes) - changed
 
 
 def stage_def(cfg) -> StageDef:

@@ -1,7 +1,8 @@
 """Checks of a run's inputs and storage that need neither Ray nor MLflow (the first half of ``marepo
 preflight``): every dataset lists and holds the scenes the config names, and each scene the run uses
 parses as the stages will parse it (its text files in full, :data:`IMAGES_PER_SCAN` images per scan
-decoded: :func:`pipelines.stages.dataset_validation.check_scene_sample`, scenes in parallel); the
+decoded: :func:`pipelines.stages.dataset_validation.check_scene_sample`, scenes in parallel; not the
+scenes this run's finished heads read with the same files, so a rerun reads no scene file); the
 encoder exists and loads, so does the regressor's ``regressor.init`` (in the configured architecture),
 the storage root is writable. Each problem is one line naming the setting and the root cause; nothing
 is written anywhere except one probe object on object storage, deleted again.
@@ -20,6 +21,7 @@ from marepo.datasets import DatasetError
 from marepo.regressor.checkpoint import init_state_dict
 from marepo.weights_path import weights_location
 from pipelines.stages.dataset_validation import check_scene_sample
+from pipelines.stages.map_stage import scenes_read_by_heads
 from pipelines.store.dataset_source import DatasetSource, RunDatasets
 from pipelines.store.input_files import InputFileError, is_remote, open_input_file
 from pipelines.store.storage import LocalStorage, Storage, describe_error
@@ -77,8 +79,9 @@ def _check_dataset(setting: str, source_uri: str, make_source, report: InputRepo
     return source
 
 
-def check_datasets(run_cfg, report: InputReport) -> None:
+def check_datasets(cfg, report: InputReport) -> None:
     """``run.dataset`` and every ``run.eval_datasets`` entry list, and hold the scenes named."""
+    run_cfg = cfg.run
     datasets = RunDatasets(run_cfg)
     ok = _check_dataset("run.dataset", run_cfg.dataset, lambda: datasets.main, report) is not None
     for extra in run_cfg.eval_datasets:
@@ -91,12 +94,18 @@ def check_datasets(run_cfg, report: InputReport) -> None:
     except ValueError as exc:
         report.problems.append(_shown(exc))
         return
-    check_scene_files(run_cfg, datasets, report)
+    check_scene_files(cfg, datasets, report)
 
 
-def check_scene_files(run_cfg, datasets: RunDatasets, report: InputReport) -> None:
-    """Every scene the run uses parses (:func:`check_scene_sample`), from the listing already taken."""
-    scenes = list(dict.fromkeys(report.train_scenes + report.eval_scenes))
+def check_scene_files(cfg, datasets: RunDatasets, report: InputReport) -> None:
+    """Every scene the run uses parses (:func:`check_scene_sample`), from the listing already taken;
+    except the scenes whose files finished heads of this run already read unchanged
+    (:func:`pipelines.stages.map_stage.scenes_read_by_heads`): a rerun does not read their files again,
+    one request per file, to learn what its completed units prove."""
+    run_cfg = cfg.run
+    wanted = list(dict.fromkeys(report.train_scenes + report.eval_scenes))
+    read_before = _scenes_read_by_heads(cfg, datasets, report.train_scenes)
+    scenes = [scene for scene in wanted if scene not in read_before]
 
     def check(scene: str) -> list:
         source = datasets.of_scene(scene)
@@ -115,8 +124,17 @@ def check_scene_files(run_cfg, datasets: RunDatasets, report: InputReport) -> No
     if total > min(len(lines), in_all):
         report.problems.append(f"... and {total - min(len(lines), in_all)} more problem(s) in {len(bad)} scene(s): "
                                "`marepo datasets validate DATASET` lists every one")
+    unchanged = f"; {len(read_before)} read by this run's finished heads, unchanged since" if read_before else ""
     report.lines.append(f"scenes: {len(scenes)} parsed (text files in full, {IMAGES_PER_SCAN} images per scan "
-                        f"decoded), {len(bad)} with problems")
+                        f"decoded), {len(bad)} with problems{unchanged}")
+
+
+def _scenes_read_by_heads(cfg, datasets: RunDatasets, train_scenes: list[str]) -> set[str]:
+    try:
+        run_storage = Storage.from_uri(cfg.run.storage).child(cfg.run.name)
+    except ValueError:  # run.storage's own check reports it
+        return set()
+    return scenes_read_by_heads(cfg, run_storage, train_scenes, datasets)
 
 
 def check_val_scenes(cfg, report: InputReport) -> None:
@@ -198,7 +216,7 @@ def check_inputs(cfg, *, local_paths: bool = True) -> InputReport:
         check_storage(cfg.run, report)
     paths = [cfg.run.dataset] + [d.path for d in cfg.run.eval_datasets]
     if local_paths or all(is_remote(p) for p in paths):
-        check_datasets(cfg.run, report)
+        check_datasets(cfg, report)
         check_val_scenes(cfg, report)
     if local_paths or is_remote(cfg.encoder.location()):
         check_encoder(cfg, report)

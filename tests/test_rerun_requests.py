@@ -1,0 +1,81 @@
+"""What a complete rerun costs on S3: the checks before the stages read O(1) objects, not one or more
+per unit, and still find what changed. On the real S3 server (SeaweedFS), every request of this process
+counted by a hook on its boto3 client."""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+from pipelines.config import load_config
+from pipelines.stages import map_stage
+from pipelines.stages.dataset_upload import upload_dataset
+from pipelines.store.dataset_source import RunDatasets
+from pipelines.store.input_checks import check_inputs
+from pipelines.store.manifest import write_manifest
+from pipelines.store.storage import Storage
+from pipelines.store.units import resolve_scenes
+from pipeline_helpers import TINY, tiny_world
+
+
+def _config(tmp_path, s3_uri):
+    dataset = f"{s3_uri}/world"
+    upload_dataset(tiny_world(), dataset)
+    return load_config("demo", [*TINY, f"run.dataset={dataset}", f"run.storage={s3_uri}/runs",
+                                f"run.dataset_cache={tmp_path / 'cache'}"])
+
+
+def _finish_map(cfg) -> None:
+    """``map/manifest.parquet`` and ``_SUCCESS`` as a finished map stage leaves them (one object per
+    head: the input check reads the units and fingerprints only)."""
+    source = RunDatasets(cfg.run)
+    train, evals = resolve_scenes(cfg.run, source)
+    sha = map_stage.ensure_run_encoder(cfg, Storage.from_uri(cfg.run.storage).child(cfg.run.name), force=False)
+    units = map_stage.plan(cfg, train, evals, sha, source)
+    found = {u.key: {"fingerprint": u.fingerprint.value,
+                     "objects": [{"key": map_stage.head_key(u.scene, u.direction), "bytes": 1, "sha256": "-"}]}
+             for u in units}
+    write_manifest(Storage.from_uri(cfg.run.storage).child(cfg.run.name), "map", units, {}, found=found)
+
+
+@contextmanager
+def scene_gets(client) -> Iterator[Counter]:
+    """The GETs of the dataset's files during the block, by scene."""
+    gets: Counter = Counter()
+
+    def count(request=None, event_name: str = "", **_) -> None:
+        if event_name.endswith(".GetObject") and "/world/" in request.url:
+            gets[request.url.split("/world/", 1)[1].split("/", 1)[0]] += 1
+
+    client.meta.events.register("before-send.s3", count)
+    try:
+        yield gets
+    finally:
+        client.meta.events.unregister("before-send.s3", count)
+
+
+def test_scenes_read_by_finished_heads_are_not_read_again_until_their_files_change(tmp_path, s3_uri):
+    cfg = _config(tmp_path, s3_uri)
+    client = Storage.from_uri(s3_uri).client
+    with scene_gets(client) as first:
+        assert check_inputs(cfg).problems == []
+    assert first["s00000"] > 6 and first["s00001"] > 6  # nothing finished: text files and 3 images per scan
+
+    _finish_map(cfg)
+    with scene_gets(client) as rerun:
+        report = check_inputs(cfg)
+    assert report.problems == []
+    # s00000 (training: both heads finished, both scans read) is vouched for by the manifest; s00001
+    # is an evaluation scene (one head, one scan) and is parsed as before.
+    assert "scenes: 1 parsed (text files in full, 3 images per scan decoded), 0 with problems; 1 read by " \
+           "this run's finished heads, unchanged since" in report.lines
+    assert rerun == {"s00001": first["s00001"]}, rerun
+
+    # A changed file of the vouched scene changes its listing, so its heads' fingerprints: read and found.
+    world = Storage.from_uri(cfg.run.dataset)
+    image = "s00000/seq1/frame_00007.jpg"
+    world.write_bytes(image, world.read_bytes(image)[:-200])
+    problems = check_inputs(cfg).problems
+    assert problems == [f"scene s00000: {cfg.run.dataset}/{image}: corrupt JPEG: truncated (no end-of-image "
+                        "marker)"], problems
