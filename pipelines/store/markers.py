@@ -31,6 +31,7 @@ import hashlib
 import json
 import logging
 import os
+import random
 import socket
 import threading
 import time
@@ -50,6 +51,7 @@ RUNNING = "_running"
 HEARTBEAT_S = 10.0
 _MAX_TRACEBACKS = 5
 MARKER_READ_THREADS = 16  # markers read at once when a stage reads all of its units' (small JSON GETs)
+MEASURED_SAMPLE = 32  # markers read for a stage's measured cost per unit (preflight's plan)
 
 
 class FingerprintMismatch(RuntimeError):
@@ -102,10 +104,27 @@ def read_markers(storage, stage: str, names: list[str]) -> dict[str, dict | None
     the markers that exist read :data:`MARKER_READ_THREADS` at a time (one GET each, none for a unit
     that has none)."""
     present = set(storage.list(f"{MARKERS}/{stage}/"))
-    todo = [name for name in names if marker_key(stage, name) in present]
-    with ThreadPoolExecutor(MARKER_READ_THREADS, thread_name_prefix=f"markers-{stage}") as pool:
-        found = dict(zip(todo, pool.map(lambda name: read_marker(storage, stage, name), todo)))
+    found = _read_present(storage, stage, [name for name in names if marker_key(stage, name) in present])
     return {name: found.get(name) for name in names}
+
+
+def _read_present(storage, stage: str, names: list[str]) -> dict[str, dict | None]:
+    """:func:`read_marker` of ``names`` (listed as present), :data:`MARKER_READ_THREADS` at a time."""
+    with ThreadPoolExecutor(MARKER_READ_THREADS, thread_name_prefix=f"markers-{stage}") as pool:
+        return dict(zip(names, pool.map(lambda name: read_marker(storage, stage, name), names)))
+
+
+def sampled_unit_seconds(storage, stage: str, at_most: int = MEASURED_SAMPLE) -> tuple[list[float], int]:
+    """``(seconds, finished)``: the measured ``timings.seconds`` of at most ``at_most`` of the finished
+    units of ``stage``, drawn at random (a fixed seed: the same sample for the same markers; not every
+    k-th key, which follows the orig/flip alternation of the names), and how many markers there are.
+    An estimate of a unit's cost needs a sample, not every marker: one listing and at most ``at_most``
+    GETs (in parallel), whatever the stage's size."""
+    names = [name for name, _ in list_records(storage, MARKERS, stage)]
+    picked = random.Random(0).sample(names, min(at_most, len(names)))
+    found = _read_present(storage, stage, picked).values()
+    seconds = [m.get("timings", {}).get("seconds") for m in found if m and "corrupt" not in m]
+    return [float(s) for s in seconds if s is not None], len(names)
 
 
 def listed_sizes(storage, keys: Iterable[str]) -> dict[str, int]:
