@@ -33,7 +33,7 @@ from orchestration.schedule_wait import ScheduleWatch
 from pipelines.stages import generate, map_stage
 from pipelines.store import faults, markers
 from pipelines.store.dataset_source import RunDatasets
-from pipelines.store.manifest import write_manifest
+from pipelines.store.manifest import settled_units, write_manifest
 from pipelines.store.storage import Storage
 from pipelines.store.units import StageDef, Unit, resolve_scenes
 
@@ -308,16 +308,20 @@ def run_map(cfg, force: bool = False, on_report: OnReport = None) -> str:
 
 
 def finished_map_markers(cfg, storage, source=None) -> dict[str, dict]:
-    """Map markers of the training scenes' heads that are done for the current config."""
+    """Map markers (fingerprint, parts, objects) of the training scenes' heads that are done for the
+    current config: from the finished map stage's manifest where it settles a head
+    (:func:`pipelines.store.manifest.settled_units`: listings, no read per head), else from its marker."""
     source = source or RunDatasets(cfg.run)
     train, _ = resolve_scenes(cfg.run, source)
     encoder_sha = map_stage.ensure_run_encoder(cfg, storage, force=False)
     units = map_stage.plan(cfg, train, [], encoder_sha, source)
-    listing = markers.StageListing.read(storage, map_stage.STAGE, [unit.name for unit in units])
-    done = {}
-    for unit in units:
-        if markers.is_done(storage, unit.stage, unit.name, unit.fingerprint, listing=listing):
-            done[unit.name] = listing.markers[unit.name]
+    done = settled_units(storage, map_stage.STAGE, units)
+    rest = [unit for unit in units if unit.name not in done]
+    if rest:
+        listing = markers.StageListing.read(storage, map_stage.STAGE, [unit.name for unit in rest])
+        for unit in rest:
+            if markers.is_done(storage, unit.stage, unit.name, unit.fingerprint, listing=listing):
+                done[unit.name] = listing.markers[unit.name]
     if not done:
         raise StageFailed(f"stage generate: no finished heads under {storage.uri_of('heads')}; run `map` first")
     return done

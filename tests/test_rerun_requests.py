@@ -1,4 +1,4 @@
-"""What a complete rerun costs on S3: the checks before the stages read O(1) objects, not one or more
+"""What a rerun costs on S3: the checks before and between the stages read O(1) objects, not one or more
 per unit, and still find what changed. On the real S3 server (SeaweedFS), every request of this process
 counted by a hook on its boto3 client."""
 
@@ -8,9 +8,12 @@ from collections import Counter
 from collections.abc import Iterator
 from contextlib import contextmanager
 
+from benchmarks.scale_probe import RequestCounter
+from orchestration import executor
 from pipelines.config import load_config
 from pipelines.stages import map_stage
 from pipelines.stages.dataset_upload import upload_dataset
+from pipelines.store import markers
 from pipelines.store.dataset_source import RunDatasets
 from pipelines.store.input_checks import check_inputs
 from pipelines.store.manifest import write_manifest
@@ -24,6 +27,11 @@ def _config(tmp_path, s3_uri):
     upload_dataset(tiny_world(), dataset)
     return load_config("demo", [*TINY, f"run.dataset={dataset}", f"run.storage={s3_uri}/runs",
                                 f"run.dataset_cache={tmp_path / 'cache'}"])
+
+
+def _marker_gets(counter: RequestCounter, stage: str) -> int:
+    return sum(n for what, n in counter.prefixes.items()
+               if what.startswith("GetObject ") and what.endswith(f"/_markers/{stage}"))
 
 
 def _finish_map(cfg) -> None:
@@ -79,3 +87,31 @@ def test_scenes_read_by_finished_heads_are_not_read_again_until_their_files_chan
     problems = check_inputs(cfg).problems
     assert problems == [f"scene s00000: {cfg.run.dataset}/{image}: corrupt JPEG: truncated (no end-of-image "
                         "marker)"], problems
+
+
+def test_generate_plans_from_the_map_manifest_and_reads_only_the_markers_it_does_not_settle(tmp_path, s3_uri):
+    cfg = _config(tmp_path, s3_uri)
+    run = Storage.from_uri(cfg.run.storage).child(cfg.run.name)
+    source = RunDatasets(cfg.run)
+    train, _ = resolve_scenes(cfg.run, source)
+    units = map_stage.plan(cfg, train, [], map_stage.ensure_run_encoder(cfg, run, force=False), source)
+    found = {}
+    for unit in units:  # finished heads, as map_stage.run_map_unit and markers.run_unit leave them
+        objects = [markers.put(run, map_stage.head_key(unit.scene, unit.direction), b"head " + unit.name.encode())]
+        found[unit.key] = {"fingerprint": unit.fingerprint.value, "parts": unit.fingerprint.parts, "rows": 1,
+                           "objects": objects}
+        run.create_json(markers.marker_key("map", unit.name), found[unit.key])
+    write_manifest(run, "map", units, {}, found=found)
+    with RequestCounter().watching(run.client) as counter:
+        done = executor.finished_map_markers(cfg, run, source)
+    assert {name: (m["fingerprint"], m["objects"]) for name, m in done.items()} == \
+        {u.name: (u.fingerprint.value, found[u.key]["objects"]) for u in units}
+    assert _marker_gets(counter, "map") == 0, counter.prefixes
+
+    # A head that lost its object is not settled by the manifest: its marker is read, and it is not done.
+    lost = units[0]
+    run.delete(map_stage.head_key(lost.scene, lost.direction))
+    with RequestCounter().watching(run.client) as counter:
+        done = executor.finished_map_markers(cfg, run, source)
+    assert sorted(done) == [u.name for u in units[1:]]
+    assert _marker_gets(counter, "map") == 1, counter.prefixes

@@ -142,6 +142,35 @@ def read_manifest(storage, stage: str) -> pa.Table:
     return storage.read_parquet(manifest_key(stage))
 
 
+def settled_units(storage, stage: str, units: list[Unit]) -> dict[str, dict]:
+    """Unit name -> its completion record (fingerprint, parts, objects with key, bytes and sha256: what
+    a marker holds of them) for the ``units`` of a finished unit stage that its manifest settles
+    without reading their markers: the stage's ``_SUCCESS`` exists, the unit's rows carry its planned fingerprint, its marker is
+    listed and each of its objects has the manifest's size in a listing. A few requests (the HEAD, the
+    manifest, a listing of the markers and one per objects' folder), none per unit; the units left
+    out are for the caller to read (an unfinished stage settles none)."""
+    if not storage.exists(success_key(stage)):
+        return {}
+    try:
+        table = read_manifest(storage, stage).select(["unit", "key", "bytes", "sha256", "fingerprint"])
+    except Exception:  # noqa: BLE001 - an unreadable manifest settles nothing: the markers decide
+        return {}
+    rows: dict[str, list[dict]] = {}
+    for row in table.to_pylist():
+        rows.setdefault(row["unit"], []).append(row)
+    listed = set(storage.list(f"{markers.MARKERS}/{stage}/"))
+    sizes = markers.listed_sizes(storage, [row["key"] for unit in units for row in rows.get(unit.key, [])])
+    settled = {}
+    for unit in units:
+        own = rows.get(unit.key)
+        intact = own and all(r["fingerprint"] == unit.fingerprint.value and sizes.get(r["key"]) == r["bytes"]
+                             for r in own)
+        if intact and markers.marker_key(stage, unit.name) in listed:
+            settled[unit.name] = {"fingerprint": unit.fingerprint.value, "parts": unit.fingerprint.parts,
+                                  "objects": [{k: r[k] for k in ("key", "bytes", "sha256")} for r in own]}
+    return settled
+
+
 def train_frames(manifest: pa.Table) -> pa.Table:
     """One row per frame of the shard objects: scene, direction, frame, key (shard), row_start,
     variants (rows of that frame: the original + stored variants), in manifest order."""
