@@ -114,17 +114,15 @@ def _read_present(storage, stage: str, names: list[str]) -> dict[str, dict | Non
         return dict(zip(names, pool.map(lambda name: read_marker(storage, stage, name), names)))
 
 
-def sampled_unit_seconds(storage, stage: str, at_most: int = MEASURED_SAMPLE) -> tuple[list[float], int]:
-    """``(seconds, finished)``: the measured ``timings.seconds`` of at most ``at_most`` of the finished
-    units of ``stage``, drawn at random (a fixed seed: the same sample for the same markers; not every
-    k-th key, which follows the orig/flip alternation of the names), and how many markers there are.
-    An estimate of a unit's cost needs a sample, not every marker: one listing and at most ``at_most``
-    GETs (in parallel), whatever the stage's size."""
+def sampled_unit_seconds(storage, stage: str, at_most: int = MEASURED_SAMPLE) -> list[float]:
+    """The measured ``timings.seconds`` of at most ``at_most`` finished units of ``stage``, drawn at
+    random (a fixed seed: the same sample for the same markers; not every k-th key, which would follow
+    the orig/flip alternation of the names). An estimate of a unit's cost needs a sample, not every
+    marker: one listing and at most ``at_most`` GETs (in parallel), whatever the stage's size."""
     names = [name for name, _ in list_records(storage, MARKERS, stage)]
-    picked = random.Random(0).sample(names, min(at_most, len(names)))
-    found = _read_present(storage, stage, picked).values()
+    found = _read_present(storage, stage, random.Random(0).sample(names, min(at_most, len(names)))).values()
     seconds = [m.get("timings", {}).get("seconds") for m in found if m and "corrupt" not in m]
-    return [float(s) for s in seconds if s is not None], len(names)
+    return [float(s) for s in seconds if s is not None]
 
 
 def listed_sizes(storage, keys: Iterable[str]) -> dict[str, int]:
