@@ -20,9 +20,13 @@ are never silently reused or overwritten. A new run name starts a new dataset ve
 
 Failures go to ``_failures/<stage>/<unit>.json`` (every attempt's traceback, the quarantine flag).
 
-A stage checks all of its units from one :class:`StageListing`: a listing of its markers, the markers
-read in parallel, and the recorded objects' sizes from listings of their folders, so a rerun with
-nothing to do costs about one request per unit (the marker's GET), not a GET plus a HEAD per object.
+A stage that runs checks all of its units from one :class:`StageListing`: a listing of its markers,
+the markers read in parallel, and the recorded objects' sizes from listings of their folders: about
+one request per unit (the marker's GET), not a GET plus a HEAD per object. A finished stage is not
+run again at all: the pipeline skips it from its ``_SUCCESS``, manifest and listings
+(:func:`pipelines.store.verify.stage_intact`), so a complete rerun reads no marker; where a stage's
+finished units are needed without running it (generate's planning of map's heads), the manifest
+settles them (:func:`pipelines.store.manifest.settled_units`) and only the rest are read.
 """
 
 from __future__ import annotations
