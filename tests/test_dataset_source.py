@@ -26,6 +26,7 @@ from pipelines.store.dataset_source import RunDatasets, open_scene
 from pipelines.stages.dataset_upload import upload_dataset
 from pipelines.store.storage import Storage
 from pipelines.store.units import resolve_scenes
+import pipeline_helpers
 from spawn_workers import fetch_scene
 from test_generate_pipeline import assert_same_rows, config_dict, dataset_rows
 
@@ -125,6 +126,42 @@ def test_the_planner_works_from_a_listing_alone(tmp_path):
     again = {u.key: u.fingerprint.parts["inputs"] for u in map_stage.plan(cfg, train, evals, "encoder-sha", changed)}
     before = {u.key: u.fingerprint.parts["inputs"] for u in units}
     assert [k for k in before if before[k] != again[k]] == ["map/s00000.flip"]
+
+
+def test_a_run_saves_its_listing_and_the_next_names_the_scenes_that_changed(tmp_path):
+    """The listing is saved with the run with its fingerprint and read back without listing the
+    dataset; a later listing of a changed dataset names the changed, added and removed scenes."""
+    cfg = PipelineConfig()
+    cfg.run.dataset, cfg.run.split = str(tmp_path / "nowhere"), "train"
+    run = Storage.from_uri(tmp_path / "run")
+    listing = {f"train/{n}": dataset_source.ObjectInfo(100, "v1")
+               for s in ("s00000", "s00001", "s00002") for n in mapfree_names(s)}
+    first = RunDatasets(cfg.run)
+    first.main.__dict__["listing"] = listing
+    assert first.save(run) == []  # nothing saved before: nothing to compare
+    saved = RunDatasets.saved(cfg.run, run)
+    assert saved.main.listing == listing and saved.main.fingerprint == dataset_source.listing_fingerprint(listing)
+    assert run.list("") == [dataset_source.LISTING_KEY, dataset_source.SCENES_KEY]
+    assert RunDatasets(cfg.run).main.__dict__.get("listing") is None  # a new one lists again, lazily
+
+    same = RunDatasets(cfg.run)
+    same.main.__dict__["listing"] = dict(reversed(listing.items()))  # order does not matter
+    assert same.save(run) == []
+    changed = {k: v for k, v in listing.items() if not k.startswith("train/s00002/")}
+    changed["train/s00000/seq0/frame_00001.jpg"] = dataset_source.ObjectInfo(100, "v2")  # rewritten
+    changed.update({f"train/{n}": dataset_source.ObjectInfo(1, "v1") for n in mapfree_names("s00003")})
+    later = RunDatasets(cfg.run)
+    later.main.__dict__["listing"] = changed
+    [line] = later.save(run)
+    assert line.startswith(f"run.dataset: changed since the last run's listing (fingerprint "
+                           f"{dataset_source.listing_fingerprint(listing)[:12]} -> ")
+    assert "1 scene(s) changed (s00000), 1 added (s00003), 1 removed (s00002)" in line
+    assert RunDatasets.saved(cfg.run, run).main.listing == changed
+    cfg.run.dataset = str(tmp_path / "elsewhere")  # another dataset location: the saved listing is not its
+    assert RunDatasets.saved(cfg.run, run) is None
+    run.write_bytes(dataset_source.LISTING_KEY, b"not gzip")
+    with pytest.raises(ValueError, match=r"_dataset/listing.json.gz: unreadable saved dataset listing"):
+        dataset_source.read_saved_listing(run)
 
 
 def test_synth_refuses_an_s3_dataset_and_names_the_upload_command(capsys):
@@ -285,3 +322,41 @@ def test_map_and_generate_with_the_dataset_on_s3_equal_the_local_run(world, s3_d
     s3_map = [f for key, f in fetches["s3"].items() if key.startswith("_markers/map/")]
     assert len(s3_map) == 2 and sum(f["fetched_objects"] for f in s3_map) == s3_map[0]["objects"]
     assert all(f["dataset"] == s3_dataset and f["fetch_s"] >= 0 for f in fetches["s3"].values())
+
+
+@pytest.mark.slow
+def test_marepo_run_lists_the_dataset_once_and_a_changed_scene_has_its_units_redone(tmp_path, ray_cluster,
+                                                                                   monkeypatch, capsys):
+    """Preflight, map and generate of one ``marepo run`` share one listing of the dataset. After one query
+    image of s00000 changes, the next run names that scene as changed and refuses its stale head; with
+    --force it redoes that head alone (the scan's own fingerprint), keeping the other units."""
+    world = tmp_path / "world"
+    shutil.copytree(pipeline_helpers.tiny_world(), world)
+    listed = []
+    real = dataset_source.list_objects
+
+    def counted(storage, prefix=""):
+        listed.append(prefix)
+        return real(storage, prefix)
+
+    monkeypatch.setattr(dataset_source, "list_objects", counted)
+    argv = ["run", "demo", *pipeline_helpers.set_args([*pipeline_helpers.TINY, f"run.dataset={world}",
+                                                        f"run.storage={tmp_path / 'runs'}"])]
+    assert main([*argv, "--stages", "map,generate"]) == 0, capsys.readouterr().err[-3000:]
+    assert listed == [""]  # one listing of the whole dataset for preflight and both stages
+    run = Storage.from_uri(tmp_path / "runs" / "demo")
+    assert run.exists(dataset_source.LISTING_KEY)
+    kept = {key: run.read_bytes(key) for key in run.list("_markers/map/")}
+    assert sorted(kept) == [f"_markers/map/{u}.json" for u in ("s00000.flip", "s00000.orig", "s00001.orig")]
+
+    query = sorted((world / "s00000" / "seq1").iterdir())[0]
+    os.utime(query, ns=(query.stat().st_atime_ns, query.stat().st_mtime_ns + 10**9))
+    capsys.readouterr()
+    assert main([*argv, "--stages", "map"]) == 1
+    out = capsys.readouterr().out
+    assert "dataset run.dataset: changed since the last run's listing" in out
+    assert "1 scene(s) changed (s00000), 0 added, 0 removed" in out
+    assert "map/s00000.flip: changed inputs" in out and "s00000.orig" not in out.split("FingerprintMismatch")[1]
+    assert main([*argv, "--stages", "map", "--force"]) == 0
+    after = {key: run.read_bytes(key) for key in run.list("_markers/map/")}
+    assert [k for k in kept if after[k] != kept[k]] == ["_markers/map/s00000.flip.json"]
