@@ -150,16 +150,15 @@ def _driver_gpus() -> int:
 
 
 def measured_unit_seconds(run_storage, stage: str) -> float | None:
-    """Mean measured seconds per finished unit of ``stage`` in this run (None without any, or when the
-    run folder cannot be read)."""
-    spans = []
+    """Mean measured seconds per finished unit of ``stage`` in this run, from a sample of its markers
+    (:func:`pipelines.store.markers.sampled_unit_seconds`: one listing and at most
+    :data:`~pipelines.store.markers.MEASURED_SAMPLE` reads, whatever the stage's size); None without
+    any, or when the run folder cannot be read."""
     try:
-        for _, key in markers.list_records(run_storage, markers.MARKERS, stage):
-            seconds = run_storage.read_json(key).get("timings", {}).get("seconds")
-            if seconds is not None:
-                spans.append(float(seconds))
+        spans = markers.sampled_unit_seconds(run_storage, stage)
     except Exception as exc:  # noqa: BLE001 - an unreadable run folder has no measurement, not a problem
         log.debug("no measured cost for %s: %s", stage, exc)
+        return None
     return sum(spans) / len(spans) if spans else None
 
 

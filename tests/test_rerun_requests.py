@@ -4,12 +4,14 @@ counted by a hook on its boto3 client."""
 
 from __future__ import annotations
 
+import re
 from collections import Counter
 from collections.abc import Iterator
 from contextlib import contextmanager
 
 from benchmarks.scale_probe import RequestCounter
 from orchestration import executor
+from orchestration.preflight import NodeType, StageRequest, plan_lines
 from pipelines.config import load_config
 from pipelines.stages import map_stage
 from pipelines.stages.dataset_upload import upload_dataset
@@ -115,3 +117,21 @@ def test_generate_plans_from_the_map_manifest_and_reads_only_the_markers_it_does
         done = executor.finished_map_markers(cfg, run, source)
     assert sorted(done) == [u.name for u in units[1:]]
     assert _marker_gets(counter, "map") == 1, counter.prefixes
+
+
+
+def test_the_plan_estimates_a_stage_from_a_sample_of_its_markers(tmp_path, s3_uri):
+    cfg = load_config("demo", [f"run.storage={s3_uri}/runs"])
+    run = Storage.from_uri(cfg.run.storage).child(cfg.run.name)
+    for i in range(100):  # finished units of 1 s and 3 s, alternating
+        run.write_json(markers.marker_key("map", f"s{i // 2:05d}.{'orig' if i % 2 == 0 else 'flip'}"),
+                       {"fingerprint": "f", "parts": {}, "objects": [], "rows": 1,
+                        "timings": {"seconds": 1.0 + 2 * (i % 2)}})
+    request = StageRequest("map", 100, {"CPU": 1.0})
+    counter = RequestCounter()
+    with counter.watching(run.client):
+        lines = plan_lines(cfg, [request], [NodeType("node", {"CPU": 10.0})])
+    measured = re.match(r"map: 100 unit\(s\) of 1 CPU; measured ([0-9.]+) s per unit", lines[0])
+    assert measured and 1.5 <= float(measured.group(1)) <= 2.5, lines  # the mean of 1 s and 3 s units
+    # One listing and a sample of 32 markers read, not all 100 (one GET each, one after the other).
+    assert dict(counter.counts) == {"LIST": 1, "GET": markers.MEASURED_SAMPLE}, counter.operations
