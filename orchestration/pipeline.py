@@ -22,7 +22,7 @@ from orchestration.stage_tracking import run_tracked
 from orchestration.train_runner import run_train
 from pipelines.config import PipelineConfig
 from pipelines.store import driver_lease, verify
-from pipelines.store.dataset_source import RunDatasets
+from pipelines.store.dataset_source import RunDatasets, list_objects
 from pipelines.store.run_config import STAGE_FOLDER, STAGES, check_and_write_config, config_fingerprint
 from pipelines.store.storage import Storage
 
@@ -111,9 +111,11 @@ def _read_eval_table(run_storage) -> str:
     return run_storage.read_bytes(key).decode() if run_storage.exists(key) else ""
 
 
-def _completion_records(run_storage, stage: str) -> tuple[dict[str, bytes], bytes | None]:
-    """The stage's unit markers (by key) and its ``_SUCCESS``: what changes when it does work."""
-    markers = {key: run_storage.read_bytes(key) for key in run_storage.list(f"_markers/{stage}/")}
+def _completion_records(run_storage, stage: str) -> tuple[dict[str, str], bytes | None]:
+    """The versions of the stage's unit markers (by key: the ETag on S3, the mtime in a folder) and its
+    ``_SUCCESS``: what changes when it does work. Markers are create-only, so a new version is a
+    new or redone unit: one listing tells, not a read of each marker."""
+    markers = {key: info.version for key, info in list_objects(run_storage, f"_markers/{stage}/").items()}
     success_key = f"{STAGE_FOLDER[stage]}/_SUCCESS"
     return markers, (run_storage.read_bytes(success_key) if run_storage.exists(success_key) else None)
 

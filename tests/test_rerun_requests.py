@@ -10,7 +10,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 
 from benchmarks.scale_probe import RequestCounter
-from orchestration import executor
+from orchestration import executor, pipeline
 from orchestration.preflight import NodeType, StageRequest, plan_lines
 from pipelines.config import load_config
 from pipelines.stages import map_stage
@@ -135,3 +135,27 @@ def test_the_plan_estimates_a_stage_from_a_sample_of_its_markers(tmp_path, s3_ur
     assert measured and 1.5 <= float(measured.group(1)) <= 2.5, lines  # the mean of 1 s and 3 s units
     # One listing and a sample of 32 markers read, not all 100 (one GET each, one after the other).
     assert dict(counter.counts) == {"LIST": 1, "GET": markers.MEASURED_SAMPLE}, counter.operations
+
+
+
+def test_a_called_stage_tells_new_work_from_two_listings_not_a_read_per_marker(s3_uri):
+    run = Storage.from_uri(s3_uri).child("run")
+    for i in range(50):
+        run.create_json(markers.marker_key("generate", f"s{i:05d}.orig"), {"unit": i, "timings": {"finished": 1.0}})
+    run.write_json("generate/_SUCCESS", {"created": 1.0})
+    counter = RequestCounter()
+    with counter.watching(run.client):
+        before = pipeline._completion_records(run, "generate")
+        assert not pipeline._did_work(before, pipeline._completion_records(run, "generate"))
+    # Two listings of the markers, the _SUCCESS read twice (it was 2 x (50 GETs + HEAD + GET)).
+    assert dict(counter.counts) == {"LIST": 2, "HEAD": 2, "GET": 2}, counter.operations
+    # A redone unit: its marker written again (other timings), the stage's _SUCCESS too.
+    redone = markers.marker_key("generate", "s00007.orig")
+    run.delete(redone)
+    run.create_json(redone, {"unit": 7, "timings": {"finished": 2.0}})
+    assert pipeline._did_work(before, pipeline._completion_records(run, "generate"))
+    # A stage that had only its manifest and _SUCCESS left to write did work too.
+    run.delete("generate/_SUCCESS")
+    gone = pipeline._completion_records(run, "generate")
+    run.write_json("generate/_SUCCESS", {"created": 3.0})
+    assert pipeline._did_work(gone, pipeline._completion_records(run, "generate"))
