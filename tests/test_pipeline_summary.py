@@ -84,8 +84,8 @@ def test_a_stage_that_mapped_some_heads_and_quarantined_others_counts_as_ran(loc
     storage = Storage.from_uri(local_uri)
 
     def map_two_quarantine_three(cfg, ctx):
-        for scene in ("s00000", "s00001"):
-            ctx.run_storage.write_json(f"_markers/map/{scene}.orig.json", {"unit": f"map/{scene}.orig"})
+        for scene in ("s00000", "s00001"):  # create-only, as markers.run_unit writes them
+            ctx.run_storage.create_json(f"_markers/map/{scene}.orig.json", {"unit": f"map/{scene}.orig"})
         for scene in ("s00002", "s00003", "s00004"):
             ctx.run_storage.write_json(f"_failures/map/{scene}.orig.json",
                                        {"unit": f"map/{scene}.orig", "attempts": 1, "quarantined": True,
