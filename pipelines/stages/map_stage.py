@@ -22,13 +22,14 @@ import torch
 
 from marepo.ace.mapping import train_head
 from marepo.ace.quality import QualityThresholds, head_quality
-from marepo.checkpoints import load_ace_encoder, save_ace_head
+from marepo.checkpoints import save_ace_head
 from marepo.datasets import DatasetError
 from marepo.device import describe_precision, pick_device
 from pipelines.store import faults, markers
+from pipelines.store import manifest as manifest_lib
 from pipelines.store.dataset_source import RunDatasets, open_unit_scene
 from pipelines.store.input_files import InputFileError, open_input_file
-from pipelines.stages.generate import ENCODER_KEY, set_threads
+from pipelines.stages.generate import ENCODER_KEY, cached_encoder, set_threads
 from pipelines.store.units import (DIRECTIONS, check_custom_resources, Fingerprint, StageDef, Unit, UnitResult, code_version,
                              config_digest, map_scan_index)
 
@@ -108,7 +109,8 @@ def _map_scene(cfg, unit: Unit, storage, attempt: int, scene, fetch: dict) -> Un
     train_frames, held_out = split_mapping_frames(frames, cfg.map.holdout_every)
     set_threads(cfg.map.num_cpus)
     device = pick_device(cfg.map.device)
-    encoder = load_ace_encoder(io.BytesIO(storage.read_bytes(ENCODER_KEY))).to(device).eval()
+    # Once per worker process, not per unit (a 22 MB GET each): workers are reused across tasks.
+    encoder = cached_encoder(storage, unit.fingerprint.parts["encoder"], device)
     precision = describe_precision(cfg.mapping.precision, device)
     t0 = time.perf_counter()
     head, stats = train_head(train_frames, encoder, cfg.head, cfg.mapping, cfg.preprocess,
@@ -181,6 +183,27 @@ def plan(cfg, train_scenes: list[str], eval_scenes: list[str], encoder_sha: str,
         units.append(Unit(STAGE, scene_id, direction, Fingerprint(parts),
                           {**source.unit_payload(cfg.run, scene_id), "seed": cfg.run.seed}))
     return units
+
+
+def scenes_read_by_heads(cfg, storage, scenes: list[str], source: RunDatasets) -> set[str]:
+    """The scenes of ``scenes`` whose every scan a finished head read as it is listed now: both
+    directions of the scene are in the finished map stage's manifest (``map/_SUCCESS``) with the
+    fingerprint this config, code, encoder (``encoder.path``'s file) and the scans' current listing
+    give (the "inputs" part hashes each scan's files: names, sizes, versions). Their files parsed then
+    and have not changed since. Two or three requests (the ``_SUCCESS`` HEAD, the manifest's two
+    columns), none per scene; an empty set when the stage has not finished or anything cannot be read
+    (then nothing is vouched for)."""
+    try:
+        if not storage.exists(manifest_lib.success_key(STAGE)):
+            return set()
+        encoder_sha = hashlib.sha256(read_encoder_bytes(cfg)).hexdigest()
+        rows = manifest_lib.read_manifest(storage, STAGE).select(["unit", "fingerprint"]).to_pylist()
+    except Exception:  # noqa: BLE001 - a check that cannot vouch for a scene leaves it to be read
+        return set()
+    finished = {(row["unit"], row["fingerprint"]) for row in rows}
+    changed = {u.scene for u in plan(cfg, scenes, [], encoder_sha, source)
+               if (u.key, u.fingerprint.value) not in finished}
+    return set(scenes) - changed
 
 
 def stage_def(cfg) -> StageDef:

@@ -20,9 +20,13 @@ are never silently reused or overwritten. A new run name starts a new dataset ve
 
 Failures go to ``_failures/<stage>/<unit>.json`` (every attempt's traceback, the quarantine flag).
 
-A stage checks all of its units from one :class:`StageListing`: a listing of its markers, the markers
-read in parallel, and the recorded objects' sizes from listings of their folders, so a rerun with
-nothing to do costs about one request per unit (the marker's GET), not a GET plus a HEAD per object.
+A stage that runs checks all of its units from one :class:`StageListing`: a listing of its markers,
+the markers read in parallel, and the recorded objects' sizes from listings of their folders: about
+one request per unit (the marker's GET), not a GET plus a HEAD per object. A finished stage is not
+run again at all: the pipeline skips it from its ``_SUCCESS``, manifest and listings
+(:func:`pipelines.store.verify.stage_intact`), so a complete rerun reads no marker; where a stage's
+finished units are needed without running it (generate's planning of map's heads), the manifest
+settles them (:func:`pipelines.store.manifest.settled_units`) and only the rest are read.
 """
 
 from __future__ import annotations
@@ -31,6 +35,7 @@ import hashlib
 import json
 import logging
 import os
+import random
 import socket
 import threading
 import time
@@ -50,6 +55,7 @@ RUNNING = "_running"
 HEARTBEAT_S = 10.0
 _MAX_TRACEBACKS = 5
 MARKER_READ_THREADS = 16  # markers read at once when a stage reads all of its units' (small JSON GETs)
+MEASURED_SAMPLE = 32  # markers read for a stage's measured cost per unit (preflight's plan)
 
 
 class FingerprintMismatch(RuntimeError):
@@ -102,10 +108,25 @@ def read_markers(storage, stage: str, names: list[str]) -> dict[str, dict | None
     the markers that exist read :data:`MARKER_READ_THREADS` at a time (one GET each, none for a unit
     that has none)."""
     present = set(storage.list(f"{MARKERS}/{stage}/"))
-    todo = [name for name in names if marker_key(stage, name) in present]
-    with ThreadPoolExecutor(MARKER_READ_THREADS, thread_name_prefix=f"markers-{stage}") as pool:
-        found = dict(zip(todo, pool.map(lambda name: read_marker(storage, stage, name), todo)))
+    found = _read_present(storage, stage, [name for name in names if marker_key(stage, name) in present])
     return {name: found.get(name) for name in names}
+
+
+def _read_present(storage, stage: str, names: list[str]) -> dict[str, dict | None]:
+    """:func:`read_marker` of ``names`` (listed as present), :data:`MARKER_READ_THREADS` at a time."""
+    with ThreadPoolExecutor(MARKER_READ_THREADS, thread_name_prefix=f"markers-{stage}") as pool:
+        return dict(zip(names, pool.map(lambda name: read_marker(storage, stage, name), names)))
+
+
+def sampled_unit_seconds(storage, stage: str, at_most: int = MEASURED_SAMPLE) -> list[float]:
+    """The measured ``timings.seconds`` of at most ``at_most`` finished units of ``stage``, drawn at
+    random (a fixed seed: the same sample for the same markers; not every k-th key, which would follow
+    the orig/flip alternation of the names). An estimate of a unit's cost needs a sample, not every
+    marker: one listing and at most ``at_most`` GETs (in parallel), whatever the stage's size."""
+    names = [name for name, _ in list_records(storage, MARKERS, stage)]
+    found = _read_present(storage, stage, random.Random(0).sample(names, min(at_most, len(names)))).values()
+    seconds = [m.get("timings", {}).get("seconds") for m in found if m and "corrupt" not in m]
+    return [float(s) for s in seconds if s is not None]
 
 
 def listed_sizes(storage, keys: Iterable[str]) -> dict[str, int]:
