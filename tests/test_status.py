@@ -197,3 +197,24 @@ def test_one_unit_stages_show_no_rows_bytes_or_rate(tmp_path):
     assert rows["generate"][7] == "3" and float(rows["generate"][9]) > 0
     # map has no finished unit: no rate measured ('-'), not 0 units/s.
     assert rows["map"][9] == "-" and stages["map"]["units_per_s"] is None, rows["map"]
+
+
+def test_a_finished_stage_is_shown_from_its_manifest_without_reading_its_markers(tmp_path, monkeypatch):
+    cfg, storage, _ = _setup(tmp_path)
+    storage.delete(markers.running_key("generate", "s00000.flip"))
+    table = write_dataset(storage, ["s00000"], n_frames=2, n_variants=1, seed=0)
+    storage.write_json("generate/_SUCCESS", {"stage": "generate"})
+    # A unit done after the manifest was written (not in it) is read from its marker.
+    storage.write_json(markers.marker_key("generate", "s00001.orig"), {
+        "fingerprint": "g", "parts": {}, "objects": [], "rows": 5, "attempt": 1,
+        "timings": {"started": time.time() - 9, "finished": time.time() - 1, "seconds": 8}})
+    read: list[str] = []
+    original = type(storage).read_bytes
+    monkeypatch.setattr(type(storage), "read_bytes",
+                        lambda self, key, *args, **kwargs: read.append(key) or original(self, key, *args, **kwargs))
+    gen = _stages(pipeline_status(cfg, storage))["generate"]
+    marker_reads = [key for key in read if key.startswith(f"{markers.MARKERS}/generate/")]
+    assert marker_reads == [markers.marker_key("generate", "s00001.orig")], marker_reads
+    assert gen["units"]["s00000.orig"]["state"] == gen["units"]["s00001.orig"]["state"] == "done"
+    # s00000.orig's rows are its manifest's (2 frames x 2 versions), not the 3 its marker was given.
+    assert gen["rows"] == sum(table.column("rows").to_pylist()) + 5 == 4 + 5

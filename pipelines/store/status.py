@@ -20,8 +20,11 @@ records); a stage without one shows the units that have records. The datasets ar
 plans from the listing the run's last ``marepo run`` saved (:meth:`RunDatasets.saved`); only a run folder
 without one (stages run without ``marepo run``) lists the dataset, and the report says so. Records are read
 from one listing per record root (``_markers``, ``_failures``, ``_running``) for all stages, then
-:data:`pipelines.store.markers.MARKER_READ_THREADS` at a time. Throughput is measured over the last completions (so a resumed
-run's pause does not dilute it) and the ETA divides the remaining units by it.
+:data:`pipelines.store.markers.MARKER_READ_THREADS` at a time, except the completion markers of a finished
+stage whose manifest matches storage: its done units, rows and bytes come from the manifest (O(1) requests
+whatever the stage's size), and it shows no rate (the run's summary and MLflow have it). Throughput is
+measured over the last completions (so a resumed run's pause does not dilute it) and the ETA divides the
+remaining units by it.
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ from concurrent.futures import ThreadPoolExecutor
 from marepo.datasets import DatasetError
 from pipelines.store import driver_lease, markers, verify
 from pipelines.store.dataset_source import LISTING_KEY, RunDatasets
+from pipelines.store.manifest import read_manifest
 from pipelines.store.units import DIRECTIONS, resolve_scenes, unit_name
 
 STATES = ("done", "running", "failed", "quarantined", "interrupted", "pending")
@@ -70,20 +74,59 @@ def _read(storage, key: str) -> dict | None:
         return None
 
 
-def read_records(storage, stage: str | None = None) -> Records:
+def read_records(storage, stage: str | None = None, settled: dict[str, dict[str, dict]] | None = None) -> Records:
     """Every unit record of ``stage`` (all stages when None) by stage, root and unit: one listing per root,
-    the records read :data:`pipelines.store.markers.MARKER_READ_THREADS` at a time (None: unreadable)."""
+    the records read :data:`pipelines.store.markers.MARKER_READ_THREADS` at a time (None: unreadable).
+    The completion markers of a stage in ``settled`` (stage -> unit name -> what its manifest says:
+    :func:`settled_stages`) are listed, not read: a listed marker's record is then the manifest's."""
+    settled = settled or {}
     keys = []
     for root in ROOTS:
         prefix = f"{root}/{stage}/" if stage else f"{root}/"
         keys += [key for key in storage.list(prefix) if key.endswith(".json") and key.count("/") >= 2]
+    from_manifest = {key: settled[_stage_of(key)][_name_of(key)] for key in keys
+                     if key.startswith(f"{markers.MARKERS}/") and _name_of(key) in settled.get(_stage_of(key), {})}
+    to_read = [key for key in keys if key not in from_manifest]
     with ThreadPoolExecutor(markers.MARKER_READ_THREADS, thread_name_prefix="status") as pool:
-        found = dict(zip(keys, pool.map(lambda key: _read(storage, key), keys)))
+        found = dict(zip(to_read, pool.map(lambda key: _read(storage, key), to_read)))
+    found.update(from_manifest)
     out: Records = {}
-    for key, record in found.items():
-        root, stage_of, name = key.split("/", 2)
-        out.setdefault(stage_of, {r: {} for r in ROOTS})[root][name[:-len(".json")]] = record
+    for key in keys:
+        root, stage_of, _ = key.split("/", 2)
+        out.setdefault(stage_of, {r: {} for r in ROOTS})[root][_name_of(key)] = found[key]
     return out
+
+
+def _stage_of(key: str) -> str:
+    return key.split("/", 2)[1]
+
+
+def _name_of(key: str) -> str:
+    return key.split("/", 2)[2][:-len(".json")]
+
+
+def settled_stages(storage, stages) -> tuple[dict[str, dict[str, dict]], dict[str, verify.StageCheck]]:
+    """The unit stages among ``stages`` whose ``_SUCCESS`` and manifest match storage (sizes from
+    listings, :func:`pipelines.store.verify.check_stage`): for each, its units as their manifest records
+    them (fingerprint, rows, bytes: what status shows of a done unit), so their markers need not be read;
+    and the check of every claimed stage (a damaged one is not settled, its markers are read)."""
+    settled, checks = {}, {}
+    for stage in stages:
+        if stage not in verify.UNIT_STAGES:
+            continue
+        check = checks[stage] = verify.check_stage(storage, stage)
+        if check.claimed and check.ok:
+            settled[stage] = _manifest_units(storage, stage)
+    return settled, checks
+
+
+def _manifest_units(storage, stage: str) -> dict[str, dict]:
+    units: dict[str, dict] = {}
+    for row in read_manifest(storage, stage).select(["unit", "rows", "bytes", "fingerprint"]).to_pylist():
+        unit = units.setdefault(row["unit"].split("/", 1)[1], {"fingerprint": row["fingerprint"], "rows": 0, "bytes": 0})
+        unit["rows"] += row["rows"] or 0
+        unit["bytes"] += row["bytes"] or 0
+    return units
 
 
 def driver_gone(driver: dict | None) -> bool:
@@ -153,7 +196,10 @@ def stage_status(storage, stage: str, expected: list[str] | None = None, now: fl
 def run_status(cfg, storage, now: float | None = None) -> dict:
     """:func:`stage_status` of every stage with expected units or records, in pipeline order
     (``now``: the time to judge heartbeats against, default the current time)."""
-    records = read_records(storage)
+    # A finished stage whose manifest matches storage is read from its manifest (O(1) requests), not from
+    # one marker per unit: at 920 units that is most of status's requests and time.
+    settled, checks = settled_stages(storage, EXPECTED_UNITS)
+    records = read_records(storage, settled=settled)
     stages = set(EXPECTED_UNITS) | set(records)
     ordered = [s for s in STAGE_ORDER if s in stages] + sorted(stages - set(STAGE_ORDER))
     driver = driver_lease.lease_status(storage, now)
@@ -170,7 +216,7 @@ def run_status(cfg, storage, now: float | None = None) -> dict:
             report["dataset_problem"] = f"expected units unknown, the dataset cannot be listed: {exc}"
         st = stage_status(storage, stage, expected, now, driver, records)
         if st["success"] and stage in verify.MANIFEST_STAGES:
-            mark_damaged(st, verify.check_stage(storage, stage))
+            mark_damaged(st, checks.get(stage) or verify.check_stage(storage, stage))
         report["stages"].append(st)
     return report
 
