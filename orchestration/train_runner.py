@@ -52,7 +52,8 @@ from orchestration.schedule_wait import overdue_message
 from orchestration.train_follow import MetricFollower
 from pipelines.config import PipelineConfig, config_from_dict
 from pipelines.stages import plots
-from pipelines.stages.train import SCORE, TrainConfig, WorkerEnv, load_state, per_worker_batch, train_worker
+from pipelines.stages.train import (SCORE, TrainConfig, WorkerEnv, load_state, per_worker_batch, train_worker,
+                                    training_scenes)
 from pipelines.stages.train_init import (TrainingStart, claim_training, is_trained, load_init, read_init_bytes,
                                          training_start)
 from pipelines.stages.train_data import index_from_manifest, steps_per_epoch, subset
@@ -283,7 +284,8 @@ def run_train(cfg: PipelineConfig, parent_run_id: str | None = None, run_storage
     manifest_uri = run_storage.uri_of(manifest_lib.manifest_key("generate"))
     index = index_from_manifest(manifest, where=manifest_uri)
     batch = per_worker_batch(cfg.regressor.optim.batch_size, tcfg.num_workers)
-    steps = steps_per_epoch(subset(index, set(tcfg.val_scenes), keep=False), tcfg.num_workers, batch)
+    steps = steps_per_epoch(subset(training_scenes(index, tcfg), set(tcfg.val_scenes), keep=False),
+                            tcfg.num_workers, batch)
     claim_training(run_storage, cfg, start, init_bytes)
     run_id, resumed = tracking.resume_or_start(run_storage, mlflow_record_key(tcfg), tracking_uri,
                                                cfg.mlflow.experiment, parent_run_id, STAGE, cfg,

@@ -150,6 +150,17 @@ class PipelineConfig:
     finetune: FinetuneConfig = field(default_factory=FinetuneConfig)
     evaluate: EvaluateConfig = field(default_factory=EvaluateConfig)
 
+    def validate(self) -> None:
+        # train.scenes against the run's scenes as configured (an empty run.train_scenes is resolved from
+        # the dataset's listing, so only the train stage can check those: pipelines.stages.train.training_scenes).
+        named = set(self.train.scenes)
+        if self.run.train_scenes and named - set(self.run.train_scenes):
+            raise ValueError(f"train.scenes: {sorted(named - set(self.run.train_scenes))} are not in "
+                             f"run.train_scenes {self.run.train_scenes}")
+        if named & set(self.run.all_eval_scenes()):
+            raise ValueError(f"train.scenes: {sorted(named & set(self.run.all_eval_scenes()))} are evaluation "
+                             "scenes (run.eval_scenes / run.eval_datasets), never trained on")
+
     def resolved_precisions(self) -> dict[str, str]:
         """What each network component's ``precision`` means on this machine's device for it (``auto``
         depends on the CPU: :func:`marepo.device.resolve_precision`); units on other machines record their own."""

@@ -84,6 +84,12 @@ class TrainConfig:
     checkpoint_every_steps: int = 0
     num_to_keep: int = 3
     max_failures: int = 3
+    # Training scenes whose shards this training reads (empty = every training scene of the run,
+    # run.train_scenes as resolved): several trainings of one run folder (a train.name each) on subsets
+    # of one generate stage's shards, e.g. a data axis that maps and generates once
+    # (docs/benchmarks/accuracy.md, "The data x capacity study"). Part of the training's fingerprint.
+    # train.val_scenes are validated as always, listed here or not.
+    scenes: list[str] = field(default_factory=list)
     # Held-out scenes: removed from training, their originals (variant -1) validated every N epochs.
     val_scenes: list[str] = field(default_factory=list)
     val_every_epochs: int = 5
@@ -110,6 +116,9 @@ class TrainConfig:
             raise ValueError(f"system_metrics_interval_s: expected >= 0, got {self.system_metrics_interval_s}")
         if self.health_check_interval_s <= 0:
             raise ValueError(f"health_check_interval_s: expected > 0, got {self.health_check_interval_s}")
+        repeated = sorted({s for s in self.scenes if self.scenes.count(s) > 1})
+        if repeated:
+            raise ValueError(f"scenes: {repeated} named twice")
         if self.select == "best_val" and not self.val_scenes:
             raise ValueError("select: best_val scores checkpoints on train.val_scenes, which is empty "
                              "(name held-out training scenes, or select: last)")
@@ -256,7 +265,7 @@ def train_worker(regressor_cfg: RegressorConfig, train_cfg: TrainConfig, storage
     end (unwrapped; which checkpoint becomes the model is the driver's choice, ``select``) and the last
     validation result (``{}`` without validation scenes)."""
     batch_size = per_worker_batch(regressor_cfg.optim.batch_size, env.world_size)
-    train_index, val_index = _split_held_out(index, train_cfg.val_scenes)
+    train_index, val_index = _split_held_out(training_scenes(index, train_cfg), train_cfg.val_scenes)
     steps = train_data.steps_per_epoch(train_index, env.world_size, batch_size)
     if steps == 0:
         raise ValueError(f"{train_index.n_frames} training frames are fewer than the {env.world_size} workers")
@@ -270,6 +279,18 @@ def train_worker(regressor_cfg: RegressorConfig, train_cfg: TrainConfig, storage
                      run.start_step if epoch == run.start_epoch else 0)
         _end_epoch(run, storage, val_index, epoch)
     return _unwrap(run.net), run.last_val
+
+
+def training_scenes(index: train_data.DatasetIndex, train_cfg: TrainConfig) -> train_data.DatasetIndex:
+    """The part of the run's dataset ``index`` this training reads: the scenes of ``train_cfg.scenes``
+    (all of them where empty) and of ``train_cfg.val_scenes``."""
+    if not train_cfg.scenes:
+        return index
+    unknown = sorted(set(train_cfg.scenes) - set(index.scenes()))
+    if unknown:
+        raise ValueError(f"train.scenes: {unknown} are not training scenes of the run (run.train_scenes; "
+                         f"the generate stage's shards hold {index.scenes()})")
+    return train_data.subset(index, set(train_cfg.scenes) | set(train_cfg.val_scenes), keep=True)
 
 
 def _split_held_out(index: train_data.DatasetIndex, val_scenes: list[str]

@@ -71,6 +71,8 @@ def training_start(cfg, init_bytes: bytes | None) -> TrainingStart:
         sha = hashlib.sha256(init_bytes).hexdigest()
         started = f"{cfg.regressor.init} sha256 {sha}"
     settings = output_config(cfg)
+    if not settings["train"].get("scenes"):  # every training scene, as before the field: fingerprints unchanged
+        settings["train"].pop("scenes", None)
     canonical = json.dumps({"regressor": settings["regressor"], "train": settings["train"], "init_sha256": sha},
                            sort_keys=True, separators=(",", ":"))
     return TrainingStart(cfg.regressor.init, sha, started, hashlib.sha256(canonical.encode()).hexdigest()[:12])
