@@ -283,9 +283,7 @@ def run_train(cfg: PipelineConfig, parent_run_id: str | None = None, run_storage
     manifest = manifest_lib.read_manifest(run_storage, "generate")
     manifest_uri = run_storage.uri_of(manifest_lib.manifest_key("generate"))
     index = index_from_manifest(manifest, where=manifest_uri)
-    batch = per_worker_batch(cfg.regressor.optim.batch_size, tcfg.num_workers)
-    steps = steps_per_epoch(subset(training_scenes(index, tcfg), set(tcfg.val_scenes), keep=False),
-                            tcfg.num_workers, batch)
+    steps = training_steps_per_epoch(cfg, index)
     claim_training(run_storage, cfg, start, init_bytes)
     run_id, resumed = tracking.resume_or_start(run_storage, mlflow_record_key(tcfg), tracking_uri,
                                                cfg.mlflow.experiment, parent_run_id, STAGE, cfg,
@@ -328,6 +326,15 @@ def run_train(cfg: PipelineConfig, parent_run_id: str | None = None, run_storage
         raise RuntimeError("train: Ray Train finished without a checkpoint")
     _finish(cfg, run_storage, tracking_uri, run_id, start)
     return run_storage.uri_of(STAGE)
+
+
+def training_steps_per_epoch(cfg: PipelineConfig, index) -> int:
+    """Optimisation steps per epoch of ``cfg``'s training on the run's dataset ``index`` (its
+    ``train.scenes`` without its ``train.val_scenes``, the global batch over ``train.num_workers``)."""
+    tcfg = cfg.train
+    training = subset(training_scenes(index, tcfg), set(tcfg.val_scenes), keep=False)
+    batch = per_worker_batch(cfg.regressor.optim.batch_size, tcfg.num_workers)
+    return steps_per_epoch(training, tcfg.num_workers, batch)
 
 
 def _init_bytes(cfg: PipelineConfig, tracking_uri: str) -> bytes | None:

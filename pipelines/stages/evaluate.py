@@ -318,12 +318,15 @@ def selection_line(selection: dict) -> str:
             f"{selection['val_median_t_m'] * 100:.1f} cm / {selection['val_median_r_deg']:.2f} deg)")
 
 
-def run(cfg, run_storage, source: RunDatasets | None = None) -> dict:
+def run(cfg, run_storage, source: RunDatasets | None = None, out_storage=None) -> dict:
     """Evaluate every evaluation scene; writes ``eval/`` (see the module docstring) and returns the
-    report. Idempotent: a finished evaluation (``eval/_SUCCESS``) is read back, not recomputed."""
+    report. Idempotent: a finished evaluation (``eval/_SUCCESS``) is read back, not recomputed.
+    ``out_storage`` (default ``run_storage``): where ``eval/`` goes, e.g. a folder per training of the
+    run (benchmarks/study.py); heads, encoder and regressor are read from ``run_storage``."""
+    out_storage = out_storage or run_storage
     success = f"{STAGE_FOLDER}/_SUCCESS"
-    if run_storage.exists(success):
-        return run_storage.read_json(f"{STAGE_FOLDER}/report.json")
+    if out_storage.exists(success):
+        return out_storage.read_json(f"{STAGE_FOLDER}/report.json")
     source = source or RunDatasets(cfg.run)
     _, eval_scenes = resolve_scenes(cfg.run, source)
     if not eval_scenes:
@@ -347,10 +350,10 @@ def run(cfg, run_storage, source: RunDatasets | None = None) -> dict:
     datasets = {d.name: d.scenes for d in cfg.run.eval_datasets}
     if cfg.run.eval_scenes:
         datasets = {Path(cfg.run.dataset).name or "dataset": list(cfg.run.eval_scenes), **datasets}
-    report = write_outputs(run_storage, results, datasets, precision_note, provenance)
-    outputs = [(_output_unit(key, eval_scenes), manifest_lib.object_record(run_storage, key))
-               for key in output_keys(run_storage)]
-    manifest_lib.write_outputs_manifest(run_storage, "evaluate", outputs, {
+    report = write_outputs(out_storage, results, datasets, precision_note, provenance)
+    outputs = [(_output_unit(key, eval_scenes), manifest_lib.object_record(out_storage, key))
+               for key in output_keys(out_storage)]
+    manifest_lib.write_outputs_manifest(out_storage, "evaluate", outputs, {
         "stage": "evaluate", "scenes": eval_scenes, "methods": list(report["methods"]), "precision": precision_note,
         "created": time.time()})
     return report

@@ -34,7 +34,7 @@ def loss_curves_png(series: dict[str, list[tuple[int, float]]], title: str) -> b
 
 
 def compare_curves_png(panels: dict[str, dict[str, list[tuple[float, float]]]], title: str,
-                       references: dict[str, float] | None = None) -> bytes:
+                       references: dict[str, float] | None = None, xlabel: str = "step") -> bytes:
     """One panel per quantity, one labelled line per setting: ``panels[quantity][setting] = [(step,
     value), ...]``, panels in that order; ``references[quantity]`` draws a dashed horizontal line (a target,
     the constant pose)."""
@@ -53,7 +53,7 @@ def compare_curves_png(panels: dict[str, dict[str, list[tuple[float, float]]]], 
         if any(panels[name]):
             ax.legend(fontsize=7)
         ax.set_title(name, fontsize=9)
-        ax.set_xlabel("step", fontsize=8)
+        ax.set_xlabel(xlabel, fontsize=8)
         ax.grid(alpha=0.3)
     for ax in list(axes.flat)[len(names):]:
         ax.axis("off")
