@@ -287,7 +287,7 @@ def point_result(cfg, report: dict, run_storage, rooms: int, capacity: Capacity,
     epochs = cfg.regressor.optim.epochs
     datasets = {}
     # The held-out rooms of the world first, then the second world (the report's JSON keys are sorted).
-    for dataset in [Path(cfg.run.dataset).name, *[d.name for d in cfg.run.eval_datasets]]:
+    for dataset in [Path(cfg.run.dataset).name or "dataset", *[d.name for d in cfg.run.eval_datasets]]:
         row = {m: {"median_t_m": report["methods"][m]["by_dataset"][dataset]["median_t_m"],
                    "median_r_deg": report["methods"][m]["by_dataset"][dataset]["median_r_deg"]}
                for m in ("marepo", "constant")}

@@ -95,7 +95,7 @@ def test_a_tiny_grid_runs_end_to_end_and_a_rerun_reads_it_back(tmp_path, monkeyp
     assert names == ["r1-d16x3-s20", "r2-d16x3-s20", "r1-d32x3-s20", "r2-d32x3-s20"]
     assert report["second_world"] == {"seed": 1, "scenes": ["s00003"]}
     for p in report["points"]:
-        assert set(p["datasets"]) == {"world", "seed1"}
+        assert list(p["datasets"]) == ["world", "seed1"]
         numbers = [p["train_loss"][k] for k in ("loss", "t_m", "r_rad")] + [
             row[m][k] for row in p["datasets"].values() for m in ("marepo", "constant")
             for k in ("median_t_m", "median_r_deg")] + [p["train_s"], p["core_h"]]
