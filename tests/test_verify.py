@@ -76,7 +76,10 @@ def test_deep_check_reads_in_parallel_and_bounded(local_uri):
             state["most"] = max(state["most"], state["in_flight"])
             state["go"] |= state["in_flight"] >= verify.DEEP_READ_THREADS
             lock.notify_all()
-            state["go"] |= not lock.wait_for(lambda: state["go"], timeout=10)
+            # Not `state["go"] |= not wait_for(...)`: that reads "go" before waiting and would write the
+            # stale False back over the True another read set meanwhile, so a later read waited 10 s.
+            if not lock.wait_for(lambda: state["go"], timeout=10):
+                state["go"] = True
         try:
             return read(key)
         finally:
