@@ -17,5 +17,5 @@ fi
 # torch first and pinned: an unpinned torch would pull a multi-GB CUDA build on a CPU machine.
 "$VENV/bin/python" -m pip install -q -c constraints.txt "$TORCH_SPEC" 2>&1 | grep -v 'is ignored' || true
 "$VENV/bin/python" -m pip install -q -c constraints.txt -e ".[dev]" "$TORCH_SPEC" 2>&1 | grep -vE "is ignored|BuildBackendWarning|^ *(!!|\*+|$)" || true
-"$VENV/bin/python" -c "import torch, ray, mlflow, pyarrow, cv2, boto3, marepo, pipelines, orchestration" 
+"$VENV/bin/python" -c "import torch, ray, mlflow, pyarrow, cv2, boto3, xdist, marepo, pipelines, orchestration"
 echo "$want" > "$stamp"

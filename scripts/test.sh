@@ -21,4 +21,9 @@ if [ "${1:-}" = "--fast" ]; then
   shift
   set -- -m "not slow" "$@"
 fi
-exec .venv/bin/python -m pytest -q -p no:cacheprovider --durations=25 "$@"
+# Two pytest-xdist workers (one on a 1-core machine; MAREPO_TEST_WORKERS overrides, 0 runs in this
+# process): the suite mostly waits on services it starts, so two halve the wall time. Each worker starts
+# its own session services on free ports in its own temp folder; --dist loadgroup keeps the tests of one
+# xdist_group (the loopback clusters at fixed 127.0.0.x addresses) on one worker, one after the other.
+workers=${MAREPO_TEST_WORKERS:-$(( $(nproc) < 2 ? $(nproc) : 2 ))}
+exec .venv/bin/python -m pytest -q -p no:cacheprovider --durations=25 -n "$workers" --dist loadgroup "$@"

@@ -1,5 +1,6 @@
 """Shared test fixtures: real services on 127.0.0.1, started lazily (only when a test asks) and stopped at
-session end.
+session end. Under pytest-xdist each worker is a session of its own: its own temp folder (SESSION_DIR),
+services on their own free ports, its own Ray.
 
 Fixtures:
     s3_server      session  SeaweedFS ``weed mini`` with its own random credentials and bucket; its AWS_*
@@ -50,6 +51,16 @@ os.environ.update({
     "MLFLOW_DISABLE_TELEMETRY": "true",
     "DO_NOT_TRACK": "true",
 })
+
+
+def pytest_collection_modifyitems(items):
+    """Under pytest-xdist's ``--dist loadgroup`` (scripts/test.sh), a test that names no ``xdist_group``
+    runs with the rest of its file, on one worker: a module's fixtures (a trained model, a rendered world)
+    are built once, as with ``--dist loadfile``, while tests that share a resource across files (the
+    loopback clusters at 127.0.0.2 and up) name a group of their own. Without xdist the mark does nothing."""
+    for item in items:
+        if item.get_closest_marker("xdist_group") is None:
+            item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::", 1)[0]))
 
 
 @pytest.fixture(scope="session")

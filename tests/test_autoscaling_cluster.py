@@ -94,6 +94,9 @@ def autoscaling_head():
         head.stop()
 
 
+# Its head and nodes are at the fixed loopback addresses 127.0.0.2 and up, like the other loopback
+# cluster test's: one xdist worker runs both, one after the other (scripts/test.sh runs -n 2).
+@pytest.mark.xdist_group("loopback-cluster")
 @pytest.mark.timeout(1500)
 def test_the_pipeline_on_a_fresh_autoscaling_cluster(autoscaling_head, tmp_path):
     head, autoscaling_config = autoscaling_head

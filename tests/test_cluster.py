@@ -196,6 +196,9 @@ def _train_worker_nodes(head) -> set[str]:
     return {actor.node_id for actor in actors}
 
 
+# Its head and nodes are at the fixed loopback addresses 127.0.0.2 and up, like the other loopback
+# cluster test's: one xdist worker runs both, one after the other (scripts/test.sh runs -n 2).
+@pytest.mark.xdist_group("loopback-cluster")
 @pytest.mark.timeout(1500)
 def test_pipeline_on_a_multi_node_cluster_survives_a_node_loss(cluster, mlflow_server, s3_server, tmp_path):
     head, nodes, add_node, train_node = cluster
