@@ -29,6 +29,7 @@ import uuid
 from pathlib import Path
 
 import pytest
+import torch
 
 from orchestration.runtime import S3_ENV_VARS
 from orchestration.services import MlflowServer, RayHead, SeaweedS3Server, write_ray_token
@@ -51,6 +52,14 @@ os.environ.update({
     "MLFLOW_DISABLE_TELEMETRY": "true",
     "DO_NOT_TRACK": "true",
 })
+
+# Under pytest-xdist each worker's torch (and the processes it starts) gets its share of the cores: with a
+# thread per core in every worker the cores are oversubscribed, and OpenMP's spinning threads then slow
+# CPU-bound tests badly (in a first try, on a loaded host, a 19 s pretraining test ran into its 600 s timeout).
+_WORKERS = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+if _WORKERS > 1:
+    torch.set_num_threads(int(os.environ.setdefault(
+        "OMP_NUM_THREADS", str(max(1, len(os.sched_getaffinity(0)) // _WORKERS)))))
 
 
 def pytest_collection_modifyitems(items):

@@ -59,8 +59,12 @@ def scene(demo, tmp_path_factory):
 @pytest.fixture(scope="module")
 def trained(demo, scene):
     cfg, encoder = demo
+    threads = torch.get_num_threads()
     torch.set_num_threads(2)
-    return train_head(scene.scans[0].frames, encoder, cfg.head, cfg.mapping, cfg.preprocess, 0, CPU)
+    try:
+        return train_head(scene.scans[0].frames, encoder, cfg.head, cfg.mapping, cfg.preprocess, 0, CPU)
+    finally:
+        torch.set_num_threads(threads)  # the tests after this module keep their own (conftest.py)
 
 
 def query_report(head, encoder, scene, cfg, every=2):
