@@ -59,12 +59,9 @@ def scene(demo, tmp_path_factory):
 @pytest.fixture(scope="module")
 def trained(demo, scene):
     cfg, encoder = demo
-    threads = torch.get_num_threads()
-    torch.set_num_threads(2)
-    try:
-        return train_head(scene.scans[0].frames, encoder, cfg.head, cfg.mapping, cfg.preprocess, 0, CPU)
-    finally:
-        torch.set_num_threads(threads)  # the tests after this module keep their own (conftest.py)
+    # The session's torch threads (conftest.py: one per core, or each xdist worker's share); two forced
+    # threads beside a second worker oversubscribed the cores: 52 s alone, past the 600 s timeout so.
+    return train_head(scene.scans[0].frames, encoder, cfg.head, cfg.mapping, cfg.preprocess, 0, CPU)
 
 
 def query_report(head, encoder, scene, cfg, every=2):
