@@ -60,7 +60,7 @@ def scene(demo, tmp_path_factory):
 def trained(demo, scene):
     cfg, encoder = demo
     # The session's torch threads (conftest.py: one per core, or each xdist worker's share); two forced
-    # threads beside a second worker oversubscribed the cores: 52 s alone, past the 600 s timeout so.
+    # threads beside a second worker oversubscribe the cores (52 s alone; over 10 min so on a loaded host).
     return train_head(scene.scans[0].frames, encoder, cfg.head, cfg.mapping, cfg.preprocess, 0, CPU)
 
 
