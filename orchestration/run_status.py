@@ -38,7 +38,7 @@ def status_config(given: PipelineConfig, run_storage, given_name: str) -> tuple[
     except (yaml.YAMLError, ConfigError, TypeError, ValueError) as exc:
         raise ConfigError(f"{where}: the run's saved config is unreadable ({exc})") from None
     saved.run.storage = given.run.storage  # where it was found now, which may differ from where it was made
-    differs = config_diff(saved_dict, to_dict(given))
+    differs = config_diff(saved_dict, to_dict(given), to_dict(type(given)()))
     note = f"; {given_name} differs in {len(differs)} setting(s), e.g. {differs[0]}" if differs else ""
     return saved, f"{where} (the run's saved config{note})"
 

@@ -45,6 +45,23 @@ def test_changed_output_settings_are_refused_with_the_changed_keys(local_uri):
     assert yaml.safe_load(run_storage.read_bytes("config.yaml"))["run"]["seed"] == 7
 
 
+
+def test_a_setting_added_since_the_run_was_made_is_no_change_at_its_default(local_uri):
+    """A run folder made by a version without a setting continues when the setting is at its default
+    (the behaviour from before it), and is refused when it is set to something else."""
+    run_storage = Storage.from_uri(local_uri).child("demo")
+    cfg = load_config("demo")
+    check_and_write_config(run_storage, cfg, force=False)
+    saved = yaml.safe_load(run_storage.read_bytes("config.yaml"))
+    del saved["train"]["scenes"], saved["train"]["select"]  # as an older version wrote it
+    run_storage.write_bytes("config.yaml", yaml.safe_dump(saved).encode())
+    run_storage.write_bytes("_markers/map/s00000.orig.json", b"{}")  # the run has produced something
+    assert check_and_write_config(run_storage, cfg, force=False) == []
+    run_storage.write_bytes("config.yaml", yaml.safe_dump(saved).encode())
+    other = load_config("demo", ["train.select=last"])
+    with pytest.raises(RunConfigMismatch, match=r"train.select: '<absent>' -> 'last'"):
+        check_and_write_config(run_storage, other, force=False)
+
 def test_missing_eval_scenes_are_refused_before_anything_runs(local_uri):
     cfg = load_config("demo", ["run.eval_scenes=[]", f"run.storage={local_uri}"])
     with pytest.raises(ConfigError, match=r"run.eval_scenes: empty"):

@@ -58,11 +58,17 @@ def _flatten(data: Any, prefix: str = "") -> dict[str, Any]:
     return {prefix[:-1]: data}
 
 
-def config_diff(saved: dict, current: dict) -> list[str]:
-    """``key: saved -> current`` lines for every output-determining leaf that differs."""
+def config_diff(saved: dict, current: dict, defaults: dict | None = None) -> list[str]:
+    """``key: saved -> current`` lines for every output-determining leaf that differs. A setting absent
+    from ``saved`` whose current value is its default in ``defaults`` (the config's defaults as a dict) is
+    no change: the run was made by a version without the setting, and a new setting's default is the
+    behaviour from before it (so a run continues across an upgrade that adds one)."""
     old, new = _flatten(output_config(saved)), _flatten(output_config(current))
+    default = _flatten(output_config(defaults)) if defaults is not None else {}
     lines = []
     for key in sorted(set(old) | set(new)):
+        if key not in old and key in default and new.get(key) == default[key]:
+            continue
         if old.get(key, "<absent>") != new.get(key, "<absent>"):
             lines.append(f"{key}: {old.get(key, '<absent>')!r} -> {new.get(key, '<absent>')!r}")
     return lines
@@ -89,7 +95,7 @@ def check_and_write_config(run_storage, cfg: PipelineConfig, force: bool, notes:
             raise RunConfigMismatch(f"{where}: not valid YAML ({exc}); fix or remove it") from None
         if not isinstance(saved, dict):
             raise RunConfigMismatch(f"{where}: expected a mapping of config sections")
-        changed = config_diff(saved, current)
+        changed = config_diff(saved, current, to_dict(type(cfg)()))
         if changed and not force and not produced_anything(run_storage):
             log.info("run '%s' produced nothing yet: its config is replaced (%s)", cfg.run.name, "; ".join(changed))
         elif changed and not force:
