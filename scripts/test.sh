@@ -21,9 +21,10 @@ if [ "${1:-}" = "--fast" ]; then
   shift
   set -- -m "not slow" "$@"
 fi
-# Two pytest-xdist workers (one on a 1-core machine; MAREPO_TEST_WORKERS overrides, 0 runs in this
-# process): the suite mostly waits on services it starts, so two halve the wall time. Each worker starts
-# its own session services on free ports in its own temp folder; --dist loadgroup keeps the tests of one
-# xdist_group (the loopback clusters at fixed 127.0.0.x addresses) on one worker, one after the other.
-workers=${MAREPO_TEST_WORKERS:-$(( $(nproc) < 2 ? $(nproc) : 2 ))}
+# One process by default: from a fresh clone on a 2-core AMD EPYC (AVX2 only) two pytest-xdist workers took
+# 31.5 min against 28.9 min serial, with a start timeout under the load: the tests' own Ray, SeaweedFS and
+# MLflow processes already use both cores. MAREPO_TEST_WORKERS=N runs N xdist workers (a machine with more
+# cores); --dist loadgroup then keeps each file's tests, and the loopback clusters at fixed 127.0.0.x
+# addresses (one xdist_group), on one worker.
+workers=${MAREPO_TEST_WORKERS:-0}
 exec .venv/bin/python -m pytest -q -p no:cacheprovider --durations=25 -n "$workers" --dist loadgroup "$@"

@@ -121,11 +121,15 @@ def settled_stages(storage, stages) -> tuple[dict[str, dict[str, dict]], dict[st
 
 
 def _manifest_units(storage, stage: str) -> dict[str, dict]:
+    """Each unit's fingerprint, rows and bytes from the stage's manifest. A unit whose objects carry no
+    row counts (map: the head and its report) made one row, as its marker records it."""
     units: dict[str, dict] = {}
     for row in read_manifest(storage, stage).select(["unit", "rows", "bytes", "fingerprint"]).to_pylist():
         unit = units.setdefault(row["unit"].split("/", 1)[1], {"fingerprint": row["fingerprint"], "rows": 0, "bytes": 0})
         unit["rows"] += row["rows"] or 0
         unit["bytes"] += row["bytes"] or 0
+    for unit in units.values():
+        unit["rows"] = unit["rows"] or 1
     return units
 
 
