@@ -7,17 +7,25 @@ Runs :func:`orchestration.cli.main` on the arguments after ``OUT.json`` in this 
 driver's boto3 client sent, by kind (:class:`RequestCounter`: a botocore ``before-send`` hook on the real
 client, so every HTTP attempt counts, retries and paginated LIST pages included; Arrow's S3 reads go
 around boto3 and are counted by the benchmark's proxy only), and the times of the pipeline's own log
-records that mark a stage's start, the end of its planning and its skip (:class:`StageClock`).
+records that mark a stage's start, the end of its planning and its skip (:class:`StageClock`), and the
+driver's resident memory sampled through the run (:class:`RssSampler`), to tell which phase grows with N.
+With ``MAREPO_SCALE_TRACEMALLOC=FRAMES`` set (e.g. 1, or 10 for attribution: the run takes ~3x longer)
+it also records the Python heap's peak per phase and the largest allocations each phase left behind,
+by traceback: RSS growth that the Python heap does not show is native memory (Ray's core worker,
+Arrow, the allocator).
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import os
 import re
 import resource
 import sys
+import threading
 import time
+import tracemalloc
 from collections import Counter
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -37,6 +45,8 @@ OPERATION_KINDS = {
 STAGE_RUNNING = "stage %s: running"
 STAGE_SKIPPED = "stage %s: already done (%s/_SUCCESS), skipping"
 STAGE_PLANNED = "[%s] %d units: %d done, %d to run"
+TRACEMALLOC_ENV = "MAREPO_SCALE_TRACEMALLOC"  # frames per traceback; unset: no tracing
+TOP_ALLOCATIONS = 30
 
 
 class RequestCounter:
@@ -94,16 +104,75 @@ class StageClock(logging.Handler):
     def __init__(self):
         super().__init__(logging.INFO)
         self.events: list[tuple[str, str, float]] = []
+        self.python_mb: list[dict] = []  # with tracemalloc on: the Python heap's peak of each phase
+        self._snapshot = None
 
     def emit(self, record: logging.LogRecord) -> None:
         what = self.TEMPLATES.get(record.msg) if isinstance(record.msg, str) else None
         if what and record.args:
             self.events.append((what, str(record.args[0]), time.monotonic()))
+            self.phase_ended(f"{what} {record.args[0]}")
+
+    def phase_ended(self, next_phase: str) -> None:
+        """With tracemalloc tracing: the Python heap's current and peak MB of the phase that ends here, and
+        the allocations it left behind (the largest growths since the last phase, by traceback)."""
+        if not tracemalloc.is_tracing():
+            return
+        current, peak = tracemalloc.get_traced_memory()
+        snapshot = tracemalloc.take_snapshot()
+        grown = snapshot.compare_to(self._snapshot, "traceback")[:TOP_ALLOCATIONS] if self._snapshot else []
+        self._snapshot = snapshot
+        self.python_mb.append({"until": next_phase, "current_mb": round(current / 2**20, 2),
+                               "peak_mb": round(peak / 2**20, 2),
+                               "grown": [{"mb": round(g.size_diff / 2**20, 3), "blocks": g.count_diff,
+                                          "where": g.traceback.format()} for g in grown]})
+        tracemalloc.reset_peak()
 
     def install(self) -> StageClock:
         for name in ("orchestration.pipeline", "orchestration.executor"):
             logging.getLogger(name).addHandler(self)
         return self
+
+
+class RssSampler:
+    """The process's resident set (``/proc/self/statm``) every ``period_s`` on a daemon thread: ``samples``
+    is a list of ``(t, MB)``; ``by_phase`` splits them at the :class:`StageClock` records."""
+
+    def __init__(self, period_s: float = 0.25):
+        self.period_s = period_s
+        self.samples: list[tuple[float, float]] = []
+        self._page_mb = resource.getpagesize() / 2**20
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="rss-sampler", daemon=True)
+
+    def rss_mb(self) -> float:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * self._page_mb
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self.samples.append((time.monotonic(), self.rss_mb()))
+            self._stop.wait(self.period_s)
+
+    def __enter__(self) -> RssSampler:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *_) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    def by_phase(self, events: list[tuple[str, str, float]], start: float) -> list[dict]:
+        """The highest and last resident MB of each phase: before the first stage record (imports, config,
+        preflight), then from each record to the next (a stage's planning, its units, its manifest)."""
+        edges = [("start", "", start)] + sorted(events, key=lambda e: e[2]) + [("end", "", float("inf"))]
+        phases = []
+        for (what, stage, t), (_, _, t_next) in zip(edges, edges[1:]):
+            mbs = [mb for ts, mb in self.samples if t <= ts < t_next]
+            if mbs:
+                phases.append({"from": f"{what} {stage}".strip(), "from_s": round(t - start, 2),
+                               "max_mb": round(max(mbs), 1), "last_mb": round(mbs[-1], 1)})
+        return phases
 
 
 def stage_times(events: list[tuple[str, str, float]], start: float, end: float) -> dict[str, dict]:
@@ -122,18 +191,24 @@ def stage_times(events: list[tuple[str, str, float]], start: float, end: float) 
 
 def main(argv: list[str]) -> int:
     out, command = Path(argv[0]), argv[1:]
+    if os.environ.get(TRACEMALLOC_ENV):  # the Python heap per phase (allocations ~2x slower)
+        tracemalloc.start(int(os.environ[TRACEMALLOC_ENV]))
     counter = RequestCounter().install()
     clock = StageClock().install()
     from orchestration.cli import main as marepo  # after the hooks: the CLI builds the clients
+    clock.phase_ended("start")
     t0, cpu0 = time.monotonic(), time.process_time()
-    code = marepo(command)
+    with RssSampler() as rss:
+        code = marepo(command)
     t1 = time.monotonic()
+    clock.phase_ended("end")
     usage = resource.getrusage(resource.RUSAGE_SELF)
     out.write_text(json.dumps({
         "command": command, "exit_code": code, "wall_s": t1 - t0, "cpu_s": time.process_time() - cpu0,
         "peak_rss_mb": usage.ru_maxrss / 1024, "requests": dict(counter.counts),
         "operations": dict(counter.operations),
-        "prefixes": dict(counter.prefixes.most_common()), "stages": stage_times(clock.events, t0, t1)}, indent=2))
+        "prefixes": dict(counter.prefixes.most_common()), "stages": stage_times(clock.events, t0, t1),
+        "rss_by_phase": rss.by_phase(clock.events, t0), "python_heap_by_phase": clock.python_mb}, indent=2))
     return code
 
 

@@ -127,13 +127,18 @@ def world_rooms(eval_scenes: list[str], val_scenes: list[str], max_rooms: int) -
     return max([*training, *held]) + 1, [scene_id(i) for i in training]
 
 
-def saved_world(run_storage, val_scenes: list[str]) -> tuple[int, list[str]] | None:
-    """The world of a study's run folder made before (its ``config.yaml``): scene count and training rooms.
-    A later invocation keeps it whatever its ``--rooms``, so its points share the folder's heads."""
+def saved_world(run_storage, val_scenes: list[str]) -> tuple[int, list[str], list[str]] | None:
+    """The world of a run folder made before (its ``config.yaml``): scene count, training rooms and its
+    ``run.train_scenes`` as saved (``[]``: every scene not in ``run.eval_scenes``, as ``marepo run
+    synth-bench`` makes it). A later invocation keeps it whatever its ``--rooms``, so its points share the
+    folder's heads."""
     if not run_storage.exists(CONFIG_KEY):
         return None
     saved = yaml.safe_load(run_storage.read_bytes(CONFIG_KEY))
-    return saved["synth"]["scenes"], [s for s in saved["run"]["train_scenes"] if s not in val_scenes]
+    n_scenes, listed = saved["synth"]["scenes"], saved["run"]["train_scenes"]
+    held = set(saved["run"].get("eval_scenes") or [])
+    scenes = listed or [scene_id(i) for i in range(n_scenes) if scene_id(i) not in held]
+    return n_scenes, [s for s in scenes if s not in val_scenes], listed
 
 
 def second_world_scenes(first_world_scenes: int, rooms: int) -> list[str]:
@@ -150,8 +155,13 @@ class Study:
         base = load_config(args.config, self._placement() + args.overrides + self.storage)
         run_name = args.name or f"{base.run.name}-study"
         self.run_storage = Storage.from_uri(base.run.storage).child(run_name)
-        self.n_scenes, self.training_rooms = (saved_world(self.run_storage, base.train.val_scenes) or
-                                              world_rooms(base.run.eval_scenes, base.train.val_scenes, max(args.rooms)))
+        saved = saved_world(self.run_storage, base.train.val_scenes)
+        if saved:
+            self.n_scenes, self.training_rooms, listed = saved
+        else:
+            self.n_scenes, self.training_rooms = world_rooms(base.run.eval_scenes, base.train.val_scenes,
+                                                             max(args.rooms))
+            listed = self.training_rooms + list(base.train.val_scenes)
         if max(args.rooms) > len(self.training_rooms):
             raise SystemExit(f"--rooms {max(args.rooms)}: the world of {self.run_storage.uri_of('')} has "
                              f"{len(self.training_rooms)} training rooms; run a larger one under another --name")
@@ -159,7 +169,7 @@ class Study:
         self.second_path = f"{base.run.dataset}-seed{self.second_seed}"
         self.second_scenes = second_world_scenes(self.n_scenes, args.second_world_rooms)
         self.world = [f"run.name={run_name}", f"synth.scenes={self.n_scenes}",
-                      f"run.train_scenes=[{','.join(self.training_rooms + list(base.train.val_scenes))}]"]
+                      *([f"run.train_scenes=[{','.join(listed)}]"] if listed else [])]
         if self.second_scenes:
             self.world.append(f"run.eval_datasets=[{{name: seed{self.second_seed}, path: '{self.second_path}', "
                               f"layout: {base.run.layout}, scenes: [{','.join(self.second_scenes)}]}}]")

@@ -6,9 +6,14 @@ stage functions know nothing of Ray (datatrove style). One Ray task per unit run
 (SIGKILL, OOM, node loss) and, with ``retry_exceptions=True``, one that raised, up to
 ``max_retries`` times; exceptions meaning "bad input" are quarantined by ``run_unit`` without retry.
 
-At most :data:`MAX_IN_FLIGHT` tasks are submitted at a time, the next one as each returns: waiting on a
-bounded window keeps the scheduling loop O(units) (a wait on every pending task after each completion
-is O(units^2)), and a window larger than any cluster's slots keeps every slot busy.
+A bounded window of tasks is submitted at a time, the next one as each returns (:func:`in_flight_window`):
+waiting on a window keeps the scheduling loop O(units) (a wait on every pending task after each
+completion is O(units^2)). The window is twice the units the cluster can run at once, its autoscaler's
+node groups at their ``max_workers`` counted in (their demand is what makes it launch nodes), between
+:data:`MIN_IN_FLIGHT` and :data:`MAX_IN_FLIGHT`: every slot stays busy, and the driver's memory does not
+grow with the stage. Ray's core worker holds ~15 KB of native memory per submitted, unfinished task
+(measured: ``benchmarks/ray_driver_memory.py``), and a window of 1,024 on a 2-slot cluster was 15 MB of
+driver RSS that grew with the units up to the window.
 
 Task workers are reused between tasks (``max_calls=0``, also for GPU tasks, where Ray's default is 1),
 so per-process caches in the stage functions (e.g. the encoder of ``generate``) are loaded once per
@@ -27,7 +32,8 @@ from dataclasses import dataclass, field
 import ray
 
 from marepo.logs import Progress
-from orchestration.autoscaler import autoscaler_word
+from orchestration.autoscaler import NodeType, autoscaler_word
+from orchestration.preflight import StageRequest, cluster_node_types, shape, slots
 from orchestration.runtime import forward_s3_env, init_ray
 from orchestration.schedule_wait import ScheduleWatch
 from pipelines.stages import generate, map_stage
@@ -39,7 +45,8 @@ from pipelines.store.units import StageDef, Unit, resolve_scenes
 
 log = logging.getLogger(__name__)
 
-MAX_IN_FLIGHT = 1024  # tasks submitted and not yet returned (the paper's run: 920 units per stage)
+MAX_IN_FLIGHT = 1024  # tasks submitted and not yet returned, at most (a node group without max_workers)
+MIN_IN_FLIGHT = 32  # at least: a small cluster's next units are queued before its running ones return
 
 
 class StageFailed(RuntimeError):
@@ -130,13 +137,36 @@ def resources_shown(asked: dict[str, float]) -> str:
 
 def describe_cluster(autoscaling_config: str = "") -> tuple[str, str]:
     """``(node types, what the autoscaler says)`` of the connected cluster, for a stage that waits."""
-    from orchestration.preflight import cluster_node_types, shape  # preflight plans stages: imported late
     try:
         nodes, _ = cluster_node_types(autoscaling_config)
         shown = "; ".join(shape(n) for n in nodes) or "none"
     except Exception as exc:  # noqa: BLE001 - the message of a failing stage must still be written
         shown = f"unknown ({exc})"
     return shown, autoscaler_word(ray.get_runtime_context().gcs_address)
+
+
+def in_flight_window(stage: StageDef, nodes: list[NodeType]) -> int:
+    """How many of ``stage``'s tasks to keep submitted on a cluster of ``nodes`` (live nodes count once,
+    an autoscaler group ``count`` times, one without a bound makes it :data:`MAX_IN_FLIGHT`): twice the
+    units they run at once, between :data:`MIN_IN_FLIGHT` and :data:`MAX_IN_FLIGHT`."""
+    request = StageRequest(stage.name, 1, {"CPU": stage.num_cpus, "GPU": stage.num_gpus, **(stage.resources or {})})
+    at_once = 0
+    for node in nodes:
+        fits = slots(request, node)
+        if fits and node.count < 0:
+            return MAX_IN_FLIGHT
+        at_once += fits * node.count
+    return min(MAX_IN_FLIGHT, max(MIN_IN_FLIGHT, 2 * at_once))
+
+
+def _cluster_nodes(autoscaling_config: str) -> list[NodeType] | None:
+    """The connected cluster's node types (:func:`orchestration.preflight.cluster_node_types`); None
+    where they cannot be read (the window is then :data:`MAX_IN_FLIGHT`)."""
+    try:
+        return cluster_node_types(autoscaling_config)[0]
+    except Exception as exc:  # noqa: BLE001 - a stage runs without knowing its cluster's size
+        log.warning("the cluster's node types could not be read (%s): up to %d tasks in flight", exc, MAX_IN_FLIGHT)
+        return None
 
 
 def run_stage(stage: StageDef, units: list[Unit], storage, force: bool = False, verify: str = "size",
@@ -179,12 +209,14 @@ def run_stage(stage: StageDef, units: list[Unit], storage, force: bool = False, 
     if runtime_env:
         options["runtime_env"] = runtime_env
     task = ray.remote(max_calls=0)(_run_unit_task).options(**options)
+    nodes = _cluster_nodes(autoscaling_config) if pending else None
+    window = MAX_IN_FLIGHT if nodes is None else in_flight_window(stage, nodes)
     t0 = time.monotonic()
     first_attempt = _first_attempts(storage, stage.name, pending)
     watch = ScheduleWatch(storage, stage.name, request_shown(stage), schedule_timeout_s, first_attempt,
                           lambda: describe_cluster(autoscaling_config))
     try:
-        _run_units(stage, task, storage, report, pending, first_attempt, watch, len(units))
+        _run_units(stage, task, storage, report, pending, first_attempt, watch, len(units), window)
     finally:
         watch.clear()
     report.seconds = time.monotonic() - t0
@@ -193,15 +225,16 @@ def run_stage(stage: StageDef, units: list[Unit], storage, force: bool = False, 
 
 
 def _run_units(stage: StageDef, task, storage, report: StageReport, pending: list[Unit],
-               first_attempt: dict[str, int], watch: ScheduleWatch, total: int) -> None:
-    """Submit ``pending``'s units, at most :data:`MAX_IN_FLIGHT` in flight, and collect each outcome into
-    ``report``; the units still waiting are cancelled when ``watch`` finds the wait overdue
-    (:class:`StageUnschedulable`)."""
+               first_attempt: dict[str, int], watch: ScheduleWatch, total: int, window: int) -> None:
+    """Submit ``pending``'s units, at most ``window`` in flight, and collect each outcome into ``report``;
+    the units still waiting are cancelled when ``watch`` finds the wait overdue (:class:`StageUnschedulable`)."""
     queue = iter(pending)
     inflight: dict = {}
+    if pending:
+        log.info("[%s] up to %d units in flight", stage.name, window)
     with Progress(f"{stage.name} units", total=total, logger=log, initial=len(report.skipped)) as bar:
         while True:
-            for unit in itertools.islice(queue, MAX_IN_FLIGHT - len(inflight)):
+            for unit in itertools.islice(queue, window - len(inflight)):
                 inflight[task.remote(stage, unit, storage)] = unit
             if not inflight:
                 break

@@ -14,6 +14,7 @@ import tracemalloc
 from types import SimpleNamespace
 
 from orchestration import executor
+from orchestration.autoscaler import NodeType
 from pipelines.store import markers
 from pipelines.store.manifest import write_manifest
 from pipelines.store.storage import LocalStorage, Storage
@@ -97,6 +98,28 @@ def test_scheduling_loop_is_linear_in_the_units(tmp_path, monkeypatch):
     assert small.most_in_flight == large.most_in_flight == 16
     assert small.scanned <= 16 * 1000 and large.scanned <= 16 * 2000
     assert large.scanned <= 2.05 * small.scanned
+
+
+def test_in_flight_window_is_twice_what_the_cluster_runs_at_once():
+    stage = _stage(parts=0)  # 1 CPU per unit
+    gpu_stage = StageDef("map", run=None, outputs=lambda unit: [], num_cpus=1, num_gpus=1, max_retries=0)
+    two_workers = [NodeType("live head", {"CPU": 0.0}), NodeType("live a", {"CPU": 1.0}), NodeType("live b", {"CPU": 1.0})]
+    assert executor.in_flight_window(stage, two_workers) == executor.MIN_IN_FLIGHT  # 4, raised to the floor
+    group = NodeType("autoscaler gpu", {"CPU": 16.0, "GPU": 4.0}, count=10)  # 10 nodes at most, from 0
+    assert executor.in_flight_window(gpu_stage, [NodeType("live head", {"CPU": 8.0}), group]) == 80
+    assert executor.in_flight_window(stage, [group]) == 320
+    assert executor.in_flight_window(stage, [NodeType("huge", {"CPU": 64.0}, count=100)]) == executor.MAX_IN_FLIGHT
+    unbounded = NodeType("autoscaler cpu", {"CPU": 4.0}, count=-1)
+    assert executor.in_flight_window(stage, [unbounded]) == executor.MAX_IN_FLIGHT
+    assert executor.in_flight_window(gpu_stage, [unbounded]) == executor.MIN_IN_FLIGHT  # holds no unit
+
+
+def test_a_two_slot_cluster_gets_units_in_a_small_window(tmp_path, monkeypatch):
+    # Ray's core worker holds each submitted, unfinished task in the driver's native memory: a window of
+    # 1,024 on two slots grew the driver's RSS with the stage (benchmarks/ray_driver_memory.py).
+    monkeypatch.setattr(executor, "_cluster_nodes", lambda config: [NodeType("live a", {"CPU": 1.0}),
+                                                                    NodeType("live b", {"CPU": 1.0})])
+    assert _scheduled(tmp_path, monkeypatch, 200).most_in_flight == executor.MIN_IN_FLIGHT
 
 
 def _paper_units(n: int) -> list[Unit]:

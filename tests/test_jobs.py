@@ -1,5 +1,6 @@
-"""`marepo submit` on a real `ray start --head` cluster: the demo pipeline as a Ray Job on the tiny
-world, then a resubmission that resumes the run (a new attempt that redoes nothing)."""
+"""`marepo submit` on a real `ray start --head` cluster: the README's submit line from a checkout runs the
+demo pipeline as a Ray Job on a tiny world, then a resubmission resumes the run (a new attempt that
+redoes nothing); a job that fails is listed with its first problem."""
 
 from __future__ import annotations
 
@@ -21,7 +22,7 @@ from orchestration import jobs
 from orchestration.cli import build_parser, main
 from orchestration.tracking import PIPELINE_RECORD_KEY
 from pipelines.store.run_config import STAGES
-from pipeline_helpers import TINY, assert_pipeline_outputs, marker_snapshot, set_args, tiny_world
+from pipeline_helpers import TINY, assert_pipeline_outputs, marker_snapshot, set_args
 from pipelines.config import load_config
 from pipelines.store.storage import Storage
 
@@ -34,63 +35,6 @@ def _wait(address: str, submission_id: str, deadline_s: float = JOB_DEADLINE_S) 
         assert time.monotonic() < deadline, f"{submission_id} still {status} after {deadline_s} s"
         time.sleep(0.5)
     return status
-
-
-@pytest.mark.slow
-@pytest.mark.timeout(1500)
-def test_submit_runs_the_pipeline_and_resubmitting_resumes_it(ray_head, tmp_path, capsys):
-    address = ray_head.dashboard_url
-    storage = tmp_path / "runs"
-    # Data and weights are not uploaded with the job: the cluster reads them from shared paths.
-    overrides = [*TINY, f"run.dataset={tiny_world()}", f"encoder.path={load_config('demo').encoder.resolved_path()}"]
-    argv = ["submit", "demo", *set_args(overrides), "--address", address, "--storage", str(storage),
-            "--python", sys.executable]
-    cfg = load_config("demo", overrides)
-    base = jobs.submission_base_id(cfg)
-
-    assert main(argv) == 0
-    assert f"submitted {base}: attempt 1" in capsys.readouterr().out
-    # While it runs, a resubmission reports the running attempt instead of starting a second driver.
-    assert main(argv) == 0
-    assert f"{base}: attempt 1 of run 'demo' is already" in capsys.readouterr().out
-    # Status reads storage only, so it works while the job runs (once the job has written the run's
-    # config: before that there is no run to show, which status says with exit code 2).
-    deadline = time.monotonic() + JOB_DEADLINE_S
-    while not (storage / "demo" / "config.yaml").exists():
-        assert time.monotonic() < deadline and jobs.job_status(address, base) not in ("FAILED", "STOPPED")
-        time.sleep(0.5)
-    assert main(["status", "demo", *set_args(overrides), "--storage", str(storage), "--json"]) == 0
-    assert [st["stage"] for st in json.loads(capsys.readouterr().out)["stages"]] == list(STAGES)
-    status = _wait(address, base)
-    logs = jobs.job_logs(address, base)
-    assert status == "SUCCEEDED", logs[-3000:]
-    assert f"ran: {', '.join(STAGES)}; skipped as already done: nothing" in logs
-
-    run_storage = Storage.from_uri(storage).child("demo")
-    assert_pipeline_outputs(run_storage, logs)
-    # The default MLflow store is SQLite at the (shared) storage root; the job's parent run finished.
-    parent_id = run_storage.read_json(PIPELINE_RECORD_KEY)["mlflow_run_id"]
-    mlc = MlflowClient(f"sqlite:///{storage / 'mlflow.db'}")
-    assert mlc.get_run(parent_id).info.status == "FINISHED"
-    children = mlc.search_runs([mlc.get_run(parent_id).info.experiment_id],
-                               f"tags.mlflow.parentRunId = '{parent_id}'")
-    assert "train" in {c.data.tags.get("marepo.stage") for c in children}
-
-    before = marker_snapshot(run_storage)
-    assert main(argv) == 0
-    assert f"submitted {base}-a2: attempt 2 of run 'demo' (earlier attempts: {base})" in capsys.readouterr().out
-    status = _wait(address, f"{base}-a2")
-    logs = jobs.job_logs(address, f"{base}-a2")
-    assert status == "SUCCEEDED", logs[-3000:]
-    assert f"ran: nothing; skipped as already done: {', '.join(STAGES)}" in logs
-    assert marker_snapshot(run_storage) == before
-    assert run_storage.read_json(PIPELINE_RECORD_KEY)["mlflow_run_id"] == parent_id
-
-    assert main(["jobs", "list", "--address", address, "--run", "demo"]) == 0
-    listing = capsys.readouterr().out
-    assert f"{base}-a2  SUCCEEDED" in listing and f"{base}     SUCCEEDED" in listing
-    assert main(["jobs", "stop", f"{base}-a2", "--address", address]) == 0
-    assert "already ended (status SUCCEEDED)" in capsys.readouterr().out
 
 
 def _checkout_copy(folder: Path) -> Path:
@@ -111,20 +55,50 @@ def _marepo(argv: list[str], cwd: Path, timeout_s: float = 600) -> subprocess.Co
                           capture_output=True, timeout=timeout_s)
 
 
+def _while_running(address: str, submission_id: str, checkout: Path, submit: list[str], sizes: list[str]) -> None:
+    """While attempt 1 runs: a resubmission reports it instead of starting a second driver, and `marepo
+    status` reads storage only (once the job has written the run's config: before that there is no run to
+    show, which status says with exit code 2)."""
+    again = _marepo(submit, checkout)
+    assert again.returncode == 0 and f"{submission_id}: attempt 1 of run 'demo' is already" in again.stdout, \
+        again.stdout + again.stderr
+    deadline = time.monotonic() + JOB_DEADLINE_S
+    while not (checkout / "runs" / "demo" / "config.yaml").exists():
+        assert time.monotonic() < deadline and jobs.job_status(address, submission_id) not in ("FAILED", "STOPPED")
+        time.sleep(0.5)
+    status = _marepo(["status", "configs/demo.yaml", *sizes, "--json"], checkout)
+    assert status.returncode == 0, status.stderr
+    assert [st["stage"] for st in json.loads(status.stdout)["stages"]] == list(STAGES)
+
+
+def _finished_parent_with_a_train_child(storage: Path, run_storage: Storage) -> str:
+    """The job's MLflow parent run (the default store: SQLite at the storage root) is finished and has the
+    train stage's run among its children; returns its id."""
+    parent_id = run_storage.read_json(PIPELINE_RECORD_KEY)["mlflow_run_id"]
+    mlc = MlflowClient(f"sqlite:///{storage / 'mlflow.db'}")
+    assert mlc.get_run(parent_id).info.status == "FINISHED"
+    children = mlc.search_runs([mlc.get_run(parent_id).info.experiment_id],
+                               f"tags.mlflow.parentRunId = '{parent_id}'")
+    assert "train" in {c.data.tags.get("marepo.stage") for c in children}
+    return parent_id
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(2400)
-def test_the_readme_submit_line_runs_the_demo_from_a_checkout_with_its_relative_paths(ray_head, tmp_path):
+def test_the_readme_submit_line_runs_the_demo_and_resubmitting_resumes_it(ray_head, tmp_path):
     """`marepo synth configs/demo.yaml`, then `marepo submit configs/demo.yaml --address ...` from a copy
     of the checkout: ./data/demo, ./runs, weights/ace_encoder_indoor.pt and weights/marepo_synth.pt are
     all relative, as a new user has them. Only the sizes are made tiny (--set): the preset's own world
-    and training take 5-15 min on 2 idle cores."""
+    and training take 5-15 min on 2 idle cores. While it runs, a resubmission reports the running attempt
+    and `marepo status` answers; once done, a resubmission is a new attempt that redoes nothing."""
     checkout = _checkout_copy(tmp_path / "marepo-scale")
     sizes = set_args([item for item in TINY if not item.startswith("regressor.init")])  # keep the demo's start
     synth = _marepo(["synth", "configs/demo.yaml", *sizes], checkout)
     assert synth.returncode == 0, synth.stderr
     address = ray_head.dashboard_url
     assert jobs.shares_filesystem(address)  # its nodes are at 127.0.0.1
-    submitted = _marepo(["submit", "configs/demo.yaml", "--address", address, *sizes], checkout)
+    submit = ["submit", "configs/demo.yaml", "--address", address, *sizes]
+    submitted = _marepo(submit, checkout)
     console = submitted.stdout + submitted.stderr
     assert submitted.returncode == 0, console
     # marepo's own lines only: none of the Jobs SDK's packaging notices ("Directory '.git' is now
@@ -134,18 +108,32 @@ def test_the_readme_submit_line_runs_the_demo_from_a_checkout_with_its_relative_
     assert not [line for line in console.splitlines() if " -- " in line or "_ray_pkg_" in line], console
     submission_id = re.search(r"^submitted (\S+): attempt 1 of run 'demo'$", submitted.stdout, re.M).group(1)
     assert f"--set run.dataset={checkout / 'data' / 'demo'} --storage {checkout / 'runs'}" in submitted.stdout
+    _while_running(address, submission_id, checkout, submit, sizes)
     status = _wait(address, submission_id, 2 * JOB_DEADLINE_S)  # 9 min measured here under a load of 25
     logs = jobs.job_logs(address, submission_id)
     assert status == "SUCCEEDED", logs[-3000:]
     assert f"ran: {', '.join(STAGES)}; skipped as already done: nothing" in logs
     assert "starting from weights/marepo_synth.pt" in logs
     assert f"Ray dashboard: {address}\n" in logs  # the cluster's, not "off for this local run"
-    assert_pipeline_outputs(Storage.from_uri(checkout / "runs").child("demo"), logs)
+    run_storage = Storage.from_uri(checkout / "runs").child("demo")
+    assert_pipeline_outputs(run_storage, logs)
+    parent_id = _finished_parent_with_a_train_child(checkout / "runs", run_storage)
 
-    # --verbose shows what the default hides (the same check, with the opposite outcome).
-    verbose = _marepo(["submit", "configs/demo.yaml", "--address", address, *sizes, "--verbose"], checkout)
+    # Resubmitted once done: attempt 2 redoes nothing, in the same MLflow parent run; --verbose shows what
+    # the default hides (the packaging check above, with the opposite outcome).
+    before = marker_snapshot(run_storage)
+    verbose = _marepo([*submit, "--verbose"], checkout)
     assert verbose.returncode == 0 and "dashboard_sdk.py" in verbose.stdout + verbose.stderr
+    assert f"submitted {submission_id}-a2: attempt 2 of run 'demo' (earlier attempts: {submission_id})" \
+        in verbose.stdout
     assert _wait(address, f"{submission_id}-a2") == "SUCCEEDED"
+    assert f"ran: nothing; skipped as already done: {', '.join(STAGES)}" in jobs.job_logs(address, f"{submission_id}-a2")
+    assert marker_snapshot(run_storage) == before
+    assert run_storage.read_json(PIPELINE_RECORD_KEY)["mlflow_run_id"] == parent_id
+    listing = _marepo(["jobs", "list", "--address", address, "--run", "demo"], checkout).stdout
+    assert f"{submission_id}-a2  SUCCEEDED" in listing and f"{submission_id}     SUCCEEDED" in listing
+    stopped = _marepo(["jobs", "stop", f"{submission_id}-a2", "--address", address], checkout)
+    assert stopped.returncode == 0 and "already ended (status SUCCEEDED)" in stopped.stdout
 
     # A job that fails on the cluster: `marepo jobs list` shows its whole first problem.
     overrides = [*TINY, f"regressor.init={tmp_path / ('a-long-folder-name-' * 4)}/gone.pt",

@@ -49,7 +49,11 @@ def test_a_later_invocation_keeps_the_run_folders_world(tmp_path):
     assert study.saved_world(run_storage, ["s00002"]) is None
     run_storage.write_bytes("config.yaml", b"# a note\nsynth: {scenes: 5}\n"
                                            b"run: {train_scenes: [s00000, s00001, s00002, s00004]}\n")
-    assert study.saved_world(run_storage, ["s00002"]) == (5, ["s00000", "s00001", "s00004"])
+    assert study.saved_world(run_storage, ["s00002"]) == (5, ["s00000", "s00001", "s00004"],
+                                                          ["s00000", "s00001", "s00002", "s00004"])
+    # A run folder of `marepo run synth-bench` itself: run.train_scenes [] is every scene not held out.
+    run_storage.write_bytes("config.yaml", b"synth: {scenes: 6}\nrun: {train_scenes: [], eval_scenes: [s00005]}\n")
+    assert study.saved_world(run_storage, ["s00004"]) == (6, [f"s0000{i}" for i in range(4)], [])
 
 
 def test_a_finished_point_is_read_back_and_refused_with_other_settings(tmp_path):
@@ -86,13 +90,15 @@ TINY = ["synth.frames_per_scan=8", "synth.width=120", "synth.height=160", "prepr
 @pytest.mark.slow
 def test_a_tiny_grid_runs_end_to_end_and_a_rerun_reads_it_back(tmp_path, monkeypatch):
     out = tmp_path / "study.json"
-    argv = ["synth-bench", "--rooms", "1,2", "--capacities", "16x3,32x3", "--steps", "20", "--second-world-rooms",
+    # Two points on the data axis (each a Ray Train run: its start dominates the test); the capacity axis's
+    # names and overrides are the fast tests above.
+    argv = ["synth-bench", "--rooms", "1,2", "--capacities", "16x3", "--steps", "20", "--second-world-rooms",
             "1", "--nice", "0", "--storage", str(tmp_path / "runs"), "--out", str(out),
             *[a for s in [*TINY, f"run.dataset={tmp_path / 'world'}"] for a in ("--set", s)]]
     assert study.main(argv) == 0
     report = json.loads(out.read_text())
     names = [p["name"] for p in report["points"]]
-    assert names == ["r1-d16x3-s20", "r2-d16x3-s20", "r1-d32x3-s20", "r2-d32x3-s20"]
+    assert names == ["r1-d16x3-s20", "r2-d16x3-s20"]
     assert report["second_world"] == {"seed": 1, "scenes": ["s00003"]}
     for p in report["points"]:
         assert list(p["datasets"]) == ["world", "seed1"]
