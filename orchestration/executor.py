@@ -11,8 +11,8 @@ waiting on a window keeps the scheduling loop O(units) (a wait on every pending 
 completion is O(units^2)). The window is twice the units the cluster can run at once, its autoscaler's
 node groups at their ``max_workers`` counted in (their demand is what makes it launch nodes), between
 :data:`MIN_IN_FLIGHT` and :data:`MAX_IN_FLIGHT`: every slot stays busy, and the driver's memory does not
-grow with the stage. Ray's core worker holds ~15 KB of native memory per submitted, unfinished task
-(measured: ``benchmarks/ray_driver_memory.py``), and a window of 1,024 on a 2-slot cluster was 15 MB of
+grow with the stage. Ray's core worker holds ~16 KB of native memory per submitted, unfinished task
+(measured: ``benchmarks/ray_driver_memory.py``), and a window of 1,024 on a 2-slot cluster was ~16 MB of
 driver RSS that grew with the units up to the window.
 
 Task workers are reused between tasks (``max_calls=0``, also for GPU tasks, where Ray's default is 1),
@@ -125,9 +125,14 @@ def _first_attempts(storage, stage: str, pending: list[Unit]) -> dict[str, int]:
             for unit in pending}
 
 
+def unit_request(stage: StageDef) -> dict[str, float]:
+    """What one unit of ``stage`` asks Ray for: CPU, GPU and its custom resources."""
+    return {"CPU": stage.num_cpus, "GPU": stage.num_gpus, **(stage.resources or {})}
+
+
 def request_shown(stage: StageDef) -> str:
-    """What one unit of ``stage`` asks Ray for, e.g. ``1 CPU, 1 marepo_map``."""
-    return resources_shown({"CPU": stage.num_cpus, "GPU": stage.num_gpus, **(stage.resources or {})})
+    """What one unit of ``stage`` asks Ray for, as people read it, e.g. ``1 CPU, 1 marepo_map``."""
+    return resources_shown(unit_request(stage))
 
 
 def resources_shown(asked: dict[str, float]) -> str:
@@ -149,7 +154,7 @@ def in_flight_window(stage: StageDef, nodes: list[NodeType]) -> int:
     """How many of ``stage``'s tasks to keep submitted on a cluster of ``nodes`` (live nodes count once,
     an autoscaler group ``count`` times, one without a bound makes it :data:`MAX_IN_FLIGHT`): twice the
     units they run at once, between :data:`MIN_IN_FLIGHT` and :data:`MAX_IN_FLIGHT`."""
-    request = StageRequest(stage.name, 1, {"CPU": stage.num_cpus, "GPU": stage.num_gpus, **(stage.resources or {})})
+    request = StageRequest(stage.name, 1, unit_request(stage))
     at_once = 0
     for node in nodes:
         fits = slots(request, node)
