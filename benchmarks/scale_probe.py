@@ -17,6 +17,7 @@ Arrow, the allocator).
 
 from __future__ import annotations
 
+import ctypes
 import json
 import logging
 import os
@@ -134,24 +135,53 @@ class StageClock(logging.Handler):
         return self
 
 
+class _MallInfo2(ctypes.Structure):
+    _fields_ = [(name, ctypes.c_size_t) for name in
+                ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks", "uordblks", "fordblks",
+                 "keepcost")]
+
+
+def malloc_in_use_mb() -> float | None:
+    """glibc's bytes handed out by ``malloc`` and not freed (``mallinfo2``: uordblks + hblkhd); None
+    where the C library has no ``mallinfo2`` (musl, glibc < 2.33)."""
+    try:
+        mallinfo2 = ctypes.CDLL(None).mallinfo2
+    except AttributeError:
+        return None
+    mallinfo2.restype = _MallInfo2
+    info = mallinfo2()
+    return (info.uordblks + info.hblkhd) / 2**20
+
+
+def rss_parts_mb() -> dict[str, float]:
+    """The resident set by kind (``/proc/self/status``): ``RssAnon`` (heap, arenas, stacks), ``RssFile``
+    (code and mapped files) and ``RssShmem`` (shared memory, e.g. Ray's object store)."""
+    parts = {}
+    with open("/proc/self/status") as f:
+        for line in f:
+            name, _, value = line.partition(":")
+            if name in ("RssAnon", "RssFile", "RssShmem"):
+                parts[name] = int(value.split()[0]) / 1024
+    return parts
+
+
 class RssSampler:
-    """The process's resident set (``/proc/self/statm``) every ``period_s`` on a daemon thread: ``samples``
-    is a list of ``(t, MB)``; ``by_phase`` splits them at the :class:`StageClock` records."""
+    """The process's resident set every ``period_s`` on a daemon thread: ``samples`` is a list of
+    ``(t, MB, parts)`` (parts: :func:`rss_parts_mb` and ``malloc`` = :func:`malloc_in_use_mb`);
+    ``by_phase`` splits them at the :class:`StageClock` records."""
 
     def __init__(self, period_s: float = 0.25):
         self.period_s = period_s
-        self.samples: list[tuple[float, float]] = []
-        self._page_mb = resource.getpagesize() / 2**20
+        self.samples: list[tuple[float, float, dict]] = []
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="rss-sampler", daemon=True)
 
-    def rss_mb(self) -> float:
-        with open("/proc/self/statm") as f:
-            return int(f.read().split()[1]) * self._page_mb
-
     def _run(self) -> None:
         while not self._stop.is_set():
-            self.samples.append((time.monotonic(), self.rss_mb()))
+            parts = rss_parts_mb()
+            parts["malloc"] = malloc_in_use_mb()
+            rss = parts.get("RssAnon", 0) + parts.get("RssFile", 0) + parts.get("RssShmem", 0)
+            self.samples.append((time.monotonic(), rss, parts))
             self._stop.wait(self.period_s)
 
     def __enter__(self) -> RssSampler:
@@ -163,15 +193,17 @@ class RssSampler:
         self._thread.join()
 
     def by_phase(self, events: list[tuple[str, str, float]], start: float) -> list[dict]:
-        """The highest and last resident MB of each phase: before the first stage record (imports, config,
+        """The highest and last resident MB of each phase (and the last sample's parts): before the first stage record (imports, config,
         preflight), then from each record to the next (a stage's planning, its units, its manifest)."""
         edges = [("start", "", start)] + sorted(events, key=lambda e: e[2]) + [("end", "", float("inf"))]
         phases = []
         for (what, stage, t), (_, _, t_next) in zip(edges, edges[1:]):
-            mbs = [mb for ts, mb in self.samples if t <= ts < t_next]
-            if mbs:
+            inside = [(mb, parts) for ts, mb, parts in self.samples if t <= ts < t_next]
+            if inside:
+                last = {name: None if mb is None else round(mb, 1) for name, mb in inside[-1][1].items()}
                 phases.append({"from": f"{what} {stage}".strip(), "from_s": round(t - start, 2),
-                               "max_mb": round(max(mbs), 1), "last_mb": round(mbs[-1], 1)})
+                               "max_mb": round(max(mb for mb, _ in inside), 1), "last_mb": round(inside[-1][0], 1),
+                               "last_parts_mb": last})
         return phases
 
 

@@ -62,7 +62,7 @@ from pipelines.store import faults, markers
 from pipelines.store import manifest as manifest_lib
 from pipelines.store.run_config import train_prefix
 from pipelines.store.shards import decode_batch
-from pipelines.store.storage import Storage
+from pipelines.store.storage import Storage, file_blocks, sha256_of
 
 log = logging.getLogger(__name__)
 
@@ -103,7 +103,7 @@ def _stored_checkpoints(run_storage: Storage, train_cfg: TrainConfig) -> list[di
 def _complete(run_storage: Storage, meta: dict) -> bool:
     """Whether the checkpoint's ``state.pt`` is whole (its sha256 is in ``meta.json``): a driver or worker
     killed during an upload leaves a partial folder behind."""
-    if hashlib.sha256(run_storage.read_bytes(f"{meta['key']}/state.pt")).hexdigest() == meta.get("state_sha256"):
+    if run_storage.sha256(f"{meta['key']}/state.pt") == meta.get("state_sha256"):
         return True
     log.warning("%s: incomplete checkpoint, skipped", run_storage.uri_of(meta["key"]))
     return False
@@ -165,7 +165,7 @@ def _train_loop(config: dict) -> None:
         logger.flush()
         with tempfile.TemporaryDirectory() as tmp:
             torch.save(state, Path(tmp) / "state.pt")
-            meta = {"state_sha256": hashlib.sha256((Path(tmp) / "state.pt").read_bytes()).hexdigest(),
+            meta = {"state_sha256": sha256_of(file_blocks(Path(tmp) / "state.pt")),
                     "global_step": state["global_step"], "epoch": state["epoch"],
                     "step_in_epoch": state["step_in_epoch"], "mlflow_run_id": config["mlflow_run_id"],
                     "world_size": state["world_size"], "time": time.time(), SCORE: metrics.get(SCORE)}

@@ -160,8 +160,8 @@ class _CountingStorage(LocalStorage):
     """Local storage that counts its requests by kind, as S3 would bill them (``sizes`` and ``list`` are
     one LIST; a call made inside another, such as ``sizes`` listing, is not counted again)."""
 
-    KINDS = {"read_bytes": "GET", "exists": "HEAD", "size": "HEAD", "list": "LIST", "sizes": "LIST",
-             "write_bytes": "PUT", "create_only": "PUT", "delete": "DELETE"}
+    KINDS = {"read_bytes": "GET", "read_blocks": "GET", "exists": "HEAD", "size": "HEAD", "list": "LIST",
+             "sizes": "LIST", "write_bytes": "PUT", "create_only": "PUT", "delete": "DELETE"}
 
     def __init__(self, root):
         super().__init__(root)
@@ -171,7 +171,7 @@ class _CountingStorage(LocalStorage):
         outer = not getattr(self._inside, "active", False)
         if outer:
             self.requests[self.KINDS[name]] += 1
-            if name == "read_bytes":
+            if name in ("read_bytes", "read_blocks"):
                 self.reads[args[0]] += 1
         self._inside.active = True
         try:

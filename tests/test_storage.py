@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import base64
+import hashlib
 import os
 import pickle
 import subprocess
 import sys
 
+import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
@@ -16,7 +18,7 @@ from orchestration.cli import main as cli_main
 from orchestration.services import free_ports
 from pipelines.config import load_config
 from pipelines.store.input_checks import InputReport, check_storage
-from pipelines.store.storage import TMP_PREFIX, LocalStorage, S3Storage, Storage
+from pipelines.store.storage import READ_BLOCK, TMP_PREFIX, LocalStorage, S3Storage, Storage
 
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -37,9 +39,18 @@ def test_bytes_and_json_round_trip(storage):
     assert storage.list() == ["doc.json"]
 
 
+def test_a_large_object_is_read_and_hashed_in_blocks(storage):
+    data = np.random.default_rng(0).bytes(2 * READ_BLOCK + 123)
+    storage.write_bytes("big/blob.bin", data)
+    blocks = list(storage.read_blocks("big/blob.bin"))
+    assert len(blocks) >= 3 and max(map(len, blocks)) <= READ_BLOCK
+    assert b"".join(blocks) == data
+    assert storage.sha256("big/blob.bin") == hashlib.sha256(data).hexdigest()
+
+
 def test_missing_keys_raise_file_not_found_naming_the_uri(storage):
-    for call in (storage.read_bytes, storage.size, storage.open_input_file, storage.read_json,
-                 storage.read_parquet):
+    for call in (storage.read_bytes, storage.read_blocks, storage.sha256, storage.size, storage.open_input_file,
+                 storage.read_json, storage.read_parquet):
         with pytest.raises(FileNotFoundError, match="missing/key"):
             call("missing/key")
     assert storage.uri_of("missing/key") in _message(storage.read_bytes, "missing/key")

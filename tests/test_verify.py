@@ -66,7 +66,7 @@ def test_deep_check_reads_in_parallel_and_bounded(local_uri):
     for scene in SCENES:
         storage.write_json(markers.marker_key("generate", f"{scene}.orig"), {"unit": f"generate/{scene}.orig"})
     assert table.num_rows > 2 * verify.DEEP_READ_THREADS
-    read, lock = storage.read_bytes, threading.Condition()
+    read, lock = storage.read_blocks, threading.Condition()
     state = {"in_flight": 0, "most": 0, "reads": 0, "go": False}
 
     def counted_read(key):
@@ -81,12 +81,12 @@ def test_deep_check_reads_in_parallel_and_bounded(local_uri):
             if not lock.wait_for(lambda: state["go"], timeout=10):
                 state["go"] = True
         try:
-            return read(key)
+            return iter(list(read(key)))  # the whole read inside the count
         finally:
             with lock:
                 state["in_flight"] -= 1
 
-    storage.read_bytes = counted_read
+    storage.read_blocks = counted_read
     check = verify.check_stage(storage, "generate", deep=True)
     assert check.ok and state["reads"] == table.num_rows
     assert state["most"] == verify.DEEP_READ_THREADS, state

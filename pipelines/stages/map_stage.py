@@ -14,8 +14,11 @@ import hashlib
 import io
 import json
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from functools import partial
+from pathlib import Path
 from typing import Literal
 
 import torch
@@ -29,6 +32,7 @@ from pipelines.store import faults, markers
 from pipelines.store import manifest as manifest_lib
 from pipelines.store.dataset_source import RunDatasets, open_unit_scene
 from pipelines.store.input_files import InputFileError, open_input_file
+from pipelines.store.storage import file_blocks, sha256_of
 from pipelines.stages.generate import ENCODER_KEY, cached_encoder, set_threads
 from pipelines.store.units import (DIRECTIONS, check_custom_resources, Fingerprint, StageDef, Unit, UnitResult, code_version,
                              config_digest, map_scan_index)
@@ -140,30 +144,43 @@ def ensure_run_encoder(cfg, storage, force: bool) -> str:
     """Copy the configured encoder into the run (``encoder/encoder.pt``) once; returns its sha256.
 
     A run keeps the encoder it started with: a different file at ``encoder.path`` is a fingerprint
-    change of every unit and is refused unless ``force``.
+    change of every unit and is refused unless ``force``. Both files are hashed in blocks (not read whole:
+    every stage's planning checks them).
     """
-    path = cfg.encoder.location()
-    data = read_encoder_bytes(cfg)
-    sha = hashlib.sha256(data).hexdigest()
+    sha = encoder_sha256(cfg)
     if storage.exists(ENCODER_KEY):
-        current = hashlib.sha256(storage.read_bytes(ENCODER_KEY)).hexdigest()
-        if current == sha:
+        if storage.sha256(ENCODER_KEY) == sha:
             return sha
         if not force:
+            path = cfg.encoder.location()
             raise markers.FingerprintMismatch([(ENCODER_KEY, [f"encoder ({path} differs from the run's copy)"])])
+    data = read_encoder_bytes(cfg)
     storage.write_bytes(ENCODER_KEY, data)
-    return sha
+    return hashlib.sha256(data).hexdigest()  # of what was copied, should the file have changed meanwhile
 
 
-def read_encoder_bytes(cfg) -> bytes:
-    """The bytes of the configured encoder (``encoder.path``: a file, or an ``s3://`` object fetched into
+@contextmanager
+def _encoder_file(cfg) -> Iterator[Path]:
+    """The configured encoder's local path (``encoder.path``: a file, or an ``s3://`` object fetched into
     the node's cache); a missing one is a FileNotFoundError naming the setting and what to do."""
     try:
         with open_input_file(cfg.encoder.location(), cfg.run.dataset_cache, cfg.run.dataset_cache_gb) as path:
-            return path.read_bytes()
+            yield path
     except InputFileError as exc:
         raise InputFileError(f"encoder.path: {exc} (train one with `marepo pretrain-encoder` or point "
                              "encoder.path at ace_encoder_pretrained.pt, or at an s3:// copy of it)") from None
+
+
+def read_encoder_bytes(cfg) -> bytes:
+    """The bytes of the configured encoder (:func:`_encoder_file`)."""
+    with _encoder_file(cfg) as path:
+        return path.read_bytes()
+
+
+def encoder_sha256(cfg) -> str:
+    """The sha256 of the configured encoder (:func:`_encoder_file`), read in blocks."""
+    with _encoder_file(cfg) as path:
+        return sha256_of(file_blocks(path))
 
 
 def plan(cfg, train_scenes: list[str], eval_scenes: list[str], encoder_sha: str,
@@ -196,7 +213,7 @@ def scenes_read_by_heads(cfg, storage, scenes: list[str], source: RunDatasets) -
     try:
         if not storage.exists(manifest_lib.success_key(STAGE)):
             return set()
-        encoder_sha = hashlib.sha256(read_encoder_bytes(cfg)).hexdigest()
+        encoder_sha = encoder_sha256(cfg)
         rows = manifest_lib.read_manifest(storage, STAGE).select(["unit", "fingerprint"]).to_pylist()
     except Exception:  # noqa: BLE001 - a check that cannot vouch for a scene leaves it to be read
         return set()

@@ -47,7 +47,7 @@ def default_root(configured: str = "") -> Path:
     return Path(configured or os.environ.get(CACHE_ENV) or Path.home() / ".cache" / "marepo" / "datasets")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class ObjectInfo:
     """One object of a listing: its size and version (S3: the ETag; local: the mtime in ns)."""
 

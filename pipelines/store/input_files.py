@@ -15,7 +15,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from pipelines.store.dataset_cache import ObjectInfo, SceneCache, default_root
-from pipelines.store.storage import S3Storage, Storage, _error_code, describe_error
+from pipelines.store.storage import S3Storage, Storage, _error_code, describe_error, file_blocks
 
 SHA_METADATA = "sha256"  # object metadata written by `marepo datasets upload`
 CACHE_FOLDER = "files"   # the cache's "scene" that holds an input file
@@ -28,10 +28,9 @@ class InputFileError(FileNotFoundError):
 def file_digests(path: Path) -> tuple[str, str]:
     """``(md5, sha256)`` hex digests of a file's content, read once."""
     md5, sha = hashlib.md5(usedforsecurity=False), hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(1 << 20):
-            md5.update(block)
-            sha.update(block)
+    for block in file_blocks(path):
+        md5.update(block)
+        sha.update(block)
     return md5.hexdigest(), sha.hexdigest()
 
 

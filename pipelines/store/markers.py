@@ -154,7 +154,7 @@ def _object_problem(storage, record: dict, verify: str, sizes: dict[str, int] | 
         return f"{key}: missing"
     if size != record["bytes"]:
         return f"{key}: {size} bytes, marker says {record['bytes']}"
-    if verify == "checksum" and hashlib.sha256(storage.read_bytes(key)).hexdigest() != record["sha256"]:
+    if verify == "checksum" and storage.sha256(key) != record["sha256"]:
         return f"{key}: checksum mismatch"
     return None
 

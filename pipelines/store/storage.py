@@ -18,6 +18,7 @@ endpoint and region forwarded by the driver (``orchestration.runtime.forward_s3_
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import logging
@@ -27,6 +28,7 @@ import threading
 import time
 import uuid
 from abc import ABC, abstractmethod
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 from urllib.parse import urlparse
@@ -43,6 +45,7 @@ TMP_PREFIX = ".marepo-tmp-"
 # S3 objects above this size are uploaded in parts of this size: a multipart upload becomes visible only
 # when it is completed, so a writer killed half way leaves nothing behind that a reader could see.
 MULTIPART_PART_BYTES = 16 * 2**20
+READ_BLOCK = 2**20  # bytes per block of Storage.read_blocks
 # A conditional write that meets another one in flight (409) is retried with exponential backoff and
 # jitter: 0.05 s doubling, ~6 s over all tries.
 CONFLICT_RETRIES = 8
@@ -68,6 +71,21 @@ def _check_prefix(prefix: str) -> str:
     if prefix.startswith("/") or any(p in (".", "..") for p in prefix.split("/")):
         raise ValueError(f"list prefix must be relative without '.' or '..' components, got {prefix!r}")
     return prefix
+
+
+def file_blocks(path: Path) -> Iterator[bytes]:
+    """A file's bytes in blocks of at most :data:`READ_BLOCK`."""
+    with open(path, "rb") as f:
+        while block := f.read(READ_BLOCK):
+            yield block
+
+
+def sha256_of(blocks: Iterable[bytes]) -> str:
+    """The hex sha256 of the bytes of ``blocks`` (e.g. :func:`file_blocks`), one block in memory at a time."""
+    digest = hashlib.sha256()
+    for block in blocks:
+        digest.update(block)
+    return digest.hexdigest()
 
 
 class Storage(ABC):
@@ -98,6 +116,11 @@ class Storage(ABC):
     @abstractmethod
     def read_bytes(self, key: str) -> bytes:
         """The object's bytes; FileNotFoundError naming the URI if it does not exist."""
+
+    @abstractmethod
+    def read_blocks(self, key: str) -> Iterator[bytes]:
+        """The object's bytes in blocks of at most :data:`READ_BLOCK` (one GET on S3), for reading a large
+        object without holding it whole; FileNotFoundError naming the URI if it does not exist."""
 
     @abstractmethod
     def write_bytes(self, key: str, data: bytes) -> None:
@@ -191,6 +214,10 @@ class Storage(ABC):
         dataset = pads.dataset([self.arrow_path(k) for k in files], format="parquet", filesystem=self.arrow_fs)
         return dataset.to_table(columns=columns)
 
+    def sha256(self, key: str) -> str:
+        """The hex sha256 of the object's bytes, read in blocks (:meth:`read_blocks`)."""
+        return sha256_of(self.read_blocks(key))
+
     def open_input_file(self, key: str) -> pa.NativeFile:
         """A random-access file (e.g. for ``pq.ParquetFile`` to stream row groups). Close it after use."""
         _check_key(key)
@@ -265,6 +292,12 @@ class LocalStorage(Storage):
             return path.read_bytes()
         except (FileNotFoundError, IsADirectoryError):
             raise FileNotFoundError(f"{path}: no such object") from None
+
+    def read_blocks(self, key: str) -> Iterator[bytes]:
+        path = self._path(key)
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: no such object")
+        return file_blocks(path)
 
     def write_bytes(self, key: str, data: bytes) -> None:
         path = self._path(key)
@@ -512,14 +545,26 @@ class S3Storage(Storage):
             return f"{self.bucket}/{self.prefix}" if self.prefix else self.bucket
         return f"{self.bucket}/{self._key(key)}"
 
-    def read_bytes(self, key: str) -> bytes:
+    def _body(self, key: str):
+        """The object's streaming body (one GET); FileNotFoundError naming the URI if it does not exist."""
         from botocore.exceptions import ClientError
         try:
-            return self.client.get_object(Bucket=self.bucket, Key=self._key(key))["Body"].read()
+            return self.client.get_object(Bucket=self.bucket, Key=self._key(key))["Body"]
         except ClientError as exc:
             if _error_code(exc)[0] in ("NoSuchKey", "404", "NotFound"):
                 raise FileNotFoundError(f"{self.uri_of(key)}: no such object") from None
             raise
+
+    def read_bytes(self, key: str) -> bytes:
+        return self._body(key).read()
+
+    def read_blocks(self, key: str) -> Iterator[bytes]:
+        body = self._body(key)  # here, so that a missing object raises before the first block is asked for
+
+        def blocks() -> Iterator[bytes]:
+            with body:
+                yield from body.iter_chunks(READ_BLOCK)
+        return blocks()
 
     def write_bytes(self, key: str, data: bytes) -> None:
         data = bytes(data)

@@ -27,7 +27,6 @@ pipeline calls this before skipping a stage; ``marepo verify`` prints it.
 
 from __future__ import annotations
 
-import hashlib
 import logging
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -129,7 +128,7 @@ def _size_problem(row: dict, size: int | None) -> str:
 
 
 def _sha256_problem(storage, row: dict) -> str:
-    if hashlib.sha256(storage.read_bytes(row["key"])).hexdigest() != row["sha256"]:
+    if storage.sha256(row["key"]) != row["sha256"]:
         return "sha256 differs from the manifest's (same size, other bytes)"
     return ""
 
