@@ -33,6 +33,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from urllib.parse import unquote
 
+from orchestration.runtime import release_free_memory
 from pipelines.store import storage as storage_lib
 
 # botocore operation -> request kind (the kinds of benchmarks.latency_proxy.request_kind).
@@ -235,12 +236,17 @@ def main(argv: list[str]) -> int:
     t1 = time.monotonic()
     clock.phase_ended("end")
     usage = resource.getrusage(resource.RUSAGE_SELF)
+    # What the allocator keeps free at the end, against what the driver still holds.
+    end_mb = rss_parts_mb()
+    release_free_memory()
+    trimmed_mb = rss_parts_mb()
     out.write_text(json.dumps({
         "command": command, "exit_code": code, "wall_s": t1 - t0, "cpu_s": time.process_time() - cpu0,
         "peak_rss_mb": usage.ru_maxrss / 1024, "requests": dict(counter.counts),
         "operations": dict(counter.operations),
         "prefixes": dict(counter.prefixes.most_common()), "stages": stage_times(clock.events, t0, t1),
-        "rss_by_phase": rss.by_phase(clock.events, t0), "python_heap_by_phase": clock.python_mb}, indent=2))
+        "rss_by_phase": rss.by_phase(clock.events, t0), "python_heap_by_phase": clock.python_mb,
+        "rss_end_mb": end_mb, "rss_end_after_trim_mb": trimmed_mb}, indent=2))
     return code
 
 

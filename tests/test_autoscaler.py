@@ -153,6 +153,7 @@ def _train_that_never_starts(tmp_path) -> tuple[Exception | None, Storage]:
     return outcome.get("error"), run_storage
 
 
+@pytest.mark.slow  # ~10 s or more: out of the fast tier
 def test_a_train_stage_whose_workers_never_start_fails_after_the_timeout(tmp_path, ray_cluster):
     """On a real local Ray, a Ray Train worker group that asks for a resource no node has fails the stage
     after ``ray.schedule_timeout_s`` (Ray Train alone retries its start forever), naming the request, the

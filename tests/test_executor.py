@@ -13,6 +13,8 @@ import threading
 import tracemalloc
 from types import SimpleNamespace
 
+import pytest
+
 from orchestration import executor
 from orchestration.autoscaler import NodeType
 from pipelines.store import markers
@@ -151,6 +153,7 @@ def _driver_kept_mb(tmp_path, monkeypatch, n: int) -> float:
         tracemalloc.stop()
 
 
+@pytest.mark.slow  # ~10 s or more: out of the fast tier
 def test_driver_memory_grows_at_most_1_mb_per_100_units(tmp_path, monkeypatch):
     small, large = (_driver_kept_mb(tmp_path, monkeypatch, n) for n in (100, 600))
     assert (large - small) / 5 <= 1.0, f"{small:.2f} MB at 100 units, {large:.2f} MB at 600"

@@ -326,6 +326,7 @@ def _status(port: int, host: str) -> int:
         connection.close()
 
 
+@pytest.mark.slow  # ~10 s or more: out of the fast tier
 @pytest.mark.parametrize("manifest", ["infra/k8s/mlflow.yaml", "infra/compose/docker-compose.yaml"])
 def test_mlflow_answers_every_host_the_manifests_use(manifest, tmp_path):
     m = load()

@@ -18,10 +18,11 @@ from botocore.exceptions import ClientError
 from infra_checks_ray import _command, entrypoint_argv
 from infra_model import REPO_ROOT, load, pods
 from marepo.ace.encoder import EncoderConfig
-from orchestration.cli import main
+from orchestration.cli import build_parser, main
 from pipelines.config import load_config
 from pipelines.store.dataset_cache import CACHE_ENV
 from pipelines.store.dataset_source import list_objects
+from pipelines.store.input_checks import InputReport, check_encoder
 from pipelines.store.storage import Storage
 
 pytestmark = pytest.mark.slow  # about 2,000 objects uploaded, six preflights
@@ -137,7 +138,11 @@ def test_the_rayjob_entrypoint_finds_every_input_where_the_docs_put_it(where, up
     eval_scenes = len(PAPER.run.all_eval_scenes())
     assert f"map: {2 * len(PAPER.run.train_scenes) + eval_scenes} unit(s)" in out, out
     # The entrypoint's own arguments are what makes it work: without its encoder the preset's
-    # weights/ace_encoder_pretrained.pt (not in the image) is missing.
+    # weights/ace_encoder_pretrained.pt (not in the image) is missing. (The encoder's check alone: the
+    # scene files the preflight above read are the same, ~20 s.)
     encoder = argv.index(next(a for a in argv if a.startswith("encoder.path=")))
-    code, out = _preflight(argv[:encoder - 1] + argv[encoder + 1:], capsys)
-    assert code == 1 and "encoder.path: " in out and "ace_encoder_pretrained.pt: no such file" in out, out
+    args = build_parser().parse_args(["preflight", *(argv[:encoder - 1] + argv[encoder + 1:])[2:]])
+    report = InputReport()
+    check_encoder(load_config(args.config, args.overrides), report)
+    assert [p for p in report.problems if p.startswith("encoder.path: ")
+            and "ace_encoder_pretrained.pt: no such file" in p], report.problems
