@@ -24,6 +24,7 @@ import os
 import re
 import resource
 import sys
+import tempfile
 import threading
 import time
 import tracemalloc
@@ -33,7 +34,6 @@ from contextlib import contextmanager
 from pathlib import Path
 from urllib.parse import unquote
 
-from orchestration.runtime import release_free_memory
 from pipelines.store import storage as storage_lib
 
 # botocore operation -> request kind (the kinds of benchmarks.latency_proxy.request_kind).
@@ -107,6 +107,7 @@ class StageClock(logging.Handler):
         super().__init__(logging.INFO)
         self.events: list[tuple[str, str, float]] = []
         self.python_mb: list[dict] = []  # with tracemalloc on: the Python heap's peak of each phase
+        self.pymalloc_mb: list[dict] = []
         self._snapshot = None
 
     def emit(self, record: logging.LogRecord) -> None:
@@ -116,8 +117,10 @@ class StageClock(logging.Handler):
             self.phase_ended(f"{what} {record.args[0]}")
 
     def phase_ended(self, next_phase: str) -> None:
-        """With tracemalloc tracing: the Python heap's current and peak MB of the phase that ends here, and
-        the allocations it left behind (the largest growths since the last phase, by traceback)."""
+        """Python's small-object allocator at the end of each phase (:func:`pymalloc_mb`); with tracemalloc
+        tracing also the Python heap's current and peak MB of the phase that ends here, and the allocations
+        it left behind (the largest growths since the last phase, by traceback)."""
+        self.pymalloc_mb.append({"until": next_phase, **pymalloc_mb()})
         if not tracemalloc.is_tracing():
             return
         current, peak = tracemalloc.get_traced_memory()
@@ -134,6 +137,38 @@ class StageClock(logging.Handler):
         for name in ("orchestration.pipeline", "orchestration.executor"):
             logging.getLogger(name).addHandler(self)
         return self
+
+
+def pymalloc_mb() -> dict[str, float]:
+    """Python's small-object allocator (``sys._debugmallocstats``, which writes to fd 2): ``arenas`` its
+    arenas' MB (anonymous memory, outside ``malloc``), ``in_blocks`` what live objects use of them and
+    ``free_in_arenas`` what they hold free: arenas return to the OS only when wholly free."""
+    with tempfile.TemporaryFile(mode="w+") as tmp:
+        sys.stderr.flush()
+        saved = os.dup(2)
+        os.dup2(tmp.fileno(), 2)
+        try:
+            sys._debugmallocstats()
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        tmp.seek(0)
+        stats = {}
+        for line in tmp:
+            name, _, value = line.partition("=")
+            stats[name.strip()] = value.strip().replace(",", "")
+    arenas = next((value for name, value in stats.items() if name.endswith("bytes/arena")), "0")
+    blocks, free = stats.get("# bytes in allocated blocks", "0"), stats.get("# bytes in available blocks", "0")
+    return {name: round(int(value) / 2**20, 2) for name, value in
+            (("arenas", arenas), ("in_blocks", blocks), ("free_in_arenas", free))}
+
+
+def release_free_memory() -> None:
+    """glibc's ``malloc_trim(0)``: what the allocator keeps free goes back to the OS (nothing elsewhere)."""
+    try:
+        ctypes.CDLL(None).malloc_trim(0)
+    except AttributeError:
+        pass
 
 
 class _MallInfo2(ctypes.Structure):
@@ -246,7 +281,8 @@ def main(argv: list[str]) -> int:
         "operations": dict(counter.operations),
         "prefixes": dict(counter.prefixes.most_common()), "stages": stage_times(clock.events, t0, t1),
         "rss_by_phase": rss.by_phase(clock.events, t0), "python_heap_by_phase": clock.python_mb,
-        "rss_end_mb": end_mb, "rss_end_after_trim_mb": trimmed_mb}, indent=2))
+        "pymalloc_by_phase": clock.pymalloc_mb, "rss_end_mb": end_mb, "rss_end_after_trim_mb": trimmed_mb},
+        indent=2))
     return code
 
 
