@@ -34,6 +34,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from urllib.parse import unquote
 
+from orchestration.runtime import release_free_memory
 from pipelines.store import storage as storage_lib
 
 # botocore operation -> request kind (the kinds of benchmarks.latency_proxy.request_kind).
@@ -161,14 +162,6 @@ def pymalloc_mb() -> dict[str, float]:
     blocks, free = stats.get("# bytes in allocated blocks", "0"), stats.get("# bytes in available blocks", "0")
     return {name: round(int(value) / 2**20, 2) for name, value in
             (("arenas", arenas), ("in_blocks", blocks), ("free_in_arenas", free))}
-
-
-def release_free_memory() -> None:
-    """glibc's ``malloc_trim(0)``: what the allocator keeps free goes back to the OS (nothing elsewhere)."""
-    try:
-        ctypes.CDLL(None).malloc_trim(0)
-    except AttributeError:
-        pass
 
 
 class _MallInfo2(ctypes.Structure):

@@ -34,7 +34,7 @@ import ray
 from marepo.logs import Progress
 from orchestration.autoscaler import NodeType, autoscaler_word
 from orchestration.preflight import StageRequest, cluster_node_types, shape, slots
-from orchestration.runtime import forward_s3_env, init_ray
+from orchestration.runtime import forward_s3_env, init_ray, release_free_memory
 from orchestration.schedule_wait import ScheduleWatch
 from pipelines.stages import generate, map_stage
 from pipelines.store import faults, markers
@@ -235,8 +235,10 @@ def _run_units(stage: StageDef, task, storage, report: StageReport, pending: lis
     the units still waiting are cancelled when ``watch`` finds the wait overdue (:class:`StageUnschedulable`)."""
     queue = iter(pending)
     inflight: dict = {}
+    done = 0
     if pending:
         log.info("[%s] up to %d units in flight", stage.name, window)
+        release_free_memory()  # the planning's transient (listing, manifests, the encoder's hash)
     with Progress(f"{stage.name} units", total=total, logger=log, initial=len(report.skipped)) as bar:
         while True:
             for unit in itertools.islice(queue, window - len(inflight)):
@@ -255,6 +257,10 @@ def _run_units(stage: StageDef, task, storage, report: StageReport, pending: lis
             watch.progress()
             _record_result(report, storage, unit, ready[0], first_attempt)
             bar.update()
+            done += 1
+            if done % window == 0:  # what the driver freed meanwhile goes back to the OS
+                release_free_memory()
+    release_free_memory()
 
 
 def _record_result(report: StageReport, storage, unit: Unit, ref, first_attempt: dict[str, int]) -> None:

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 from orchestration.autoscaler import AutoscalingConfigError, NodeType, autoscaler_node_types
 from orchestration.mlflow_check import check_mlflow
-from orchestration.runtime import RayTokenMissing, init_ray
+from orchestration.runtime import RayTokenMissing, init_ray, release_free_memory
 from pipelines.config import PipelineConfig
 from pipelines.store import markers
 from pipelines.store.input_checks import InputReport, check_inputs
@@ -194,6 +194,7 @@ def preflight(cfg: PipelineConfig, stages, *, local_paths: bool = True, cluster:
     ``datasets``: the run's :class:`pipelines.store.dataset_source.RunDatasets`, whose listings the run
     that follows reuses (``marepo run`` lists each dataset once)."""
     report = PreflightReport(check_inputs(cfg, local_paths=local_paths, datasets=datasets))
+    release_free_memory()  # what the scene checks' threads read and decoded
     report.problems += report.inputs.problems
     if report.problems or not cluster:
         return report

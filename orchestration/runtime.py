@@ -8,6 +8,7 @@ local Ray (:func:`resolve_ray_address`).
 
 from __future__ import annotations
 
+import ctypes
 import logging
 import os
 import tempfile
@@ -30,6 +31,23 @@ S3_ENV_VARS = ("AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY", "AWS_SESSION_TOKEN"
 # never travel in a runtime_env (the dashboard shows it to anyone who can open it): workers of a local
 # Ray inherit them from the driver's process, cluster nodes have their own (IAM role, Secret, env).
 S3_FORWARDED_ENV_VARS = ("AWS_DEFAULT_REGION", "AWS_REGION", "AWS_ENDPOINT_URL", "AWS_ENDPOINT_URL_S3")
+
+
+def release_free_memory() -> bool:
+    """Return the C allocator's free memory to the OS (glibc's ``malloc_trim(0)``); False where the C
+    library has none (musl, macOS), which keeps nothing it frees.
+
+    glibc keeps what a thread frees in that thread's arena for the thread to reuse; the driver's threads
+    (Ray's core worker, the storage reads, the preflight's scene checks) free memory all the time, and what
+    glibc kept grew with a stage's units although the driver held nothing more (benchmarks/scale.py,
+    docs/benchmarks/scale.md). A few ms a call.
+    """
+    try:
+        trim = ctypes.CDLL(None).malloc_trim
+    except (AttributeError, OSError):
+        return False
+    trim(0)
+    return True
 
 
 class RayTokenMissing(RuntimeError):
