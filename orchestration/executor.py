@@ -17,7 +17,8 @@ driver RSS that grew with the units up to the window.
 
 Task workers are reused between tasks (``max_calls=0``, also for GPU tasks, where Ray's default is 1),
 so per-process caches in the stage functions (e.g. the encoder of ``generate``) are loaded once per
-worker.
+worker. What the driver frees while it plans and collects goes back to the OS after the planning, every
+window of results and at the stage's end (:func:`orchestration.runtime.release_free_memory`).
 """
 
 from __future__ import annotations
