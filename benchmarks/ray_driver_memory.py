@@ -91,13 +91,15 @@ def run_window(window: int, args) -> list[dict]:
 
 def _cell(row: dict) -> str:
     malloc = "n/a" if row["malloc_growth_mb"] is None else f"{row['malloc_growth_mb']:+.1f}"
-    parts = "/".join(f"{row.get(f'{name}_growth_mb', float('nan')):+.1f}" for name in ("RssAnon", "RssFile", "RssShmem"))
+    kinds = ("RssAnon", "RssFile", "RssShmem")
+    parts = "/".join(f"{row.get(f'{name}_growth_mb', float('nan')):+.1f}" for name in kinds)
     return f"{row['rss_growth_mb']:+.1f} ({parts}) / {row['python_heap_mb']:+.2f} / {malloc}"
 
 
 def table(results: dict[int, list[dict]]) -> str:
     windows = sorted(results)
-    lines = ["| tasks | " + " | ".join(f"window {w}: RSS (anon/file/shmem) / Python heap / malloc in use, MB" for w in windows) + " |",
+    header = " | ".join(f"window {w}: RSS (anon/file/shmem) / Python heap / malloc in use, MB" for w in windows)
+    lines = [f"| tasks | {header} |",
              "|---" * (len(windows) + 1) + "|"]
     for i, row in enumerate(results[windows[0]]):
         cells = [_cell(results[w][i]) for w in windows]

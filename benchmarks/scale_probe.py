@@ -222,8 +222,9 @@ class RssSampler:
         self._thread.join()
 
     def by_phase(self, events: list[tuple[str, str, float]], start: float) -> list[dict]:
-        """The highest and last resident MB of each phase (and the last sample's parts): before the first stage record (imports, config,
-        preflight), then from each record to the next (a stage's planning, its units, its manifest)."""
+        """The highest and last resident MB of each phase (and the last sample's parts): before the first
+        stage record (imports, config, preflight), then from each record to the next (a stage's planning,
+        its units, its manifest)."""
         edges = [("start", "", start)] + sorted(events, key=lambda e: e[2]) + [("end", "", float("inf"))]
         phases = []
         for (what, stage, t), (_, _, t_next) in zip(edges, edges[1:]):

@@ -7,6 +7,7 @@ API (submit, wait, get) that counts what each wait is handed; the units' markers
 from __future__ import annotations
 
 import collections
+import ctypes
 import functools
 import pathlib
 import threading
@@ -17,6 +18,7 @@ import pytest
 
 from orchestration import executor
 from orchestration.autoscaler import NodeType
+from orchestration.runtime import release_free_memory
 from pipelines.store import markers
 from pipelines.store.manifest import write_manifest
 from pipelines.store.storage import LocalStorage, Storage
@@ -151,6 +153,30 @@ def _driver_kept_mb(tmp_path, monkeypatch, n: int) -> float:
         return sum(stat.size for stat in snapshot.statistics("filename")) / 1e6
     finally:
         tracemalloc.stop()
+
+
+def _anonymous_rss_mb() -> float:
+    with open("/proc/self/status") as f:
+        return next(int(line.split()[1]) / 1024 for line in f if line.startswith("RssAnon:"))
+
+
+@pytest.mark.skipif(not hasattr(ctypes.CDLL(None), "malloc_trim"), reason="glibc only (malloc_trim)")
+def test_free_memory_the_allocator_kept_goes_back_to_the_os():
+    """50 MB freed below a block still in use stay resident (glibc trims only its heap's top by itself)
+    until :func:`release_free_memory` returns them."""
+    libc = ctypes.CDLL(None)
+    libc.malloc.restype, libc.free.argtypes = ctypes.c_void_p, [ctypes.c_void_p]
+    blocks = [libc.malloc(64 * 1024) for _ in range(800)]
+    for block in blocks:
+        ctypes.memset(block, 1, 64 * 1024)
+    for block in blocks[:-1]:
+        libc.free(block)
+    try:
+        before = _anonymous_rss_mb()
+        assert release_free_memory()
+        assert before - _anonymous_rss_mb() >= 40
+    finally:
+        libc.free(blocks[-1])
 
 
 @pytest.mark.slow  # ~10 s or more: out of the fast tier
