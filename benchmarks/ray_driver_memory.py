@@ -36,10 +36,6 @@ from benchmarks.scale import cpu_model  # noqa: E402
 from benchmarks.scale_probe import malloc_in_use_mb, rss_parts_mb  # noqa: E402
 
 
-def rss_mb() -> float:
-    return sum(rss_parts_mb().values())
-
-
 def marker_result(arg: str, unit: int, task_s: float = 0.0) -> dict:
     """A task's return value the size of a map unit's marker (8 object records), after ``task_s`` s."""
     time.sleep(task_s)
@@ -56,7 +52,7 @@ def measure(window: int, tasks: int, every: int, arg_bytes: int, task_s: float) 
     ray.get(task.remote(arg, -1))
     gc.collect()
     tracemalloc.start()
-    rss0, parts0, malloc0 = rss_mb(), rss_parts_mb(), malloc_in_use_mb()
+    parts0, malloc0 = rss_parts_mb(), malloc_in_use_mb()
     rows, queue, inflight, done = [], iter(range(tasks)), {}, 0
     while True:
         for unit in itertools.islice(queue, window - len(inflight)):
@@ -69,11 +65,11 @@ def measure(window: int, tasks: int, every: int, arg_bytes: int, task_s: float) 
         done += 1
         if done % every == 0 or done == tasks:
             gc.collect()
-            malloc = malloc_in_use_mb()
-            rows.append({"tasks": done, "rss_growth_mb": round(rss_mb() - rss0, 2),
+            malloc, parts = malloc_in_use_mb(), rss_parts_mb()
+            rows.append({"tasks": done, "rss_growth_mb": round(sum(parts.values()) - sum(parts0.values()), 2),
                          "python_heap_mb": round(tracemalloc.get_traced_memory()[0] / 2**20, 3),
                          "malloc_growth_mb": None if malloc is None else round(malloc - malloc0, 2),
-                         **{f"{name}_growth_mb": round(mb - parts0[name], 2) for name, mb in rss_parts_mb().items()}})
+                         **{f"{name}_growth_mb": round(mb - parts0[name], 2) for name, mb in parts.items()}})
     ray.shutdown()
     return rows
 

@@ -35,7 +35,7 @@ S3_FORWARDED_ENV_VARS = ("AWS_DEFAULT_REGION", "AWS_REGION", "AWS_ENDPOINT_URL",
 
 def release_free_memory() -> bool:
     """Return the C allocator's free memory to the OS (glibc's ``malloc_trim(0)``); False where the C
-    library has none (musl, macOS), which keeps nothing it frees.
+    library has no ``malloc_trim`` (musl, macOS).
 
     glibc keeps what a thread frees in that thread's arena for the thread to reuse; the driver's threads
     (Ray's core worker, the storage reads, the preflight's scene checks) free memory all the time, and what

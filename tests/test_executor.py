@@ -16,6 +16,7 @@ from types import SimpleNamespace
 
 import pytest
 
+from benchmarks.scale_probe import rss_parts_mb
 from orchestration import executor
 from orchestration.autoscaler import NodeType
 from orchestration.runtime import release_free_memory
@@ -155,11 +156,6 @@ def _driver_kept_mb(tmp_path, monkeypatch, n: int) -> float:
         tracemalloc.stop()
 
 
-def _anonymous_rss_mb() -> float:
-    with open("/proc/self/status") as f:
-        return next(int(line.split()[1]) / 1024 for line in f if line.startswith("RssAnon:"))
-
-
 @pytest.mark.skipif(not hasattr(ctypes.CDLL(None), "malloc_trim"), reason="glibc only (malloc_trim)")
 def test_free_memory_the_allocator_kept_goes_back_to_the_os():
     """50 MB freed below a block still in use stay resident (glibc trims only its heap's top by itself)
@@ -172,9 +168,9 @@ def test_free_memory_the_allocator_kept_goes_back_to_the_os():
     for block in blocks[:-1]:
         libc.free(block)
     try:
-        before = _anonymous_rss_mb()
+        before = rss_parts_mb()["RssAnon"]
         assert release_free_memory()
-        assert before - _anonymous_rss_mb() >= 40
+        assert before - rss_parts_mb()["RssAnon"] >= 40
     finally:
         libc.free(blocks[-1])
 
