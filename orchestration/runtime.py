@@ -9,6 +9,7 @@ local Ray (:func:`resolve_ray_address`).
 from __future__ import annotations
 
 import ctypes
+import gc
 import logging
 import os
 import tempfile
@@ -34,20 +35,34 @@ S3_FORWARDED_ENV_VARS = ("AWS_DEFAULT_REGION", "AWS_REGION", "AWS_ENDPOINT_URL",
 
 
 def release_free_memory() -> bool:
-    """Return the C allocator's free memory to the OS (glibc's ``malloc_trim(0)``); False where the C
-    library has no ``malloc_trim`` (musl, macOS).
+    """Free the driver's unreachable cycles (a full ``gc.collect()``) and return the C allocator's free
+    memory to the OS (glibc's ``malloc_trim(0)``); False where the C library has no ``malloc_trim``
+    (musl, macOS: the collection is still done).
 
-    glibc keeps what a thread frees in that thread's arena for the thread to reuse; the driver's threads
-    (Ray's core worker, the storage reads, the preflight's scene checks) free memory all the time, and what
-    glibc kept grew with a stage's units although the driver held nothing more (benchmarks/scale.py,
-    docs/benchmarks/scale.md). A few ms a call.
+    Both grew with a stage's units although the driver held nothing more (benchmarks/scale.py,
+    docs/benchmarks/scale.md): every ``download_file`` of boto3 (the preflight's scene checks fetch each
+    scene's files) leaves ~5 KB of reference cycles (its transfer futures and their threads' locks) that
+    Python's automatic full collection reaches only after a quarter as many objects as the ~420 k the
+    imports made have survived; and glibc keeps what a thread frees in that thread's arena for the thread
+    to reuse (Ray's core worker, the storage reads, the scene checks' threads). A few ms after
+    :func:`freeze_startup_objects`, ~0.5 s without.
     """
+    gc.collect()
     try:
         trim = ctypes.CDLL(None).malloc_trim
     except (AttributeError, OSError):
         return False
     trim(0)
     return True
+
+
+def freeze_startup_objects() -> None:
+    """Move every object alive now into the collector's permanent generation (``gc.freeze()``), after one
+    collection. Called by ``marepo run`` once Ray, MLflow and torch are imported: their ~420 k objects
+    live as long as the process, and leaving them out of every later collection makes a full one take
+    ~40 ms instead of ~0.5 s, so that the collector also runs by itself while the driver works."""
+    gc.collect()
+    gc.freeze()
 
 
 class RayTokenMissing(RuntimeError):

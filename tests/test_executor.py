@@ -9,9 +9,11 @@ from __future__ import annotations
 import collections
 import ctypes
 import functools
+import gc
 import pathlib
 import threading
 import tracemalloc
+import weakref
 from types import SimpleNamespace
 
 import pytest
@@ -173,6 +175,27 @@ def test_free_memory_the_allocator_kept_goes_back_to_the_os():
         assert before - rss_parts_mb()["RssAnon"] >= 40
     finally:
         libc.free(blocks[-1])
+
+
+def test_release_free_memory_frees_unreachable_cycles():
+    """Reference cycles nobody reaches (what each boto3 ``download_file`` leaves) are freed by
+    :func:`release_free_memory`, not left for an automatic collection that a large heap defers."""
+    class Node:
+        pass
+
+    enabled = gc.isenabled()
+    gc.disable()  # no automatic collection in between: only the call under test may free the cycle
+    try:
+        node = Node()
+        node.self = node
+        alive = weakref.ref(node)
+        del node
+        assert alive() is not None
+        release_free_memory()
+        assert alive() is None
+    finally:
+        if enabled:
+            gc.enable()
 
 
 @pytest.mark.slow  # ~10 s or more: out of the fast tier

@@ -57,9 +57,11 @@ def check_first(cfg, stages, more_problems: list[str] = (), **kwargs) -> None:
 def _run(args) -> int:
     # Imported when the command runs, not for --help: the pipeline loads Ray, MLflow and torch.
     from orchestration.pipeline import run_pipeline
+    from orchestration.runtime import freeze_startup_objects
     from pipelines.config import load_config
     from pipelines.store.dataset_source import RunDatasets
     from pipelines.store.driver_lease import RunLocked
+    freeze_startup_objects()  # the imports' objects out of every collection the driver makes
     cfg = load_config(args.config, args.overrides)
     apply_service_args(cfg, args)
     stages = parse_stages(args.stages)
