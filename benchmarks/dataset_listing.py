@@ -6,9 +6,10 @@ process (a ``before-send`` hook builds each page's XML, 1,000 keys like S3's, fr
 token), so botocore parses real responses and :func:`pipelines.store.dataset_source.list_objects` runs
 unchanged. The layout is ``--scenes`` scenes of ``train/sNNNNN/{poses.txt, intrinsics.txt,
 seq0|seq1/frame_NNNNN.jpg}`` with ``--frames`` frames per scan (460 x 1,099: 1.01 M objects). Measured
-per step: wall and CPU seconds and how far the peak RSS rose (``--traced``: Python's traced peak), plus the LIST pages
-and the LIST requests per unit of a run (map + generate units) once (this code: one listing per ``marepo
-run``) and as a run that lists in preflight, map, generate, finetune and evaluate would pay.
+per step: wall and CPU seconds and how far the peak RSS rose (``--traced``: Python's traced peak); the bytes
+the listing holds for the run; and the LIST requests per unit of a run (map + generate units) once (this
+code: one listing per ``marepo run``) and as a run that lists in preflight, map, generate, finetune and
+evaluate would pay.
 
     .venv/bin/python benchmarks/dataset_listing.py [--scenes 460 --frames 1099]
 
@@ -142,6 +143,7 @@ def run(scenes: int, frames: int, traced: bool) -> dict:
     out = {"scenes": scenes, "frames_per_scan": frames, "objects": layout.total}
     listing, out["list"] = measured(lambda: dataset_source.list_objects(storage), traced)
     out["list"]["pages"] = server.pages
+    out["list"]["held_mb"] = listing.nbytes() / 1e6  # what the driver keeps for the run
     assert len(listing) == layout.total, (len(listing), layout.total)
     source = RunDatasets(cfg.run)
     source.main.__dict__["listing"] = listing
@@ -175,6 +177,8 @@ def main() -> None:
         r = result[key]
         print(f"{name:<34}{r['wall_s']:>8.2f}{r['cpu_s']:>8.2f}{r['peak_mb']:>9.0f}")
     per = result["list_requests_per_unit"]
+    print(f"the listing held for the run: {result['list']['held_mb']:.0f} MB "
+          f"({result['list']['held_mb'] * 1e6 / result['objects']:.0f} bytes per object)")
     print(f"LIST requests per unit of a run: {per['now']:.2f} (one listing per run), "
           f"{per['before']:.2f} with {LISTINGS_PER_RUN_BEFORE} listings per run")
     print(f"load average before/after: {result['load_before']} / {result['load_after']}")

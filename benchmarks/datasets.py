@@ -37,7 +37,7 @@ from orchestration.services import SeaweedS3Server  # noqa: E402
 from pipeline_helpers import TINY  # noqa: E402
 from pipelines.stages import map_stage  # noqa: E402
 from pipelines.config import load_config  # noqa: E402
-from pipelines.store.dataset_cache import ObjectInfo  # noqa: E402
+from pipelines.store.listing import Listing, ObjectInfo  # noqa: E402
 from pipelines.store.dataset_source import RunDatasets  # noqa: E402
 from pipelines.stages.dataset_upload import upload_dataset  # noqa: E402
 from pipelines.store.storage import Storage  # noqa: E402
@@ -80,7 +80,7 @@ def planner_timing(scenes: int, frames: int, repeats: int) -> dict:
     runs = []
     for _ in range(repeats):
         source = RunDatasets(cfg.run)  # a new source each repeat: discovery is cached per source
-        source.main.__dict__["listing"] = listing  # the listing an S3 LIST would return, without the server
+        source.main.__dict__["listing"] = Listing.of(listing)  # the listing an S3 LIST would return, without the server
         t0 = time.perf_counter()
         train, evals = resolve_scenes(cfg.run, source)
         t_discover = time.perf_counter() - t0

@@ -18,7 +18,8 @@ driver RSS that grew with the units up to the window.
 Task workers are reused between tasks (``max_calls=0``, also for GPU tasks, where Ray's default is 1),
 so per-process caches in the stage functions (e.g. the encoder of ``generate``) are loaded once per
 worker. What the driver frees while it plans and collects goes back to the OS after the planning, every
-window of results and at the stage's end (:func:`orchestration.runtime.release_free_memory`).
+window of results and at the stage's end, its unreachable cycles freed first after the planning and at
+the end (:func:`orchestration.runtime.release_free_memory`).
 """
 
 from __future__ import annotations
@@ -259,8 +260,8 @@ def _run_units(stage: StageDef, task, storage, report: StageReport, pending: lis
             _record_result(report, storage, unit, ready[0], first_attempt)
             bar.update()
             done += 1
-            if done % window == 0:  # what the driver freed meanwhile goes back to the OS
-                release_free_memory()
+            if done % window == 0:  # what the driver freed meanwhile goes back to the OS (the collector
+                release_free_memory(collect_garbage=False)  # runs by itself: freeze_startup_objects)
     release_free_memory()
 
 

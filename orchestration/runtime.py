@@ -34,20 +34,21 @@ S3_ENV_VARS = ("AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY", "AWS_SESSION_TOKEN"
 S3_FORWARDED_ENV_VARS = ("AWS_DEFAULT_REGION", "AWS_REGION", "AWS_ENDPOINT_URL", "AWS_ENDPOINT_URL_S3")
 
 
-def release_free_memory() -> bool:
-    """Free the driver's unreachable cycles (a full ``gc.collect()``) and return the C allocator's free
-    memory to the OS (glibc's ``malloc_trim(0)``); False where the C library has no ``malloc_trim``
-    (musl, macOS: the collection is still done).
+def release_free_memory(collect_garbage: bool = True) -> bool:
+    """Free the driver's unreachable cycles (a full ``gc.collect()``, unless ``collect_garbage`` is False)
+    and return the C allocator's free memory to the OS (glibc's ``malloc_trim(0)``); False where the C
+    library has no ``malloc_trim`` (musl, macOS: the collection is still done).
 
     Both grew with a stage's units although the driver held nothing more (benchmarks/scale.py,
     docs/benchmarks/scale.md): every ``download_file`` of boto3 (the preflight's scene checks fetch each
     scene's files) leaves ~5 KB of reference cycles (its transfer futures and their threads' locks) that
     Python's automatic full collection reaches only after a quarter as many objects as the ~420 k the
     imports made have survived; and glibc keeps what a thread frees in that thread's arena for the thread
-    to reuse (Ray's core worker, the storage reads, the scene checks' threads). A few ms after
-    :func:`freeze_startup_objects`, ~0.5 s without.
+    to reuse (Ray's core worker, the storage reads, the scene checks' threads). The collection takes ~40
+    ms after :func:`freeze_startup_objects`, ~0.5 s without; the trim a few ms.
     """
-    gc.collect()
+    if collect_garbage:
+        gc.collect()
     try:
         trim = ctypes.CDLL(None).malloc_trim
     except (AttributeError, OSError):
@@ -59,8 +60,9 @@ def release_free_memory() -> bool:
 def freeze_startup_objects() -> None:
     """Move every object alive now into the collector's permanent generation (``gc.freeze()``), after one
     collection. Called by ``marepo run`` once Ray, MLflow and torch are imported: their ~420 k objects
-    live as long as the process, and leaving them out of every later collection makes a full one take
-    ~40 ms instead of ~0.5 s, so that the collector also runs by itself while the driver works."""
+    live as long as the process. Left out of every later collection, they make a full one take ~40 ms
+    instead of ~0.5 s, and no longer count in the growth by a quarter of the long-lived objects that
+    Python waits for before it collects in full by itself: the driver's own cycles are freed as it goes."""
     gc.collect()
     gc.freeze()
 

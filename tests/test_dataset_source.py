@@ -23,6 +23,7 @@ from pipelines.config import PipelineConfig, config_from_dict
 from pipelines.stages import map_stage
 from pipelines.store import dataset_source
 from pipelines.store.dataset_source import RunDatasets, open_scene
+from pipelines.store.listing import Listing, ObjectInfo
 from pipelines.stages.dataset_upload import upload_dataset
 from pipelines.store.storage import Storage
 from pipelines.store.units import resolve_scenes
@@ -113,16 +114,15 @@ def test_the_planner_works_from_a_listing_alone(tmp_path):
     cfg = PipelineConfig()
     cfg.run.dataset, cfg.run.split = str(tmp_path / "nowhere"), "train"
     source = RunDatasets(cfg.run)
-    listing = {f"train/{n}": dataset_source.ObjectInfo(100, "v1")
-               for s in ("s00000", "s00001") for n in mapfree_names(s)}
-    source.main.__dict__["listing"] = listing
+    listing = {f"train/{n}": ObjectInfo(100, "v1") for s in ("s00000", "s00001") for n in mapfree_names(s)}
+    source.main.__dict__["listing"] = Listing.of(listing)
     train, evals = resolve_scenes(cfg.run, source)
     units = map_stage.plan(cfg, train, evals, "encoder-sha", source)
     assert [u.key for u in units] == ["map/s00000.orig", "map/s00000.flip", "map/s00001.orig", "map/s00001.flip"]
     assert units[0].payload["scene_prefix"] == "train/s00000"
     # A changed query-scan image changes the flip head's inputs only; poses.txt changes both.
     changed = RunDatasets(cfg.run)
-    changed.main.__dict__["listing"] = {**listing, "train/s00000/seq1/frame_00000.jpg": dataset_source.ObjectInfo(101, "v2")}
+    changed.main.__dict__["listing"] = Listing.of({**listing, "train/s00000/seq1/frame_00000.jpg": ObjectInfo(101, "v2")})
     again = {u.key: u.fingerprint.parts["inputs"] for u in map_stage.plan(cfg, train, evals, "encoder-sha", changed)}
     before = {u.key: u.fingerprint.parts["inputs"] for u in units}
     assert [k for k in before if before[k] != again[k]] == ["map/s00000.flip"]
@@ -134,8 +134,8 @@ def test_a_run_saves_its_listing_and_the_next_names_the_scenes_that_changed(tmp_
     cfg = PipelineConfig()
     cfg.run.dataset, cfg.run.split = str(tmp_path / "nowhere"), "train"
     run = Storage.from_uri(tmp_path / "run")
-    listing = {f"train/{n}": dataset_source.ObjectInfo(100, "v1")
-               for s in ("s00000", "s00001", "s00002") for n in mapfree_names(s)}
+    listing = Listing.of({f"train/{n}": ObjectInfo(100, "v1")
+                          for s in ("s00000", "s00001", "s00002") for n in mapfree_names(s)})
     first = RunDatasets(cfg.run)
     first.main.__dict__["listing"] = listing
     assert first.save(run) == []  # nothing saved before: nothing to compare
@@ -145,13 +145,13 @@ def test_a_run_saves_its_listing_and_the_next_names_the_scenes_that_changed(tmp_
     assert RunDatasets(cfg.run).main.__dict__.get("listing") is None  # a new one lists again, lazily
 
     same = RunDatasets(cfg.run)
-    same.main.__dict__["listing"] = dict(reversed(listing.items()))  # order does not matter
+    same.main.__dict__["listing"] = Listing.of(dict(reversed(list(listing.items()))))  # order does not matter
     assert same.save(run) == []
     changed = {k: v for k, v in listing.items() if not k.startswith("train/s00002/")}
-    changed["train/s00000/seq0/frame_00001.jpg"] = dataset_source.ObjectInfo(100, "v2")  # rewritten
-    changed.update({f"train/{n}": dataset_source.ObjectInfo(1, "v1") for n in mapfree_names("s00003")})
+    changed["train/s00000/seq0/frame_00001.jpg"] = ObjectInfo(100, "v2")  # rewritten
+    changed.update({f"train/{n}": ObjectInfo(1, "v1") for n in mapfree_names("s00003")})
     later = RunDatasets(cfg.run)
-    later.main.__dict__["listing"] = changed
+    later.main.__dict__["listing"] = Listing.of(changed)
     [line] = later.save(run)
     assert line.startswith(f"run.dataset: changed since the last run's listing (fingerprint "
                            f"{dataset_source.listing_fingerprint(listing)[:12]} -> ")
@@ -248,8 +248,8 @@ def test_a_missing_object_names_the_scene_and_the_key(world, s3_dataset, tmp_pat
     assert str(tmp_path) not in str(exc.value)  # the object on storage, not its cached copy
     # Listed, then gone before the download (deleted meanwhile): the scene and the key are named.
     real = dataset_source.list_objects
-    monkeypatch.setattr(dataset_source, "list_objects", lambda st, prefix="": {
-        **real(st, prefix), "s00000/seq0/frame_00099.jpg": dataset_source.ObjectInfo(10, "gone")})
+    monkeypatch.setattr(dataset_source, "list_objects", lambda st, prefix="": Listing.of({
+        **real(st, prefix), "s00000/seq0/frame_00099.jpg": ObjectInfo(10, "gone")}))
     with pytest.raises(DatasetError, match=rf"{s3_dataset}/s00000/seq0/frame_00099\.jpg: scene s00000: "
                                            r"object s00000/seq0/frame_00099\.jpg was listed but is missing"):
         with open_scene(payload_of(s3_dataset, tmp_path / "cache2")):
@@ -336,7 +336,8 @@ def test_marepo_run_lists_the_dataset_once_and_a_changed_scene_has_its_units_red
     real = dataset_source.list_objects
 
     def counted(storage, prefix=""):
-        listed.append(prefix)
+        if storage.uri == Storage.from_uri(world).uri:  # not the run folder's listings (of its markers)
+            listed.append(prefix)
         return real(storage, prefix)
 
     monkeypatch.setattr(dataset_source, "list_objects", counted)

@@ -21,6 +21,7 @@ from orchestration.cli import main
 from orchestration.run_status import pipeline_status
 from pipelines.store import dataset_source, markers
 from pipelines.store.dataset_source import RunDatasets
+from pipelines.store.listing import Listing, ObjectInfo
 from pipelines.config import load_config
 from pipelines.store.driver_lease import LEASE_KEY
 from pipelines.store.status import format_status
@@ -93,8 +94,8 @@ def test_status_plans_from_the_listing_saved_with_the_run_and_never_lists_the_da
     cfg, storage, _ = _setup(tmp_path)
     datasets = RunDatasets(cfg.run)
     names = ["poses.txt", "intrinsics.txt", "seq0/frame_00000.jpg", "seq1/frame_00000.jpg"]  # Map-free scenes
-    datasets.main.__dict__["listing"] = {f"{s}/{n}": dataset_source.ObjectInfo(1, "v")
-                                         for s in ("s00000", "s00001") for n in names}
+    datasets.main.__dict__["listing"] = Listing.of({f"{s}/{n}": ObjectInfo(1, "v")
+                                                    for s in ("s00000", "s00001") for n in names})
     datasets.save(storage)
 
     def refused(*args, **kwargs):

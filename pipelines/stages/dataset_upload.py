@@ -17,7 +17,7 @@ from pathlib import Path
 
 from boto3.s3.transfer import TransferConfig
 
-from pipelines.store.dataset_cache import ObjectInfo
+from pipelines.store.listing import ObjectInfo
 from pipelines.store.dataset_source import list_objects
 from pipelines.store.input_files import SHA_METADATA, file_digests
 from pipelines.store.storage import LocalStorage, S3Storage, Storage

@@ -34,6 +34,8 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
+from pipelines.store.listing import ObjectInfo
+
 log = logging.getLogger(__name__)
 
 CACHE_ENV = "MAREPO_DATASET_CACHE"
@@ -45,14 +47,6 @@ Download = Callable[[str, Path], None]
 
 def default_root(configured: str = "") -> Path:
     return Path(configured or os.environ.get(CACHE_ENV) or Path.home() / ".cache" / "marepo" / "datasets")
-
-
-@dataclass(frozen=True, slots=True)
-class ObjectInfo:
-    """One object of a listing: its size and version (S3: the ETag; local: the mtime in ns)."""
-
-    size: int
-    version: str
 
 
 class MissingObject(FileNotFoundError):

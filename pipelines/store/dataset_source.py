@@ -20,6 +20,7 @@ import hashlib
 import json
 import logging
 import os
+from collections.abc import Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -30,33 +31,38 @@ from botocore.exceptions import ClientError
 from marepo.datasets import DatasetError, Problem, read_scene
 from marepo.datasets import discovery
 from marepo.image import orient_scene
-from pipelines.store.dataset_cache import MissingObject, ObjectInfo, SceneCache, default_root
+from pipelines.store.dataset_cache import MissingObject, SceneCache, default_root
+from pipelines.store.listing import Listing, ObjectInfo
 from pipelines.store.storage import TMP_PREFIX, LocalStorage, S3Storage, Storage, _error_code
 from pipelines.store.units import digest
 
 log = logging.getLogger(__name__)
 
-def list_objects(storage: Storage, prefix: str = "") -> dict[str, ObjectInfo]:
+def list_objects(storage: Storage, prefix: str = "") -> Listing:
     """Every object under the string ``prefix`` of ``storage`` with its size and version, by key."""
     if isinstance(storage, S3Storage):
         return _list_s3(storage, prefix)
     return _list_local(storage, prefix)
 
 
-def _list_s3(storage: S3Storage, prefix: str) -> dict[str, ObjectInfo]:
+def _list_s3(storage: S3Storage, prefix: str) -> Listing:
     root = f"{storage.prefix}/" if storage.prefix else ""
-    out = {}
+    pages = []  # each page's objects in columns at once: no Python object per listed object outlives its page
     for page in storage.client.get_paginator("list_objects_v2").paginate(Bucket=storage.bucket, Prefix=root + prefix):
+        keys, sizes, versions = [], [], []
         for item in page.get("Contents", []):
             key = item["Key"][len(root):]
             if key and not key.endswith("/") and TMP_PREFIX not in key:
-                out[key] = ObjectInfo(int(item["Size"]), item["ETag"].strip('"'))
-    return out
+                keys.append(key)
+                sizes.append(int(item["Size"]))
+                versions.append(item["ETag"].strip('"'))
+        pages.append(Listing.from_columns(keys, sizes, versions))
+    return Listing.concat(pages)
 
 
-def _list_local(storage: LocalStorage, prefix: str) -> dict[str, ObjectInfo]:
+def _list_local(storage: LocalStorage, prefix: str) -> Listing:
     folder = storage.root / prefix.rsplit("/", 1)[0] if "/" in prefix else storage.root
-    out = {}
+    keys, sizes, versions = [], [], []
     for dirpath, dirnames, filenames in os.walk(folder):
         dirnames[:] = [d for d in dirnames if not d.startswith(".")]
         for name in filenames:
@@ -64,15 +70,17 @@ def _list_local(storage: LocalStorage, prefix: str) -> dict[str, ObjectInfo]:
             key = path.relative_to(storage.root).as_posix()
             if key.startswith(prefix) and TMP_PREFIX not in key:
                 st = path.stat()
-                out[key] = ObjectInfo(st.st_size, str(st.st_mtime_ns))
-    return out
+                keys.append(key)
+                sizes.append(st.st_size)
+                versions.append(str(st.st_mtime_ns))
+    return Listing.from_columns(keys, sizes, versions)
 
 
-def scene_objects(listing: dict[str, ObjectInfo], prefix: str) -> dict[str, ObjectInfo]:
+def scene_objects(listing: Listing, prefix: str) -> dict[str, ObjectInfo]:
     """The files of the scene at ``prefix`` (names relative to it) that its readers use."""
     start = f"{prefix}/"
-    return {key[len(start):]: info for key, info in listing.items()
-            if key.startswith(start) and not discovery.is_ignored(key[len(start):])}
+    return {key[len(start):]: info for key, info in listing.under(start).items()
+            if not discovery.is_ignored(key[len(start):])}
 
 
 # The run folder's copy of the listing its last `marepo run` took (gzip JSON, one column per field), and
@@ -82,11 +90,10 @@ SCENES_KEY = "_dataset/scenes.json"
 LISTING_FORMAT = 1
 
 
-def listing_fingerprint(listing: dict[str, ObjectInfo]) -> str:
+def listing_fingerprint(listing: Listing) -> str:
     """sha256 over the sorted (key, size, version) of every listed object: equal iff nothing changed."""
     h = hashlib.sha256()
-    for key in sorted(listing):
-        info = listing[key]
+    for key, info in listing.items():  # in key order
         h.update(f"{key}\0{info.size}\0{info.version}\n".encode())
     return h.hexdigest()
 
@@ -94,18 +101,18 @@ def listing_fingerprint(listing: dict[str, ObjectInfo]) -> str:
 class DatasetSource:
     """A dataset root and its listing (taken once, when first needed, unless ``listing`` is given)."""
 
-    def __init__(self, uri: str, layout: str, split: str = "", listing: dict[str, ObjectInfo] | None = None):
+    def __init__(self, uri: str, layout: str, split: str = "", listing: Mapping[str, ObjectInfo] | None = None):
         self.layout, self.split = layout, split
         self.storage = Storage.from_uri(str(uri))
         # The storage's own URI: a relative folder made absolute here, on the driver, for the units that
         # read it in workers whose working directory is another.
         self.uri = self.storage.uri
         if listing is not None:
-            self.__dict__["listing"] = listing  # the cached_property below, already taken
+            self.__dict__["listing"] = Listing.of(listing)  # the cached_property below, already taken
         self._take_listing = lambda: list_objects(self.storage)  # RunDatasets.saved reads the saved one
 
     @cached_property
-    def listing(self) -> dict[str, ObjectInfo]:
+    def listing(self) -> Listing:
         return self._take_listing()
 
     @cached_property
@@ -125,30 +132,19 @@ class DatasetSource:
     def scene_prefix(self, scene_id: str) -> str:
         return self.found.scenes[scene_id]
 
-    @cached_property
-    def _files_by_scene(self) -> dict[str, dict[str, ObjectInfo]]:
-        """Scene prefix -> its files (:func:`scene_objects`), grouped in one pass over the listing."""
-        out: dict[str, dict[str, ObjectInfo]] = {prefix: {} for prefix in self.found.scenes.values()}
-        for key, info in self.listing.items():
-            parts = key.split("/")
-            for depth in (1, 2):  # scene prefixes are <scene> or <split>/<scene>
-                files = out.get("/".join(parts[:depth]))
-                if files is not None and len(parts) > depth:
-                    name = "/".join(parts[depth:])
-                    if not discovery.is_ignored(name):
-                        files[name] = info
-                    break
-        return out
+    def objects_of(self, scene_id: str) -> dict[str, ObjectInfo]:
+        """The scene's files its readers use (names relative to the scene), from the listing."""
+        return scene_objects(self.listing, self.scene_prefix(scene_id))
 
     def scene_files(self, scene_id: str) -> list[str]:
         """The names (relative to the scene) of the scene's files its readers use, from the listing."""
-        return list(self._files_by_scene[self.scene_prefix(scene_id)])
+        return list(self.objects_of(scene_id))
 
     def scan_digest(self, scene_id: str, *scan_indices: int) -> str:
         """Hash of the listed files (name, size, version) the scans ``scan_indices`` are read from: a
         unit's "inputs" fingerprint, from the listing alone. Copying a dataset elsewhere (new mtimes,
         another store) therefore counts as a change; use ``--force`` after a deliberate move."""
-        objects = self._files_by_scene[self.scene_prefix(scene_id)]
+        objects = self.objects_of(scene_id)
         names = sorted({n for i in scan_indices for n in discovery.scan_names(self.found.layout, objects, i)})
         return digest([[n, objects[n].size, objects[n].version] for n in names])
 
@@ -185,10 +181,8 @@ class RunDatasets:
             before = None
         saved = {"format": LISTING_FORMAT, "datasets": {}}
         for setting, source in self.sources().items():
-            keys = sorted(source.listing)
-            saved["datasets"][setting] = {
-                "uri": source.uri, "fingerprint": source.fingerprint, "objects": len(keys), "keys": keys,
-                "sizes": [source.listing[k].size for k in keys], "versions": [source.listing[k].version for k in keys]}
+            saved["datasets"][setting] = {"uri": source.uri, "fingerprint": source.fingerprint,
+                                          "objects": len(source.listing), **source.listing.columns()}
         run_storage.write_bytes(LISTING_KEY, gzip.compress(json.dumps(saved).encode(), compresslevel=6, mtime=0))
         run_storage.write_json(SCENES_KEY, {"format": LISTING_FORMAT, "datasets": {
             setting: {"uri": s.uri, "fingerprint": s.fingerprint, **_discovered(s)} for setting, s in self.sources().items()}})
@@ -246,7 +240,7 @@ def read_saved_listing(run_storage: Storage) -> dict[str, dict] | None:
         if saved.get("format") != LISTING_FORMAT:
             raise ValueError(f"format {saved.get('format')!r}, expected {LISTING_FORMAT}")
         return {setting: {"uri": e["uri"], "fingerprint": e["fingerprint"],
-                          "listing": {k: ObjectInfo(int(n), v) for k, n, v in zip(e["keys"], e["sizes"], e["versions"])}}
+                          "listing": Listing.from_columns(e["keys"], map(int, e["sizes"]), e["versions"])}
                 for setting, e in saved["datasets"].items()}
     except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
         raise ValueError(f"{run_storage.uri_of(LISTING_KEY)}: unreadable saved dataset listing ({exc}); "
@@ -273,14 +267,14 @@ class SceneChanges:
 
 def scene_changes(old: DatasetSource, new: DatasetSource) -> SceneChanges:
     """Which scenes (by id) have other listed files in ``new`` than in ``old``."""
-    def by_scene(source: DatasetSource) -> dict[str, dict[str, ObjectInfo]]:
+    def scenes(source: DatasetSource) -> set[str]:
         try:
-            return {scene: source._files_by_scene[prefix] for scene, prefix in source.found.scenes.items()}
+            return set(source.found.scenes)
         except DatasetError:  # a listing that discovery refuses holds no scene
-            return {}
-    before, after = by_scene(old), by_scene(new)
-    return SceneChanges(changed=sorted(s for s in after.keys() & before.keys() if after[s] != before[s]),
-                        added=sorted(after.keys() - before.keys()), removed=sorted(before.keys() - after.keys()))
+            return set()
+    before, after = scenes(old), scenes(new)
+    return SceneChanges(changed=sorted(s for s in after & before if new.objects_of(s) != old.objects_of(s)),
+                        added=sorted(after - before), removed=sorted(before - after))
 
 
 def listing_changes(before: dict[str, dict] | None, now: RunDatasets) -> list[str]:

@@ -14,7 +14,8 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from pipelines.store.dataset_cache import ObjectInfo, SceneCache, default_root
+from pipelines.store.dataset_cache import SceneCache, default_root
+from pipelines.store.listing import ObjectInfo
 from pipelines.store.storage import S3Storage, Storage, _error_code, describe_error, file_blocks
 
 SHA_METADATA = "sha256"  # object metadata written by `marepo datasets upload`
