@@ -20,6 +20,7 @@ from __future__ import annotations
 import ctypes
 import json
 import logging
+import math
 import os
 import re
 import resource
@@ -28,6 +29,7 @@ import tempfile
 import threading
 import time
 import tracemalloc
+from array import array
 from collections import Counter
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -182,6 +184,9 @@ def malloc_in_use_mb() -> float | None:
     return (info.uordblks + info.hblkhd) / 2**20
 
 
+PARTS = ("RssAnon", "RssFile", "RssShmem")
+
+
 def rss_parts_mb() -> dict[str, float]:
     """The resident set by kind (``/proc/self/status``): ``RssAnon`` (heap, arenas, stacks), ``RssFile``
     (code and mapped files) and ``RssShmem`` (shared memory, e.g. Ray's object store)."""
@@ -189,28 +194,33 @@ def rss_parts_mb() -> dict[str, float]:
     with open("/proc/self/status") as f:
         for line in f:
             name, _, value = line.partition(":")
-            if name in ("RssAnon", "RssFile", "RssShmem"):
+            if name in PARTS:
                 parts[name] = int(value.split()[0]) / 1024
     return parts
 
 
 class RssSampler:
-    """The process's resident set every ``period_s`` on a daemon thread: ``samples`` is a list of
-    ``(t, MB, parts)`` (parts: :func:`rss_parts_mb` and ``malloc`` = :func:`malloc_in_use_mb`);
-    ``by_phase`` splits them at the :class:`StageClock` records."""
+    """The process's resident set every ``period_s`` on a daemon thread, by kind (:func:`rss_parts_mb`)
+    and ``malloc`` (:func:`malloc_in_use_mb`, NaN without it); ``by_phase`` splits them at the
+    :class:`StageClock` records. Samples are kept in float arrays (48 bytes a sample): the probe's own
+    memory must not grow with the run's length the way the measured driver's might."""
+
+    COLUMNS = ("t", "rss", *PARTS, "malloc")
 
     def __init__(self, period_s: float = 0.25):
         self.period_s = period_s
-        self.samples: list[tuple[float, float, dict]] = []
+        self.samples = {name: array("d") for name in self.COLUMNS}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="rss-sampler", daemon=True)
 
     def _run(self) -> None:
         while not self._stop.is_set():
             parts = rss_parts_mb()
-            parts["malloc"] = malloc_in_use_mb()
-            rss = parts.get("RssAnon", 0) + parts.get("RssFile", 0) + parts.get("RssShmem", 0)
-            self.samples.append((time.monotonic(), rss, parts))
+            malloc = malloc_in_use_mb()
+            row = {"t": time.monotonic(), "rss": sum(parts.get(name, 0.0) for name in PARTS), **parts,
+                   "malloc": math.nan if malloc is None else malloc}
+            for name in self.COLUMNS:
+                self.samples[name].append(row.get(name, math.nan))
             self._stop.wait(self.period_s)
 
     def __enter__(self) -> RssSampler:
@@ -226,13 +236,15 @@ class RssSampler:
         stage record (imports, config, preflight), then from each record to the next (a stage's planning,
         its units, its manifest)."""
         edges = [("start", "", start)] + sorted(events, key=lambda e: e[2]) + [("end", "", float("inf"))]
+        times, rss = self.samples["t"], self.samples["rss"]
         phases = []
         for (what, stage, t), (_, _, t_next) in zip(edges, edges[1:]):
-            inside = [(mb, parts) for ts, mb, parts in self.samples if t <= ts < t_next]
+            inside = [i for i, ts in enumerate(times) if t <= ts < t_next]
             if inside:
-                last = {name: None if mb is None else round(mb, 1) for name, mb in inside[-1][1].items()}
+                last = {name: None if math.isnan(self.samples[name][inside[-1]]) else round(self.samples[name][inside[-1]], 1)
+                        for name in (*PARTS, "malloc")}
                 phases.append({"from": f"{what} {stage}".strip(), "from_s": round(t - start, 2),
-                               "max_mb": round(max(mb for mb, _ in inside), 1), "last_mb": round(inside[-1][0], 1),
+                               "max_mb": round(max(rss[i] for i in inside), 1), "last_mb": round(rss[inside[-1]], 1),
                                "last_parts_mb": last})
         return phases
 
