@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import gzip
 import hashlib
+import io
 import json
 import logging
 import os
@@ -110,6 +111,7 @@ class DatasetSource:
         if listing is not None:
             self.__dict__["listing"] = Listing.of(listing)  # the cached_property below, already taken
         self._take_listing = lambda: list_objects(self.storage)  # RunDatasets.saved reads the saved one
+        self._last_scene: tuple[str | None, dict[str, ObjectInfo]] = (None, {})
 
     @cached_property
     def listing(self) -> Listing:
@@ -133,8 +135,12 @@ class DatasetSource:
         return self.found.scenes[scene_id]
 
     def objects_of(self, scene_id: str) -> dict[str, ObjectInfo]:
-        """The scene's files its readers use (names relative to the scene), from the listing."""
-        return scene_objects(self.listing, self.scene_prefix(scene_id))
+        """The scene's files its readers use (names relative to the scene), from the listing; the last
+        scene's are kept (planners ask for each scene's units in a row). Not to be modified."""
+        last = self._last_scene
+        if last[0] != scene_id:
+            last = self._last_scene = (scene_id, scene_objects(self.listing, self.scene_prefix(scene_id)))
+        return last[1]
 
     def scene_files(self, scene_id: str) -> list[str]:
         """The names (relative to the scene) of the scene's files its readers use, from the listing."""
@@ -179,11 +185,7 @@ class RunDatasets:
         except ValueError as exc:  # replaced below: nothing to compare with
             log.warning("%s", exc)
             before = None
-        saved = {"format": LISTING_FORMAT, "datasets": {}}
-        for setting, source in self.sources().items():
-            saved["datasets"][setting] = {"uri": source.uri, "fingerprint": source.fingerprint,
-                                          "objects": len(source.listing), **source.listing.columns()}
-        run_storage.write_bytes(LISTING_KEY, gzip.compress(json.dumps(saved).encode(), compresslevel=6, mtime=0))
+        run_storage.write_bytes(LISTING_KEY, _saved_listing_bytes(self.sources()))
         run_storage.write_json(SCENES_KEY, {"format": LISTING_FORMAT, "datasets": {
             setting: {"uri": s.uri, "fingerprint": s.fingerprint, **_discovered(s)} for setting, s in self.sources().items()}})
         return listing_changes(before, self)
@@ -216,6 +218,28 @@ class RunDatasets:
 
     def unit_payload(self, run_cfg, scene_id: str) -> dict:
         return self.of_scene(scene_id).unit_payload(run_cfg, scene_id)
+
+
+def _saved_listing_bytes(sources: dict[str, DatasetSource]) -> bytes:
+    """:data:`LISTING_KEY`'s gzip JSON (``{"format", "datasets": {setting: {"uri", "fingerprint",
+    "objects", "keys", "sizes", "versions"}}}``), encoded a batch of objects at a time: a 1 M-object
+    listing never exists as Python strings all at once."""
+    buf = io.BytesIO()
+    with gzip.GzipFile(fileobj=buf, mode="wb", compresslevel=6, mtime=0) as out:
+        out.write(f'{{"format": {LISTING_FORMAT}, "datasets": {{'.encode())
+        for i, (setting, source) in enumerate(sources.items()):
+            head = {"uri": source.uri, "fingerprint": source.fingerprint, "objects": len(source.listing)}
+            out.write(f'{", " if i else ""}{json.dumps(setting)}: {json.dumps(head)[:-1]}'.encode())
+            for name, batches in source.listing.column_batches():
+                out.write(f', "{name}": ['.encode())
+                first = True
+                for batch in filter(None, batches):
+                    out.write(f'{"" if first else ", "}{json.dumps(batch)[1:-1]}'.encode())
+                    first = False
+                out.write(b"]")
+            out.write(b"}")
+        out.write(b"}}")
+    return buf.getvalue()
 
 
 def _discovered(source: DatasetSource) -> dict:

@@ -92,12 +92,13 @@ class Listing(Mapping):
         if not len(keys) == len(sizes) == len(versions):
             raise ValueError(f"listing columns of unequal length: {len(keys)} keys, {len(sizes)} sizes, "
                              f"{len(versions)} versions")
-        order = pc.sort_indices(keys)
-        keys, sizes, versions = (pc.take(a, order) for a in (keys, sizes, versions))
-        if len(keys) > 1:
-            repeated = pc.equal(keys.slice(1), keys.slice(0, len(keys) - 1))
-            if pc.any(repeated).as_py():
-                raise ValueError(f"listing: key {keys[pc.index(repeated, True).as_py()].as_py()!r} listed twice")
+        if not _ascending(keys):  # S3's pages come sorted: no reordered copy of a 1 M-key listing then
+            order = pc.sort_indices(keys)
+            keys, sizes, versions = (pc.take(a, order) for a in (keys, sizes, versions))
+            if len(keys) > 1:
+                repeated = pc.equal(keys.slice(1), keys.slice(0, len(keys) - 1))
+                if pc.any(repeated).as_py():
+                    raise ValueError(f"listing: key {keys[pc.index(repeated, True).as_py()].as_py()!r} listed twice")
         return cls(keys, sizes, versions)
 
     def __len__(self) -> int:
@@ -144,10 +145,11 @@ class Listing(Mapping):
         hi = len(keys) if above is None else bisect.bisect_left(keys, above, lo)
         return Listing(*(a.slice(lo, hi - lo) for a in (self._keys, self._sizes, self._versions)))
 
-    def columns(self) -> dict[str, list]:
-        """``{"keys", "sizes", "versions"}`` as Python lists (what the run's saved listing stores)."""
-        return {"keys": self._keys.to_pylist(), "sizes": self._sizes.to_pylist(),
-                "versions": self._versions.to_pylist()}
+    def column_batches(self) -> Iterator[tuple[str, Iterator[list]]]:
+        """``("keys" | "sizes" | "versions", batches)``: each column as Python lists of at most
+        :data:`ITER_BATCH` values, in key order (what the run's saved listing stores, a batch at a time)."""
+        for name, column in (("keys", self._keys), ("sizes", self._sizes), ("versions", self._versions)):
+            yield name, (column.slice(start, ITER_BATCH).to_pylist() for start in range(0, len(column), ITER_BATCH))
 
     def nbytes(self) -> int:
         """Bytes the three arrays hold."""
@@ -155,6 +157,11 @@ class Listing(Mapping):
 
     def __repr__(self) -> str:
         return f"Listing({len(self)} objects)"
+
+
+def _ascending(keys: pa.Array) -> bool:
+    """Every key above the one before it (sorted, none twice)."""
+    return len(keys) < 2 or pc.all(pc.greater(keys.slice(1), keys.slice(0, len(keys) - 1))).as_py()
 
 
 def _successor(prefix: str) -> str | None:
