@@ -88,6 +88,8 @@ def test_official_depth_files_are_ignored_and_scans_take_their_own_files():
     names = [n.removeprefix("s00000/") for n in mapfree_names("s00000", depth=True)]
     assert is_ignored("seq0/frame_00000.dptpro.png") and is_ignored(".synth.json")
     assert not is_ignored("seq0/frame_00000.depth.png") and not is_ignored("seq0/frame_00000.jpg")
+    assert is_ignored("seq0/_tmp/frame_00000.jpg") and is_ignored("seq0/.DS_Store") and is_ignored("_x")
+    assert not is_ignored("seq_0/frame_00000.jpg") and not is_ignored("seq0/a.b/frame.png")
     kept = [n for n in names if not is_ignored(n)]
     assert scan_names("mapfree", kept, 0) == ["intrinsics.txt", "poses.txt", "seq0/frame_00000.jpg",
                                               "seq0/frame_00001.jpg"]

@@ -60,7 +60,10 @@ class Discovery:
 
 def is_ignored(name: str) -> bool:
     """Files a scene's readers never use: hidden/``_``-prefixed names and the official depth maps."""
-    return any(part.startswith((".", "_")) for part in name.split("/")) or bool(_OFFICIAL_DEPTH.search(name))
+    # Asked for each of a scene's ~2,200 files by every planner: string tests first, the regex last.
+    if name.startswith((".", "_")) or "/." in name or "/_" in name:
+        return True
+    return name.endswith(".png") and bool(_OFFICIAL_DEPTH.search(name))
 
 
 def _shallow(names: Iterable[str]) -> list[str]:
