@@ -118,6 +118,7 @@ def _map_that_never_starts(tmp_path) -> tuple[Exception | None, str, Storage]:
     return outcome.get("error"), detail, run_storage
 
 
+@pytest.mark.slow  # ~14 s with its Ray cluster: out of the fast tier
 def test_a_stage_whose_units_never_start_fails_after_the_timeout(tmp_path, ray_cluster):
     """On a real local Ray, map units that ask for a resource no node has wait; ``marepo status`` shows the
     wait while it lasts, then the stage fails naming the request, the node types and the autoscaler's word."""

@@ -30,6 +30,7 @@ def _with_credentials(uri: str) -> str:
     return uri.replace("http://", "http://marepo:pa55word@")
 
 
+@pytest.mark.slow  # starts an MLflow server (~10 s): out of the fast tier
 def test_a_good_server_passes_and_the_probe_is_deleted(mlflow_server):
     cfg = _cfg(_with_credentials(mlflow_server.tracking_uri))
     problems, line = check_mlflow(cfg)
@@ -47,6 +48,7 @@ def test_a_good_server_passes_and_the_probe_is_deleted(mlflow_server):
     assert not any((SESSION_DIR / "mlflow" / "artifacts" / experiment_id / "_preflight").iterdir())
 
 
+@pytest.mark.slow  # starts an MLflow server (~10 s): out of the fast tier
 def test_a_host_the_server_does_not_allow_fails_at_once(tmp_path):
     """Reached as 127.0.0.1:PORT while it allows only the in-cluster name: /health still says 200 (the
     old check passed), every API call is refused."""
