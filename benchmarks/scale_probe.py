@@ -241,8 +241,8 @@ class RssSampler:
         for (what, stage, t), (_, _, t_next) in zip(edges, edges[1:]):
             inside = [i for i, ts in enumerate(times) if t <= ts < t_next]
             if inside:
-                last = {name: None if math.isnan(self.samples[name][inside[-1]]) else round(self.samples[name][inside[-1]], 1)
-                        for name in (*PARTS, "malloc")}
+                values = {name: self.samples[name][inside[-1]] for name in (*PARTS, "malloc")}
+                last = {name: None if math.isnan(mb) else round(mb, 1) for name, mb in values.items()}
                 phases.append({"from": f"{what} {stage}".strip(), "from_s": round(t - start, 2),
                                "max_mb": round(max(rss[i] for i in inside), 1), "last_mb": round(rss[inside[-1]], 1),
                                "last_parts_mb": last})

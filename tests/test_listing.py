@@ -18,8 +18,8 @@ from pipelines.store.storage import Storage
 
 def _random_objects(rng: random.Random, n: int) -> dict[str, ObjectInfo]:
     parts = ["a", "b", "seq0", "seq1", "é", "z", "frame_0001.jpg", "x.y", "日本", "\U0001f600"]
-    return {"/".join(rng.choice(parts) for _ in range(rng.randint(1, 4))) + f"{i}": ObjectInfo(rng.randint(0, 2**40), f"v{i}")
-            for i in range(n)}
+    keys = ("/".join(rng.choice(parts) for _ in range(rng.randint(1, 4))) + f"{i}" for i in range(n))
+    return {key: ObjectInfo(rng.randint(0, 2**40), f"v{i}") for i, key in enumerate(keys)}
 
 
 def test_a_listing_answers_as_the_dict_it_was_made_from():

@@ -118,17 +118,15 @@ class Listing(Mapping):
         return isinstance(key, str) and self._index(key) is not None
 
     def __iter__(self) -> Iterator[str]:
-        for start in range(0, len(self._keys), ITER_BATCH):
-            yield from self._keys.slice(start, ITER_BATCH).to_pylist()
+        for keys in _batches(self._keys):
+            yield from keys
 
     def items(self) -> _Items:
         return _Items(self)
 
     def iter_items(self) -> Iterator[tuple[str, ObjectInfo]]:
-        for start in range(0, len(self._keys), ITER_BATCH):
-            yield from zip(self._keys.slice(start, ITER_BATCH).to_pylist(),
-                           map(ObjectInfo, self._sizes.slice(start, ITER_BATCH).to_pylist(),
-                               self._versions.slice(start, ITER_BATCH).to_pylist()))
+        for keys, sizes, versions in zip(_batches(self._keys), _batches(self._sizes), _batches(self._versions)):
+            yield from zip(keys, map(ObjectInfo, sizes, versions))
 
     def __eq__(self, other) -> bool:
         if isinstance(other, Listing):
@@ -149,7 +147,7 @@ class Listing(Mapping):
         """``("keys" | "sizes" | "versions", batches)``: each column as Python lists of at most
         :data:`ITER_BATCH` values, in key order (what the run's saved listing stores, a batch at a time)."""
         for name, column in (("keys", self._keys), ("sizes", self._sizes), ("versions", self._versions)):
-            yield name, (column.slice(start, ITER_BATCH).to_pylist() for start in range(0, len(column), ITER_BATCH))
+            yield name, _batches(column)
 
     def nbytes(self) -> int:
         """Bytes the three arrays hold."""
@@ -157,6 +155,12 @@ class Listing(Mapping):
 
     def __repr__(self) -> str:
         return f"Listing({len(self)} objects)"
+
+
+def _batches(column: pa.Array) -> Iterator[list]:
+    """``column`` as Python lists of at most :data:`ITER_BATCH` values, in order."""
+    for start in range(0, len(column), ITER_BATCH):
+        yield column.slice(start, ITER_BATCH).to_pylist()
 
 
 def _ascending(keys: pa.Array) -> bool:
